@@ -77,6 +77,15 @@ class ChaincodeStub(Protocol):
 
     def get_channel_id(self) -> str: ...
 
+    def invoke_chaincode(self, chaincode_name: str, args: Sequence[bytes]) -> bytes:
+        """Call another chaincode on the same channel (Fabric's InvokeChaincode).
+
+        Its reads join this transaction's read set; role allocation uses this
+        to read the latest positions held by the path-tracking chaincode.
+        Raises :class:`ContractError` if the called chaincode rejects.
+        """
+        ...
+
 
 class ContractError(Exception):
     """Raised by a contract to reject a transaction; nothing it wrote is kept.
