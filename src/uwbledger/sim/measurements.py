@@ -1,0 +1,103 @@
+"""The tick's UWB measurements: the radio model on the air-time schedule.
+
+During one loop period (``1 / loop_hz`` s) the active nodes range pairwise,
+round after round, at ``f_uwb_max_hz`` exchanges per second
+(:class:`uwbledger.radio.Schedule`). Every exchange yields one SS-TWR range
+(ToF) between its two active nodes and, at every passive listener, one TDoA
+range difference ``|p_l - p_j| - |p_l - p_i|`` (metres). True positions are
+taken at the exchange's start time from the simulated trajectory (world frame
+= relative UWB frame, metres).
+
+Per-node antenna-delay biases are drawn once per run (:func:`draw_node_biases`)
+and stay constant, like a real deployment's miscalibration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from uwbledger.radio import RadioParams, Schedule, draw_node_biases, simulate_tdoa, simulate_tof
+from uwbledger.sim.robots import Trajectory
+
+
+@dataclass(frozen=True)
+class TickMeasurements:
+    """Everything the radio delivered during one tick (node ids 1-based, metres, seconds).
+
+    ``tof_*`` have one entry per two-way exchange; ``tdoa_*`` one entry per
+    (exchange, listener).
+    """
+
+    tick: int
+    t: float  #: end of the measurement window, seconds (the tick's time stamp)
+    active_ids: tuple[int, ...]  #: nodes ranging actively during this tick
+    passive_ids: tuple[int, ...]  #: listeners during this tick
+    tof_t: np.ndarray  #: (E,) exchange start times, s
+    tof_i: np.ndarray  #: (E,) initiator ids
+    tof_j: np.ndarray  #: (E,) responder ids
+    tof_range: np.ndarray  #: (E,) measured range, m
+    tdoa_t: np.ndarray  #: (M,) exchange start times, s
+    tdoa_l: np.ndarray  #: (M,) listener ids
+    tdoa_i: np.ndarray  #: (M,) initiator ids
+    tdoa_j: np.ndarray  #: (M,) responder ids
+    tdoa_diff: np.ndarray  #: (M,) |p_l - p_j| - |p_l - p_i| measured, m
+
+
+class MeasurementSimulator:
+    """Generates :class:`TickMeasurements` from a trajectory and a radio model.
+
+    Deterministic given ``rng``; one simulator per UWB chain (each chain has its
+    own active set and so its own measurements).
+    """
+
+    def __init__(self, traj: Trajectory, params: RadioParams, rng: np.random.Generator,
+                 f_uwb_max_hz: float, node_biases: dict[int, float] | None = None):
+        self.traj = traj
+        self.params = params
+        self.rng = rng
+        self.f_uwb_max_hz = float(f_uwb_max_hz)
+        self.node_ids = tuple(traj.node_ids)
+        self._index = {nid: i for i, nid in enumerate(self.node_ids)}
+        self.node_biases = dict(node_biases) if node_biases is not None else draw_node_biases(self.node_ids, rng, params)
+        self._bias = np.array([self.node_biases.get(nid, 0.0) for nid in self.node_ids])
+
+    def measure(self, tick: int, t0: float, t1: float, active_ids: Sequence[int]) -> TickMeasurements:
+        """Measurements of the exchanges starting in ``[t0, t1)`` (s) among ``active_ids``."""
+        active = tuple(sorted(int(a) for a in active_ids))
+        unknown = [a for a in active if a not in self._index]
+        if unknown:
+            raise ValueError(f"active node(s) {unknown} are not nodes of the trajectory {self.node_ids}")
+        passive = tuple(nid for nid in self.node_ids if nid not in active)
+        sched = Schedule(active, self.f_uwb_max_hz)
+        ex = list(sched.exchanges(t0, t1))
+        if not ex:
+            raise ValueError(f"window [{t0}, {t1}) s is shorter than one exchange slot")
+        te = np.array([e.t_s for e in ex])
+        ii = np.array([self._index[e.initiator] for e in ex])
+        jj = np.array([self._index[e.responder] for e in ex])
+        pos = self.traj.at(te)  # (E, n, 3)
+        e_idx = np.arange(len(ex))
+        pi, pj = pos[e_idx, ii], pos[e_idx, jj]
+        rng = self.rng
+        ranges = simulate_tof(pi, pj, rng, self.params, extra_bias_m=self._bias[ii] + self._bias[jj])
+        ids = np.array(self.node_ids)
+        if passive:
+            li = np.array([self._index[p] for p in passive])
+            pl = pos[:, li]  # (E, L, 3)
+            diffs = simulate_tdoa(pl, pi[:, None, :], pj[:, None, :], rng, self.params)  # (E, L)
+            L = len(passive)
+            tdoa_t = np.repeat(te, L)
+            tdoa_l = np.tile(ids[li], len(ex))
+            tdoa_i = np.repeat(ids[ii], L)
+            tdoa_j = np.repeat(ids[jj], L)
+            tdoa_d = diffs.reshape(-1)
+        else:
+            tdoa_t = np.zeros(0)
+            tdoa_l = tdoa_i = tdoa_j = np.zeros(0, dtype=np.int64)
+            tdoa_d = np.zeros(0)
+        return TickMeasurements(tick=tick, t=float(t1), active_ids=active, passive_ids=passive,
+                                tof_t=te, tof_i=ids[ii], tof_j=ids[jj], tof_range=np.asarray(ranges),
+                                tdoa_t=tdoa_t, tdoa_l=tdoa_l, tdoa_i=tdoa_i, tdoa_j=tdoa_j, tdoa_diff=tdoa_d)
