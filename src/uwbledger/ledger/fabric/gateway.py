@@ -1,0 +1,378 @@
+"""Fabric Gateway client in Python (grpcio + official protos + cryptography).
+
+Talks to a peer's ``gateway.Gateway`` service (Evaluate, Endorse, Submit,
+CommitStatus) and implements the client seam of
+:mod:`uwbledger.ledger.api`: ``Gateway -> Network -> Contract`` with
+``evaluate_transaction`` / ``submit_transaction`` / ``submit_async``.
+
+The shape follows the official Fabric Gateway client: a contract call is a
+*proposal* (signed ``SignedProposal``) that is either evaluated, or endorsed
+into a *transaction* (the gateway returns the unsigned envelope; we sign it),
+submitted to the orderer and then followed by a *commit* status request. The
+lower-level steps are public here (:meth:`FabricContract.new_proposal`,
+:meth:`Proposal.endorse`, :meth:`Transaction.submit`, :meth:`Commit.get_status`)
+so a caller can, e.g., choose the endorsing organisations.
+
+Why hand-written: there is no maintained Python Fabric Gateway client; the
+protocol is four unary gRPC calls over the official protos.
+
+All timeouts are seconds; every call has one, so a dead peer produces a typed
+error, never a hang.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from typing import Sequence
+
+import grpc
+from fabric_protos.common import common_pb2
+from fabric_protos.gateway import gateway_pb2, gateway_pb2_grpc
+from fabric_protos.peer import (
+    chaincode_pb2,
+    proposal_pb2,
+    proposal_response_pb2,
+    transaction_pb2,
+)
+from google.protobuf import timestamp_pb2
+from google.rpc import status_pb2
+
+from uwbledger.ledger.api import (
+    CHANNEL,
+    CommitError,
+    CommitStatusError,
+    EndorseError,
+    EvaluateError,
+    GatewayError,
+    Status,
+    SubmitError,
+)
+from uwbledger.ledger.fabric.signing import Identity, Signer
+
+NONCE_BYTES = 24
+
+
+@dataclass(frozen=True)
+class Timeouts:
+    """Per-call gRPC deadlines, seconds."""
+
+    evaluate_s: float = 10.0
+    endorse_s: float = 20.0
+    submit_s: float = 10.0
+    commit_status_s: float = 60.0
+
+
+def _error_details(err: grpc.RpcError) -> list[str]:
+    """The gateway's per-endorser ``ErrorDetail``s from the gRPC status details."""
+    out: list[str] = []
+    md = err.trailing_metadata() if hasattr(err, "trailing_metadata") else None
+    for key, value in md or ():
+        if key != "grpc-status-details-bin":
+            continue
+        try:
+            st = status_pb2.Status.FromString(value)
+        except Exception:  # malformed details: keep the top-level message only
+            continue
+        for any_msg in st.details:
+            detail = gateway_pb2.ErrorDetail()
+            if any_msg.Unpack(detail):
+                out.append(f"{detail.address} ({detail.msp_id}): {detail.message}")
+    return out
+
+
+def _raise(cls: type[GatewayError], what: str, err: grpc.RpcError, tx_id: str) -> None:
+    code = err.code() if hasattr(err, "code") else None
+    msg = err.details() if hasattr(err, "details") else str(err)
+    name = code.name if code is not None else "UNKNOWN"
+    raise cls(f"{what} failed: {name}: {msg}", transaction_id=tx_id, details=_error_details(err)) from err
+
+
+def _as_bytes(arg: str | bytes) -> bytes:
+    if isinstance(arg, (bytes, bytearray)):
+        return bytes(arg)
+    if isinstance(arg, str):
+        return arg.encode("utf-8")
+    raise TypeError(f"transaction arguments must be str or bytes, not {type(arg).__name__}")
+
+
+class FabricGateway:
+    """A connection to one peer's Gateway service with one signing identity."""
+
+    def __init__(
+        self,
+        endpoint: str,
+        *,
+        identity: Identity,
+        signer: Signer,
+        tls_root_cert: bytes | None,
+        host_override: str | None = None,
+        identity_name: str = "",
+        client_tls_cert: bytes | None = None,
+        client_tls_key: bytes | None = None,
+        timeouts: Timeouts = Timeouts(),
+    ):
+        """``endpoint`` is ``host:port`` of the peer; ``tls_root_cert`` its org's TLS CA (PEM).
+
+        ``tls_root_cert=None`` means plaintext (tests only). ``host_override``
+        is the name in the peer's TLS certificate when dialling an IP.
+        """
+        self.endpoint = endpoint
+        self.identity = identity
+        self.signer = signer
+        self.identity_name = identity_name or identity.msp_id
+        self.timeouts = timeouts
+        options = [
+            # Reconnect quickly after a peer restart; fail calls fast while down.
+            ("grpc.initial_reconnect_backoff_ms", 200),
+            ("grpc.min_reconnect_backoff_ms", 200),
+            ("grpc.max_reconnect_backoff_ms", 2000),
+            ("grpc.max_receive_message_length", 100 * 1024 * 1024),
+        ]
+        if host_override:
+            options.append(("grpc.ssl_target_name_override", host_override))
+        if tls_root_cert is None:
+            self._channel = grpc.insecure_channel(endpoint, options=options)
+        else:
+            creds = grpc.ssl_channel_credentials(
+                root_certificates=tls_root_cert, private_key=client_tls_key, certificate_chain=client_tls_cert
+            )
+            self._channel = grpc.secure_channel(endpoint, creds, options=options)
+        self._stub = gateway_pb2_grpc.GatewayStub(self._channel)
+        self._creator = identity.serialize()
+
+    # -- Gateway protocol ---------------------------------------------------
+    def get_network(self, name: str = CHANNEL) -> "FabricNetwork":
+        return FabricNetwork(self, name)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "FabricGateway":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- low-level calls (used by Proposal / Transaction / Commit) -------------
+    def _evaluate(self, req: gateway_pb2.EvaluateRequest) -> gateway_pb2.EvaluateResponse:
+        try:
+            return self._stub.Evaluate(req, timeout=self.timeouts.evaluate_s)
+        except grpc.RpcError as err:
+            _raise(EvaluateError, "evaluate", err, req.transaction_id)
+            raise  # unreachable
+
+    def _endorse(self, req: gateway_pb2.EndorseRequest) -> gateway_pb2.EndorseResponse:
+        try:
+            return self._stub.Endorse(req, timeout=self.timeouts.endorse_s)
+        except grpc.RpcError as err:
+            _raise(EndorseError, "endorse", err, req.transaction_id)
+            raise
+
+    def _submit(self, req: gateway_pb2.SubmitRequest) -> None:
+        try:
+            self._stub.Submit(req, timeout=self.timeouts.submit_s)
+        except grpc.RpcError as err:
+            _raise(SubmitError, "submit", err, req.transaction_id)
+
+    def _commit_status(self, channel: str, tx_id: str, timeout_s: float | None) -> gateway_pb2.CommitStatusResponse:
+        req = gateway_pb2.CommitStatusRequest(transaction_id=tx_id, channel_id=channel, identity=self._creator).SerializeToString()
+        signed = gateway_pb2.SignedCommitStatusRequest(request=req, signature=self.signer.sign(req))
+        try:
+            return self._stub.CommitStatus(signed, timeout=timeout_s if timeout_s is not None else self.timeouts.commit_status_s)
+        except grpc.RpcError as err:
+            _raise(CommitStatusError, "commit status", err, tx_id)
+            raise
+
+
+class FabricNetwork:
+    """One channel seen through a :class:`FabricGateway`."""
+
+    def __init__(self, gateway: FabricGateway, name: str):
+        self.gateway = gateway
+        self.name = name
+
+    def get_contract(self, chaincode_name: str) -> "FabricContract":
+        return FabricContract(self, chaincode_name)
+
+
+class FabricContract:
+    """A chaincode on a channel: evaluate or submit its transactions."""
+
+    def __init__(self, network: FabricNetwork, chaincode_name: str):
+        self.network = network
+        self.chaincode_name = chaincode_name
+
+    # -- high level (the api.Contract protocol) -----------------------------------
+    def evaluate_transaction(self, function: str, *args: str | bytes) -> bytes:
+        return self.new_proposal(function, *args).evaluate()
+
+    def submit_transaction(self, function: str, *args: str | bytes) -> bytes:
+        commit = self.submit_async(function, *args)
+        status = commit.get_status()
+        if not status.successful:
+            raise CommitError(
+                f"transaction {status.transaction_id} invalidated at commit: {status.code} (block {status.block_number})",
+                transaction_id=status.transaction_id,
+                code=status.code,
+            )
+        return commit.result
+
+    def submit_async(self, function: str, *args: str | bytes) -> "Commit":
+        return self.new_proposal(function, *args).endorse().submit()
+
+    # -- low level ------------------------------------------------------------
+    def new_proposal(
+        self,
+        function: str,
+        *args: str | bytes,
+        endorsing_organizations: Sequence[str] | None = None,
+        transient: dict[str, bytes] | None = None,
+    ) -> "Proposal":
+        """Build and sign a proposal for ``function(args)``.
+
+        ``endorsing_organizations`` (MSP ids) pins who endorses; by default
+        the gateway picks a set satisfying the endorsement policy.
+        """
+        gw = self.network.gateway
+        channel = self.network.name
+        nonce = os.urandom(NONCE_BYTES)
+        creator = gw._creator
+        tx_id = hashlib.sha256(nonce + creator).hexdigest()
+        ts = timestamp_pb2.Timestamp()
+        ts.GetCurrentTime()
+        chdr = common_pb2.ChannelHeader(
+            type=common_pb2.ENDORSER_TRANSACTION,
+            channel_id=channel,
+            tx_id=tx_id,
+            timestamp=ts,
+            extension=proposal_pb2.ChaincodeHeaderExtension(
+                chaincode_id=chaincode_pb2.ChaincodeID(name=self.chaincode_name)
+            ).SerializeToString(),
+        )
+        shdr = common_pb2.SignatureHeader(creator=creator, nonce=nonce)
+        header = common_pb2.Header(channel_header=chdr.SerializeToString(), signature_header=shdr.SerializeToString())
+        spec = chaincode_pb2.ChaincodeInvocationSpec(
+            chaincode_spec=chaincode_pb2.ChaincodeSpec(
+                type=chaincode_pb2.ChaincodeSpec.UNDEFINED,
+                chaincode_id=chaincode_pb2.ChaincodeID(name=self.chaincode_name),
+                input=chaincode_pb2.ChaincodeInput(args=[_as_bytes(function)] + [_as_bytes(a) for a in args]),
+            )
+        )
+        payload = proposal_pb2.ChaincodeProposalPayload(input=spec.SerializeToString(), TransientMap=transient or {})
+        proposal = proposal_pb2.Proposal(header=header.SerializeToString(), payload=payload.SerializeToString())
+        proposal_bytes = proposal.SerializeToString()
+        signed = proposal_pb2.SignedProposal(proposal_bytes=proposal_bytes, signature=gw.signer.sign(proposal_bytes))
+        return Proposal(self, tx_id, signed, list(endorsing_organizations or []), timestamp=(ts.seconds, ts.nanos))
+
+
+@dataclass
+class Proposal:
+    """A signed transaction proposal, ready to evaluate or endorse."""
+
+    contract: FabricContract
+    transaction_id: str
+    signed_proposal: proposal_pb2.SignedProposal
+    endorsing_organizations: list[str]
+    timestamp: tuple[int, int]  #: (seconds, nanos) signed in the header
+
+    @property
+    def _gw(self) -> FabricGateway:
+        return self.contract.network.gateway
+
+    @property
+    def _channel(self) -> str:
+        return self.contract.network.name
+
+    def evaluate(self, target_organizations: Sequence[str] | None = None) -> bytes:
+        """Run on one peer without ordering; return the contract's result."""
+        req = gateway_pb2.EvaluateRequest(
+            transaction_id=self.transaction_id,
+            channel_id=self._channel,
+            proposed_transaction=self.signed_proposal,
+            target_organizations=list(target_organizations or []),
+        )
+        resp = self._gw._evaluate(req)
+        if resp.result.status >= 400:  # the gateway normally raises; guard anyway
+            raise EvaluateError(resp.result.message, transaction_id=self.transaction_id)
+        return bytes(resp.result.payload)
+
+    def endorse(self, endorsing_organizations: Sequence[str] | None = None) -> "Transaction":
+        """Collect endorsements; return the prepared (signed) transaction."""
+        orgs = list(endorsing_organizations if endorsing_organizations is not None else self.endorsing_organizations)
+        req = gateway_pb2.EndorseRequest(
+            transaction_id=self.transaction_id,
+            channel_id=self._channel,
+            proposed_transaction=self.signed_proposal,
+            endorsing_organizations=orgs,
+        )
+        resp = self._gw._endorse(req)
+        env = resp.prepared_transaction
+        try:
+            result = transaction_result(env)
+        except Exception as exc:
+            raise EndorseError(f"malformed prepared transaction: {exc}", transaction_id=self.transaction_id) from exc
+        signed_env = common_pb2.Envelope(payload=env.payload, signature=self._gw.signer.sign(env.payload))
+        return Transaction(self.contract, self.transaction_id, signed_env, result)
+
+
+def transaction_result(env: common_pb2.Envelope) -> bytes:
+    """The chaincode response payload inside an endorsed transaction envelope."""
+    payload = common_pb2.Payload.FromString(env.payload)
+    tx = transaction_pb2.Transaction.FromString(payload.data)
+    cap = transaction_pb2.ChaincodeActionPayload.FromString(tx.actions[0].payload)
+    prp = proposal_response_pb2.ProposalResponsePayload.FromString(cap.action.proposal_response_payload)
+    action = proposal_pb2.ChaincodeAction.FromString(prp.extension)
+    return bytes(action.response.payload)
+
+
+@dataclass
+class Transaction:
+    """An endorsed, client-signed transaction envelope."""
+
+    contract: FabricContract
+    transaction_id: str
+    envelope: common_pb2.Envelope
+    result: bytes
+
+    def submit(self) -> "Commit":
+        gw = self.contract.network.gateway
+        gw._submit(
+            gateway_pb2.SubmitRequest(
+                transaction_id=self.transaction_id,
+                channel_id=self.contract.network.name,
+                prepared_transaction=self.envelope,
+            )
+        )
+        return Commit(self.contract, self.transaction_id, self.result)
+
+
+def validation_code_name(code: int) -> str:
+    """``TxValidationCode`` name of ``code`` (``"VALID"``, ``"MVCC_READ_CONFLICT"``, ...)."""
+    try:
+        return transaction_pb2.TxValidationCode.Name(code)
+    except ValueError:
+        return f"UNKNOWN_VALIDATION_CODE_{code}"
+
+
+@dataclass
+class Commit:
+    """A submitted transaction (``api.SubmittedTransaction``)."""
+
+    contract: FabricContract
+    transaction_id: str
+    result: bytes
+    _status: Status | None = None
+
+    def get_status(self, timeout_s: float | None = None) -> Status:
+        """Wait (at most ``timeout_s`` seconds) for the commit; return its status."""
+        if self._status is None:
+            gw = self.contract.network.gateway
+            resp = gw._commit_status(self.contract.network.name, self.transaction_id, timeout_s)
+            self._status = Status(
+                transaction_id=self.transaction_id,
+                code=validation_code_name(resp.result),
+                block_number=int(resp.block_number),
+            )
+        return self._status
