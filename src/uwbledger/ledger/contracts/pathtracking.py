@@ -1,0 +1,242 @@
+"""Chaincode ``pathtracking``: node ownership registry and position records.
+
+State (keys are plain UTF-8, fixed-width numbers so lexicographic = numeric order):
+
+- ``nodes`` -> ``{"nodes": {"<id>": "<MSP id>"}}``: which organisation owns each node.
+- ``pos/<source>/<node:10>/<t_ms:15>`` -> one position record.
+- ``latest/<source>/<node:10>`` -> the newest record of a node for a source.
+
+A record is canonical JSON ``{"node", "source", "tick", "t_ms", "x_mm", "y_mm",
+"z_mm", "quality_ppm", "msp", "tx_id", "tx_ts"}``: position in integer
+millimetres in the relative UWB frame (node 1 at the origin, node 2 on +x, z
+up), time in integer milliseconds from the client's data (the tick time),
+quality in parts per million (0..1_000_000). ``tx_id``/``tx_ts`` are metadata
+from the transaction header; the contract never reads a clock.
+
+Functions (arguments are bytes; JSON arguments are UTF-8):
+
+=====================  ==========================================  =====================
+function               arguments                                   who
+=====================  ==========================================  =====================
+SetNodes               ``{"nodes": {"3": "Org1MSP", ...}}``         admin
+GetNodes               --                                          anyone
+RecordPositions        ``{"tick", "t_ms", "source", "positions":   client of the owners
+                       [{"node","x_mm","y_mm","z_mm",
+                       "quality_ppm"}]}``
+GetLatest              node, source                                anyone
+GetLatestAll           source                                      anyone
+GetPath                node, source, t0_ms, t1_ms (inclusive)      anyone
+GetLatestHistory       node, source                                anyone
+=====================  ==========================================  =====================
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from typing import Any, Sequence
+
+from uwbledger.ledger.api import PATH_TRACKING, ChaincodeStub, ContractError
+from uwbledger.ledger.contracts._common import (
+    MAX_INT,
+    ROLE_ADMIN,
+    ROLE_CLIENT,
+    canonical_json,
+    check_args,
+    check_int,
+    check_keys,
+    check_msp_id,
+    parse_int_arg,
+    parse_json,
+    require_role,
+)
+
+SOURCES = ("uwb", "reference")
+MAX_NODE_ID = 10**6
+MAX_POSITIONS_PER_TX = 256
+MAX_NODES = 4096
+#: |coordinate| limit, millimetres (100 km): anything larger is a unit error.
+MAX_ABS_MM = 10**8
+MAX_T_MS = MAX_INT
+MAX_PATH_RECORDS = 20000
+NODES_KEY = "nodes"
+_NODE_KEY_RE = re.compile(r"[1-9][0-9]{0,6}")
+
+
+def pos_key(source: str, node: int, t_ms: int) -> str:
+    return f"pos/{source}/{node:010d}/{t_ms:015d}"
+
+
+def latest_key(source: str, node: int) -> str:
+    return f"latest/{source}/{node:010d}"
+
+
+def _source(function: str, raw: Any) -> str:
+    s = raw.decode("utf-8", "replace") if isinstance(raw, (bytes, bytearray)) else raw
+    if s not in SOURCES:
+        raise ContractError(f"{function}: source must be one of {list(SOURCES)}, got {s!r}")
+    return s
+
+
+def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
+    """The node registry as ``{node id: owner MSP id}`` (empty if never set)."""
+    raw = stub.get_state(NODES_KEY)
+    if raw is None:
+        return {}
+    return {int(k): v for k, v in json.loads(raw)["nodes"].items()}
+
+
+class PathTrackingContract:
+    """Positions of the nodes per tick, and which organisation owns each node."""
+
+    name = PATH_TRACKING
+
+    def invoke(self, stub: ChaincodeStub, function: str, args: Sequence[bytes]) -> bytes:
+        handler = getattr(self, f"_fn_{function}", None) if function.isidentifier() else None
+        if handler is None:
+            raise ContractError(f"{self.name}: unknown function {function!r}")
+        return handler(stub, function, args)
+
+    # -- registry -------------------------------------------------------
+    def _fn_SetNodes(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 1)
+        msp = require_role(stub, fn, (ROLE_ADMIN,))
+        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]), {"nodes"})
+        new = body["nodes"]
+        if not isinstance(new, dict) or not new:
+            raise ContractError(f"{fn}: 'nodes' must be a non-empty object {{node id: MSP id}}")
+        current = read_nodes(stub)
+        merged = dict(current)
+        for key, owner in new.items():
+            if not isinstance(key, str) or not _NODE_KEY_RE.fullmatch(key):
+                raise ContractError(f"{fn}: node id {key!r} must be a positive decimal integer")
+            node = check_int(fn, "node id", int(key), 1, MAX_NODE_ID)
+            check_msp_id(fn, f"owner of node {node}", owner)
+            if node in current and current[node] != owner and current[node] != msp:
+                raise ContractError(
+                    f"{fn}: node {node} is owned by {current[node]}; only an admin of {current[node]} "
+                    f"may reassign it (caller is {msp})")
+            merged[node] = owner
+        if len(merged) > MAX_NODES:
+            raise ContractError(f"{fn}: {len(merged)} nodes exceed the limit of {MAX_NODES}")
+        value = canonical_json({"nodes": {str(k): merged[k] for k in sorted(merged)}})
+        stub.put_state(NODES_KEY, value)
+        return value
+
+    def _fn_GetNodes(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 0)
+        nodes = read_nodes(stub)
+        return canonical_json({"nodes": {str(k): nodes[k] for k in sorted(nodes)}})
+
+    # -- records --------------------------------------------------------
+    def _fn_RecordPositions(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 1)
+        msp = require_role(stub, fn, (ROLE_CLIENT,))
+        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]),
+                          {"tick", "t_ms", "source", "positions"})
+        tick = check_int(fn, "tick", body["tick"], 0, MAX_INT)
+        t_ms = check_int(fn, "t_ms", body["t_ms"], 0, MAX_T_MS)
+        source = _source(fn, body["source"])
+        positions = body["positions"]
+        if not isinstance(positions, list) or not positions:
+            raise ContractError(f"{fn}: 'positions' must be a non-empty list")
+        if len(positions) > MAX_POSITIONS_PER_TX:
+            raise ContractError(f"{fn}: {len(positions)} positions exceed the limit of {MAX_POSITIONS_PER_TX}")
+        nodes = read_nodes(stub)
+        if not nodes:
+            raise ContractError(f"{fn}: no nodes are registered (an admin must call SetNodes first)")
+        seen: set[int] = set()
+        records: list[tuple[int, dict[str, Any]]] = []
+        for i, p in enumerate(positions):
+            where = f"positions[{i}]"
+            check_keys(fn, where, p, {"node", "x_mm", "y_mm", "z_mm", "quality_ppm"})
+            node = check_int(fn, f"{where}.node", p["node"], 1, MAX_NODE_ID)
+            if node not in nodes:
+                raise ContractError(f"{fn}: {where}: unknown node {node} (registered: {sorted(nodes)})")
+            if node in seen:
+                raise ContractError(f"{fn}: {where}: node {node} appears twice")
+            seen.add(node)
+            if nodes[node] != msp:
+                raise ContractError(
+                    f"{fn}: access denied: node {node} is owned by {nodes[node]}, caller is {msp}")
+            rec = {
+                "node": node,
+                "source": source,
+                "tick": tick,
+                "t_ms": t_ms,
+                "x_mm": check_int(fn, f"{where}.x_mm", p["x_mm"], -MAX_ABS_MM, MAX_ABS_MM),
+                "y_mm": check_int(fn, f"{where}.y_mm", p["y_mm"], -MAX_ABS_MM, MAX_ABS_MM),
+                "z_mm": check_int(fn, f"{where}.z_mm", p["z_mm"], -MAX_ABS_MM, MAX_ABS_MM),
+                "quality_ppm": check_int(fn, f"{where}.quality_ppm", p["quality_ppm"], 0, 1_000_000),
+            }
+            records.append((node, rec))
+        # Monotonic time per node and source: check every node before writing anything.
+        for node, _ in records:
+            prev = stub.get_state(latest_key(source, node))
+            if prev is not None:
+                prev_t = json.loads(prev)["t_ms"]
+                if t_ms <= prev_t:
+                    raise ContractError(
+                        f"{fn}: node {node} ({source}): t_ms = {t_ms} is not later than its latest record "
+                        f"t_ms = {prev_t}")
+        tx_id = stub.get_tx_id()
+        ts = list(stub.get_tx_timestamp())
+        for node, rec in sorted(records, key=lambda r: r[0]):
+            rec["msp"] = msp
+            rec["tx_id"] = tx_id
+            rec["tx_ts"] = ts
+            value = canonical_json(rec)
+            stub.put_state(pos_key(source, node, t_ms), value)
+            stub.put_state(latest_key(source, node), value)
+        return canonical_json({"tick": tick, "t_ms": t_ms, "source": source, "nodes": sorted(seen)})
+
+    def _node_arg(self, stub: ChaincodeStub, fn: str, raw: bytes) -> int:
+        node = parse_int_arg(fn, "node", raw, 1, MAX_NODE_ID)
+        if node not in read_nodes(stub):
+            raise ContractError(f"{fn}: unknown node {node}")
+        return node
+
+    def _fn_GetLatest(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 2)
+        node = self._node_arg(stub, fn, args[0])
+        source = _source(fn, args[1])
+        value = stub.get_state(latest_key(source, node))
+        if value is None:
+            raise ContractError(f"{fn}: no {source} position recorded for node {node}")
+        return value
+
+    def _fn_GetLatestAll(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """``{"source", "positions": [record or null, ...]}`` for every registered node, by node id."""
+        check_args(fn, args, 1)
+        source = _source(fn, args[0])
+        out = []
+        for node in sorted(read_nodes(stub)):
+            value = stub.get_state(latest_key(source, node))
+            out.append({"node": node, "record": None if value is None else json.loads(value)})
+        return canonical_json({"source": source, "positions": out})
+
+    def _fn_GetPath(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 4)
+        node = self._node_arg(stub, fn, args[0])
+        source = _source(fn, args[1])
+        t0 = parse_int_arg(fn, "t0_ms", args[2], 0, MAX_T_MS)
+        t1 = parse_int_arg(fn, "t1_ms", args[3], 0, MAX_T_MS)
+        if t1 < t0:
+            raise ContractError(f"{fn}: t1_ms = {t1} is before t0_ms = {t0}")
+        records = []
+        for _, value in stub.get_state_by_range(pos_key(source, node, t0), pos_key(source, node, t1 + 1)):
+            records.append(json.loads(value))
+            if len(records) > MAX_PATH_RECORDS:
+                raise ContractError(f"{fn}: more than {MAX_PATH_RECORDS} records in range; narrow it")
+        return canonical_json({"node": node, "source": source, "records": records})
+
+    def _fn_GetLatestHistory(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 2)
+        node = self._node_arg(stub, fn, args[0])
+        source = _source(fn, args[1])
+        entries = [
+            {"tx_id": h.tx_id, "timestamp": list(h.timestamp),
+             "value": None if h.is_delete else json.loads(h.value)}
+            for h in stub.get_history_for_key(latest_key(source, node))
+        ]
+        return canonical_json({"node": node, "source": source, "history": entries})

@@ -1,0 +1,1 @@
+"""Embedded permissioned ledger (see ledger.py)."""
