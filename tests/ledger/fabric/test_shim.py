@@ -32,6 +32,19 @@ CHANNEL = "uwbchannel"
 CERT = b"-----BEGIN CERTIFICATE-----\nfake\n-----END CERTIFICATE-----\n"
 
 
+class BatchContract:
+    name = "batch"
+
+    def invoke(self, stub: ChaincodeStub, function: str, args: Sequence[bytes]) -> bytes:
+        n = int(args[0])
+        for i in range(n):
+            stub.put_state(f"k{i:04d}", b"first")
+            stub.put_state(f"k{i:04d}", f"v{i}".encode())  # last write wins
+        if function == "put_then_reject":
+            raise ContractError("rejected after writing")
+        return b"done"
+
+
 class ToyContract:
     """A tiny contract exercising every stub call."""
 
@@ -84,10 +97,10 @@ class FakePeer:
             raise AssertionError("no message from the chaincode within the timeout")
         return result[0]
 
-    def handshake(self) -> Msg:
+    def handshake(self, write_batch: bool = False) -> Msg:
         reg = self.recv()
         self.send(Msg(type=Msg.REGISTERED))
-        params = chaincode_pb2.ChaincodeAdditionalParams(use_write_batch=True, max_size_write_batch=1000)
+        params = chaincode_pb2.ChaincodeAdditionalParams(use_write_batch=write_batch, max_size_write_batch=100)
         self.send(Msg(type=Msg.READY, payload=params.SerializeToString()))
         return reg
 
@@ -156,6 +169,35 @@ def test_put_state_then_completed(peer):
     peer.respond(req)
     res = completed(peer.recv())
     assert (res.status, res.payload) == (200, b"ok")
+
+
+def test_write_batch_when_peer_offers_it(server):
+    srv, port = build_server(BatchContract(), PACKAGE_ID, "127.0.0.1:0")
+    srv.start()
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+    p = FakePeer(channel)
+    try:
+        p.handshake(write_batch=True)
+        p.transaction("txb", b"put", b"150")
+        first = p.recv()
+        assert first.type == Msg.WRITE_BATCH_STATE
+        recs = list(chaincode_shim_pb2.WriteBatchState.FromString(first.payload).rec)
+        p.respond(first)
+        second = p.recv()
+        assert second.type == Msg.WRITE_BATCH_STATE
+        recs += list(chaincode_shim_pb2.WriteBatchState.FromString(second.payload).rec)
+        p.respond(second)
+        assert completed(p.recv()).payload == b"done"
+        assert [(r.key, r.value, r.type) for r in recs] == [
+            (f"k{i:04d}", f"v{i}".encode(), chaincode_shim_pb2.WriteRecord.PUT_STATE) for i in range(150)]
+        # a rejected transaction sends none of its writes
+        p.transaction("txc", b"put_then_reject", b"3")
+        res = completed(p.recv())
+        assert res.status == 500 and res.message == "rejected after writing"
+    finally:
+        p.close()
+        channel.close()
+        srv.stop(0)
 
 
 def test_get_state_absent_is_none(peer):

@@ -34,20 +34,12 @@ log = logging.getLogger("uwbledger.chaincode_server")
 
 def load_contract(name: str) -> SmartContract:
     """The contract object of chaincode ``name`` from :mod:`uwbledger.ledger.contracts`."""
-    from uwbledger.ledger import contracts  # the Ledger room's module, run unchanged
+    from uwbledger.ledger.contracts import all_contracts  # the Ledger room's contracts, run unchanged
 
-    factory = getattr(contracts, "get_contract", None)
-    if callable(factory):
-        contract = factory(name)
-    else:
-        registry = getattr(contracts, "CONTRACTS", None)
-        if registry is None or name not in registry:
-            raise SystemExit(f"chaincode_server: no contract named {name!r} in uwbledger.ledger.contracts")
-        entry = registry[name]
-        contract = entry() if isinstance(entry, type) else entry
-    if not isinstance(contract, SmartContract):
-        raise SystemExit(f"chaincode_server: {name!r} does not implement SmartContract")
-    return contract
+    contracts = all_contracts()
+    if name not in contracts:
+        raise SystemExit(f"chaincode_server: no contract named {name!r} (known: {sorted(contracts)})")
+    return contracts[name]
 
 
 class ChaincodeService(chaincode_shim_pb2_grpc.ChaincodeServicer):

@@ -14,9 +14,12 @@ with no third-party Python shim in the endorsement path.
 Protocol summary (chaincode side of one ``protos.Chaincode/Connect`` stream):
 
 * we send ``REGISTER`` with a ``ChaincodeID{name=<package id>}``;
-* the peer answers ``REGISTERED`` then ``READY`` (whose optional payload is a
-  ``ChaincodeAdditionalParams``; we do not need write batching, so plain
-  ``PUT_STATE`` is used, which every peer accepts);
+* the peer answers ``REGISTERED`` then ``READY``, whose optional payload is a
+  ``ChaincodeAdditionalParams``: if the peer offers write batching, a
+  transaction's writes are buffered and sent as ``WRITE_BATCH_STATE`` before
+  ``COMPLETED`` (one round trip instead of one per key; invisible to the
+  contract since Fabric reads never see the transaction's own writes),
+  otherwise each write is a ``PUT_STATE``;
 * the peer sends ``TRANSACTION``/``INIT`` messages (payload
   ``ChaincodeInput``, plus the ``SignedProposal``); each runs in a worker
   thread; its state calls go out as messages carrying the same
@@ -111,6 +114,8 @@ class ShimStub:
         self._channel_id = channel_id
         self._tx_id = tx_id
         self._ctx = ctx
+        # key -> value, buffered when the peer accepts WRITE_BATCH_STATE
+        self._batch: dict[str, bytes] | None = {} if handler.use_write_batch else None
 
     # -- identity / header ------------------------------------------------
     def get_creator(self) -> Creator:
@@ -142,7 +147,24 @@ class ShimStub:
             raise TypeError(f"put_state({key!r}): value must be bytes, not {type(value).__name__}")
         if len(value) == 0:
             raise ContractError(f"put_state({key!r}): empty value (Fabric treats it as a delete)")
+        if self._batch is not None:
+            self._batch[key] = bytes(value)
+            return
         self._call(T.PUT_STATE, chaincode_shim_pb2.PutState(key=key, value=bytes(value)).SerializeToString())
+
+    def flush(self) -> None:
+        """Send buffered writes (``WRITE_BATCH_STATE``, in chunks the peer accepts)."""
+        if not self._batch:
+            return
+        records = [
+            chaincode_shim_pb2.WriteRecord(key=k, value=v, type=chaincode_shim_pb2.WriteRecord.PUT_STATE)
+            for k, v in sorted(self._batch.items())
+        ]
+        self._batch = {}
+        size = max(1, self._handler.max_size_write_batch)
+        for i in range(0, len(records), size):
+            batch = chaincode_shim_pb2.WriteBatchState(rec=records[i : i + size])
+            self._call(T.WRITE_BATCH_STATE, batch.SerializeToString())
 
     def _iterate(self, first: bytes) -> Iterator[bytes]:
         """Walk a peer-side query iterator, yielding each result's bytes."""
@@ -239,6 +261,8 @@ class ChaincodeHandler:
         self._closed = threading.Event()
         self.state = "created"
         self.ready = threading.Event()
+        self.use_write_batch = False
+        self.max_size_write_batch = 0
 
     # -- outgoing -------------------------------------------------------------
     def _send(self, msg: Msg) -> None:
@@ -298,6 +322,14 @@ class ChaincodeHandler:
         if self.state == "established":
             if msg.type != T.READY:
                 raise ShimError(f"expected READY, got {Msg.Type.Name(msg.type)}")
+            if msg.payload:
+                try:
+                    params = chaincode_pb2.ChaincodeAdditionalParams.FromString(msg.payload)
+                except Exception:  # an older peer's payload: keep plain PUT_STATE
+                    params = chaincode_pb2.ChaincodeAdditionalParams()
+                self.use_write_batch = bool(params.use_write_batch)
+                # The Go shim never sends batches smaller than 100 records.
+                self.max_size_write_batch = max(int(params.max_size_write_batch), 100)
             self.state = "ready"
             self.ready.set()
             return
@@ -381,6 +413,8 @@ class ChaincodeHandler:
         args = [bytes(a) for a in cc_input.args[1:]]
         try:
             result = self.contract.invoke(stub, function, args)
+            if isinstance(result, (bytes, bytearray)):
+                stub.flush()
         except ContractError as exc:
             return proposal_response_pb2.Response(status=STATUS_ERROR, message=str(exc))
         except Exception as exc:  # a bug in a contract: reject loudly, keep serving
