@@ -433,3 +433,137 @@ def test_mutual_tls_server():
         bad.close()
     finally:
         srv.stop(0)
+
+
+# --------------------------------------------------------------------------
+# The real contracts through the shim, against an in-memory peer, give the
+# same bytes as the embedded ledger's simulator (same tx ids and timestamps).
+# --------------------------------------------------------------------------
+
+
+class MemoryPeer:
+    """Drives one ChaincodeHandler per chaincode like a peer would (no gRPC)."""
+
+    def __init__(self, contracts):
+        self.state: dict[str, dict[str, bytes]] = {name: {} for name in contracts}
+        self.history: dict[tuple[str, str], list[kv_query_result_pb2.KeyModification]] = {}
+        self.streams = {}
+        for name, contract in contracts.items():
+            incoming: "queue.Queue[Msg | None]" = queue.Queue()
+            h = ChaincodeHandler(contract, f"{name}_1.0:x")
+            out = h.run(iter(incoming.get, None))
+            assert next(out).type == Msg.REGISTER
+            incoming.put(Msg(type=Msg.REGISTERED))
+            incoming.put(Msg(type=Msg.READY))
+            assert h.ready.wait(5)
+            self.streams[name] = (incoming, out)
+
+    def close(self):
+        for incoming, _ in self.streams.values():
+            incoming.put(None)
+
+    def _run(self, cc, args, proposal, txid, writes) -> Msg:
+        incoming, out = self.streams[cc]
+        incoming.put(Msg(type=Msg.TRANSACTION, txid=txid, channel_id=CHANNEL, proposal=proposal,
+                         payload=chaincode_pb2.ChaincodeInput(args=args).SerializeToString()))
+        state = self.state[cc]
+        while True:
+            m = next(out)
+            ans = b""
+            if m.type in (Msg.COMPLETED, Msg.ERROR):
+                return m
+            if m.type == Msg.GET_STATE:
+                ans = state.get(chaincode_shim_pb2.GetState.FromString(m.payload).key, b"")
+            elif m.type == Msg.PUT_STATE:
+                p = chaincode_shim_pb2.PutState.FromString(m.payload)
+                writes.setdefault(cc, {})[p.key] = p.value
+            elif m.type == Msg.GET_STATE_BY_RANGE:
+                q = chaincode_shim_pb2.GetStateByRange.FromString(m.payload)
+                keys = sorted(k for k in state if q.startKey <= k and (not q.endKey or k < q.endKey))
+                ans = chaincode_shim_pb2.QueryResponse(id="r", has_more=False, results=[
+                    chaincode_shim_pb2.QueryResultBytes(resultBytes=kv_query_result_pb2.KV(
+                        namespace=cc, key=k, value=state[k]).SerializeToString()) for k in keys]).SerializeToString()
+            elif m.type == Msg.GET_HISTORY_FOR_KEY:
+                key = chaincode_shim_pb2.GetHistoryForKey.FromString(m.payload).key
+                mods = list(reversed(self.history.get((cc, key), [])))  # newest first, like Fabric
+                ans = chaincode_shim_pb2.QueryResponse(id="h", has_more=False, results=[
+                    chaincode_shim_pb2.QueryResultBytes(resultBytes=km.SerializeToString()) for km in mods]).SerializeToString()
+            elif m.type == Msg.QUERY_STATE_CLOSE:
+                pass
+            elif m.type == Msg.INVOKE_CHAINCODE:
+                spec = chaincode_pb2.ChaincodeSpec.FromString(m.payload)
+                inner = self._run(spec.chaincode_id.name, list(spec.input.args), proposal, txid, writes)
+                ans = inner.SerializeToString()
+            else:
+                raise AssertionError(f"unexpected {Msg.Type.Name(m.type)}")
+            incoming.put(Msg(type=Msg.RESPONSE, txid=m.txid, channel_id=m.channel_id, payload=ans))
+
+    def call(self, ident, cc, fn, args, txid, ts) -> bytes:
+        chdr = common_pb2.ChannelHeader(type=common_pb2.ENDORSER_TRANSACTION, channel_id=CHANNEL, tx_id=txid,
+                                        timestamp=timestamp_pb2.Timestamp(seconds=ts[0], nanos=ts[1]))
+        shdr = common_pb2.SignatureHeader(creator=identities_pb2.SerializedIdentity(
+            mspid=ident.msp_id, id_bytes=ident.cert_pem).SerializeToString(), nonce=b"n")
+        prop = proposal_pb2.Proposal(header=common_pb2.Header(channel_header=chdr.SerializeToString(),
+                                                              signature_header=shdr.SerializeToString()).SerializeToString())
+        sp = proposal_pb2.SignedProposal(proposal_bytes=prop.SerializeToString())
+        writes: dict[str, dict[str, bytes]] = {}
+        res = completed(self._run(cc, [fn.encode()] + args, sp, txid, writes))
+        if res.status != 200:
+            raise ContractError(res.message)
+        for ns, kv in writes.items():
+            for k, v in kv.items():
+                self.state[ns][k] = v
+                self.history.setdefault((ns, k), []).append(kv_query_result_pb2.KeyModification(
+                    tx_id=txid, value=v, timestamp=timestamp_pb2.Timestamp(seconds=ts[0], nanos=ts[1])))
+        return bytes(res.payload)
+
+
+def test_real_contracts_match_embedded_simulator(monkeypatch):
+    import uwbledger.roles
+    from tests.ledger._harness import Harness, make_identities, standin_allocate
+    from uwbledger.ledger.contracts import all_contracts
+
+    if not hasattr(uwbledger.roles, "allocate"):  # until the roles room lands
+        monkeypatch.setattr(uwbledger.roles, "allocate", standin_allocate, raising=False)
+    ids = make_identities(("Org1", "Org2"))
+    h = Harness(ids)
+    mp = MemoryPeer(all_contracts())
+    owners = {"1": "Org1MSP", "2": "Org1MSP", "3": "Org1MSP", "4": "Org2MSP", "5": "Org2MSP"}
+    xy = {1: (0, 0), 2: (3400, 0), 3: (1700, 1500), 4: (0, 3000), 5: (3400, 3000)}
+
+    def tick(t, dx):
+        out = []
+        for org, nodes in (("Org1", [1, 2, 3]), ("Org2", [4, 5])):
+            body = json.dumps({"tick": t, "t_ms": 1000 + 200 * t, "source": "uwb", "positions": [
+                {"node": n, "x_mm": xy[n][0] + dx, "y_mm": xy[n][1] - dx, "z_mm": 0, "quality_ppm": 950000} for n in nodes]})
+            out.append((f"{org}/client", "pathtracking", "RecordPositions", body))
+        out.append(("Org2/client", "roleallocation", "AllocateRoles", str(t)))
+        return out
+
+    calls = [("Org1/admin", "pathtracking", "SetNodes", json.dumps({"nodes": owners})),
+             ("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [1, 2], "cost": "tiers-triangles", "solver": "exhaustive"}))]
+    for t in range(4):
+        calls += tick(t, 37 * t)
+    calls += [("Org1/client", "roleallocation", "GetAssignments", "0", "3"),
+              ("Org1/client", "roleallocation", "GetAssignmentHistory"),
+              ("Org2/client", "pathtracking", "GetPath", "4", "uwb", "0", "99999"),
+              ("Org2/client", "pathtracking", "GetLatestHistory", "3", "uwb"),
+              ("Org2/client", "pathtracking", "RecordPositions", tick(9, 0)[0][3])]  # Org2 may not record Org1's nodes
+    try:
+        for label, cc, fn, *args in calls:
+            try:
+                want = ("ok", h.call(label, cc, fn, *args))
+            except ContractError as exc:
+                want = ("err", str(exc))
+            n = h.n
+            try:
+                got = ("ok", mp.call(ids[label], cc, fn, [a.encode() for a in args], f"tx{n:06d}", (1_700_000_000 + n, 0)))
+            except ContractError as exc:
+                got = ("err", str(exc))
+            assert got == want, (fn, args)
+        assert want[0] == "err" and "access denied" in want[1]
+        # identical world state, key by key
+        assert mp.state == {ns: {k: v for (n2, k), (v, _ver) in h.state.values.items() if n2 == ns} for ns in mp.state}
+        assert len(mp.state["roleallocation"]) == 6  # config, 4 ticks, latest
+    finally:
+        mp.close()
