@@ -1,0 +1,332 @@
+"""``uwbledger fabric install``: build Hyperledger Fabric v2.5 LTS from source.
+
+What it produces, all outside the checkout, under :func:`fabric_home`
+(default ``~/.cache/uwbledger/fabric/2.5.16``, override with the environment
+variable ``UWBLEDGER_FABRIC_HOME``)::
+
+    bin/peer, bin/orderer, bin/configtxgen, bin/osnadmin, bin/cryptogen
+    config/           Fabric's sampleconfig (core.yaml, orderer.yaml, configtx.yaml)
+    builders/ccaas/   the chaincode-as-a-service external builder (detect/build/release)
+    src/fabric/       the Fabric source tree the binaries were built from
+    install.json      what was built, from which commit, with which Go
+
+Where the source comes from, in this order:
+
+1. ``src/fabric`` already under the home (a previous install);
+2. ``go mod download -json github.com/hyperledger/fabric@<release commit>``
+   (Fabric's module path has no ``/v2`` suffix, so ``@v2.5.16`` is refused and
+   the release commit is pinned instead);
+3. ``UWBLEDGER_FABRIC_SRC``: a git repository of hyperledger/fabric (bare or
+   with a work tree; the release tag/commit is exported with ``git archive``)
+   or an already extracted source tree of that release.
+
+Fabric commits its ``vendor/`` directory, so a source tree from git builds with
+``-mod=vendor`` and no further downloads; a module-cache copy (module zips omit
+``vendor/``) builds with ``-mod=mod``.
+
+The command is idempotent: when ``install.json`` matches the pinned release and
+every binary is present it only prints what is cached (well under a second).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+FABRIC_MODULE = "github.com/hyperledger/fabric"
+FABRIC_VERSION = "2.5.16"
+FABRIC_TAG = "v2.5.16"
+#: The v2.5.16 release commit (the module has no /v2 suffix: pin the commit).
+FABRIC_COMMIT = "f871cf92a026aba7b12e6f06d71ded3e6e659d71"
+#: The binaries ``uwbledger fabric up`` needs, and their main packages.
+BINARIES: dict[str, str] = {
+    "peer": "./cmd/peer",
+    "orderer": "./cmd/orderer",
+    "configtxgen": "./cmd/configtxgen",
+    "osnadmin": "./cmd/osnadmin",
+    "cryptogen": "./cmd/cryptogen",
+}
+SAMPLECONFIG_FILES = ("core.yaml", "orderer.yaml", "configtx.yaml")
+LDFLAGS = f"-X {FABRIC_MODULE}/common/metadata.Version={FABRIC_VERSION}"
+
+
+class InstallError(RuntimeError):
+    """Fabric could not be installed; the message says why and what to do."""
+
+
+def fabric_home() -> Path:
+    """Cache directory for the Fabric binaries (outside the checkout)."""
+    env = os.environ.get("UWBLEDGER_FABRIC_HOME")
+    if env:
+        return Path(env).expanduser().resolve()
+    return Path.home() / ".cache" / "uwbledger" / "fabric" / FABRIC_VERSION
+
+
+@dataclass(frozen=True)
+class Installation:
+    """Where an installed Fabric lives."""
+
+    home: Path
+    bin_dir: Path
+    config_dir: Path  #: sampleconfig: core.yaml, orderer.yaml, configtx.yaml
+    builder_dir: Path  #: external builder root (contains bin/detect, bin/build, bin/release)
+    version: str
+
+    def binary(self, name: str) -> Path:
+        return self.bin_dir / name
+
+
+def _installation(home: Path) -> Installation:
+    return Installation(
+        home=home,
+        bin_dir=home / "bin",
+        config_dir=home / "config",
+        builder_dir=home / "builders" / "ccaas",
+        version=FABRIC_VERSION,
+    )
+
+
+def _log(msg: str) -> None:
+    print(f"[fabric install] {msg}", flush=True)
+
+
+# --------------------------------------------------------------------------
+# External builder for chaincode as a service
+# --------------------------------------------------------------------------
+# The peer runs these three programs (Fabric's external builder protocol). They
+# are tiny enough that writing them beats building Fabric's separate
+# ccaas_builder module (which would need more downloads); POSIX sh only.
+
+_DETECT = """#!/bin/sh
+# detect CHAINCODE_SOURCE_DIR CHAINCODE_METADATA_DIR: accept packages of type "ccaas".
+[ -f "$2/metadata.json" ] || exit 1
+tr -d ' \\t\\r\\n' < "$2/metadata.json" | grep -q '"type":"ccaas"'
+"""
+
+_BUILD = """#!/bin/sh
+# build CHAINCODE_SOURCE_DIR CHAINCODE_METADATA_DIR BUILD_OUTPUT_DIR:
+# a ccaas package carries only connection.json (and optional META-INF); copy them.
+set -e
+if [ ! -f "$1/connection.json" ]; then
+  echo "ccaas build: $1/connection.json missing from the chaincode package" >&2
+  exit 1
+fi
+cp "$1/connection.json" "$3/connection.json"
+if [ -d "$1/metadata" ]; then cp -R "$1/metadata" "$3/metadata"; fi
+"""
+
+_RELEASE = """#!/bin/sh
+# release BUILD_OUTPUT_DIR RELEASE_OUTPUT_DIR: tell the peer where the chaincode server listens.
+set -e
+mkdir -p "$2/chaincode/server"
+cp "$1/connection.json" "$2/chaincode/server/connection.json"
+if [ -d "$1/metadata" ]; then
+  mkdir -p "$2/statedb"
+  cp -R "$1/metadata/." "$2/statedb/" 2>/dev/null || true
+fi
+"""
+
+
+def _write_builder(builder_dir: Path) -> None:
+    bin_dir = builder_dir / "bin"
+    bin_dir.mkdir(parents=True, exist_ok=True)
+    for name, text in (("detect", _DETECT), ("build", _BUILD), ("release", _RELEASE)):
+        path = bin_dir / name
+        if not path.exists() or path.read_text() != text:
+            path.write_text(text)
+        path.chmod(path.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
+
+
+# --------------------------------------------------------------------------
+# Source
+# --------------------------------------------------------------------------
+
+
+def _go() -> str:
+    go = shutil.which("go")
+    if go is None:
+        raise InstallError(
+            "the Go toolchain ('go') is not on PATH; Fabric is built from its Go source. "
+            "Install Go >= 1.26.4 and run 'uwbledger fabric install' again."
+        )
+    return go
+
+
+def _go_env(extra_flags: str) -> dict[str, str]:
+    env = dict(os.environ)
+    flags = env.get("GOFLAGS", "").split()
+    flags = [f for f in flags if not f.startswith("-mod=")]
+    if "-buildvcs=false" not in flags:
+        flags.append("-buildvcs=false")
+    flags.append(extra_flags)
+    env["GOFLAGS"] = " ".join(flags)
+    return env
+
+
+def _is_fabric_tree(path: Path) -> bool:
+    gomod = path / "go.mod"
+    return gomod.is_file() and gomod.read_text().startswith(f"module {FABRIC_MODULE}\n") and (path / "cmd" / "peer").is_dir()
+
+
+def _from_module_cache(go: str) -> tuple[Path | None, str]:
+    """``go mod download`` the release commit; returns (dir, reason-if-not)."""
+    proc = subprocess.run(
+        [go, "mod", "download", "-json", f"{FABRIC_MODULE}@{FABRIC_COMMIT}"],
+        capture_output=True, text=True, env=_go_env("-mod=mod"), cwd=tempfile.gettempdir(),
+    )
+    try:
+        info = json.loads(proc.stdout) if proc.stdout.strip() else {}
+    except json.JSONDecodeError:
+        info = {}
+    if info.get("Dir") and _is_fabric_tree(Path(info["Dir"])):
+        return Path(info["Dir"]), ""
+    reason = info.get("Error") or proc.stderr.strip() or f"exit {proc.returncode}"
+    return None, reason
+
+
+def _export_from_git(repo: Path, dest: Path) -> None:
+    """Export the release commit of a hyperledger/fabric git repository into ``dest``."""
+    git = shutil.which("git")
+    if git is None:
+        raise InstallError("git is needed to export Fabric's source from UWBLEDGER_FABRIC_SRC")
+    git_args = ["--git-dir", str(repo)] if (repo / "HEAD").is_file() else ["-C", str(repo)]
+    commit = subprocess.run(
+        [git, *git_args, "rev-parse", f"{FABRIC_COMMIT}^{{commit}}"], capture_output=True, text=True,
+    )
+    if commit.returncode != 0 or commit.stdout.strip() != FABRIC_COMMIT:
+        raise InstallError(
+            f"UWBLEDGER_FABRIC_SRC={repo} is a git repository without Fabric's {FABRIC_TAG} "
+            f"release commit {FABRIC_COMMIT}: {commit.stderr.strip()}"
+        )
+    tmp = dest.with_name(dest.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    with tempfile.TemporaryFile() as archive:
+        subprocess.run([git, *git_args, "archive", "--format=tar", FABRIC_COMMIT], stdout=archive, check=True)
+        archive.seek(0)
+        with tarfile.open(fileobj=archive) as tar:
+            tar.extractall(tmp, filter="tar")
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+
+
+def _find_source(home: Path, go: str) -> tuple[Path, str]:
+    """Return (source dir, -mod flag)."""
+    local = home / "src" / "fabric"
+    if _is_fabric_tree(local):
+        _log(f"source: {local} (from a previous install)")
+        return local, "-mod=vendor" if (local / "vendor" / "modules.txt").is_file() else "-mod=mod"
+    _log(f"source: go mod download {FABRIC_MODULE}@{FABRIC_COMMIT} ({FABRIC_TAG})")
+    cached, reason = _from_module_cache(go)
+    if cached is not None:
+        return cached, "-mod=mod"
+    _log(f"  the Go module proxy did not serve it: {reason.splitlines()[0] if reason else '?'}")
+    env_src = os.environ.get("UWBLEDGER_FABRIC_SRC")
+    if env_src:
+        src = Path(env_src).expanduser()
+        if (src / "HEAD").is_file() or (src / ".git").exists():
+            _log(f"source: git archive {FABRIC_TAG} from UWBLEDGER_FABRIC_SRC={src}")
+            local.parent.mkdir(parents=True, exist_ok=True)
+            _export_from_git(src, local)
+            return local, "-mod=vendor"
+        if _is_fabric_tree(src):
+            _log(f"source: UWBLEDGER_FABRIC_SRC={src} (a source tree)")
+            return src, "-mod=vendor" if (src / "vendor" / "modules.txt").is_file() else "-mod=mod"
+        raise InstallError(f"UWBLEDGER_FABRIC_SRC={src} is neither a Fabric git repository nor a Fabric source tree")
+    raise InstallError(
+        f"cannot get Fabric {FABRIC_TAG} source: the Go module proxy refused "
+        f"{FABRIC_MODULE}@{FABRIC_COMMIT} ({reason.splitlines()[0] if reason else 'no reason given'}). "
+        "Point UWBLEDGER_FABRIC_SRC at a clone of hyperledger/fabric (git repository or "
+        f"extracted {FABRIC_TAG} tree) and run 'uwbledger fabric install' again."
+    )
+
+
+# --------------------------------------------------------------------------
+# Install
+# --------------------------------------------------------------------------
+
+
+def _stamp_ok(inst: Installation) -> bool:
+    stamp = inst.home / "install.json"
+    if not stamp.is_file():
+        return False
+    try:
+        data = json.loads(stamp.read_text())
+    except json.JSONDecodeError:
+        return False
+    if data.get("commit") != FABRIC_COMMIT or sorted(data.get("binaries", [])) != sorted(BINARIES):
+        return False
+    if not all(os.access(inst.binary(b), os.X_OK) for b in BINARIES):
+        return False
+    return all((inst.config_dir / f).is_file() for f in SAMPLECONFIG_FILES)
+
+
+def installed(home: Path | None = None) -> Installation:
+    """The installation under ``home``; raises :class:`InstallError` if incomplete."""
+    inst = _installation(home or fabric_home())
+    if not _stamp_ok(inst):
+        raise InstallError(
+            f"Fabric {FABRIC_VERSION} is not installed under {inst.home}: run 'uwbledger fabric install'"
+        )
+    _write_builder(inst.builder_dir)
+    return inst
+
+
+def install(home: Path | None = None, force: bool = False) -> Installation:
+    """Build (or find cached) Fabric binaries; idempotent. Raises :class:`InstallError`."""
+    inst = _installation(home or fabric_home())
+    if not force and _stamp_ok(inst):
+        _write_builder(inst.builder_dir)
+        _log(f"cached: Fabric {FABRIC_VERSION} ({FABRIC_COMMIT[:12]}) in {inst.bin_dir}: {', '.join(BINARIES)}")
+        return inst
+    go = _go()
+    inst.home.mkdir(parents=True, exist_ok=True)
+    src, modflag = _find_source(inst.home, go)
+    inst.bin_dir.mkdir(parents=True, exist_ok=True)
+    go_version = subprocess.run([go, "version"], capture_output=True, text=True).stdout.strip()
+    _log(f"building {', '.join(BINARIES)} with {go_version} ({modflag}); this takes minutes on 2 cores")
+    t0 = time.monotonic()
+    cmd = [go, "build", "-ldflags", LDFLAGS, "-o", str(inst.bin_dir) + os.sep, *BINARIES.values()]
+    proc = subprocess.run(cmd, cwd=src, env=_go_env(modflag))
+    if proc.returncode != 0:
+        raise InstallError(f"'go build' of Fabric failed (exit {proc.returncode}); see the compiler output above")
+    _log(f"built in {time.monotonic() - t0:.0f} s")
+    inst.config_dir.mkdir(parents=True, exist_ok=True)
+    for name in SAMPLECONFIG_FILES:
+        shutil.copyfile(src / "sampleconfig" / name, inst.config_dir / name)
+    _write_builder(inst.builder_dir)
+    ver = subprocess.run([str(inst.binary("peer")), "version"], capture_output=True, text=True)
+    if f"Version: {FABRIC_VERSION}" not in ver.stdout:
+        raise InstallError(f"built peer does not report version {FABRIC_VERSION}: {ver.stdout}{ver.stderr}")
+    digest = {b: hashlib.sha256(inst.binary(b).read_bytes()).hexdigest() for b in BINARIES}
+    (inst.home / "install.json").write_text(json.dumps({
+        "version": FABRIC_VERSION, "tag": FABRIC_TAG, "commit": FABRIC_COMMIT,
+        "go": go_version, "binaries": list(BINARIES), "sha256": digest,
+        "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }, indent=2))
+    _log(f"installed Fabric {FABRIC_VERSION} in {inst.bin_dir}")
+    return inst
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--force", action="store_true", help="rebuild even if cached")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        install(force=getattr(args, "force", False))
+    except InstallError as exc:
+        print(f"uwbledger fabric install: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
