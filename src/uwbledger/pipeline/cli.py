@@ -1,0 +1,78 @@
+"""``uwbledger run [SCENARIO] [--ledger embedded|fabric] [--out DIR] [--seed N] [--duration S]``.
+
+Runs a scenario (default: the paper's experiment, 600 s simulated) through the
+5 Hz loop of Algorithm 1 and writes ``summary.json``, ``positions.csv``,
+``roles.csv``, ``report.html`` and the ledger into ``DIR`` (default
+``runs/<scenario>-<UTC timestamp>`` under the current directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import shlex
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default="paper",
+                        help="scenario TOML file or shipped scenario name (default: paper)")
+    parser.add_argument("--ledger", choices=("embedded", "fabric", "none"), default="embedded",
+                        help="ledger backend for positions and roles (default: embedded; 'none' runs in-process only)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<scenario>-<UTC time>)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated seconds (default: the scenario's duration_s)")
+    parser.add_argument("--variants", default="improved,paper",
+                        help="comma-separated UWB chains, primary first (default: improved,paper)")
+    parser.add_argument("--hysteresis", type=float, default=0.05,
+                        help="relative cost hysteresis of the improved chain's allocation (default 0.05)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"uwbledger run: {exc}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not (args.duration > 0):
+        print(f"uwbledger run: --duration must be a positive number of seconds, got {args.duration}", file=sys.stderr)
+        return 2
+    out = args.out
+    if out is None:
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"{scenario.name}-{stamp}"
+    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    duration = scenario.duration_s if args.duration is None else args.duration
+    ticks = int(round(duration * scenario.loop_hz))
+    bar = None
+    if not args.quiet and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})", file=sys.stderr)
+    command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
+    try:
+        outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
+                                 variants=variants, hysteresis=args.hysteresis,
+                                 progress=bar.update if bar is not None else None, command=command.strip())
+    except (ValueError, FileExistsError) as exc:
+        print(f"uwbledger run: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if bar is not None:
+            bar.close()
+    s = outcome.summary
+    robots = [nid for nid in s["nodes"] if int(nid) not in scenario.always_active]
+    print(f"{s['ticks']} ticks ({s['simulated_s']:g} s simulated) in {s['wall_s']:.1f} s wall "
+          f"({s['simulated_s'] / max(s['wall_s'], 1e-9):.1f}x real time), ledger {s['ledger']}")
+    for name, v in s["variants"].items():
+        ov = " ".join(f"{nid}:{100 * v['nodes'][nid]['overlap']:.1f}" for nid in robots)
+        print(f"  {name:9s} overlap % per node {ov} | outside hull {100 * v['passive_outside_hull']:.2f} % | "
+              f"RMSE active {v['rmse_active_m']:.3f} m passive {v['rmse_passive_m']:.3f} m")
+    print(outcome.out_dir)
+    return 0

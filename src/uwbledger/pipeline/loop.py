@@ -1,0 +1,307 @@
+"""Algorithm 1 of the paper, one tick at a time: measure -> localize -> record -> allocate -> switch.
+
+The per-tick core is pure with respect to I/O: :func:`localize_tick` maps
+(measurements, previous estimates, estimator configuration) to estimates, and
+:class:`UwbChain` keeps the state of one UWB chain (estimates and roles) across
+ticks. The optional ledger (a :class:`~uwbledger.pipeline.ledger_link.LedgerLink`)
+is the only side effect: when attached, the chain's positions are recorded on
+the ledger and the roles for the next tick are *read back from the ledger*
+(computed there by the role-allocation contract); the in-process allocation is
+then only timed and cross-checked.
+
+Positions are metres in the relative UWB frame (node 1 at the origin, node 2
+on +x, z up; the robots are planar, z is the known antenna height). Node ids
+are 1-based; arrays are indexed in scenario order (``index = position in
+node_ids``).
+
+Used by ``uwbledger run`` (simulated measurements) and meant for
+``uwbledger replay`` (measurements from a real recording):
+``Pipeline(...).step(tick, t, {chain: measurements}, truth)``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from uwbledger.localization import solve_active_frame, tdoa_locate
+from uwbledger.radio import RadioParams
+from uwbledger.roles import allocate
+from uwbledger.scenario import Scenario
+from uwbledger.sim.measurements import TickMeasurements
+
+
+class PipelineError(RuntimeError):
+    """The loop cannot continue (e.g. the ledger's roles disagree with the contract's inputs)."""
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """How one UWB chain turns a tick's measurements into positions and roles.
+
+    ``paper`` is the plain chain (last round of raw ranges, plain least squares,
+    the authors' allocation); ``improved`` calibrates the range bias, fuses all
+    rounds of the tick with medians, uses a robust loss, and allocates with a
+    hysteresis against estimation noise.
+    """
+
+    name: str
+    description: str
+    aggregate: str = "last"  #: "last" (latest exchange of each pair) or "median" (over the tick)
+    range_bias_m: float = 0.0  #: constant ToF bias subtracted from every range, m
+    loss: str = "linear"  #: least-squares loss of the active solve
+    tdoa_loss: str = "linear"  #: least-squares loss of the passive TDoA solve
+    f_scale_m: float = 0.2  #: robust-loss scale, m
+    sigma_tof_m: float = 0.15  #: range noise used for covariances, m
+    sigma_tdoa_m: float = 0.05  #: TDoA noise used for covariances, m
+    cost: str = "tiers-triangles"
+    solver: str = "exhaustive"
+    hysteresis: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.aggregate not in ("last", "median"):
+            raise ValueError(f"estimator {self.name!r}: aggregate must be 'last' or 'median', got {self.aggregate!r}")
+        if not np.isfinite(self.range_bias_m):
+            raise ValueError(f"estimator {self.name!r}: range_bias_m must be finite")
+        if not (np.isfinite(self.hysteresis) and self.hysteresis >= 0):
+            raise ValueError(f"estimator {self.name!r}: hysteresis must be >= 0, got {self.hysteresis!r}")
+
+
+def paper_estimator(scenario: Scenario) -> EstimatorConfig:
+    """The paper's plain chain: raw ranges, latest round, plain LS, the scenario's allocation settings."""
+    return EstimatorConfig(
+        name="paper", description="plain (as in the paper): latest range of each pair, no bias calibration, "
+        "linear least squares, allocation with the scenario's cost/solver/hysteresis",
+        cost=scenario.cost, solver=scenario.solver, hysteresis=scenario.hysteresis)
+
+
+def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float = 0.05) -> EstimatorConfig:
+    """Bias-calibrated, tick-median, robust (soft-L1) estimation; allocation with hysteresis."""
+    return EstimatorConfig(
+        name="improved",
+        description=(f"improved: ToF bias {radio.tof_bias_m:.3f} m subtracted (radio calibration), median of all "
+                     f"exchanges of the tick per pair, soft-L1 robust least squares, allocation "
+                     f"{scenario.cost!r} with hysteresis {hysteresis:g}"),
+        aggregate="median", range_bias_m=radio.tof_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
+        sigma_tof_m=radio.tof_sigma_m, sigma_tdoa_m=radio.tdoa_sigma_m,
+        cost=scenario.cost, solver=scenario.solver, hysteresis=hysteresis)
+
+
+# ---------------------------------------------------------------------------
+# aggregation of a tick's measurements
+# ---------------------------------------------------------------------------
+
+
+def group_reduce(keys: np.ndarray, values: np.ndarray, times: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce ``values`` grouped by integer ``keys``: the latest (by ``times``) or the median.
+
+    Returns (unique keys, reduced values). Vectorised (one lexsort).
+    """
+    if len(keys) == 0:
+        return keys[:0], values[:0]
+    if how == "last":
+        order = np.lexsort((times, keys))
+        k = keys[order]
+        last = np.r_[k[1:] != k[:-1], True]
+        return k[last], values[order][last]
+    order = np.lexsort((values, keys))
+    k, v = keys[order], values[order]
+    starts = np.r_[0, np.flatnonzero(k[1:] != k[:-1]) + 1]
+    counts = np.diff(np.r_[starts, len(k)])
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    return k[starts], 0.5 * (v[lo] + v[hi])
+
+
+def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: float = 0.0) -> np.ndarray:
+    """(k, k) symmetric matrix of the tick's ranges among ``ids`` (m), NaN where missing, bias subtracted."""
+    pos = {nid: a for a, nid in enumerate(ids)}
+    k = len(ids)
+    a = np.array([pos.get(int(i), -1) for i in meas.tof_i])
+    b = np.array([pos.get(int(j), -1) for j in meas.tof_j])
+    keep = (a >= 0) & (b >= 0) & np.isfinite(meas.tof_range)
+    lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
+    key, val = group_reduce(lo * k + hi, meas.tof_range[keep], meas.tof_t[keep], how)
+    R = np.full((k, k), np.nan)
+    r = np.maximum(val - bias_m, 0.0)
+    R[key // k, key % k] = r
+    R[key % k, key // k] = r
+    return R
+
+
+# ---------------------------------------------------------------------------
+# one chain
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class ChainTick:
+    """What one chain produced at one tick."""
+
+    est: np.ndarray  #: (n, 3) positions, m, always finite
+    ok: np.ndarray  #: (n,) bool, fresh estimate this tick
+    sigma: np.ndarray  #: (n,) planar position standard deviation from the covariance, m (inf if unknown)
+    used_active: tuple[int, ...]  #: ids active while measuring
+    next_active: tuple[int, ...]  #: ids allocated for the next tick
+    alloc_latency_s: float
+    ledger_latency_s: dict[str, float] = field(default_factory=dict)
+
+
+def _sigma_xy(cov: np.ndarray) -> float:
+    v = float(cov[0, 0] + cov[1, 1])
+    return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("inf")
+
+
+def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.ndarray, prev: np.ndarray | None,
+                  cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions of every node from one tick's measurements (pure; no I/O).
+
+    Active nodes: joint least squares over all ranges among them in the
+    relative frame (prior = previous estimates, resolving the mirror and
+    initialising the solve). Passive nodes: TDoA least squares against the
+    active nodes' estimates of this tick, started from their previous estimate.
+    A node whose solve fails keeps its previous position (``ok`` False).
+
+    Returns ``(est (n, 3), ok (n,), sigma_xy (n,))`` in metres.
+    """
+    ids = list(node_ids)
+    index = {nid: a for a, nid in enumerate(ids)}
+    n = len(ids)
+    est = np.zeros((n, 3)) if prev is None else prev.copy()
+    est[:, 2] = heights
+    ok = np.zeros(n, bool)
+    sig = np.full(n, np.inf)
+    act = [nid for nid in ids if nid in set(meas.active_ids)]
+    R = range_matrix(meas, act, cfg.aggregate, cfg.range_bias_m)
+    prior = None if prev is None else {nid: prev[index[nid]] for nid in act}
+    z = {nid: float(heights[index[nid]]) for nid in act}
+    sol = solve_active_frame(act, R, prior, dim=2, z=z, loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m)
+    for nid, e in sol.items():
+        a = index[nid]
+        if e.ok or prev is None:
+            est[a] = e.position
+        ok[a] = e.ok
+        sig[a] = _sigma_xy(e.covariance) if e.ok else np.inf
+    passive = [nid for nid in ids if nid not in set(meas.active_ids)]
+    if passive and len(act) >= 3:
+        anchors = np.array([est[index[a]] for a in act])
+        apos = {nid: q for q, nid in enumerate(act)}
+        for nid in passive:
+            sel = meas.tdoa_l == nid
+            if not sel.any():
+                continue
+            ii = np.array([apos[int(x)] for x in meas.tdoa_i[sel]])
+            jj = np.array([apos[int(x)] for x in meas.tdoa_j[sel]])
+            key, val = group_reduce(ii * len(act) + jj, meas.tdoa_diff[sel], meas.tdoa_t[sel], cfg.aggregate)
+            pairs = np.stack([key // len(act), key % len(act)], axis=1)
+            a = index[nid]
+            x0 = est[a] if prev is not None else anchors.mean(axis=0)
+            x0 = np.array([x0[0], x0[1], heights[a]])
+            e = tdoa_locate(anchors, pairs, val, x0, dim=2, z=float(heights[a]), loss=cfg.tdoa_loss,
+                                  f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
+            if e.ok:
+                est[a] = e.position
+                sig[a] = _sigma_xy(e.covariance)
+            ok[a] = e.ok
+    est[:, 2] = heights
+    if not np.all(np.isfinite(est)):  # the localization room guarantees finite positions; check anyway
+        raise PipelineError(f"non-finite position estimate at tick {meas.tick}")
+    return est, ok, sig
+
+
+class UwbChain:
+    """State of one UWB chain: estimates and roles, tick after tick.
+
+    ``next_active`` holds the ids that range actively in the coming tick
+    (all nodes before the first tick: Algorithm 1's initialisation).
+    """
+
+    def __init__(self, scenario: Scenario, cfg: EstimatorConfig, ledger: "LedgerLinkProtocol | None" = None):
+        self.scenario = scenario
+        self.cfg = cfg
+        self.ledger = ledger
+        self.node_ids = scenario.node_ids
+        self.index = {nid: a for a, nid in enumerate(self.node_ids)}
+        self.heights = np.array([nd.height_m for nd in scenario.nodes])
+        self.always = tuple(self.index[a] for a in scenario.always_active)
+        self.prev: np.ndarray | None = None
+        self.next_active: tuple[int, ...] = tuple(self.node_ids)
+        self._prev_alloc: tuple[int, ...] | None = None
+
+    def step(self, tick: int, t: float, meas: TickMeasurements) -> ChainTick:
+        if tuple(sorted(meas.active_ids)) != tuple(sorted(self.next_active)):
+            raise PipelineError(f"tick {tick}: measurements were taken with active set {meas.active_ids}, "
+                                f"but chain {self.cfg.name!r} allocated {self.next_active}")
+        est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg)
+        used = tuple(meas.active_ids)
+        t0 = time.perf_counter()
+        alloc = allocate(est[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
+                         solver=self.cfg.solver, previous=self._prev_alloc, hysteresis=self.cfg.hysteresis)
+        dt_alloc = time.perf_counter() - t0
+        local = tuple(sorted(self.node_ids[a] for a in alloc.active))
+        lat: dict[str, float] = {}
+        if self.ledger is not None:
+            chosen, lat = self.ledger.publish(tick, t, est, ok, sig)
+            if tuple(sorted(chosen)) != local:
+                raise PipelineError(f"tick {tick}: roles read back from the ledger {sorted(chosen)} differ from the "
+                                    f"in-process allocation {list(local)} of the same positions")
+            nxt = tuple(sorted(chosen))
+        else:
+            nxt = local
+        self.prev = est
+        self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
+        self.next_active = nxt
+        return ChainTick(est=est, ok=ok, sigma=sig, used_active=used, next_active=nxt,
+                         alloc_latency_s=dt_alloc, ledger_latency_s=lat)
+
+
+class LedgerLinkProtocol:  # pragma: no cover - documentation of the seam
+    def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray,
+                sigma: np.ndarray) -> tuple[tuple[int, ...], dict[str, float]]:
+        """Record positions, allocate on the ledger, read the roles back; returns (active ids, latencies s)."""
+        raise NotImplementedError
+
+
+def reference_allocation(scenario: Scenario, truth: np.ndarray) -> tuple[int, ...]:
+    """The reference: the authors' algorithm exactly on ground-truth positions (ids of the active nodes).
+
+    Always ``cost="tiers-triangles"``, exhaustive, the scenario's k and
+    always-active nodes, no hysteresis -- whatever the UWB chains use.
+    """
+    ids = scenario.node_ids
+    index = {nid: a for a, nid in enumerate(ids)}
+    alloc = allocate(np.asarray(truth)[:, :2], scenario.k, cost="tiers-triangles",
+                     always_active=tuple(index[a] for a in scenario.always_active), solver="exhaustive",
+                     previous=None, hysteresis=0.0)
+    return tuple(sorted(ids[a] for a in alloc.active))
+
+
+@dataclass
+class TickResult:
+    tick: int
+    t: float
+    chains: dict[str, ChainTick]
+    reference_active: tuple[int, ...] | None
+
+
+class Pipeline:
+    """Several UWB chains (the first is primary) plus the ground-truth reference allocation."""
+
+    def __init__(self, scenario: Scenario, chains: Sequence[UwbChain]):
+        if not chains:
+            raise ValueError("a pipeline needs at least one UWB chain")
+        names = [c.cfg.name for c in chains]
+        if len(set(names)) != len(names):
+            raise ValueError(f"chain names must be distinct, got {names}")
+        self.scenario = scenario
+        self.chains = list(chains)
+
+    def step(self, tick: int, t: float, measurements: Mapping[str, TickMeasurements],
+             truth: np.ndarray | None = None) -> TickResult:
+        """One tick of Algorithm 1 for every chain; ``truth`` (n, 3) m enables the reference allocation."""
+        out = {c.cfg.name: c.step(tick, t, measurements[c.cfg.name]) for c in self.chains}
+        ref = reference_allocation(self.scenario, truth) if truth is not None else None
+        return TickResult(tick, t, out, ref)

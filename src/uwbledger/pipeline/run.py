@@ -1,0 +1,166 @@
+"""Drive a simulated experiment end to end and write its outputs.
+
+``run_experiment`` builds the world (lock-step robots, mocap ground truth,
+radio measurements per UWB chain), runs :class:`~uwbledger.pipeline.loop.Pipeline`
+for ``duration_s * loop_hz`` ticks, and writes ``summary.json``,
+``positions.csv``, ``roles.csv``, ``report.html`` and (with a ledger)
+``ledger/`` into the output folder.
+
+Tick ``s`` (0-based) closes the measurement window
+``[s / loop_hz, (s + 1) / loop_hz)``; its time stamp is ``t = (s + 1) / loop_hz``
+seconds and the ground truth of the tick is the latest mocap sample at ``t``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from uwbledger.pipeline.loop import EstimatorConfig, Pipeline, UwbChain, improved_estimator, paper_estimator
+from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
+from uwbledger.report.summary import ChainData, RunData, build_summary, write_positions_csv, write_roles_csv
+from uwbledger.scenario import Scenario
+from uwbledger.sim.measurements import MeasurementSimulator
+from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, sample_mocap
+from uwbledger.sim.robots import RobotLimits, simulate_trajectories
+
+LEDGERS = ("embedded", "fabric", "none")
+
+
+@dataclass
+class RunOutcome:
+    out_dir: Path
+    summary: dict
+    run: RunData
+
+
+def _child_rng(seed: int, *labels: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *labels]))
+
+
+def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
+                   duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
+                   hysteresis: float = 0.05, progress: Callable[[int], None] | None = None,
+                   command: str = "") -> RunOutcome:
+    """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
+
+    ``variants``: UWB chains, the first is primary (on the ledger, in the CSVs
+    and the top-level summary fields). ``seed`` overrides the scenario's.
+    """
+    if ledger not in LEDGERS:
+        raise ValueError(f"ledger must be one of {LEDGERS}, got {ledger!r}")
+    seed = scenario.seed if seed is None else int(seed)
+    duration = scenario.duration_s if duration_s is None else float(duration_s)
+    if not (np.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
+    ticks = int(round(duration * scenario.loop_hz))
+    if ticks < 2:
+        raise ValueError(f"duration {duration} s gives {ticks} tick(s) at {scenario.loop_hz} Hz; need at least 2")
+    if not variants or len(set(variants)) != len(variants):
+        raise ValueError(f"variants must be distinct and non-empty, got {list(variants)}")
+    out_dir = Path(out_dir)
+    for name in ("summary.json", "positions.csv", "roles.csv", "report.html", "ledger"):
+        if (out_dir / name).exists():
+            raise FileExistsError(f"{out_dir / name} already exists; choose a new --out folder (nothing was changed)")
+    radio = RadioParams.from_mapping(scenario.radio)
+    if abs(radio.f_uwb_max_hz - scenario.f_uwb_max_hz) > 1e-9 and "f_uwb_max_hz" in scenario.radio:
+        raise ValueError("radio.f_uwb_max_hz and rates.f_uwb_max_hz disagree")
+    limits = RobotLimits.from_scenario(scenario)
+    mocap_noise = DEFAULT_MOCAP_NOISE_M
+
+    cfgs: list[EstimatorConfig] = []
+    for v in variants:
+        if v == "improved":
+            cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis))
+        elif v == "paper":
+            cfgs.append(paper_estimator(scenario))
+        else:
+            raise ValueError(f"unknown variant {v!r}; choose from 'improved', 'paper'")
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    wall0 = time.perf_counter()
+    dt_tick = 1.0 / scenario.loop_hz
+    t_end = ticks * dt_tick
+    traj = simulate_trajectories(scenario, t_end, min(1.0 / scenario.mocap_hz, 0.02), limits)
+    mocap = sample_mocap(traj, scenario.mocap_hz, _child_rng(seed, 1), mocap_noise)
+    biases = draw_node_biases(scenario.node_ids, _child_rng(seed, 2), radio)
+    sims = {c.name: MeasurementSimulator(traj, radio, _child_rng(seed, 3, i), scenario.f_uwb_max_hz, biases)
+            for i, c in enumerate(cfgs)}
+
+    session = None
+    link = None
+    latency: dict[str, list[float]] = {}
+    if ledger != "none":
+        from uwbledger.pipeline.ledger_link import LedgerLink, open_session
+
+        session = open_session(ledger, out_dir / "ledger", scenario)
+        link = LedgerLink(session, scenario, cfgs[0], latency)
+    chains = [UwbChain(scenario, c, link if i == 0 else None) for i, c in enumerate(cfgs)]
+    pipe = Pipeline(scenario, chains)
+
+    n = scenario.n
+    T = ticks
+    t = (np.arange(T) + 1) * dt_tick
+    truth = np.empty((T, n, 3))
+    ref = np.zeros((T, n), bool)
+    est = {c.name: np.empty((T, n, 3)) for c in cfgs}
+    ok = {c.name: np.zeros((T, n), bool) for c in cfgs}
+    used = {c.name: np.zeros((T, n), bool) for c in cfgs}
+    alloc = {c.name: np.zeros((T, n), bool) for c in cfgs}
+    alloc_lat: dict[str, list[float]] = {c.name: [] for c in cfgs}
+    index = {nid: a for a, nid in enumerate(scenario.node_ids)}
+    try:
+        for s in range(T):
+            t0, t1 = s * dt_tick, (s + 1) * dt_tick
+            meas = {c.cfg.name: sims[c.cfg.name].measure(s, t0, t1, c.next_active) for c in chains}
+            gt = mocap.nearest(t1)
+            res = pipe.step(s, t1, meas, gt)
+            truth[s] = gt
+            assert res.reference_active is not None
+            ref[s, [index[i] for i in res.reference_active]] = True
+            for name, ct in res.chains.items():
+                est[name][s] = ct.est
+                ok[name][s] = ct.ok
+                used[name][s, [index[i] for i in ct.used_active]] = True
+                alloc[name][s, [index[i] for i in ct.next_active]] = True
+                alloc_lat[name].append(ct.alloc_latency_s)
+            if progress is not None:
+                progress(1)
+        if link is not None:
+            link.finish()
+    finally:
+        if session is not None:
+            session.close()
+    wall = time.perf_counter() - wall0
+
+    rates = localization_rates(n, scenario.k, scenario.f_uwb_max_hz)
+    run = RunData(
+        scenario=scenario.name, seed=seed, ledger=ledger, k=scenario.k, rate_hz=scenario.loop_hz,
+        node_ids=scenario.node_ids, robot_mask=np.array([not nd.fixed for nd in scenario.nodes]), t=t,
+        truth=truth, reference_alloc=ref,
+        chains=[ChainData(c.name, c.description, est[c.name], ok[c.name], used[c.name], alloc[c.name],
+                          alloc_lat[c.name]) for c in cfgs],
+        latency_s=latency,
+        localization_rate_hz={"active": rates.active_hz, "passive": rates.passive_hz,
+                              "all_active": rates.all_active_hz},
+        wall_s=wall,
+        extra={"radio": {k: getattr(radio, k) for k in radio.__dataclass_fields__},
+               "node_biases_m": {str(k): round(v, 6) for k, v in biases.items()},
+               "mocap_hz": scenario.mocap_hz, "mocap_noise_m": mocap_noise,
+               "waypoint_rounds": int(np.count_nonzero(np.diff(traj.target_index))),
+               "ledger_path": "ledger" if ledger == "embedded" else None},
+    )
+    summary = build_summary(run)
+    write_positions_csv(out_dir / "positions.csv", run)
+    write_roles_csv(out_dir / "roles.csv", run)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
+    from uwbledger.report.html import render_report
+
+    planned = {nd.id: list(nd.waypoints) for nd in scenario.nodes if not nd.fixed}
+    (out_dir / "report.html").write_text(render_report(run, summary, planned=planned, command=command))
+    return RunOutcome(out_dir, summary, run)
