@@ -1,0 +1,184 @@
+"""Heuristic solver: deterministic greedy construction + best-improvement swap local search.
+
+The result is swap-optimal: no single exchange of a (non-fixed) active node
+with a passive node lowers the cost by more than the tie tolerance. Every
+iteration evaluates the *whole* swap neighbourhood (k_free x (n - k) moves) at
+once with incremental cost formulas, so one iteration is a few vectorised
+numpy operations instead of k (n - k) full cost evaluations:
+
+* ``tiers-triangles``: for a swap (a out, b in) the triangles of A - a are
+  re-weighted by the passive change (+a, -b); the new triangles {b, i, j} with
+  i, j in A - a need ``sum_p |p - (b + i + j)/3|`` over the passive nodes,
+  computed for all (b, pair) by one matrix product of squared distances.
+* ``centroid-squared``: closed form in ``sum_A p`` and ``sum_A |p|^2``.
+* ``tdoa-crlb``: per-listener sums of u u^T and u updated by one anchor.
+
+Iterations first scan a restricted candidate list of incoming nodes and the
+full neighbourhood is scanned before stopping, so the final set is verified
+swap-optimal over all moves.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .costs import batch_cost, crlb_from_sums, unit_vectors
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+TIE_RTOL = 1e-9
+TIE_ATOL = 1e-12
+
+
+def tie_tol(c: float) -> float:
+    """Costs within this of each other count as ties (lexicographic order decides)."""
+    return TIE_RTOL * abs(c) + TIE_ATOL
+
+
+def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive: list[int],
+                cand: list[int], cost: str, cache: dict) -> FloatArray:
+    """New cost for every swap (a in free_act) -> (b in cand); shape (len(free_act), len(cand))."""
+    n = p2.shape[0]
+    k = len(active)
+    A = np.asarray(active, dtype=np.intp)
+    Fa = np.asarray(free_act, dtype=np.intp)
+    P = np.asarray(passive, dtype=np.intp)
+    B = np.asarray(cand, dtype=np.intp)
+    if cost == "centroid-squared":
+        sq = cache.setdefault("sq", (p2 * p2).sum(axis=1))
+        v = p2[A].sum(axis=0)
+        w = sq[A].sum()
+        q_all = sq.sum()
+        s_all = p2.sum(axis=0)
+        vn = v[None, None, :] - p2[Fa][:, None, :] + p2[B][None, :, :]  # (r, c, 2)
+        wn = w - sq[Fa][:, None] + sq[B][None, :]
+        mu = vn / k
+        return q_all - wn - 2.0 * (mu @ s_all) + (n + k) * (mu * mu).sum(axis=-1)
+    if cost == "tdoa-crlb":
+        u = cache.get("u")
+        if u is None:
+            u = cache["u"] = unit_vectors(p2)
+        ux, uy = u[..., 0], u[..., 1]  # (listener, anchor)
+        sxx = (ux[:, A] ** 2).sum(1)
+        syy = (uy[:, A] ** 2).sum(1)
+        sxy = (ux[:, A] * uy[:, A]).sum(1)
+        mx = ux[:, A].sum(1)
+        my = uy[:, A].sum(1)
+        # listener l, out-going a, in-coming b: sums - t(l, a) + t(l, b)
+        def upd(s: FloatArray, f) -> FloatArray:
+            return s[None, None, :] - f(Fa)[:, None, :] + f(B)[None, :, :]
+        val = crlb_from_sums(
+            upd(sxx, lambda idx: (ux[:, idx] ** 2).T), upd(sxy, lambda idx: (ux[:, idx] * uy[:, idx]).T),
+            upd(syy, lambda idx: (uy[:, idx] ** 2).T), upd(mx, lambda idx: ux[:, idx].T),
+            upd(my, lambda idx: uy[:, idx].T), k)  # (r, c, n)
+        is_p = np.zeros(n, dtype=bool)
+        is_p[P] = True
+        mask = np.broadcast_to(is_p, val.shape).copy()
+        mask[np.arange(len(Fa)), :, Fa] = True
+        mask[:, np.arange(len(B)), B] = False
+        return np.where(mask, val, 0.0).sum(axis=-1)
+    if cost == "tiers-triangles":
+        if k < 3:
+            return np.zeros((len(Fa), len(B)))
+        tri = np.asarray(list(combinations(active, 3)), dtype=np.intp)  # (t, 3)
+        cent = p2[tri].sum(axis=1) / 3.0
+        dt = np.sqrt(((cent[:, None, :] - p2[None, :, :]) ** 2).sum(-1))  # (t, n)
+        G = dt[:, P].sum(axis=1)  # (t,)
+        pos_in_a = {x: i for i, x in enumerate(active)}
+        fa_local = [pos_in_a[a] for a in free_act]
+        tri_local = np.asarray(list(combinations(range(k), 3)), dtype=np.intp)
+        not_in_t = ~(tri_local[None, :, :] == np.asarray(fa_local)[:, None, None]).any(-1)  # (r, t)
+        mt = not_in_t.astype(float)
+        term1 = (mt @ G)[:, None] - mt @ dt[:, B] + (mt * dt[:, Fa].T).sum(axis=1)[:, None]
+        pairs_local = np.asarray(list(combinations(range(k), 2)), dtype=np.intp)  # (q, 2)
+        pairs = A[pairs_local]
+        not_in_pair = ~(pairs_local[None, :, :] == np.asarray(fa_local)[:, None, None]).any(-1)  # (r, q)
+        mp = not_in_pair.astype(float)
+        # centroids of {b} + pair for every b in cand, pair in A: (c, q, 2)
+        c2 = (p2[B][:, None, :] + p2[pairs].sum(axis=1)[None, :, :]) / 3.0
+        cflat = c2.reshape(-1, 2)
+        # squared distances by one matrix product (coordinates are centred by the caller)
+        cols = np.concatenate([P, Fa])
+        sqp = (p2[cols] ** 2).sum(axis=1)
+        d2 = (cflat * cflat).sum(axis=1)[:, None] - 2.0 * (cflat @ p2[cols].T) + sqp[None, :]
+        e = np.sqrt(np.maximum(d2, 0.0)).reshape(len(B), pairs.shape[0], len(cols))
+        npas = len(P)
+        H = e[:, :, :npas].sum(axis=2)  # (c, q): sum over current passive
+        # correction: remove b itself from the passive set ...
+        b_pos = {x: i for i, x in enumerate(passive)}
+        b_in_p = np.asarray([b_pos.get(int(b), -1) for b in B])
+        self_d = np.where(b_in_p[:, None] >= 0, e[np.arange(len(B)), :, np.maximum(b_in_p, 0)], 0.0)
+        # ... and add a (which becomes passive): e[:, :, npas + i] for a = Fa[i]
+        add_a = e[:, :, npas:]  # (c, q, r)
+        term2 = mp @ (H - self_d).T + np.einsum("cqr,rq->rc", add_a, mp)
+        return term1 + term2
+    raise ValueError(f"unknown cost {cost!r}")
+
+
+def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
+    """Deterministic spread-out start: always-active nodes, then farthest-point insertion."""
+    n = p2.shape[0]
+    chosen = list(always_active)
+    c = p2.mean(axis=0)
+    if not chosen:
+        d0 = ((p2 - c) ** 2).sum(1)
+        chosen.append(int(np.argmax(d0)))
+    dmin = np.min(((p2[:, None, :] - p2[chosen][None, :, :]) ** 2).sum(-1), axis=1)
+    # prefer outer nodes: weight by distance from the centroid as well
+    outer = np.sqrt(((p2 - c) ** 2).sum(1))
+    while len(chosen) < k:
+        score = np.sqrt(dmin) + outer
+        score[chosen] = -np.inf
+        j = int(np.argmax(score))
+        chosen.append(j)
+        dmin = np.minimum(dmin, ((p2 - p2[j]) ** 2).sum(1))
+    return sorted(chosen)
+
+
+def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
+                 start: list[int] | None = None, candidates: int | None = None,
+                 max_iter: int = 10_000) -> tuple[tuple[int, ...], float, int]:
+    """Swap local search to a swap-optimal set. Returns (active, cost, iterations)."""
+    n = p2.shape[0]
+    p2 = p2 - p2.mean(axis=0)  # centred: better conditioned squared-distance products
+    aa = set(always_active)
+    active = sorted(start) if start is not None else _initial(p2, k, always_active)
+    cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
+    if k == n or len(aa) == k:
+        return tuple(active), cur, 0
+    cache: dict = {}
+    n_cand = candidates if candidates is not None else max(2 * k, 24)
+    it = 0
+    can_restrict = n_cand < n - k
+    full = not can_restrict
+    while it < max_iter:
+        it += 1
+        in_a = set(active)
+        free_act = [a for a in active if a not in aa]
+        passive = [p for p in range(n) if p not in in_a]
+        if full:
+            cand = passive
+        else:
+            # restricted list: the passive nodes farthest from the passive centroid (outer ones)
+            pp = p2[passive]
+            d = ((pp - pp.mean(axis=0)) ** 2).sum(1)
+            order = np.argsort(-d, kind="stable")[:n_cand]
+            cand = sorted(passive[i] for i in order)
+        sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
+        flat = int(np.argmin(sc))
+        best = float(sc.flat[flat])
+        if best < cur - tie_tol(cur):
+            ia, ib = divmod(flat, sc.shape[1])
+            active = sorted(set(active) - {free_act[ia]} | {cand[ib]})
+            cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
+            full = not can_restrict
+            continue
+        if full:
+            break
+        full = True  # verify over the whole neighbourhood before stopping
+        continue
+    return tuple(active), cur, it
