@@ -32,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="orderer BatchSize.MaxMessageCount (default %(default)s)")
     p.add_argument("--no-chaincode-servers", action="store_true",
                    help="install/approve/commit the chaincodes but do not start their Python servers")
+    p.add_argument("--no-chaincode-tls", action="store_true",
+                   help="plain TCP (loopback) between peers and chaincode servers instead of mutual TLS")
 
     p = sub.add_parser("down", help="stop every process the network started")
     add_dir(p)
@@ -63,7 +65,8 @@ def main(args: argparse.Namespace) -> int:
             info = _net.up(
                 directory, port_base=args.port_base, batch_timeout=args.batch_timeout,
                 max_message_count=args.max_message_count,
-                chaincode_servers=not args.no_chaincode_servers, log=print,
+                chaincode_servers=not args.no_chaincode_servers, chaincode_tls=not args.no_chaincode_tls,
+                log=print,
             )
             print(f"network up: {info.dir / 'network.json'}")
         elif cmd == "down":

@@ -35,6 +35,7 @@ Process names: ``orderer``, ``peer1`` .. ``peer6``, ``pathtracking``,
 from __future__ import annotations
 
 import base64
+import gzip
 import hashlib
 import io
 import json
@@ -686,16 +687,93 @@ def _core_yaml(inst: Installation, lay: _Layout, ports: Ports, i: int) -> dict[s
     return cfg
 
 
-def _ccaas_package(name: str, address: str, dest: Path) -> tuple[str, str]:
-    """Write a deterministic chaincode-as-a-service package; returns (label, package id)."""
+def _chaincode_tls(out: Path) -> dict[str, Path]:
+    """TLS material for the peer -> chaincode-server link (chaincode as a service).
+
+    A small ECDSA P-256 CA, a server certificate for 127.0.0.1/localhost (the
+    Python chaincode servers) and a client certificate the peers present
+    (mutual TLS). Generated with ``cryptography``: cryptogen has no notion of a
+    chaincode server identity.
+    """
+    import datetime as _dt
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out.mkdir(parents=True, exist_ok=True)
+    now = _dt.datetime.now(_dt.timezone.utc) - _dt.timedelta(minutes=5)
+    until = now + _dt.timedelta(days=3650)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "uwbledger chaincode"),
+                          x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    def pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
+        return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                 serialization.NoEncryption())
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(name("chaincode-tls-ca")).issuer_name(name("chaincode-tls-ca"))
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(now).not_valid_after(until)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+          .sign(ca_key, hashes.SHA256()))
+
+    def leaf(cn: str, usage: x509.ObjectIdentifier) -> tuple[bytes, bytes]:
+        import ipaddress
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject)
+                .public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(now).not_valid_after(until)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+                .add_extension(x509.SubjectAlternativeName([
+                    x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
+                               critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        return cert.public_bytes(serialization.Encoding.PEM), pem_key(key)
+
+    files = {"ca": out / "ca.crt", "server_cert": out / "server.crt", "server_key": out / "server.key",
+             "client_cert": out / "client.crt", "client_key": out / "client.key"}
+    files["ca"].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    cert, key = leaf("chaincode-server", ExtendedKeyUsageOID.SERVER_AUTH)
+    files["server_cert"].write_bytes(cert)
+    files["server_key"].write_bytes(key)
+    cert, key = leaf("peer-chaincode-client", ExtendedKeyUsageOID.CLIENT_AUTH)
+    files["client_cert"].write_bytes(cert)
+    files["client_key"].write_bytes(key)
+    for k in ("server_key", "client_key"):
+        files[k].chmod(0o600)
+    return files
+
+
+def _ccaas_package(name: str, address: str, dest: Path, tls: dict[str, Path] | None) -> tuple[str, str]:
+    """Write a chaincode-as-a-service package; returns (label, package id).
+
+    The tar members have fixed mtimes, so the id only changes with connection.json.
+    """
     label = f"{name}_{CHAINCODE_VERSION}"
-    connection = json.dumps({"address": address, "dial_timeout": "10s", "tls_required": False}, indent=2).encode()
+    conn: dict[str, Any] = {"address": address, "dial_timeout": "10s", "tls_required": tls is not None}
+    if tls is not None:
+        conn.update({
+            "client_auth_required": True,
+            "root_cert": tls["ca"].read_text(),
+            "client_cert": tls["client_cert"].read_text(),
+            "client_key": tls["client_key"].read_text(),
+        })
+    connection = json.dumps(conn, indent=2).encode()
     metadata = json.dumps({"type": "ccaas", "label": label}).encode()
 
     def tar_bytes(files: Iterable[tuple[str, bytes]]) -> bytes:
         buf = io.BytesIO()
         # gzip header mtime fixed to 0 so the package id is stable across runs
-        import gzip
         with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0) as gz:
             with tarfile.open(fileobj=gz, mode="w") as tar:
                 for fname, data in files:
@@ -813,6 +891,7 @@ def up(
     batch_timeout: str = DEFAULT_BATCH_TIMEOUT,
     max_message_count: int = DEFAULT_MAX_MESSAGE_COUNT,
     chaincode_servers: bool = True,
+    chaincode_tls: bool = True,
     fabric_home: Path | None = None,
     log: Callable[[str], None] | None = None,
 ) -> NetworkInfo:
@@ -848,7 +927,8 @@ def up(
     (d / STATE_MARKER).write_text("state of a uwbledger Fabric network; 'uwbledger fabric down --wipe' removes it\n")
     t_start = time.monotonic()
     try:
-        return _bring_up(d, inst, ports, batch_timeout, max_message_count, chaincode_servers, say, t_start)
+        return _bring_up(d, inst, ports, batch_timeout, max_message_count, chaincode_servers, chaincode_tls,
+                         say, t_start)
     except BaseException:
         try:
             down(d, wipe=False)
@@ -858,7 +938,8 @@ def up(
 
 
 def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max_message_count: int,
-              chaincode_servers: bool, say: Callable[[str], None], t_start: float) -> NetworkInfo:
+              chaincode_servers: bool, chaincode_tls: bool, say: Callable[[str], None],
+              t_start: float) -> NetworkInfo:
     lay = _Layout(d)
     for sub in (lay.config, lay.channel, lay.chaincode, lay.logs, lay.run, lay.orderer_home):
         sub.mkdir(parents=True, exist_ok=True)
@@ -924,15 +1005,16 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
 
     # 6. chaincode packages (ccaas) installed on every peer
     chaincodes: dict[str, dict[str, Any]] = {}
+    cc_tls = _chaincode_tls(lay.crypto / "chaincode") if chaincode_tls else None
     for k, name in enumerate(CHAINCODES):
         address = f"127.0.0.1:{ports.chaincode_server(k)}"
         pkg = lay.chaincode / f"{name}.tar.gz"
-        label, pkg_id = _ccaas_package(name, address, pkg)
+        label, pkg_id = _ccaas_package(name, address, pkg, cc_tls)
         calc = admin.peer(1, "lifecycle", "chaincode", "calculatepackageid", str(pkg)).strip()
         if calc != pkg_id:
             raise FabricNetworkError(f"package id mismatch for {name}: peer says {calc}, computed {pkg_id}")
         chaincodes[name] = {"label": label, "version": CHAINCODE_VERSION, "sequence": CHAINCODE_SEQUENCE,
-                            "package_id": pkg_id, "address": address, "tls": False, "pid": None,
+                            "package_id": pkg_id, "address": address, "tls": cc_tls is not None, "pid": None,
                             "package": str(pkg)}
     step(f"installing {', '.join(CHAINCODES)} on 6 peers")
     jobs = [(i, name) for i in range(1, N_ORGS + 1) for name in CHAINCODES]
@@ -953,7 +1035,10 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
             c = chaincodes[name]
             specs[name] = {
                 "argv": [sys.executable, "-m", CHAINCODE_SERVER_MODULE, "--chaincode", name,
-                         "--address", c["address"], "--package-id", c["package_id"]],
+                         "--address", c["address"], "--package-id", c["package_id"],
+                         *([] if cc_tls is None else [
+                             "--tls-cert", str(cc_tls["server_cert"]), "--tls-key", str(cc_tls["server_key"]),
+                             "--client-ca", str(cc_tls["ca"])])],
                 "cwd": str(d), "env": {"PYTHONUNBUFFERED": "1"},
                 "log": str(lay.logs / f"{name}.log"), "ports": [ports.chaincode_server(k)],
                 "marker": CHAINCODE_SERVER_MODULE,
