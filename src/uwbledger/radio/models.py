@@ -52,23 +52,30 @@ class RadioParams:
     See docs/radio.md for the method and the per-pair numbers.
     """
 
+    # ToF defaults: fitted by benchmarks/fit_radio_to_tiers.py on tiers-shortbag
+    # (6 mocap-tracked pairs, 868 ranges; numbers and method in docs/radio.md).
     #: constant SS-TWR range bias (raw range minus true distance), metres.
-    #: Fitted: median over pairs of the per-pair median error (docs/radio.md).
-    tof_bias_m: float = 0.30
-    #: Gaussian SS-TWR range noise, metres (robust sigma of the error, moving robots).
-    tof_sigma_m: float = 0.15
+    #: Fitted: median of the six per-pair median errors (+0.20 ... +0.42 m).
+    tof_bias_m: float = 0.377
+    #: Gaussian SS-TWR range noise, metres. Fitted: pooled robust sigma
+    #: (1.4826 MAD) about each pair's bias, samples with a robot moving
+    #: (static: 0.030 m). See :meth:`conservative` for the 0.15 m the authors report.
+    tof_sigma_m: float = 0.057
     #: spread of a per-node constant bias (antenna delay), metres; 0 disables.
-    #: Used by :func:`draw_node_biases`; fitted from the per-pair bias spread.
-    node_bias_sigma_m: float = 0.05
+    #: Used by :func:`draw_node_biases`. Fitted: std of the pair biases / sqrt(2).
+    node_bias_sigma_m: float = 0.054
     #: probability that a range is non-line-of-sight (extra positive delay).
+    #: The recording is an open lab (LOS): 0 by default; raise it to study NLOS.
     nlos_prob: float = 0.0
     #: mean of the exponential excess length of an NLOS range, metres.
     nlos_bias_mean_m: float = 0.5
-    #: probability of a gross outlier on a range.
-    outlier_prob: float = 0.005
+    #: probability of a gross outlier on a range. None seen in the recording
+    #: (95 % upper bound 3/868 = 0.0035); 0.001 keeps the rare outlier in play.
+    outlier_prob: float = 0.001
     #: standard deviation of a gross outlier, metres.
     outlier_scale_m: float = 2.0
-    #: Gaussian noise of one LOS passive TDoA measurement, metres.
+    #: Gaussian noise of one LOS passive TDoA measurement, metres. Not in the
+    #: recording (ranges only): the authors' figure of about 5 cm.
     tdoa_sigma_m: float = 0.05
     #: probability that one path of a TDoA measurement is NLOS.
     tdoa_nlos_prob: float = 0.0
@@ -106,11 +113,24 @@ class RadioParams:
         unknown = sorted(set(data) - known)
         if unknown:
             raise RadioParamsError(f"unknown radio parameter(s) {unknown}; known: {sorted(known)}")
-        return cls(**{k: float(v) for k, v in data.items()})
+        clean: dict[str, float] = {}
+        for k, v in data.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise RadioParamsError(f"radio parameter {k!r} must be a number, got {v!r}")
+            clean[k] = float(v)
+        return cls(**clean)
 
     def with_(self, **kw: Any) -> "RadioParams":
         """A copy with some fields replaced (validated)."""
         return replace(self, **kw)
+
+    @classmethod
+    def conservative(cls) -> "RadioParams":
+        """The authors' coarser figures for their lab (issue 2): +0.3 m bias, sigma 0.15 m.
+
+        Use it to stress the pipeline; the default is the fit to the recording.
+        """
+        return cls(tof_bias_m=0.30, tof_sigma_m=0.15)
 
     @classmethod
     def noise_free(cls) -> "RadioParams":
