@@ -28,6 +28,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from uwbledger.localization import solve_active_frame, tdoa_locate
+from uwbledger.pipeline.fastsolve import active_frame_gn, tdoa_batch
 from uwbledger.radio import RadioParams
 from uwbledger.roles import allocate
 from uwbledger.scenario import Scenario
@@ -155,18 +156,33 @@ def _sigma_xy(cov: np.ndarray) -> float:
     return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("inf")
 
 
+@dataclass
+class SolveStats:
+    """How often the warm-started fast path was used vs the localization room's solvers."""
+
+    active_fast: int = 0
+    active_fallback: int = 0
+    passive_fast: int = 0
+    passive_fallback: int = 0
+    failed: int = 0  #: node-ticks that kept their previous position
+
+
 def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.ndarray, prev: np.ndarray | None,
-                  cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  cfg: EstimatorConfig, stats: SolveStats | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Positions of every node from one tick's measurements (pure; no I/O).
 
     Active nodes: joint least squares over all ranges among them in the
     relative frame (prior = previous estimates, resolving the mirror and
     initialising the solve). Passive nodes: TDoA least squares against the
     active nodes' estimates of this tick, started from their previous estimate.
-    A node whose solve fails keeps its previous position (``ok`` False).
+    Warm-started vectorised Gauss-Newton (:mod:`uwbledger.pipeline.fastsolve`)
+    first; where it does not converge plausibly, the localization room's
+    ``solve_active_frame`` / ``tdoa_locate``. A node whose solve fails keeps
+    its previous position (``ok`` False).
 
     Returns ``(est (n, 3), ok (n,), sigma_xy (n,))`` in metres.
     """
+    st = stats if stats is not None else SolveStats()
     ids = list(node_ids)
     index = {nid: a for a, nid in enumerate(ids)}
     n = len(ids)
@@ -174,40 +190,73 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     est[:, 2] = heights
     ok = np.zeros(n, bool)
     sig = np.full(n, np.inf)
-    act = [nid for nid in ids if nid in set(meas.active_ids)]
+    active_set = set(meas.active_ids)
+    act = [nid for nid in ids if nid in active_set]
+    ai = np.array([index[a] for a in act])
     R = range_matrix(meas, act, cfg.aggregate, cfg.range_bias_m)
-    prior = None if prev is None else {nid: prev[index[nid]] for nid in act}
-    z = {nid: float(heights[index[nid]]) for nid in act}
-    sol = solve_active_frame(act, R, prior, dim=2, z=z, loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m)
-    for nid, e in sol.items():
-        a = index[nid]
-        if e.ok or prev is None:
-            est[a] = e.position
-        ok[a] = e.ok
-        sig[a] = _sigma_xy(e.covariance) if e.ok else np.inf
-    passive = [nid for nid in ids if nid not in set(meas.active_ids)]
-    if passive and len(act) >= 3:
-        anchors = np.array([est[index[a]] for a in act])
-        apos = {nid: q for q, nid in enumerate(act)}
-        for nid in passive:
-            sel = meas.tdoa_l == nid
-            if not sel.any():
-                continue
-            ii = np.array([apos[int(x)] for x in meas.tdoa_i[sel]])
-            jj = np.array([apos[int(x)] for x in meas.tdoa_j[sel]])
-            key, val = group_reduce(ii * len(act) + jj, meas.tdoa_diff[sel], meas.tdoa_t[sel], cfg.aggregate)
-            pairs = np.stack([key // len(act), key % len(act)], axis=1)
+    done = False
+    if prev is not None and len(act) >= 3:
+        fr = active_frame_gn(R, prev[ai], heights[ai], loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m)
+        if fr.ok.all():
+            est[ai] = fr.pos
+            ok[ai] = True
+            sig[ai] = np.sqrt(np.maximum(fr.cov_xy[:, 0, 0] + fr.cov_xy[:, 1, 1], 0.0))
+            st.active_fast += 1
+            done = True
+    if not done:
+        st.active_fallback += 1
+        prior = None if prev is None else {nid: prev[index[nid]] for nid in act}
+        z = {nid: float(heights[index[nid]]) for nid in act}
+        sol = solve_active_frame(act, R, prior, dim=2, z=z, loss=cfg.loss, f_scale=cfg.f_scale_m,
+                                 sigma_m=cfg.sigma_tof_m)
+        for nid, e in sol.items():
             a = index[nid]
-            x0 = est[a] if prev is not None else anchors.mean(axis=0)
-            x0 = np.array([x0[0], x0[1], heights[a]])
-            e = tdoa_locate(anchors, pairs, val, x0, dim=2, z=float(heights[a]), loss=cfg.tdoa_loss,
-                                  f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
+            if e.ok or prev is None:
+                est[a] = e.position
+            ok[a] = e.ok
+            sig[a] = _sigma_xy(e.covariance) if e.ok else np.inf
+    passive = [nid for nid in ids if nid not in active_set]
+    if passive and len(act) >= 3 and len(meas.tdoa_l):
+        k = len(act)
+        anchors = est[ai]
+        apos = np.full(max(ids) + 1, -1)
+        apos[np.array(act)] = np.arange(k)
+        lpos = np.full(max(ids) + 1, -1)
+        lpos[np.array(passive)] = np.arange(len(passive))
+        li, i_, j_ = lpos[meas.tdoa_l], apos[meas.tdoa_i], apos[meas.tdoa_j]
+        keep = (li >= 0) & (i_ >= 0) & (j_ >= 0) & np.isfinite(meas.tdoa_diff)
+        key, val = group_reduce((li * k + i_) * k + j_ if keep.all() else ((li * k + i_) * k + j_)[keep],
+                                meas.tdoa_diff[keep], meas.tdoa_t[keep], cfg.aggregate)
+        pk = key % (k * k)
+        upairs, pcol = np.unique(pk, return_inverse=True)
+        D = np.full((len(passive), len(upairs)), np.nan)
+        D[key // (k * k), pcol] = val
+        pairs = np.stack([upairs // k, upairs % k], axis=1)
+        pi = np.array([index[p] for p in passive])
+        if prev is not None:
+            res = tdoa_batch(anchors, pairs, D, prev[pi, :2], heights[pi], loss=cfg.tdoa_loss,
+                             f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
+            good = res.ok
+            est[pi[good]] = res.pos[good]
+            ok[pi[good]] = True
+            sig[pi[good]] = np.sqrt(np.maximum(res.cov_xy[good, 0, 0] + res.cov_xy[good, 1, 1], 0.0))
+            st.passive_fast += int(good.sum())
+        else:
+            good = np.zeros(len(passive), bool)
+        for q in np.flatnonzero(~good):
+            a = pi[q]
+            row = np.isfinite(D[q])
+            st.passive_fallback += 1
+            x0 = est[a] if prev is not None else np.append(anchors[:, :2].mean(axis=0), heights[a])
+            e = tdoa_locate(anchors, pairs[row], D[q, row], np.array([x0[0], x0[1], heights[a]]), dim=2,
+                            z=float(heights[a]), loss=cfg.tdoa_loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
             if e.ok:
                 est[a] = e.position
                 sig[a] = _sigma_xy(e.covariance)
             ok[a] = e.ok
     est[:, 2] = heights
-    if not np.all(np.isfinite(est)):  # the localization room guarantees finite positions; check anyway
+    st.failed += int((~ok).sum())
+    if not np.all(np.isfinite(est)):  # the solvers guarantee finite positions; check anyway
         raise PipelineError(f"non-finite position estimate at tick {meas.tick}")
     return est, ok, sig
 
@@ -230,12 +279,13 @@ class UwbChain:
         self.prev: np.ndarray | None = None
         self.next_active: tuple[int, ...] = tuple(self.node_ids)
         self._prev_alloc: tuple[int, ...] | None = None
+        self.stats = SolveStats()
 
     def step(self, tick: int, t: float, meas: TickMeasurements) -> ChainTick:
         if tuple(sorted(meas.active_ids)) != tuple(sorted(self.next_active)):
             raise PipelineError(f"tick {tick}: measurements were taken with active set {meas.active_ids}, "
                                 f"but chain {self.cfg.name!r} allocated {self.next_active}")
-        est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg)
+        est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats)
         used = tuple(meas.active_ids)
         t0 = time.perf_counter()
         alloc = allocate(est[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
