@@ -1,0 +1,147 @@
+"""Export a run folder (``run`` or ``replay``) as MCAP with standard ROS 2 messages, or as a ROS 2 bag.
+
+Built from the run's own files (``positions.csv``, ``roles.csv``,
+``summary.json``), so any finished run can be exported and the pipeline needs
+no hook. Channels (ROS 2 names, ``cdr`` encoding, ``ros2msg`` schemas, so
+Foxglove and ``mcap-ros2-support`` decode them):
+
+* ``/uwbledger/n_<id>/pose`` -- ``geometry_msgs/msg/PoseStamped``, UWB estimate;
+* ``/uwbledger/n_<id>/reference`` -- same type, ground truth / motion capture;
+* ``/uwbledger/roles`` and ``/uwbledger/roles_reference`` --
+  ``uwbledger_msgs/msg/Roles`` (definition: :data:`uwbledger.ros2.msgs.ROLES_MSG`),
+  the allocation computed at each tick from UWB and from the reference;
+* ``/uwb/tof/n_<i>/n_<j>/distance`` -- ``sensor_msgs/msg/Range``, only when the
+  ranges are given (``replay`` passes its recording; a simulated ``run`` does
+  not keep its raw ranges in the run folder).
+
+``header.frame_id`` is ``"mocap"`` for a replay (positions after the rigid
+alignment) and ``"uwb"`` for a simulated run (relative UWB frame: node 1 at the
+origin, node 2 on +x). Stamps: seconds since the run's start plus, for a
+replay, the recording's clock origin, so exported ranges and poses line up.
+CDR serialization is rosbags' (the same bytes the DDS bridge sends).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+from uwbledger.ros2 import msgs
+
+ROLES_REFERENCE_TOPIC = "/uwbledger/roles_reference"
+ROLES_TOPIC = "/uwbledger/roles"
+
+
+class ExportError(ValueError):
+    """The run folder cannot be exported (message names the file and problem)."""
+
+
+def _read_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, str]], list[dict[str, str]]]:
+    for name in ("summary.json", "positions.csv", "roles.csv"):
+        if not (run_dir / name).is_file():
+            raise ExportError(f"{run_dir / name}: missing; is {run_dir} a finished run folder?")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    with open(run_dir / "positions.csv", newline="") as fh:
+        pos = list(csv.DictReader(fh))
+    with open(run_dir / "roles.csv", newline="") as fh:
+        roles = list(csv.DictReader(fh))
+    return summary, pos, roles
+
+
+def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple[str, str, int, Any]]:
+    """Yield ``(topic, msgtype, log_time_ns, message)`` for a run folder, in time order per kind."""
+    run_dir = Path(run_dir)
+    summary, pos, roles = _read_run(run_dir)
+    rp = summary.get("replay")
+    frame = "mocap" if rp else "uwb"
+    t0 = float(rp["t_origin_s"]) if rp else 0.0
+    tx = summary.get("ledger_tx", {}) if isinstance(summary.get("ledger_tx"), dict) else {}
+    out: list[tuple[str, str, int, Any]] = []
+    for row in pos:
+        t = t0 + float(row["t"])
+        nid = int(row["node"])
+        est = (float(row["x_est"]), float(row["y_est"]), float(row["z_est"]))
+        ref = tuple(float(row[c]) for c in ("x_true", "y_true", "z_true"))
+        ns = int(round(t * 1e9))
+        out.append((f"/uwbledger/n_{nid}/pose", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, est)))
+        if all(v == v for v in ref):  # no reference for a node -> no message (never NaN)
+            out.append((f"/uwbledger/n_{nid}/reference", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, ref)))
+    by_tick: dict[int, list[dict[str, str]]] = {}
+    for row in roles:
+        by_tick.setdefault(int(row["tick"]), []).append(row)
+    for tick, rows in sorted(by_tick.items()):
+        t = t0 + float(rows[0]["t"])
+        ns = int(round(t * 1e9))
+        ids = [int(r["node"]) for r in rows]
+        for topic, col, src in ((ROLES_TOPIC, "role_uwb", "uwb"), (ROLES_REFERENCE_TOPIC, "role_reference", "mocap")):
+            act = [r[col] == "active" for r in rows]
+            # roles.csv does not keep the allocation's cost: exported as 0.0 (documented in docs/ecosystem.md)
+            out.append((topic, msgs.ROLES_TYPE, ns, msgs.roles_msg(t, frame, tick, ids, act, 0.0, src,
+                                                                  str(tx.get(str(tick), "")))))
+    if ranges_from is not None:
+        for (i, j), (ts, rs) in ranges_from.ranges.items():
+            topic = f"/uwb/tof/n_{i}/n_{j}/distance"
+            for tt, r in zip(ts, rs):
+                t = t0 + float(tt)
+                out.append((topic, msgs.RANGE, int(round(t * 1e9)), msgs.range_msg(t, f"n_{i}", float(r))))
+    out.sort(key=lambda m: m[2])
+    yield from out
+
+
+def export_mcap(run_dir: str | Path, *, ranges_from: Any = None, path: str | Path | None = None) -> Path:
+    """Write ``run_dir/run.mcap`` (or ``path``) and return its path. Refuses to overwrite."""
+    from mcap.writer import CompressionType, Writer
+
+    run_dir = Path(run_dir)
+    dest = Path(path) if path is not None else run_dir / "run.mcap"
+    if dest.exists():
+        raise ExportError(f"{dest} already exists (nothing was changed)")
+    items = list(run_messages(run_dir, ranges_from))
+    tmp = dest.with_suffix(".mcap.partial")
+    with open(tmp, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD if _has_zstd() else CompressionType.LZ4)
+        w.start(profile="ros2", library="uwbledger")
+        schemas: dict[str, int] = {}
+        channels: dict[str, int] = {}
+        seq: dict[str, int] = {}
+        for topic, msgtype, ns, msg in items:
+            if msgtype not in schemas:
+                schemas[msgtype] = w.register_schema(name=msgtype, encoding="ros2msg",
+                                                     data=msgs.msgdef_text(msgtype).encode())
+            if topic not in channels:
+                channels[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[msgtype])
+            seq[topic] = seq.get(topic, 0) + 1
+            w.add_message(channels[topic], log_time=ns, data=msgs.serialize(msg, msgtype), publish_time=ns,
+                          sequence=seq[topic])
+        w.finish()
+    tmp.replace(dest)
+    return dest
+
+
+def _has_zstd() -> bool:
+    try:
+        import zstandard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def export_rosbag2(run_dir: str | Path, *, ranges_from: Any = None, path: str | Path | None = None) -> Path:
+    """Write a ROS 2 bag folder (sqlite3 storage, metadata version 8) ``run_dir/rosbag2`` and return it."""
+    from rosbags.rosbag2 import Writer
+
+    run_dir = Path(run_dir)
+    dest = Path(path) if path is not None else run_dir / "rosbag2"
+    if dest.exists():
+        raise ExportError(f"{dest} already exists (nothing was changed)")
+    ts = msgs.typestore()
+    items = list(run_messages(run_dir, ranges_from))
+    with Writer(dest, version=8) as w:
+        conns: dict[str, Any] = {}
+        for topic, msgtype, ns, msg in items:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], ns, msgs.serialize(msg, msgtype))
+    return dest

@@ -1,0 +1,69 @@
+"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger none|embedded|fabric] [--mcap] [--bag-out]``.
+
+Replays a real ROS 2 recording (sqlite3 or MCAP bag) through the 5 Hz loop of
+``uwbledger run`` and writes the same ``summary.json``, ``positions.csv``,
+``roles.csv`` and ``report.html`` (positions in the motion-capture frame after
+the rigid alignment stated in the report). ``--mcap`` adds ``DIR/run.mcap``
+(Foxglove-ready ROS 2 messages), ``--bag-out`` a ROS 2 bag folder ``DIR/rosbag2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import shlex
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", type=Path, metavar="BAG", help="ROS 2 bag folder (sqlite3 or MCAP) or .mcap file")
+    parser.add_argument("--mapping", type=Path, required=True,
+                        help="mapping TOML: node -> mocap body, fixed nodes, topics (e.g. examples/tiers-shortbag.toml)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<name>-<UTC time>)")
+    parser.add_argument("--ledger", choices=("none", "embedded", "fabric"), default="none",
+                        help="record positions and roles on a ledger like 'run' does (default: none)")
+    parser.add_argument("--variants", default="improved,paper", help="UWB chains, primary first")
+    parser.add_argument("--mcap", action="store_true", help="also write DIR/run.mcap (ROS 2 messages for Foxglove)")
+    parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
+
+
+def main(args: argparse.Namespace) -> int:
+    from uwbledger.io.bags import BagError
+    from uwbledger.io.replay import MappingError, load_mapping, replay
+
+    try:
+        mapping = load_mapping(args.mapping)
+    except MappingError as exc:
+        print(f"uwbledger replay: {exc}", file=sys.stderr)
+        return 2
+    out = args.out
+    if out is None:
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"{mapping.name}-{stamp}"
+    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    command = "uwbledger replay " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    try:
+        outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command)
+    except (BagError, MappingError, ValueError, FileExistsError, RuntimeError) as exc:
+        print(f"uwbledger replay: {exc}", file=sys.stderr)
+        return 2
+    s = outcome.summary
+    print(f"{s['ticks']} ticks at {s['rate_hz']:g} Hz from {args.bag} ({s['replay']['duration_s']:g} s recorded), "
+          f"ledger {s['ledger']}")
+    print(f"  frame: {s['replay']['alignment']['text']}")
+    mocap_nodes = [k for k in s["replay"]["node_body"]]
+    for name, v in s["variants"].items():
+        ov = " ".join(f"{nid}:{100 * v['nodes'][nid]['overlap']:.1f}" for nid in mocap_nodes)
+        ra, rp = v["rmse_active_m"], v["rmse_passive_m"]
+        print(f"  {name:9s} overlap % (mocap nodes) {ov} | RMSE active "
+              f"{'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
+    if args.mcap or args.bag_out:
+        from uwbledger.io.mcap_export import export_mcap, export_rosbag2
+
+        if args.mcap:
+            print(f"  wrote {export_mcap(out, ranges_from=outcome.recording)}")
+        if args.bag_out:
+            print(f"  wrote {export_rosbag2(out, ranges_from=outcome.recording)}")
+    print(out)
+    return 0

@@ -1,0 +1,128 @@
+"""``uwbledger replay`` on the real TIERS recording, plus mapping validation and TDoA emulation."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uwbledger import cli
+from uwbledger.io.bags import Recording, best_mapping, read_bag
+from uwbledger.io.replay import MappingError, load_mapping, parse_mapping, replay, tick_measurements
+
+ROOT = Path(__file__).resolve().parents[2]
+BAG = ROOT / ".." / "shared" / "data" / "tiers-shortbag"
+MAPPING = ROOT / "examples" / "tiers-shortbag.toml"
+
+
+def _need_bag() -> None:
+    if not (BAG / "metadata.yaml").is_file():
+        pytest.fail(f"the real recording is missing: expected it at {BAG} (shared/ beside the clone)")
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory: pytest.TempPathFactory):
+    _need_bag()
+    out = tmp_path_factory.mktemp("replay") / "run"
+    rc = cli.main(["replay", str(BAG), "--mapping", str(MAPPING), "--out", str(out), "--mcap", "--bag-out"])
+    assert rc == 0
+    return out
+
+
+def test_shipped_mapping_is_the_best_assignment() -> None:
+    _need_bag()
+    mp = load_mapping(MAPPING)
+    rec = read_bag(BAG, mp.topics)
+    ranked = best_mapping(rec, sorted(mp.bodies), sorted(set(mp.bodies.values())))
+    assert ranked[0][1] == mp.bodies == {3: "turtlebot3_cap", 4: "turtlebot4_cap", 5: "turtlebot5_cap",
+                                         7: "turtlebot1_cap"}
+    assert ranked[1][0] > 1.5 * ranked[0][0]  # clearly better than the runner-up
+    assert len(rec.ranges) == 28 and rec.node_ids == tuple(range(1, 9))
+
+
+def test_replay_writes_run_outputs(replayed: Path) -> None:
+    s = json.loads((replayed / "summary.json").read_text())
+    for f in ("positions.csv", "roles.csv", "report.html", "run.mcap", "rosbag2"):
+        assert (replayed / f).exists(), f
+    assert 80 <= s["ticks"] <= 86  # 17.2 s at 5 Hz minus the first/last partial windows
+    rp = s["replay"]
+    assert rp["node_body"] == {"3": "turtlebot3_cap", "4": "turtlebot4_cap", "5": "turtlebot5_cap",
+                               "7": "turtlebot1_cap"}
+    assert rp["moving_mocap_nodes"] == [3, 7]
+    al = rp["alignment"]
+    assert al["rms_m"] < 0.3  # UWB estimates of the mocap nodes agree with mocap after alignment
+    assert al["rms_other_handedness_m"] > 4 * al["rms_m"]  # the handedness is clearly decided
+    # improved chain better than the plain one; both finite and sane
+    imp, pap = s["variants"]["improved"], s["variants"]["paper"]
+    assert 0 < imp["rmse_active_m"] < 0.3 and 0 < imp["rmse_passive_m"] < 0.3
+    assert imp["rmse_active_m"] < pap["rmse_active_m"]
+    for nid in rp["node_body"]:
+        assert 0.0 <= s["nodes"][nid]["overlap"] <= 1.0
+    html = (replayed / "report.html").read_text()
+    assert "motion-capture frame" in html and "Kabsch" in html
+
+
+def test_replay_positions_finite_and_in_mocap_frame(replayed: Path) -> None:
+    with open(replayed / "positions.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    vals = [float(r[c]) for r in rows for c in ("x_est", "y_est", "x_true", "y_true")]
+    assert all(math.isfinite(v) for v in vals)
+    # node 4 (turtlebot4, static at about (2.2, 0.23) in the mocap frame) is estimated near it
+    n4 = np.array([[float(r["x_est"]), float(r["y_est"])] for r in rows if r["node"] == "4"])
+    assert np.linalg.norm(np.median(n4, axis=0) - [2.2, 0.23]) < 0.4
+
+
+def test_replay_refuses_to_overwrite(replayed: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    before = (replayed / "summary.json").read_bytes()
+    rc = cli.main(["replay", str(BAG), "--mapping", str(MAPPING), "--out", str(replayed)])
+    assert rc == 2 and "already exists" in capsys.readouterr().err
+    assert (replayed / "summary.json").read_bytes() == before
+
+
+def test_mapping_errors(tmp_path: Path) -> None:
+    base = {"nodes": [{"id": 1, "fixed": True}, {"id": 2, "fixed": True}, {"id": 3, "body": "b"}],
+            "roles": {"k": 3}}
+    parse_mapping(base)
+    with pytest.raises(MappingError, match="must be fixed"):
+        parse_mapping({**base, "nodes": base["nodes"][:2] + [{"id": 3, "fixed": False}]})
+    with pytest.raises(MappingError, match="duplicated"):
+        parse_mapping({**base, "nodes": base["nodes"] + [{"id": 3, "body": "c"}]})
+    with pytest.raises(MappingError, match="mapped to two nodes"):
+        parse_mapping({**base, "nodes": base["nodes"] + [{"id": 4, "body": "b"}]})
+    with pytest.raises(MappingError, match="roles.k"):
+        parse_mapping({**base, "roles": {"k": 9}})
+    with pytest.raises(MappingError, match="always_active"):
+        parse_mapping({**base, "roles": {"always_active": [7]}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("nodes = [")
+    with pytest.raises(MappingError, match="not valid TOML"):
+        load_mapping(bad)
+
+
+def test_unknown_body_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _need_bag()
+    text = MAPPING.read_text().replace('"turtlebot3_cap"', '"turtlebot9_cap"')
+    m = tmp_path / "m.toml"
+    m.write_text(text)
+    out = tmp_path / "out"
+    rc = cli.main(["replay", str(BAG), "--mapping", str(m), "--out", str(out)])
+    assert rc == 2 and "turtlebot9_cap" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_tdoa_emulation_from_tof() -> None:
+    # nodes 1..4; 4 is passive; ranges constant per pair
+    d = {(1, 2): 3.0, (1, 3): 4.0, (2, 3): 5.0, (1, 4): 2.0, (2, 4): 2.5, (3, 4): 3.5}
+    t = np.array([0.05, 0.12, 0.19])
+    rec = Recording("synthetic", {p: (t + 0.001 * k, np.full(3, v)) for k, (p, v) in enumerate(d.items())}, {})
+    m = tick_measurements(rec, 0, 0.0, 0.2, (1, 2, 3), [1, 2, 3, 4], 0.3)
+    assert m.passive_ids == (4,)
+    assert len(m.tof_t) == 9 and set(zip(m.tof_i.tolist(), m.tof_j.tolist())) == {(1, 2), (1, 3), (2, 3)}
+    assert len(m.tdoa_diff) > 0
+    for i, j, diff in zip(m.tdoa_i, m.tdoa_j, m.tdoa_diff):
+        assert diff == pytest.approx(d[(min(j, 4), 4)] - d[(min(i, 4), 4)])
+    assert np.all(m.tdoa_l == 4)
