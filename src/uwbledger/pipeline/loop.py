@@ -29,6 +29,7 @@ import numpy as np
 
 from uwbledger.localization import solve_active_frame, tdoa_locate
 from uwbledger.pipeline.fastsolve import active_frame_gn, tdoa_batch
+from uwbledger.pipeline.ledger_link import quantize_m
 from uwbledger.radio import RadioParams
 from uwbledger.roles import allocate
 from uwbledger.scenario import Scenario
@@ -288,6 +289,8 @@ class UwbChain:
         est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats)
         used = tuple(meas.active_ids)
         t0 = time.perf_counter()
+        # published positions are what the ledger holds: integer millimetres
+        est = quantize_m(est)
         alloc = allocate(est[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
                          solver=self.cfg.solver, previous=self._prev_alloc, hysteresis=self.cfg.hysteresis)
         dt_alloc = time.perf_counter() - t0

@@ -133,6 +133,17 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                 progress(1)
         if link is not None:
             link.finish()
+            # every tick's roles are on the ledger and equal what the chain used
+            stored = link.read_assignments(0, T - 1)
+            prim = cfgs[0].name
+            mismatch = [s_ for s_ in range(T)
+                        if stored.get(s_) != tuple(scenario.node_ids[a] for a in np.flatnonzero(alloc[prim][s_]))]
+            if mismatch:
+                raise RuntimeError(f"ledger assignments differ from the run's roles at ticks {mismatch[:10]}")
+            ledger_check = {"assignments_on_ledger": len(stored), "roles_match_ledger": True,
+                            "config_on_ledger": link.config}
+        else:
+            ledger_check = {}
     finally:
         if session is not None:
             session.close()
@@ -153,7 +164,9 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                "node_biases_m": {str(k): round(v, 6) for k, v in biases.items()},
                "mocap_hz": scenario.mocap_hz, "mocap_noise_m": mocap_noise,
                "waypoint_rounds": int(np.count_nonzero(np.diff(traj.target_index))),
-               "ledger_path": "ledger" if ledger == "embedded" else None},
+               "ledger_path": "ledger" if ledger == "embedded" else None,
+               "ledger_check": ledger_check,
+               "solver_stats": {c.cfg.name: dict(vars(c.stats)) for c in chains}},
     )
     summary = build_summary(run)
     write_positions_csv(out_dir / "positions.csv", run)

@@ -173,6 +173,16 @@ def reference_outside_hull(run: RunData) -> float:
     return outside_hull_fraction(run.truth, used, run.robot_mask)[0]
 
 
+def _published_rates(run: RunData) -> dict[str, float | None]:
+    """Fresh position fixes per second the loop published, per node in each role (primary chain)."""
+    ch = run.primary
+    rob = run.robot_mask[None, :]
+    out: dict[str, float | None] = {}
+    for label, mask in (("published_active", ch.used & rob), ("published_passive", ~ch.used & rob)):
+        out[label] = _r(float(ch.est_ok[mask].mean() * run.rate_hz), 4) if mask.any() else None
+    return out
+
+
 def build_summary(run: RunData) -> dict[str, Any]:
     """The ``summary.json`` document. Top-level node/RMSE/hull fields describe the primary chain."""
     prim = chain_metrics(run, run.primary)
@@ -194,7 +204,8 @@ def build_summary(run: RunData) -> dict[str, Any]:
         "rmse_passive_m": prim["rmse_passive_m"],
         "passive_outside_hull": prim["passive_outside_hull"],
         "passive_outside_hull_reference": _r(reference_outside_hull(run)),
-        "localization_rate_hz": {k: _r(v, 4) for k, v in run.localization_rate_hz.items()},
+        "localization_rate_hz": {**{k: _r(v, 4) for k, v in run.localization_rate_hz.items()},
+                                 **_published_rates(run)},
         "latency_ms": latency,
         "variants": variants,
         "wall_s": _r(run.wall_s, 3),
@@ -208,7 +219,10 @@ def _fmt(v: float) -> str:
 
 
 def write_positions_csv(path: Path, run: RunData) -> None:
-    """``positions.csv``: one row per (tick, node) of the primary chain; role = role while measuring."""
+    """``positions.csv``: one row per (tick, node) of the primary chain; role = role while measuring.
+
+    True positions with 0.1 mm resolution; estimates exactly as published on the ledger (whole mm).
+    """
     ch = run.primary
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
@@ -218,7 +232,7 @@ def write_positions_csv(path: Path, run: RunData) -> None:
             for i, nid in enumerate(run.node_ids):
                 tr, es = run.truth[s, i], ch.est[s, i]
                 w.writerow((s, ts, nid, ROLE_NAMES[int(ch.used[s, i])], _fmt(tr[0]), _fmt(tr[1]), _fmt(tr[2]),
-                            _fmt(es[0]), _fmt(es[1]), _fmt(es[2])))
+                            f"{es[0]:.3f}", f"{es[1]:.3f}", f"{es[2]:.3f}"))
 
 
 def write_roles_csv(path: Path, run: RunData) -> None:

@@ -1,0 +1,147 @@
+"""End-to-end: `uwbledger run` on a short paper scenario (embedded ledger), outputs and their invariants."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from uwbledger import cli
+from uwbledger.report.summary import POSITIONS_HEADER, ROLES_HEADER
+
+DURATION = "12"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "embedded"
+    assert cli.main(["run", "--duration", DURATION, "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def summary(run_dir):
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.reader(fh))
+
+
+def test_summary_fields_present_and_sane(summary):
+    s = summary
+    for key in ("scenario", "seed", "ticks", "rate_hz", "k", "ledger", "nodes", "rmse_active_m", "rmse_passive_m",
+                "passive_outside_hull", "localization_rate_hz", "latency_ms", "wall_s", "simulated_s", "variants"):
+        assert key in s, key
+    assert s["scenario"] == "paper" and s["ledger"] == "embedded" and s["k"] == 4 and s["rate_hz"] == 5.0
+    assert s["ticks"] == int(float(DURATION) * 5) and s["simulated_s"] == pytest.approx(float(DURATION))
+    assert sorted(s["nodes"], key=int) == [str(i) for i in range(1, 9)]
+    for nid, nd in s["nodes"].items():
+        for f in ("active_share_reference", "active_share_uwb", "overlap", "rmse_m"):
+            assert 0.0 <= nd[f] <= (1.0 if f != "rmse_m" else 5.0), (nid, f, nd[f])
+    # nodes 1 and 2 are always active, in both allocations
+    for nid in ("1", "2"):
+        assert s["nodes"][nid]["active_share_reference"] == 1.0 == s["nodes"][nid]["active_share_uwb"]
+    # k = 4 active per tick: shares over all nodes sum to k
+    assert sum(nd["active_share_uwb"] for nd in s["nodes"].values()) == pytest.approx(4.0)
+    assert sum(nd["active_share_reference"] for nd in s["nodes"].values()) == pytest.approx(4.0)
+    assert 0 < s["rmse_active_m"] < 0.5 and 0 < s["rmse_passive_m"] < 1.0
+    assert 0.0 <= s["passive_outside_hull"] <= 1.0
+    assert s["localization_rate_hz"]["active"] == pytest.approx(200 / 6, rel=1e-4)  # k(k-1)/2 = 6 exchanges per round
+    assert 0 < s["localization_rate_hz"]["published_passive"] <= 5.0
+    lat = s["latency_ms"]
+    assert lat["allocation_in_process"]["n"] == s["ticks"]
+    ledger_labels = [k for k in lat if k.startswith("ledger:")]
+    assert len(ledger_labels) == 3
+    for k in ledger_labels:
+        assert lat[k]["n"] == s["ticks"] and 0 < lat[k]["p50"] <= lat[k]["p99"]
+    assert set(s["variants"]) == {"improved", "paper"} and s["primary_variant"] == "improved"
+    assert s["variants"]["improved"]["nodes"] == s["nodes"]
+    assert s["ledger_check"]["roles_match_ledger"] is True
+    assert s["ledger_check"]["assignments_on_ledger"] == s["ticks"]
+    assert s["wall_s"] > 0
+
+
+def test_csv_headers_and_shape(run_dir, summary):
+    pos = _rows(run_dir / "positions.csv")
+    roles = _rows(run_dir / "roles.csv")
+    assert tuple(pos[0]) == POSITIONS_HEADER == (
+        "tick", "t", "node", "role", "x_true", "y_true", "z_true", "x_est", "y_est", "z_est")
+    assert tuple(roles[0]) == ROLES_HEADER == ("tick", "t", "node", "role_reference", "role_uwb")
+    assert len(pos) - 1 == len(roles) - 1 == summary["ticks"] * 8
+    assert {r[3] for r in pos[1:]} == {"active", "passive"}
+    assert {r[3] for r in roles[1:]} | {r[4] for r in roles[1:]} == {"active", "passive"}
+    vals = np.array([[float(v) for v in r[4:]] for r in pos[1:]])
+    assert np.all(np.isfinite(vals))
+    # tick 0: every node ranges actively (Algorithm 1's initialisation)
+    assert all(r[3] == "active" for r in pos[1:9])
+    # each tick: exactly k = 4 active in both allocations
+    for s in range(summary["ticks"]):
+        block = roles[1 + 8 * s: 9 + 8 * s]
+        assert sum(r[3] == "active" for r in block) == 4 and sum(r[4] == "active" for r in block) == 4
+
+
+def test_roles_csv_equal_roles_read_back_from_ledger(run_dir, summary):
+    from uwbledger.ledger import open_ledger
+
+    ledger = open_ledger("embedded", run_dir / "ledger", create=False)
+    try:
+        roles = ledger.gateway("Org2/client").get_network("uwbchannel").get_contract("roleallocation")
+        stored = json.loads(roles.evaluate_transaction("GetAssignments", "0", str(summary["ticks"] - 1)))
+        paths = ledger.gateway("Org3/client").get_network("uwbchannel").get_contract("pathtracking")
+        path5 = json.loads(paths.evaluate_transaction("GetPath", "5", "uwb", "0", str(10 ** 9)))
+    finally:
+        ledger.close()
+    by_tick = {a["tick"]: set(a["active"]) for a in stored["assignments"]}
+    assert sorted(by_tick) == list(range(summary["ticks"]))
+    csv_active: dict[int, set[int]] = {}
+    for r in _rows(run_dir / "roles.csv")[1:]:
+        if r[4] == "active":
+            csv_active.setdefault(int(r[0]), set()).add(int(r[2]))
+    assert csv_active == by_tick
+    # every tick's position of node 5 is on the ledger and equals positions.csv (mm)
+    recs = path5["records"] if isinstance(path5, dict) else path5
+    assert len(recs) == summary["ticks"]
+    est5 = [(round(float(r[7]) * 1000), round(float(r[8]) * 1000))
+            for r in _rows(run_dir / "positions.csv")[1:] if r[2] == "5"]
+    assert [(p["x_mm"], p["y_mm"]) for p in recs] == est5
+
+
+def test_ledger_verify_passes(run_dir):
+    proc = subprocess.run([sys.executable, "-m", "uwbledger.cli", "ledger", "verify", str(run_dir / "ledger")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_same_seed_identical_csvs_and_ledger_does_not_change_roles(run_dir, tmp_path):
+    out = tmp_path / "none"
+    assert cli.main(["run", "--duration", DURATION, "--out", str(out), "--quiet", "--ledger", "none"]) == 0
+    for name in ("roles.csv", "positions.csv"):
+        assert (out / name).read_bytes() == (run_dir / name).read_bytes(), name
+    other = tmp_path / "seed"
+    assert cli.main(["run", "--duration", "4", "--out", str(other), "--quiet", "--ledger", "none", "--seed", "99"]) == 0
+    a = (other / "positions.csv").read_text().splitlines()
+    b = (run_dir / "positions.csv").read_text().splitlines()[: len(a)]
+    assert a[0] == b[0] and a[1:] != b[1:]
+
+
+def test_report_sections_and_self_contained(run_dir):
+    html = (run_dir / "report.html").read_text()
+    for section in ("Table I analogue", "Fig. 3 analogue", "Fig. 4 analogue", "RMSE over time", "<svg"):
+        assert section in html, section
+    assert html.count("UWB node ") >= 12  # six robots x two chains
+    low = html.lower()
+    assert "<script" not in low and "<link" not in low and "<img" not in low and "@import" not in low
+    assert "url(" not in low and "src=" not in low
+    stripped = low.replace('xmlns="http://www.w3.org/2000/svg"', "")
+    assert "http://" not in stripped and "https://" not in stripped
+
+
+def test_existing_output_is_refused_and_untouched(run_dir, capsys):
+    before = (run_dir / "summary.json").read_bytes()
+    assert cli.main(["run", "--duration", "2", "--out", str(run_dir), "--quiet"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (run_dir / "summary.json").read_bytes() == before
