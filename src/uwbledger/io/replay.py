@@ -91,6 +91,9 @@ class Mapping:
     hysteresis: float = 0.05
     range_bias_m: float = 0.0
     range_bias_note: str = ""
+    #: True: range_bias_m is calibrated at replay time as the median over mocap pairs of the
+    #: median (UWB range - mocap distance) -- in-sample, stated in the summary
+    range_bias_from_mocap: bool = False
     source: str = ""
 
     @property
@@ -150,7 +153,12 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         raise MappingError(f"roles.k = {k} must be between max(3, len(always_active)) and the number of nodes {len(nodes)}")
     loop_hz = float(data.get("rates", {}).get("loop_hz", 5.0))
     age = float(rec.get("max_range_age_s", 0.3))
-    bias = float(est.get("range_bias_m", 0.0))
+    bias_raw = est.get("range_bias_m", 0.0)
+    bias_auto = bias_raw == "mocap"
+    try:
+        bias = 0.0 if bias_auto else float(bias_raw)
+    except (TypeError, ValueError):
+        raise MappingError(f"estimation.range_bias_m must be a number (metres) or \"mocap\", got {bias_raw!r}") from None
     for name, v, lo in (("rates.loop_hz", loop_hz, 0.0), ("recording.max_range_age_s", age, 0.0)):
         if not (math.isfinite(v) and v > lo):
             raise MappingError(f"{name} must be a positive number, got {v!r}")
@@ -167,7 +175,8 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         time_source=str(rec.get("time_source", "header")), max_range_age_s=age, loop_hz=loop_hz, k=k,
         always_active=always, cost=str(roles.get("cost", "tiers-triangles")),
         solver=str(roles.get("solver", "exhaustive")), hysteresis=float(roles.get("hysteresis", 0.05)),
-        range_bias_m=bias, range_bias_note=str(est.get("range_bias_note", "")), source=source,
+        range_bias_m=bias, range_bias_note=str(est.get("range_bias_note", "")), range_bias_from_mocap=bias_auto,
+        source=source,
     )
 
 
@@ -303,6 +312,15 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     rec_abs = read_bag(bag, mapping.topics, time_source=mapping.time_source)
     check_mapping(mapping, rec_abs)
     rec, t_origin = _relative(rec_abs)
+    bias_res = mapping_residuals(rec, mapping.bodies)
+    if mapping.range_bias_from_mocap:
+        if not bias_res:
+            raise MappingError("estimation.range_bias_m = \"mocap\" needs ranges between two mocap nodes")
+        from dataclasses import replace as _replace
+
+        mapping = _replace(mapping, range_bias_m=float(np.median([m for m, _ in bias_res.values()])),
+                           range_bias_note="calibrated on this recording: median over mocap pairs of median(UWB - "
+                                           "mocap distance), in-sample")
     ids = list(mapping.node_ids)
     index = {nid: a for a, nid in enumerate(ids)}
     n = len(ids)
@@ -422,7 +440,6 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
             raise BagError(f"chain {name}: non-finite estimate after alignment (bug)")
     wall = time.perf_counter() - wall0
 
-    bias_res = mapping_residuals(rec, bodies)
     static_abs = {str(i): [round(float(v), 4) for v in to_mocap(p)] for i, p in static_pos.items()}
     replay_info = {
         "bag": str(bag),
@@ -455,7 +472,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
         },
         "uwb_minus_mocap_m": {f"{a}-{b}": {"median": round(m, 4), "std": round(sd, 4)}
                               for (a, b), (m, sd) in bias_res.items()},
-        "range_bias_m": mapping.range_bias_m,
+        "range_bias_m": round(mapping.range_bias_m, 4),
         "range_bias_note": mapping.range_bias_note,
         "errors_frame": "mocap frame (after the alignment above); planar (x, y) errors",
         "overlap_definition": ("per node, share of ticks whose allocation from UWB equals the allocation from the "

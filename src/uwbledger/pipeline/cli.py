@@ -29,6 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hysteresis", type=float, default=0.05,
                         help="relative cost hysteresis of the improved chain's allocation (default 0.05)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    # Added by the Replay/ecosystem engineer (uwbledger.io / uwbledger.ros2); additive only.
+    parser.add_argument("--mcap", action="store_true",
+                        help="also write DIR/run.mcap (ROS 2 messages for Foxglove; uwbledger.io.mcap_export)")
+    parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
+                        help="serve a Foxglove WebSocket on 127.0.0.1:PORT (default 8765) with the nodes coloured "
+                             "by role, updated every tick (uwbledger.ros2.foxglove_live)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -56,16 +62,33 @@ def main(args: argparse.Namespace) -> int:
 
         bar = tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})", file=sys.stderr)
     command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
+    import contextlib
+
+    live_cm: contextlib.AbstractContextManager = contextlib.nullcontext()
+    view = None
+    if getattr(args, "live", None) is not None:  # Foxglove live view (ecosystem room)
+        from uwbledger.ros2.foxglove_live import LiveView, live_pipeline
+
+        view = LiveView(port=args.live)
+        print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
+        live_cm = live_pipeline(view, scenario.node_ids)
     try:
-        outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
-                                 variants=variants, hysteresis=args.hysteresis,
-                                 progress=bar.update if bar is not None else None, command=command.strip())
+        with live_cm:
+            outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
+                                     variants=variants, hysteresis=args.hysteresis,
+                                     progress=bar.update if bar is not None else None, command=command.strip())
     except (ValueError, FileExistsError) as exc:
         print(f"uwbledger run: {exc}", file=sys.stderr)
         return 2
     finally:
         if bar is not None:
             bar.close()
+        if view is not None:
+            view.close()
+    if getattr(args, "mcap", False):  # ecosystem room: MCAP built from the run's files
+        from uwbledger.io.mcap_export import export_mcap
+
+        print(f"wrote {export_mcap(outcome.out_dir)}", file=sys.stderr)
     s = outcome.summary
     robots = [nid for nid in s["nodes"] if int(nid) not in scenario.always_active]
     print(f"{s['ticks']} ticks ({s['simulated_s']:g} s simulated) in {s['wall_s']:.1f} s wall "

@@ -1,0 +1,120 @@
+"""Foxglove live view: a websocket client on loopback sees the channels and decodes the scene."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import struct
+from pathlib import Path
+
+import pytest
+import websockets
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from uwbledger import cli
+from uwbledger.ros2.foxglove_live import EST_TOPIC, REF_TOPIC, SCENE_TOPIC, LiveView, live_pipeline
+
+
+def _decoder(channel: dict):
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+async def _connect(port: int):
+    ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
+    chans = {}
+    while not chans:
+        m = json.loads(await asyncio.wait_for(ws.recv(), 5))
+        if m["op"] == "advertise":
+            chans = {c["topic"]: c for c in m["channels"]}
+    return ws, chans
+
+
+async def _next_binary(ws) -> bytes:
+    while True:
+        m = await asyncio.wait_for(ws.recv(), 5)
+        if isinstance(m, bytes):
+            return m
+
+
+def test_scene_coloured_by_role() -> None:
+    async def main() -> None:
+        with LiveView(port=0) as view:
+            ws, chans = await _connect(view.port)
+            assert {SCENE_TOPIC, EST_TOPIC, REF_TOPIC} <= set(chans)
+            assert chans[SCENE_TOPIC]["schemaName"] == "foxglove.SceneUpdate"
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": chans[SCENE_TOPIC]["id"]}]}))
+            await asyncio.sleep(0.3)
+            view.update(12.5, {1: (0.0, 0.0, 0.0), 2: (3.4, 0.0, 0.0), 3: (1.0, 2.0, 0.1)},
+                        {1: True, 2: True, 3: False}, {3: (1.1, 2.1, 0.1)})
+            raw = await _next_binary(ws)
+            await ws.close()
+        op, sub, log_ns = struct.unpack_from("<BIQ", raw)
+        assert (op, sub, log_ns) == (1, 7, 12_500_000_000)
+        scene = _decoder(chans[SCENE_TOPIC]).FromString(raw[13:])
+        ents = {e.id: e for e in scene.entities}
+        assert set(ents) == {"node1", "node2", "node3"}
+        assert ents["node1"].spheres[0].color.r > 0.8 and ents["node3"].spheres[0].color.b > 0.7
+        assert ents["node3"].texts[0].text == "n3 passive" and ents["node1"].texts[0].text == "n1 active"
+        assert len(ents["node3"].spheres) == 2 and ents["node3"].spheres[1].pose.position.x == pytest.approx(1.1)
+        assert ents["node2"].spheres[0].pose.position.x == pytest.approx(3.4)
+        assert ents["node1"].frame_id == "uwb"
+
+    asyncio.run(main())
+
+
+def test_refuses_nan() -> None:
+    with LiveView(port=0) as view:
+        with pytest.raises(ValueError, match="non-finite"):
+            view.update(0.0, {1: (float("nan"), 0.0, 0.0)})
+        assert view.ticks == 0
+
+
+def test_run_live_streams_every_tick(tmp_path: Path) -> None:
+    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.scenario import load_scenario
+
+    sc = load_scenario("paper")
+
+    async def main() -> int:
+        with LiveView(port=0) as view:
+            ws, chans = await _connect(view.port)
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": chans[SCENE_TOPIC]["id"]}]}))
+            await asyncio.sleep(0.3)
+            with live_pipeline(view, sc.node_ids):
+                await asyncio.to_thread(run_experiment, sc, tmp_path / "run", ledger="none", duration_s=3.0)
+            got = 0
+            try:
+                while got < 15:
+                    await _next_binary(ws)
+                    got += 1
+            except asyncio.TimeoutError:
+                pass
+            await ws.close()
+            assert view.ticks == 15
+            return got
+
+    assert asyncio.run(main()) == 15
+    import uwbledger.pipeline.run as run_mod
+    from uwbledger.pipeline.loop import Pipeline
+
+    assert run_mod.Pipeline is Pipeline  # hook removed after the block
+
+
+def test_run_cli_writes_mcap(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out = tmp_path / "run"
+    assert cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(out), "--mcap", "--quiet"]) == 0
+    counts: dict[str, int] = {}
+    with open(out / "run.mcap", "rb") as fh:
+        for schema, channel, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            counts[schema.name] = counts.get(schema.name, 0) + 1
+            if schema.name == "geometry_msgs/msg/PoseStamped":
+                assert m.header.frame_id == "uwb"
+    assert counts == {"geometry_msgs/msg/PoseStamped": 15 * 8 * 2, "uwbledger_msgs/msg/Roles": 15 * 2}
