@@ -9,11 +9,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import uwbledger.roles
 from uwbledger.ledger.api import ContractError
 from uwbledger.ledger.contracts import canonical_json
 
-from tests.ledger._harness import Harness, make_identities, standin_allocate
+from tests.ledger._harness import Harness, make_identities
 
 ORGS = ("Org1", "Org2", "Org3")
 OWNERS = {1: "Org1MSP", 2: "Org1MSP", 3: "Org1MSP", 4: "Org2MSP", 5: "Org3MSP"}
@@ -23,12 +22,6 @@ XY = {1: (0, 0), 2: (3400, 0), 3: (1700, 1500), 4: (0, 3000), 5: (3400, 3000)}
 @pytest.fixture(scope="module")
 def ids():
     return make_identities(ORGS)
-
-
-@pytest.fixture(autouse=True)
-def roles_engine(monkeypatch):
-    if not hasattr(uwbledger.roles, "allocate"):  # until the roles room lands
-        monkeypatch.setattr(uwbledger.roles, "allocate", standin_allocate, raising=False)
 
 
 def record_payload(tick, t_ms, nodes, source="uwb", dx=0):
@@ -100,7 +93,7 @@ def test_allocate_needs_every_position_and_config(ids):
     with pytest.raises(ContractError, match="no configuration has been set"):
         h2.call("Org1/client", "roleallocation", "AllocateRoles", "0")
     with pytest.raises(ContractError, match="no nodes are registered"):
-        h2.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 2, "always_active": [], "cost": "c"}))
+        h2.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 2, "always_active": [], "cost": "tiers-triangles"}))
 
 
 def test_access_control(ids):
@@ -111,7 +104,7 @@ def test_access_control(ids):
         ("Org1/client", "pathtracking", "RecordPositions", record_payload(1, 2000, [3, 4]), "node 4 is owned by Org2MSP"),
         ("Org1/admin", "pathtracking", "RecordPositions", record_payload(1, 2000, [3]), "requires client"),
         ("Org1/peer0", "pathtracking", "RecordPositions", record_payload(1, 2000, [3]), "requires client"),
-        ("Org1/client", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [], "cost": "x"}), "requires admin"),
+        ("Org1/client", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [], "cost": "tiers-triangles"}), "requires admin"),
         ("Org2/client", "pathtracking", "SetNodes", json.dumps({"nodes": {"9": "Org2MSP"}}), "requires admin"),
         ("Org2/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {"3": "Org2MSP"}}), "node 3 is owned by Org1MSP"),
         ("Org1/peer0", "roleallocation", "AllocateRoles", "1", "requires admin or client"),
@@ -177,12 +170,17 @@ def test_arity_and_unknown_function(ids):
     with pytest.raises(ContractError, match="unknown node 42"):
         h.call("Org1/client", "pathtracking", "GetLatest", "42", "uwb")
     with pytest.raises(ContractError, match="k = 9 is outside"):
-        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 9, "always_active": [], "cost": "c"}))
+        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 9, "always_active": [], "cost": "tiers-triangles"}))
     with pytest.raises(ContractError, match="always_active: unknown node 7"):
-        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [7], "cost": "c"}))
+        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [7], "cost": "tiers-triangles"}))
     with pytest.raises(ContractError, match="hysteresis"):
         h.call("Org1/admin", "roleallocation", "SetConfig",
-               b'{"k":3,"always_active":[],"cost":"c","hysteresis":-1}')
+               b'{"k":3,"always_active":[],"cost":"tiers-triangles","hysteresis":-1}')
+    with pytest.raises(ContractError, match="unknown cost 'nope'"):
+        h.call("Org1/admin", "roleallocation", "SetConfig", b'{"k":3,"always_active":[],"cost":"nope"}')
+    with pytest.raises(ContractError, match="unknown solver 'magic'"):
+        h.call("Org1/admin", "roleallocation", "SetConfig",
+               b'{"k":3,"always_active":[],"cost":"tiers-triangles","solver":"magic"}')
     assert h.snapshot() == before
 
 

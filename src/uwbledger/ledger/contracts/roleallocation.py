@@ -64,13 +64,14 @@ def _name(fn: str, what: str, value: Any) -> str:
     return value
 
 
-def _allocate_fn():
-    """The role allocation engine, imported at call time (loud if it is missing)."""
+def _roles_module():
+    """The role allocation engine :mod:`uwbledger.roles` (loud if it is missing)."""
     try:
         roles = importlib.import_module("uwbledger.roles")
-        return roles.allocate
+        roles.allocate, roles.COSTS, roles.SOLVERS  # noqa: B018 - the names the contract needs
+        return roles
     except (ImportError, AttributeError) as exc:
-        raise ContractError(f"AllocateRoles: role allocation engine uwbledger.roles.allocate is not available: {exc}") from None
+        raise ContractError(f"role allocation engine uwbledger.roles is not available: {exc}") from None
 
 
 class RoleAllocationContract:
@@ -117,12 +118,19 @@ class RoleAllocationContract:
         source = body.get("source", "uwb")
         if source not in SOURCES:
             raise ContractError(f"{fn}: source must be one of {list(SOURCES)}, got {source!r}")
+        cost = _name(fn, "cost", body["cost"])
+        solver = _name(fn, "solver", body.get("solver", "exhaustive"))
+        roles = _roles_module()
+        if cost not in roles.COSTS:
+            raise ContractError(f"{fn}: unknown cost {cost!r} (known: {sorted(roles.COSTS)})")
+        if solver not in roles.SOLVERS:
+            raise ContractError(f"{fn}: unknown solver {solver!r} (known: {sorted(roles.SOLVERS)})")
         config = {
             "n": n,
             "k": k,
             "always_active": sorted(always_ids),
-            "cost": _name(fn, "cost", body["cost"]),
-            "solver": _name(fn, "solver", body.get("solver", "exhaustive")),
+            "cost": cost,
+            "solver": solver,
             "hysteresis": check_number(fn, "hysteresis", body.get("hysteresis", 0.0), 0.0, 1e6),
             "source": source,
         }
@@ -175,7 +183,7 @@ class RoleAllocationContract:
         import numpy as np  # deferred: only this function needs it
 
         positions_m = np.asarray(pos_mm, dtype=np.float64) / 1000.0
-        allocate = _allocate_fn()
+        allocate = _roles_module().allocate
         try:
             alloc = allocate(positions_m, cfg["k"], cost=cfg["cost"], always_active=always_idx,
                              solver=cfg["solver"], previous=previous_idx, hysteresis=cfg["hysteresis"])

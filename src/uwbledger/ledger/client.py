@@ -1,0 +1,243 @@
+"""Typed client wrapper over the Gateway API, used by the pipeline every tick.
+
+Units on this side are SI: positions in metres in the relative UWB frame (node
+1 at the origin, node 2 on +x, z up), times in seconds, quality in [0, 1]. The
+wrapper converts to what the contracts store (integer millimetres, integer
+milliseconds, quality in parts per million) and rejects NaN/inf or
+out-of-range values *before* anything is sent, naming the node and field.
+
+Works with any backend's ``Contract`` (embedded or Fabric). Transactions of one
+tick must not depend on each other's writes (they are simulated against the
+same committed state): record a tick's positions, wait for their commit, then
+allocate roles -- :class:`LedgerClient` does exactly that.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Sequence
+
+from uwbledger.ledger.api import (
+    CHANNEL,
+    PATH_TRACKING,
+    ROLE_ALLOCATION,
+    CommitError,
+    Contract,
+    LatencyLog,
+    Status,
+    SubmittedTransaction,
+)
+from uwbledger.ledger.contracts import canonical_json
+
+SOURCES = ("uwb", "reference")
+#: Same bounds as the contract: 100 km, 1e15 ms.
+MAX_ABS_M = 1e5
+MAX_T_S = 1e12
+
+
+class LedgerInputError(ValueError):
+    """A value the client was asked to send is invalid; nothing was sent."""
+
+
+@dataclass(frozen=True)
+class PositionRecord:
+    """A stored position: metres (relative UWB frame), seconds, quality in [0, 1]."""
+
+    node: int
+    source: str
+    tick: int
+    t_s: float
+    x: float
+    y: float
+    z: float
+    quality: float
+    msp_id: str
+    tx_id: str
+
+    @classmethod
+    def from_json(cls, r: Mapping[str, Any]) -> "PositionRecord":
+        return cls(r["node"], r["source"], r["tick"], r["t_ms"] / 1000.0, r["x_mm"] / 1000.0, r["y_mm"] / 1000.0,
+                   r["z_mm"] / 1000.0, r["quality_ppm"] / 1e6, r["msp"], r["tx_id"])
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """A published role assignment (node ids, 1-based)."""
+
+    tick: int
+    active: tuple[int, ...]
+    passive: tuple[int, ...]
+    cost: float
+    inputs_hash: str
+    tx_id: str = ""
+
+    @classmethod
+    def from_json(cls, a: Mapping[str, Any]) -> "Assignment":
+        return cls(a["tick"], tuple(a["active"]), tuple(a["passive"]), float(a["cost"]), a["inputs_hash"],
+                   a.get("tx_id", ""))
+
+    def role_of(self, node: int) -> str:
+        """``"active"`` (two-way ranging) or ``"passive"`` (TDoA listener) for ``node``."""
+        if node in self.active:
+            return "active"
+        if node in self.passive:
+            return "passive"
+        raise KeyError(f"node {node} is not in assignment of tick {self.tick}")
+
+
+def _finite(what: str, value: Any, lo: float, hi: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise LedgerInputError(f"{what} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise LedgerInputError(f"{what} is {v}: positions sent to the ledger must be finite")
+    if not lo <= v <= hi:
+        raise LedgerInputError(f"{what} = {v} is outside [{lo}, {hi}]")
+    return v
+
+
+def encode_positions(tick: int, t_s: float, source: str,
+                     positions: Mapping[int, Sequence[float]]) -> bytes:
+    """The ``RecordPositions`` argument for ``{node: (x, y, z, quality)}`` (metres, quality in [0, 1])."""
+    if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
+        raise LedgerInputError(f"tick must be a non-negative integer, got {tick!r}")
+    if source not in SOURCES:
+        raise LedgerInputError(f"source must be one of {SOURCES}, got {source!r}")
+    t_ms = int(round(_finite("t_s", t_s, 0.0, MAX_T_S) * 1000.0))
+    if not positions:
+        raise LedgerInputError("no positions to record")
+    items = []
+    for node in sorted(positions):
+        p = positions[node]
+        if isinstance(node, bool) or not isinstance(node, int) or node < 1:
+            raise LedgerInputError(f"node id must be a positive integer, got {node!r}")
+        if len(p) != 4:
+            raise LedgerInputError(f"node {node}: expected (x, y, z, quality), got {len(p)} values")
+        x, y, z = (_finite(f"node {node} {ax}", v, -MAX_ABS_M, MAX_ABS_M) for ax, v in zip("xyz", p[:3]))
+        q = _finite(f"node {node} quality", p[3], 0.0, 1.0)
+        items.append({"node": node, "x_mm": int(round(x * 1000)), "y_mm": int(round(y * 1000)),
+                      "z_mm": int(round(z * 1000)), "quality_ppm": int(round(q * 1e6))})
+    return canonical_json({"tick": tick, "t_ms": t_ms, "source": source, "positions": items})
+
+
+def record_positions(contract: Contract, tick: int, t_s: float, source: str,
+                     positions: Mapping[int, Sequence[float]], *, wait: bool = True
+                     ) -> Status | SubmittedTransaction:
+    """Record one organisation's nodes for one tick. ``wait``: return the commit Status (raise if invalid)."""
+    sub = contract.submit_async("RecordPositions", encode_positions(tick, t_s, source, positions))
+    if not wait:
+        return sub
+    return _check(sub.get_status())
+
+
+def _check(status: Status) -> Status:
+    if not status.successful:
+        raise CommitError(f"transaction {status.transaction_id} was invalidated: {status.code}",
+                          transaction_id=status.transaction_id, code=status.code)
+    return status
+
+
+def allocate_roles(contract: Contract, tick: int) -> Assignment:
+    """Compute and publish the roles for ``tick`` from the latest positions on the ledger."""
+    if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
+        raise LedgerInputError(f"tick must be a non-negative integer, got {tick!r}")
+    return Assignment.from_json(json.loads(contract.submit_transaction("AllocateRoles", str(tick))))
+
+
+def get_assignment(contract: Contract, tick: int | None = None) -> Assignment:
+    args = () if tick is None else (str(int(tick)),)
+    return Assignment.from_json(json.loads(contract.evaluate_transaction("GetAssignment", *args)))
+
+
+def get_assignment_history(contract: Contract) -> list[Assignment]:
+    raw = json.loads(contract.evaluate_transaction("GetAssignmentHistory"))
+    return [Assignment.from_json(a) for a in raw["assignments"]]
+
+
+def get_latest(contract: Contract, node: int, source: str = "uwb") -> PositionRecord:
+    return PositionRecord.from_json(json.loads(contract.evaluate_transaction("GetLatest", str(node), source)))
+
+
+def get_path(contract: Contract, node: int, source: str, t0_s: float, t1_s: float) -> list[PositionRecord]:
+    """Records of ``node`` with ``t0_s <= t <= t1_s`` (seconds), oldest first."""
+    t0 = int(round(_finite("t0_s", t0_s, 0, MAX_T_S) * 1000))
+    t1 = int(round(_finite("t1_s", t1_s, 0, MAX_T_S) * 1000))
+    raw = json.loads(contract.evaluate_transaction("GetPath", str(node), source, str(t0), str(t1)))
+    return [PositionRecord.from_json(r) for r in raw["records"]]
+
+
+def set_config(contract: Contract, *, k: int, always_active: Iterable[int], cost: str,
+               solver: str = "exhaustive", hysteresis: float = 0.0, source: str = "uwb") -> dict[str, Any]:
+    """Admin: set the role configuration (n is taken from the node registry)."""
+    h = _finite("hysteresis", hysteresis, 0.0, 1e6)
+    body = {"k": int(k), "always_active": sorted(int(a) for a in always_active), "cost": cost,
+            "solver": solver, "hysteresis": h, "source": source}
+    return json.loads(contract.submit_transaction("SetConfig", canonical_json(body)))
+
+
+def set_nodes(contract: Contract, owners: Mapping[int, str]) -> dict[str, Any]:
+    """Admin: register nodes with their owning organisations' MSP ids."""
+    return json.loads(contract.submit_transaction(
+        "SetNodes", canonical_json({"nodes": {str(int(k)): v for k, v in owners.items()}})))
+
+
+class LedgerClient:
+    """Per-tick driver for the pipeline: one record transaction per owning organisation, then roles.
+
+    ``session`` is what :func:`uwbledger.ledger.open_ledger` returns; ``scenario``
+    gives node ownership. Every call's wall-clock duration (seconds) is added
+    to :attr:`latency` under ``"record_tick"`` / ``"allocate_roles"``.
+    """
+
+    def __init__(self, session: Any, scenario: Any, *, allocator_org: str | None = None) -> None:
+        self.session = session
+        self.owner: dict[int, str] = {nd.id: nd.owner for nd in scenario.nodes}
+        self._path: dict[str, Contract] = {}
+        self._roles: dict[str, Contract] = {}
+        for org in sorted(set(self.owner.values()) | {allocator_org or scenario.orgs[0].name}):
+            net = session.gateway(f"{org}/client").get_network(CHANNEL)
+            self._path[org] = net.get_contract(PATH_TRACKING)
+            self._roles[org] = net.get_contract(ROLE_ALLOCATION)
+        self.allocator_org = allocator_org or scenario.orgs[0].name
+        self.latency = LatencyLog()
+
+    def record_tick(self, tick: int, t_s: float,
+                    by_source: Mapping[str, Mapping[int, Sequence[float]]]) -> list[Status]:
+        """Record ``{source: {node: (x, y, z, quality)}}`` for one tick; wait until all are committed.
+
+        Every payload is validated before the first transaction is sent.
+        Raises :class:`CommitError` if any transaction was invalidated.
+        """
+        t0 = time.perf_counter()
+        payloads: list[tuple[str, bytes]] = []
+        for source in sorted(by_source):
+            per_org: dict[str, dict[int, Sequence[float]]] = {}
+            for node, p in by_source[source].items():
+                if node not in self.owner:
+                    raise LedgerInputError(f"node {node} is not a node of the scenario")
+                per_org.setdefault(self.owner[node], {})[node] = p
+            for org in sorted(per_org):
+                payloads.append((org, encode_positions(tick, t_s, source, per_org[org])))
+        subs = [self._path[org].submit_async("RecordPositions", body) for org, body in payloads]
+        statuses = [_check(s.get_status()) for s in subs]
+        self.latency.add("record_tick", time.perf_counter() - t0)
+        return statuses
+
+    def allocate_roles(self, tick: int) -> Assignment:
+        t0 = time.perf_counter()
+        out = allocate_roles(self._roles[self.allocator_org], tick)
+        self.latency.add("allocate_roles", time.perf_counter() - t0)
+        return out
+
+    def get_assignment(self, tick: int | None = None) -> Assignment:
+        return get_assignment(self._roles[self.allocator_org], tick)
+
+    def get_latest(self, node: int, source: str = "uwb") -> PositionRecord:
+        return get_latest(self._path[self.allocator_org], node, source)
+
+    def get_path(self, node: int, source: str, t0_s: float, t1_s: float) -> list[PositionRecord]:
+        return get_path(self._path[self.allocator_org], node, source, t0_s, t1_s)

@@ -1,0 +1,303 @@
+"""Block and transaction formats of the embedded ledger, and transaction validation.
+
+Shaped after Fabric, in canonical JSON instead of protobuf:
+
+- **Proposal** (signed by the client): ``{"channel", "chaincode", "function",
+  "args": [base64], "tx_id", "nonce", "timestamp": [s, ns], "creator":
+  {"msp_id", "cert_pem"}}``. ``tx_id = sha256(nonce || msp_id || cert_pem)``.
+- **Response** (signed by each endorsing peer): ``{"proposal_hash",
+  "chaincode", "status", "payload", "rwset"}``; every endorser must produce the
+  identical bytes.
+- **Envelope**: ``{"type": "tx", "proposal", "signature", "response",
+  "endorsements": [{"msp_id", "peer", "signature"}]}``. Fabric additionally has
+  the client sign the whole envelope; here the endorsements already bind the
+  response to the signed proposal, so that second client signature is omitted.
+- **Block**: header ``{"number", "previous_hash", "data_hash"}`` (its SHA-256 is
+  the block hash, chained into the next header); data = the envelopes, each
+  prefixed by its 4-byte big-endian length (``data_hash`` = SHA-256 of it);
+  metadata ``{"validation": [code per tx]}``. Block 0 holds the channel config
+  (organisations, CA and peer certificates, endorsement policy).
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any, Iterator, Sequence
+
+from uwbledger.ledger.contracts._common import canonical_json
+from uwbledger.ledger.embedded.stub import RWSet, StateView, Version, mvcc_conflict
+from uwbledger.ledger.identity import IdentityError, cert_role, verify_issued_by, verify_signature
+
+ZERO_HASH = "0" * 64
+
+VALID = "VALID"
+MVCC_READ_CONFLICT = "MVCC_READ_CONFLICT"
+PHANTOM_READ_CONFLICT = "PHANTOM_READ_CONFLICT"
+ENDORSEMENT_POLICY_FAILURE = "ENDORSEMENT_POLICY_FAILURE"
+DUPLICATE_TXID = "DUPLICATE_TXID"
+BAD_PROPOSAL = "BAD_PROPOSAL"
+BAD_RESPONSE = "BAD_RESPONSE"
+
+
+def b64(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+def unb64(text: str) -> bytes:
+    return base64.b64decode(text, validate=True)
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def tx_id_for(nonce: bytes, msp_id: str, cert_pem: bytes) -> str:
+    return hashlib.sha256(nonce + msp_id.encode() + cert_pem).hexdigest()
+
+
+# -- channel configuration ------------------------------------------------------
+
+@dataclass(frozen=True)
+class OrgConfig:
+    name: str
+    msp_id: str
+    ca_pem: bytes
+    peer_label: str
+    peer_cert_pem: bytes
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    channel: str
+    orgs: tuple[OrgConfig, ...]
+    policy: str  #: ``majority`` (more than half), ``all``, ``any`` or an integer N
+    chaincodes: tuple[str, ...]
+    max_batch: int = 64
+    scenario: str = ""
+
+    def required_endorsements(self) -> int:
+        return required_endorsements(self.policy, len(self.orgs))
+
+    def org_by_msp(self, msp_id: str) -> OrgConfig | None:
+        for o in self.orgs:
+            if o.msp_id == msp_id:
+                return o
+        return None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "type": "config", "channel": self.channel, "policy": self.policy,
+            "chaincodes": list(self.chaincodes), "max_batch": self.max_batch, "scenario": self.scenario,
+            "orgs": [{"name": o.name, "msp_id": o.msp_id, "ca_pem": o.ca_pem.decode(),
+                      "peer": o.peer_label, "peer_cert_pem": o.peer_cert_pem.decode()} for o in self.orgs],
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> "ChannelConfig":
+        if obj.get("type") != "config":
+            raise ValueError("block 0 does not hold a channel configuration")
+        return cls(
+            channel=obj["channel"], policy=obj["policy"], chaincodes=tuple(obj["chaincodes"]),
+            max_batch=int(obj["max_batch"]), scenario=obj.get("scenario", ""),
+            orgs=tuple(OrgConfig(o["name"], o["msp_id"], o["ca_pem"].encode(), o["peer"],
+                                 o["peer_cert_pem"].encode()) for o in obj["orgs"]),
+        )
+
+
+def required_endorsements(policy: str, n_orgs: int) -> int:
+    """Number of distinct organisations whose peers must endorse."""
+    if policy == "majority":
+        return n_orgs // 2 + 1
+    if policy == "all":
+        return n_orgs
+    if policy == "any":
+        return 1
+    try:
+        n = int(policy)
+    except ValueError:
+        raise ValueError(f"endorsement policy must be majority, all, any or an integer, got {policy!r}") from None
+    if not 1 <= n <= n_orgs:
+        raise ValueError(f"endorsement policy {n} must be between 1 and the {n_orgs} organisations")
+    return n
+
+
+# -- blocks -----------------------------------------------------------------------
+
+def pack_data(envelopes: Sequence[bytes]) -> bytes:
+    return b"".join(len(e).to_bytes(4, "big") + e for e in envelopes)
+
+
+def unpack_data(data: bytes) -> list[bytes]:
+    out, i = [], 0
+    while i < len(data):
+        if i + 4 > len(data):
+            raise ValueError("truncated block data")
+        n = int.from_bytes(data[i:i + 4], "big")
+        if i + 4 + n > len(data):
+            raise ValueError("truncated envelope in block data")
+        out.append(data[i + 4:i + 4 + n])
+        i += 4 + n
+    return out
+
+
+def make_header(number: int, previous_hash: str, data: bytes) -> bytes:
+    return canonical_json({"number": number, "previous_hash": previous_hash, "data_hash": sha256_hex(data)})
+
+
+def block_hash(header: bytes) -> str:
+    return sha256_hex(header)
+
+
+def make_metadata(codes: Sequence[str]) -> bytes:
+    return canonical_json({"validation": list(codes)})
+
+
+# -- transactions -----------------------------------------------------------------
+
+@dataclass
+class TxParts:
+    """A transaction's pieces, parsed once."""
+
+    tx_id: str
+    proposal_bytes: bytes
+    signature: bytes
+    proposal: dict[str, Any]
+    response_bytes: bytes
+    response: dict[str, Any]
+    endorsements: list[dict[str, str]]
+    rwset: RWSet
+
+    @property
+    def timestamp(self) -> tuple[int, int]:
+        s, ns = self.proposal["timestamp"]
+        return int(s), int(ns)
+
+    @property
+    def creator(self) -> tuple[str, bytes]:
+        c = self.proposal["creator"]
+        return c["msp_id"], c["cert_pem"].encode()
+
+    def envelope(self) -> bytes:
+        return canonical_json({"type": "tx", "proposal": self.proposal_bytes.decode(),
+                               "signature": b64(self.signature), "response": self.response_bytes.decode(),
+                               "endorsements": self.endorsements})
+
+
+def parse_envelope(env: bytes) -> TxParts:
+    """Parse an envelope (raises ValueError/KeyError on malformed bytes)."""
+    obj = json.loads(env)
+    if obj.get("type") != "tx":
+        raise ValueError("envelope is not a transaction")
+    pb = obj["proposal"].encode()
+    rb = obj["response"].encode()
+    proposal = json.loads(pb)
+    response = json.loads(rb)
+    return TxParts(proposal["tx_id"], pb, unb64(obj["signature"]), proposal, rb, response,
+                   list(obj["endorsements"]), RWSet.from_json(response["rwset"]))
+
+
+def check_creator(config: ChannelConfig, msp_id: str, cert_pem: bytes, at: _dt.datetime | None = None) -> str:
+    """MSP check of a submitter: known org, certificate issued by that org's CA, role admin/client.
+
+    Returns the NodeOU role; raises IdentityError naming the problem.
+    """
+    org = config.org_by_msp(msp_id)
+    if org is None:
+        raise IdentityError(f"unknown organisation MSP id {msp_id!r}")
+    verify_issued_by(cert_pem, org.ca_pem, at)
+    role = cert_role(cert_pem)
+    if role not in ("admin", "client"):
+        raise IdentityError(f"identity of {msp_id} has role {role!r}; only admin or client may submit")
+    return role
+
+
+def check_signatures(config: ChannelConfig, parts: TxParts) -> str | None:
+    """Cryptographic checks of a transaction; returns a problem description or None."""
+    msp_id, cert_pem = parts.creator
+    try:
+        check_creator(config, msp_id, cert_pem)
+    except IdentityError as exc:
+        return f"creator: {exc}"
+    if not verify_signature(cert_pem, parts.signature, parts.proposal_bytes):
+        return "client signature of the proposal does not verify"
+    for e in parts.endorsements:
+        org = config.org_by_msp(e.get("msp_id", ""))
+        if org is None:
+            return f"endorsement by unknown organisation {e.get('msp_id')!r}"
+        if not verify_signature(org.peer_cert_pem, unb64(e["signature"]), parts.response_bytes):
+            return f"endorsement signature of {org.msp_id} does not verify"
+    return None
+
+
+def check_structure(config: ChannelConfig, parts: TxParts) -> tuple[str, str] | None:
+    """Non-cryptographic checks (consistency and endorsement policy); (code, why) or None."""
+    p, r = parts.proposal, parts.response
+    try:
+        nonce = unb64(p["nonce"])
+    except (KeyError, ValueError):
+        return BAD_PROPOSAL, "proposal nonce missing or not base64"
+    msp_id, cert_pem = parts.creator
+    if p.get("channel") != config.channel:
+        return BAD_PROPOSAL, f"proposal is for channel {p.get('channel')!r}"
+    if p.get("chaincode") not in config.chaincodes:
+        return BAD_PROPOSAL, f"unknown chaincode {p.get('chaincode')!r}"
+    if tx_id_for(nonce, msp_id, cert_pem) != parts.tx_id:
+        return BAD_PROPOSAL, "tx id is not sha256(nonce, creator)"
+    if r.get("proposal_hash") != sha256_hex(parts.proposal_bytes) or r.get("chaincode") != p.get("chaincode") \
+            or r.get("status") != 200:
+        return BAD_RESPONSE, "response does not belong to the proposal or is not a success"
+    msps = {e.get("msp_id") for e in parts.endorsements}
+    if len(msps) != len(parts.endorsements) or not all(config.org_by_msp(str(m)) for m in msps):
+        return ENDORSEMENT_POLICY_FAILURE, "duplicate or unknown endorsing organisation"
+    if len(msps) < config.required_endorsements():
+        return ENDORSEMENT_POLICY_FAILURE, (f"{len(msps)} endorsements, policy {config.policy!r} requires "
+                                            f"{config.required_endorsements()}")
+    return None
+
+
+class Overlay:
+    """A state view plus the writes of the block's earlier valid transactions."""
+
+    def __init__(self, base: StateView) -> None:
+        self.base = base
+        self.upd: dict[tuple[str, str], tuple[bytes, Version]] = {}
+
+    def get(self, ns: str, key: str) -> tuple[bytes, Version] | None:
+        hit = self.upd.get((ns, key))
+        return hit if hit is not None else self.base.get(ns, key)
+
+    def range(self, ns: str, start: str, end: str) -> Iterator[tuple[str, bytes, Version]]:
+        merged = {k: (v, ver) for k, v, ver in self.base.range(ns, start, end)}
+        for (n, k), (v, ver) in self.upd.items():
+            if n == ns and start <= k < end:
+                merged[k] = (v, ver)
+        return iter([(k, merged[k][0], merged[k][1]) for k in sorted(merged)])
+
+    def history(self, ns: str, key: str):  # pragma: no cover - not used during validation
+        return self.base.history(ns, key)
+
+    def apply(self, rwset: RWSet, version: Version) -> None:
+        for key, value in rwset.writes.items():
+            self.upd[key] = (value, version)
+
+
+def validate_tx(config: ChannelConfig, parts: TxParts, overlay: Overlay, seen_tx: set[str],
+                committed_tx: "callable", signatures: bool) -> tuple[str, str]:
+    """Validation code of one ordered transaction (and why), like Fabric's committer."""
+    if parts.tx_id in seen_tx or committed_tx(parts.tx_id):
+        return DUPLICATE_TXID, f"tx id {parts.tx_id} already ordered"
+    bad = check_structure(config, parts)
+    if bad is not None:
+        return bad
+    if signatures:
+        why = check_signatures(config, parts)
+        if why is not None:
+            return (BAD_PROPOSAL if why.startswith(("creator", "client")) else ENDORSEMENT_POLICY_FAILURE), why
+    conflict = mvcc_conflict(overlay, parts.rwset)
+    if conflict is not None:
+        return (PHANTOM_READ_CONFLICT if conflict.startswith("range") else MVCC_READ_CONFLICT), conflict
+    return VALID, ""

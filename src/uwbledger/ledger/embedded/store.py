@@ -1,0 +1,149 @@
+"""SQLite storage of the embedded ledger: blocks, world state, key history, tx index.
+
+Why SQLite: it ships with Python, gives atomic multi-table transactions, and
+in WAL mode with ``synchronous=FULL`` every committed transaction is fsynced to
+the write-ahead log before ``COMMIT`` returns, so a block acknowledged to a
+client survives a SIGKILL or power loss. One block = one SQLite transaction
+(block row + state updates + history rows + tx index), so a crash leaves
+either the whole block or none of it.
+
+Tables::
+
+    blocks(number PK, header, data, metadata)      header/data/metadata are canonical bytes
+    state(ns, key, value, block, txnum)            PK (ns, key): current value and version
+    history(ns, key, block, txnum, tx_id, ts_s, ts_ns, value)   every committed write
+    txs(tx_id PK, block, txnum, code)              validation code of every ordered tx
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from uwbledger.ledger.api import HistoryEntry
+
+Version = tuple[int, int]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS blocks (number INTEGER PRIMARY KEY, header BLOB NOT NULL,
+                                   data BLOB NOT NULL, metadata BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS state (ns TEXT NOT NULL, key TEXT NOT NULL, value BLOB NOT NULL,
+                                  block INTEGER NOT NULL, txnum INTEGER NOT NULL,
+                                  PRIMARY KEY (ns, key)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS history (ns TEXT NOT NULL, key TEXT NOT NULL, block INTEGER NOT NULL,
+                                    txnum INTEGER NOT NULL, tx_id TEXT NOT NULL, ts_s INTEGER NOT NULL,
+                                    ts_ns INTEGER NOT NULL, value BLOB NOT NULL,
+                                    PRIMARY KEY (ns, key, block, txnum)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS txs (tx_id TEXT PRIMARY KEY, block INTEGER NOT NULL, txnum INTEGER NOT NULL,
+                                code TEXT NOT NULL) WITHOUT ROWID;
+"""
+
+DB_NAME = "ledger.sqlite"
+_CACHE_LIMIT = 200_000
+_MISSING = object()
+
+
+class Store:
+    """One SQLite database; a read-through cache of point reads keeps simulation fast."""
+
+    def __init__(self, path: Path, *, readonly: bool = False) -> None:
+        self.path = Path(path)
+        if readonly:
+            uri = f"file:{self.path}?mode=ro"
+            self.db = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
+        else:
+            self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            mode = self.db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode})")
+            self.db.execute("PRAGMA synchronous=FULL")
+            self.db.executescript(_SCHEMA)
+        self._cache: dict[tuple[str, str], object] = {}
+
+    def close(self) -> None:
+        self.db.close()
+
+    # -- StateView ------------------------------------------------------
+    def get(self, ns: str, key: str) -> tuple[bytes, Version] | None:
+        hit = self._cache.get((ns, key), _MISSING)
+        if hit is not _MISSING:
+            return hit  # type: ignore[return-value]
+        row = self.db.execute("SELECT value, block, txnum FROM state WHERE ns=? AND key=?", (ns, key)).fetchone()
+        out = None if row is None else (bytes(row[0]), (row[1], row[2]))
+        if len(self._cache) >= _CACHE_LIMIT:
+            self._cache.clear()
+        self._cache[(ns, key)] = out
+        return out
+
+    def range(self, ns: str, start: str, end: str) -> Iterator[tuple[str, bytes, Version]]:
+        rows = self.db.execute(
+            "SELECT key, value, block, txnum FROM state WHERE ns=? AND key>=? AND key<? ORDER BY key",
+            (ns, start, end)).fetchall()
+        return iter([(k, bytes(v), (b, t)) for k, v, b, t in rows])
+
+    def history(self, ns: str, key: str) -> list[HistoryEntry]:
+        rows = self.db.execute(
+            "SELECT tx_id, ts_s, ts_ns, value FROM history WHERE ns=? AND key=? ORDER BY block, txnum",
+            (ns, key)).fetchall()
+        return [HistoryEntry(tx, (s, n), bytes(v)) for tx, s, n, v in rows]
+
+    # -- blocks ----------------------------------------------------------
+    def height(self) -> int:
+        row = self.db.execute("SELECT MAX(number) FROM blocks").fetchone()
+        return 0 if row[0] is None else int(row[0]) + 1
+
+    def block(self, number: int) -> tuple[bytes, bytes, bytes] | None:
+        row = self.db.execute("SELECT header, data, metadata FROM blocks WHERE number=?", (number,)).fetchone()
+        return None if row is None else (bytes(row[0]), bytes(row[1]), bytes(row[2]))
+
+    def blocks(self) -> Iterator[tuple[int, bytes, bytes, bytes]]:
+        cur = self.db.execute("SELECT number, header, data, metadata FROM blocks ORDER BY number")
+        for n, h, d, m in cur:
+            yield int(n), bytes(h), bytes(d), bytes(m)
+
+    def tx_code(self, tx_id: str) -> tuple[int, int, str] | None:
+        row = self.db.execute("SELECT block, txnum, code FROM txs WHERE tx_id=?", (tx_id,)).fetchone()
+        return None if row is None else (int(row[0]), int(row[1]), str(row[2]))
+
+    def append_block(self, number: int, header: bytes, data: bytes, metadata: bytes,
+                     writes: Iterable[tuple[str, str, bytes, int, int, str, int, int]],
+                     txs: Iterable[tuple[str, int, str]]) -> None:
+        """Write one block and its effects atomically and durably.
+
+        ``writes`` rows are (ns, key, value, block, txnum, tx_id, ts_s, ts_ns) in
+        commit order; ``txs`` rows are (tx_id, txnum, code).
+        """
+        writes = list(writes)
+        db = self.db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            db.execute("INSERT INTO blocks(number, header, data, metadata) VALUES (?,?,?,?)",
+                       (number, header, data, metadata))
+            if writes:
+                db.executemany("INSERT OR REPLACE INTO state(ns, key, value, block, txnum) VALUES (?,?,?,?,?)",
+                               [(w[0], w[1], w[2], w[3], w[4]) for w in writes])
+                db.executemany("INSERT INTO history(ns, key, block, txnum, tx_id, ts_s, ts_ns, value) "
+                               "VALUES (?,?,?,?,?,?,?,?)",
+                               [(w[0], w[1], w[3], w[4], w[5], w[6], w[7], w[2]) for w in writes])
+            db.executemany("INSERT INTO txs(tx_id, block, txnum, code) VALUES (?,?,?,?)",
+                           [(tx, number, num, code) for tx, num, code in txs])
+            db.execute("COMMIT")
+        except BaseException:
+            db.execute("ROLLBACK")
+            self._cache.clear()
+            raise
+        for w in writes:
+            self._cache[(w[0], w[1])] = (w[2], (w[3], w[4]))
+
+    # -- whole-table reads for verify -----------------------------------
+    def all_state(self) -> dict[tuple[str, str], tuple[bytes, Version]]:
+        return {(ns, k): (bytes(v), (b, t)) for ns, k, v, b, t in
+                self.db.execute("SELECT ns, key, value, block, txnum FROM state")}
+
+    def all_history(self) -> list[tuple]:
+        return [(ns, k, b, t, tx, s, n, bytes(v)) for ns, k, b, t, tx, s, n, v in self.db.execute(
+            "SELECT ns, key, block, txnum, tx_id, ts_s, ts_ns, value FROM history ORDER BY ns, key, block, txnum")]
+
+    def all_txs(self) -> dict[str, tuple[int, int, str]]:
+        return {tx: (int(b), int(t), str(c)) for tx, b, t, c in self.db.execute("SELECT tx_id, block, txnum, code FROM txs")}

@@ -1,0 +1,251 @@
+"""The embedded ledger end to end: identities, endorsement, MVCC, blocks, reopen, tamper detection."""
+
+from __future__ import annotations
+
+import base64
+import json
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from uwbledger.ledger import open_ledger
+from uwbledger.ledger.api import CommitError, EndorseError, EvaluateError, GatewayError
+from uwbledger.ledger.client import LedgerClient, LedgerInputError, get_latest
+from uwbledger.ledger.embedded import EmbeddedLedger, LedgerError
+from uwbledger.ledger.embedded import blocks as B
+from uwbledger.ledger.embedded.verify import verify_ledger
+from uwbledger.ledger.identity import create_ca, issue_identity, save_identity
+from uwbledger.scenario import load_scenario
+
+SC = load_scenario("paper")
+START = {nd.id: (nd.position or nd.start)[:2] for nd in SC.nodes}
+
+
+def tick_positions(tick: int) -> dict[int, tuple[float, float, float, float]]:
+    return {n: (x + 0.01 * tick * (n % 3), y - 0.005 * tick, 0.0, 0.95) for n, (x, y) in START.items()}
+
+
+@pytest.fixture(scope="module")
+def base_ledger(tmp_path_factory) -> Path:
+    """A paper-layout ledger with 5 ticks recorded and allocated (kept closed; copy to mutate)."""
+    path = tmp_path_factory.mktemp("ledger") / "l"
+    with open_ledger("embedded", path, SC) as led:
+        client = LedgerClient(led, SC)
+        for t in range(5):
+            client.record_tick(t, 0.2 * t, {"uwb": tick_positions(t)})
+            client.allocate_roles(t)
+    return path
+
+
+@pytest.fixture
+def ledger_copy(base_ledger, tmp_path) -> Path:
+    dst = tmp_path / "copy"
+    shutil.copytree(base_ledger, dst)
+    (dst / "LOCK").unlink(missing_ok=True)
+    return dst
+
+
+def test_round_trip_and_verify(base_ledger):
+    rep = verify_ledger(base_ledger)
+    assert rep.ok, rep.summary()
+    # genesis + deploy(2 blocks) + 5 x (records block + allocation block)
+    assert rep.blocks == 13 and rep.valid == 2 + 5 * 7
+    with EmbeddedLedger(base_ledger) as led:
+        client = LedgerClient(led, SC)
+        a = client.get_assignment()
+        assert a.tick == 4 and len(a.active) == SC.k and {1, 2} <= set(a.active)
+        assert a.role_of(a.passive[0]) == "passive"
+        rec = client.get_latest(8)
+        assert rec.tick == 4 and rec.msp_id == "Org6MSP"
+        assert rec.x == pytest.approx(tick_positions(4)[8][0], abs=5e-4)
+        assert [r.tick for r in client.get_path(5, "uwb", 0.2, 0.6)] == [1, 2, 3]
+        # A record block carries all six organisations' transactions of the tick: one fsync.
+        header, data, meta = led.store.block(3)
+        assert len(B.unpack_data(data)) == 6 and json.loads(meta)["validation"] == ["VALID"] * 6
+        env = B.parse_envelope(B.unpack_data(data)[0])
+        assert len(env.endorsements) == 4  # majority of 6 organisations
+        assert len({e["msp_id"] for e in env.endorsements}) == 4
+
+
+def test_reopen_keeps_everything_and_continues(ledger_copy):
+    with open_ledger("embedded", ledger_copy, SC) as led:
+        assert led.height == 13
+        client = LedgerClient(led, SC)
+        client.record_tick(5, 1.0, {"uwb": tick_positions(5), "reference": tick_positions(5)})
+        assert client.allocate_roles(5).tick == 5
+    with open_ledger("embedded", ledger_copy, SC, create=False) as led:
+        assert led.height == 15
+        c = led.gateway("Org2/client").get_network().get_contract("pathtracking")
+        assert get_latest(c, 4, "reference").tick == 5
+    assert verify_ledger(ledger_copy).ok
+
+
+def test_second_open_is_refused(ledger_copy):
+    with EmbeddedLedger(ledger_copy):
+        with pytest.raises(LedgerError, match="open in another process"):
+            EmbeddedLedger(ledger_copy)
+    with pytest.raises(LedgerError, match="no embedded ledger here"):
+        EmbeddedLedger(ledger_copy / "nothing")
+
+
+def test_rejections_change_nothing(ledger_copy):
+    with EmbeddedLedger(ledger_copy) as led:
+        h0 = led.height
+        org2 = led.gateway("Org2/client").get_network().get_contract("pathtracking")
+        body = json.dumps({"tick": 9, "t_ms": 9000, "source": "uwb", "positions": [
+            {"node": 3, "x_mm": 0, "y_mm": 0, "z_mm": 0, "quality_ppm": 1}]})
+        with pytest.raises(EndorseError, match="node 3 is owned by Org1MSP, caller is Org2MSP") as ei:
+            org2.submit_transaction("RecordPositions", body)
+        assert ei.value.transaction_id
+        with pytest.raises(EvaluateError, match="unknown node 99"):
+            org2.evaluate_transaction("GetLatest", "99", "uwb")
+        with pytest.raises(GatewayError, match="chaincode 'nope' is not deployed"):
+            led.gateway("Org2/client").get_network().get_contract("nope")
+        with pytest.raises(GatewayError, match="channel 'other' does not exist"):
+            led.gateway("Org2/client").get_network("other")
+        client = LedgerClient(led, SC)
+        bad = tick_positions(9)
+        bad[4] = (float("nan"), 0.0, 0.0, 0.5)
+        with pytest.raises(LedgerInputError, match="node 4 x is nan"):
+            client.record_tick(9, 1.8, {"uwb": bad})
+        with pytest.raises(LedgerInputError, match="node 6 quality = 1.5"):
+            client.record_tick(9, 1.8, {"uwb": {6: (0.0, 0.0, 0.0, 1.5)}})
+        assert led.height == h0
+        assert client.get_latest(4).tick == 4
+    assert verify_ledger(ledger_copy).ok
+
+
+def test_identity_from_unknown_ca_is_rejected(ledger_copy):
+    rogue_ca = create_ca("Org1", "Org1MSP")  # same names, different CA key
+    save_identity(ledger_copy / "crypto", issue_identity(rogue_ca, "mallory", "client"))
+    with EmbeddedLedger(ledger_copy) as led:
+        h0 = led.height
+        c = led.gateway("Org1/mallory").get_network().get_contract("pathtracking")
+        body = json.dumps({"tick": 9, "t_ms": 9000, "source": "uwb", "positions": [
+            {"node": 3, "x_mm": 0, "y_mm": 0, "z_mm": 0, "quality_ppm": 1}]})
+        with pytest.raises(EndorseError, match="not issued by CA"):
+            c.submit_transaction("RecordPositions", body)
+        with pytest.raises(EvaluateError, match="not issued by CA"):
+            c.evaluate_transaction("GetNodes")
+        # A peer identity is a valid member but may not submit.
+        peer = led.gateway("Org1/peer0").get_network().get_contract("roleallocation")
+        with pytest.raises(EndorseError, match="only admin or client may submit"):
+            peer.submit_transaction("AllocateRoles", "10")
+        assert led.height == h0
+
+
+def test_mvcc_conflict_in_one_block(ledger_copy):
+    with EmbeddedLedger(ledger_copy) as led:
+        roles = led.gateway("Org3/client").get_network().get_contract("roleallocation")
+        first = roles.submit_async("AllocateRoles", "10")
+        second = roles.submit_async("AllocateRoles", "11")  # simulated on the same state
+        s1, s2 = first.get_status(), second.get_status()
+        assert s1.successful and s1.block_number == s2.block_number
+        assert s2.code == "MVCC_READ_CONFLICT"
+        with pytest.raises(CommitError) as ei:
+            a, b = roles.submit_async("AllocateRoles", "12"), roles.submit_async("AllocateRoles", "13")
+            a.get_status()
+            assert b.get_status().code == "MVCC_READ_CONFLICT"
+            raise CommitError("second was invalidated", code=b.get_status().code)
+        assert ei.value.code == "MVCC_READ_CONFLICT"
+        assert json.loads(roles.evaluate_transaction("GetAssignment"))["tick"] == 12
+    rep = verify_ledger(ledger_copy)
+    assert rep.ok and rep.codes["MVCC_READ_CONFLICT"] == 2
+
+
+@pytest.mark.parametrize("policy,count", [("any", 1), ("all", 6), ("3", 3)])
+def test_endorsement_policy_is_configurable(tmp_path, policy, count):
+    with open_ledger("embedded", tmp_path / "l", SC, policy=policy) as led:
+        assert led.config.required_endorsements() == count
+        _, data, _ = led.store.block(led.height - 1)
+        assert len(B.parse_envelope(B.unpack_data(data)[0]).endorsements) == count
+    assert verify_ledger(tmp_path / "l").ok
+
+
+# -- tamper detection -------------------------------------------------------------
+
+def _flip(blob: bytes, i: int) -> bytes:
+    return blob[:i] + bytes([blob[i] ^ 0x01]) + blob[i + 1:]
+
+
+TAMPER = [
+    ("block header", "UPDATE blocks SET header=? WHERE number=4", lambda db: _flip(_col(db, "header", 4), 10), 4),
+    ("block data", "UPDATE blocks SET data=? WHERE number=5", lambda db: _flip(_col(db, "data", 5), 300), 5),
+    ("block metadata", "UPDATE blocks SET metadata=? WHERE number=6",
+     lambda db: _col(db, "metadata", 6).replace(b'"VALID"]', b'"MVCC_READ_CONFLICT"]'), 6),
+    ("genesis config", "UPDATE blocks SET data=? WHERE number=0", lambda db: _flip(_col(db, "data", 0), 500), 0),
+]
+
+
+def _col(db: sqlite3.Connection, col: str, number: int) -> bytes:
+    return bytes(db.execute(f"SELECT {col} FROM blocks WHERE number=?", (number,)).fetchone()[0])
+
+
+@pytest.mark.parametrize("what,sql,value,block", TAMPER, ids=[t[0] for t in TAMPER])
+def test_verify_names_first_tampered_block(ledger_copy, what, sql, value, block):
+    db = sqlite3.connect(ledger_copy / "ledger.sqlite")
+    db.execute(sql, (value(db),))
+    db.commit()
+    db.close()
+    rep = verify_ledger(ledger_copy)
+    assert not rep.ok and rep.first_bad_block == block, rep.summary()
+
+
+@pytest.mark.parametrize("table", ["state", "history", "txs", "missing block"])
+def test_verify_detects_derived_table_changes(ledger_copy, table):
+    db = sqlite3.connect(ledger_copy / "ledger.sqlite")
+    if table == "state":
+        db.execute("UPDATE state SET value=replace(value, '\"quality_ppm\":950000', '\"quality_ppm\":950001') "
+                   "WHERE key='latest/uwb/0000000005'")
+    elif table == "history":
+        db.execute("UPDATE history SET ts_ns=ts_ns+1 WHERE key='latest/uwb/0000000005' AND block=5")
+    elif table == "txs":
+        db.execute("UPDATE txs SET code='MVCC_READ_CONFLICT' WHERE block=7")
+    else:
+        db.execute("DELETE FROM blocks WHERE number=8")
+    assert db.total_changes >= 1
+    db.commit()
+    db.close()
+    rep = verify_ledger(ledger_copy)
+    assert not rep.ok, rep.summary()
+    assert rep.first_bad_block is not None
+
+
+def test_verify_checks_signatures_even_if_chain_is_rehashed(ledger_copy):
+    """An attacker who edits a transaction and recomputes every hash is caught by the signatures."""
+    db = sqlite3.connect(ledger_copy / "ledger.sqlite")
+    rows = db.execute("SELECT number, header, data, metadata FROM blocks ORDER BY number").fetchall()
+    prev = B.ZERO_HASH
+    for number, header, data, meta in rows:
+        data = bytes(data)
+        if number == 5:
+            envs = B.unpack_data(data)
+            e = json.loads(envs[0])
+            resp = json.loads(e["response"])
+            value = base64.b64decode(resp["rwset"]["writes"][0][2])
+            forged = value.replace(b'"quality_ppm":950000', b'"quality_ppm":950001')  # forge a quality
+            assert forged != value
+            resp["rwset"]["writes"][0][2] = base64.b64encode(forged).decode()
+            e["response"] = B.canonical_json(resp).decode()
+            envs[0] = B.canonical_json(e)
+            data = B.pack_data(envs)
+        header = B.make_header(number, prev, data)
+        prev = B.block_hash(header)
+        db.execute("UPDATE blocks SET header=?, data=? WHERE number=?", (header, data, number))
+    db.commit()
+    db.close()
+    rep = verify_ledger(ledger_copy)
+    assert not rep.ok and rep.first_bad_block == 5
+    assert "signature" in rep.problem or "response" in rep.problem, rep.problem
+
+
+def test_verify_detects_raw_byte_flip_in_file(ledger_copy):
+    raw = (ledger_copy / "ledger.sqlite").read_bytes()
+    assert not (ledger_copy / "ledger.sqlite-wal").exists() or \
+        (ledger_copy / "ledger.sqlite-wal").stat().st_size == 0
+    i = raw.index(b"RecordPositions")  # the function name inside a stored proposal of a block
+    (ledger_copy / "ledger.sqlite").write_bytes(_flip(raw, i + 3))
+    rep = verify_ledger(ledger_copy)
+    assert not rep.ok and rep.first_bad_block is not None and rep.first_bad_block >= 3, rep.summary()
