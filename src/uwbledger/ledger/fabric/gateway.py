@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -53,6 +54,13 @@ from uwbledger.ledger.fabric.signing import Identity, Signer
 
 NONCE_BYTES = 24
 
+#: The gateway's message when endorsers computed different results. With one
+#: chaincode and deterministic contracts this only happens when the endorsing
+#: peers are at different block heights (a peer has not yet committed the
+#: block the previous transaction went into), so re-endorsing a moment later
+#: succeeds. Nothing was ordered, so a retry cannot duplicate anything.
+PAYLOAD_MISMATCH = "ProposalResponsePayloads do not match"
+
 
 @dataclass(frozen=True)
 class Timeouts:
@@ -62,6 +70,10 @@ class Timeouts:
     endorse_s: float = 20.0
     submit_s: float = 10.0
     commit_status_s: float = 60.0
+    #: re-endorsements after a payload mismatch between lagging peers
+    endorse_retries: int = 4
+    #: first back-off before re-endorsing, doubled each retry (seconds)
+    endorse_retry_backoff_s: float = 0.005
 
 
 def _error_details(err: grpc.RpcError) -> list[str]:
@@ -210,17 +222,11 @@ class FabricContract:
 
     def submit_transaction(self, function: str, *args: str | bytes) -> bytes:
         commit = self.submit_async(function, *args)
-        status = commit.get_status()
-        if not status.successful:
-            raise CommitError(
-                f"transaction {status.transaction_id} invalidated at commit: {status.code} (block {status.block_number})",
-                transaction_id=status.transaction_id,
-                code=status.code,
-            )
+        commit.require_valid()
         return commit.result
 
     def submit_async(self, function: str, *args: str | bytes) -> "Commit":
-        return self.new_proposal(function, *args).endorse().submit()
+        return self.new_proposal(function, *args).endorse_with_retry().submit()
 
     # -- low level ------------------------------------------------------------
     def new_proposal(
@@ -317,6 +323,30 @@ class Proposal:
         return Transaction(self.contract, self.transaction_id, signed_env, result)
 
 
+    def endorse_with_retry(self) -> "Transaction":
+        """:meth:`endorse`, re-endorsing (same proposal) while the endorsers disagree only
+        because some peers lag behind (see :data:`PAYLOAD_MISMATCH`).
+
+        Any other endorsement error, or a mismatch that outlasts the retries,
+        is raised as :class:`EndorseError`. ``retries`` on the returned
+        transaction counts the re-endorsements.
+        """
+        t = self._gw.timeouts
+        delay = t.endorse_retry_backoff_s
+        for attempt in range(t.endorse_retries + 1):
+            try:
+                tx = self.endorse()
+                tx.retries = attempt
+                return tx
+            except EndorseError as exc:
+                lagging = bool(exc.details) and all(PAYLOAD_MISMATCH in d for d in exc.details)
+                if not lagging or attempt == t.endorse_retries:
+                    raise
+            time.sleep(delay)
+            delay *= 2
+        raise AssertionError("unreachable")
+
+
 def transaction_result(env: common_pb2.Envelope) -> bytes:
     """The chaincode response payload inside an endorsed transaction envelope."""
     payload = common_pb2.Payload.FromString(env.payload)
@@ -335,6 +365,7 @@ class Transaction:
     transaction_id: str
     envelope: common_pb2.Envelope
     result: bytes
+    retries: int = 0  #: re-endorsements needed (lagging peers)
 
     def submit(self) -> "Commit":
         gw = self.contract.network.gateway
@@ -376,3 +407,14 @@ class Commit:
                 block_number=int(resp.block_number),
             )
         return self._status
+
+    def require_valid(self, timeout_s: float | None = None) -> Status:
+        """:meth:`get_status`, raising :class:`CommitError` (with the validation code) unless VALID."""
+        status = self.get_status(timeout_s)
+        if not status.successful:
+            raise CommitError(
+                f"transaction {status.transaction_id} invalidated at commit: {status.code} (block {status.block_number})",
+                transaction_id=status.transaction_id,
+                code=status.code,
+            )
+        return status

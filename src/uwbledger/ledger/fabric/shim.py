@@ -331,6 +331,7 @@ class ChaincodeHandler:
                 # The Go shim never sends batches smaller than 100 records.
                 self.max_size_write_batch = max(int(params.max_size_write_batch), 100)
             self.state = "ready"
+            log.info("stream ready (peer write batching: %s)", self.use_write_batch)
             self.ready.set()
             return
         if msg.type in (T.RESPONSE, T.ERROR):
