@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import math
 import operator
-from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -21,7 +20,7 @@ from numpy.typing import ArrayLike
 from .bnb import branch_and_bound
 from .costs import COSTS, batch_cost
 from .exhaustive import EXHAUSTIVE_MAX_SETS, exhaustive_costs, n_candidate_sets, set_table
-from .heuristic import TIE_ATOL, TIE_RTOL, local_search, tie_tol
+from .heuristic import TIE_ATOL, TIE_RTOL, heuristic_solve, tie_tol
 
 SOLVERS: tuple[str, ...] = ("exhaustive", "branch-and-bound", "heuristic", "auto")
 
@@ -40,9 +39,12 @@ class AllocationError(ValueError):
     """Invalid input to :func:`allocate`; the message names the problem."""
 
 
-@dataclass(frozen=True, slots=True)
-class Allocation:
-    """Result of a role allocation (0-based node indices)."""
+class Allocation(NamedTuple):
+    """Result of a role allocation (0-based node indices); immutable.
+
+    (A named tuple rather than a frozen dataclass: building it is ~2 us cheaper,
+    which matters on the 30 us budget of the n = 8 allocation.)
+    """
 
     active: tuple[int, ...]  #: sorted indices of the active (two-way ranging) nodes
     passive: tuple[int, ...]  #: sorted indices of the passive (TDoA listening) nodes
@@ -161,7 +163,7 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
                     "use solver='heuristic' or 'auto'")
             active, used, optimal, lower_bound = res.active, "branch-and-bound", True, res.cost
         else:
-            h_active, _, _ = local_search(xy, k, aa, cost)
+            h_active, _, _ = heuristic_solve(xy, k, aa, cost)
             active, used, optimal, lower_bound = h_active, "heuristic", False, None
             if solver == "auto" and n <= AUTO_BNB_MAX_N:
                 res = branch_and_bound(xy, k, aa, cost, incumbent=h_active, max_expanded=AUTO_BNB_BUDGET)

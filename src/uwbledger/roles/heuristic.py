@@ -139,6 +139,27 @@ def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int
     return sorted(chosen)
 
 
+def _initial_outer(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
+    """Second start: always-active nodes plus the nodes farthest from the centroid of all."""
+    d = ((p2 - p2.mean(axis=0)) ** 2).sum(1)
+    d[list(always_active)] = np.inf
+    order = np.argsort(-d, kind="stable")
+    return sorted(int(i) for i in order[:k])
+
+
+def heuristic_solve(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str
+                    ) -> tuple[tuple[int, ...], float, int]:
+    """Swap local search from two deterministic starts; the cheaper result (ties: lexicographic)."""
+    a1, c1, i1 = local_search(p2, k, always_active, cost)
+    s2 = _initial_outer(p2, k, always_active)
+    if list(a1) == s2 or s2 == _initial(p2 - p2.mean(axis=0), k, always_active):
+        return a1, c1, i1
+    a2, c2, i2 = local_search(p2, k, always_active, cost, start=s2)
+    if c2 < c1 - tie_tol(c1) or (abs(c2 - c1) <= tie_tol(c1) and a2 < a1):
+        return a2, c2, i1 + i2
+    return a1, c1, i1 + i2
+
+
 def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
                  start: list[int] | None = None, candidates: int | None = None,
                  max_iter: int = 10_000) -> tuple[tuple[int, ...], float, int]:
@@ -151,34 +172,36 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     if k == n or len(aa) == k:
         return tuple(active), cur, 0
     cache: dict = {}
-    n_cand = candidates if candidates is not None else max(2 * k, 24)
+    n_cand = candidates if candidates is not None else max(2 * k, 16)
     it = 0
-    can_restrict = n_cand < n - k
-    full = not can_restrict
+    cand_list: list[int] = []  # promising incoming nodes, ranked by the last full scan
+    full = True
     while it < max_iter:
         it += 1
         in_a = set(active)
         free_act = [a for a in active if a not in aa]
         passive = [p for p in range(n) if p not in in_a]
-        if full:
-            cand = passive
-        else:
-            # restricted list: the passive nodes farthest from the passive centroid (outer ones)
-            pp = p2[passive]
-            d = ((pp - pp.mean(axis=0)) ** 2).sum(1)
-            order = np.argsort(-d, kind="stable")[:n_cand]
-            cand = sorted(passive[i] for i in order)
+        cand = passive if full else sorted(b for b in cand_list if b not in in_a)
+        if not cand:
+            cand, full = passive, True
         sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
         flat = int(np.argmin(sc))
         best = float(sc.flat[flat])
+        if full and n_cand < len(passive):
+            # rank incoming nodes by their best swap; the top ones form the restricted list
+            best_b = sc.min(axis=0)
+            order = np.argsort(best_b, kind="stable")[:n_cand]
+            cand_list = [cand[i] for i in order]
         if best < cur - tie_tol(cur):
             ia, ib = divmod(flat, sc.shape[1])
-            active = sorted(set(active) - {free_act[ia]} | {cand[ib]})
+            out_node = free_act[ia]
+            active = sorted(set(active) - {out_node} | {cand[ib]})
             cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
-            full = not can_restrict
+            if out_node not in cand_list:
+                cand_list.append(out_node)
+            full = n_cand >= n - k
             continue
         if full:
             break
         full = True  # verify over the whole neighbourhood before stopping
-        continue
     return tuple(active), cur, it
