@@ -46,8 +46,11 @@ def test_shipped_mapping_is_the_best_assignment() -> None:
 
 def test_replay_writes_run_outputs(replayed: Path) -> None:
     s = json.loads((replayed / "summary.json").read_text())
-    for f in ("positions.csv", "roles.csv", "report.html", "run.mcap", "rosbag2"):
+    for f in ("positions.csv", "roles.csv", "report.html", "run.mcap", "rosbag2", "ledger"):
         assert (replayed / f).exists(), f
+    assert s["ledger"] == "embedded"
+    ledger_calls = {k: v for k, v in s["latency_ms"].items() if k.startswith("ledger")}
+    assert ledger_calls and all(v["n"] == s["ticks"] for v in ledger_calls.values())
     assert 80 <= s["ticks"] <= 86  # 17.2 s at 5 Hz minus the first/last partial windows
     rp = s["replay"]
     assert rp["node_body"] == {"3": "turtlebot3_cap", "4": "turtlebot4_cap", "5": "turtlebot5_cap",
@@ -78,7 +81,7 @@ def test_replay_positions_finite_and_in_mocap_frame(replayed: Path) -> None:
 
 def test_replay_refuses_to_overwrite(replayed: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = (replayed / "summary.json").read_bytes()
-    rc = cli.main(["replay", str(BAG), "--mapping", str(MAPPING), "--out", str(replayed)])
+    rc = cli.main(["replay", str(BAG), "--mapping", str(MAPPING), "--out", str(replayed), "--ledger", "none"])
     assert rc == 2 and "already exists" in capsys.readouterr().err
     assert (replayed / "summary.json").read_bytes() == before
 
@@ -109,7 +112,7 @@ def test_unknown_body_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFix
     m = tmp_path / "m.toml"
     m.write_text(text)
     out = tmp_path / "out"
-    rc = cli.main(["replay", str(BAG), "--mapping", str(m), "--out", str(out)])
+    rc = cli.main(["replay", str(BAG), "--mapping", str(m), "--out", str(out), "--ledger", "none"])
     assert rc == 2 and "turtlebot9_cap" in capsys.readouterr().err
     assert not out.exists()
 

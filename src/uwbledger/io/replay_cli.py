@@ -1,4 +1,4 @@
-"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger none|embedded|fabric] [--mcap] [--bag-out]``.
+"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger embedded|fabric|none] [--mcap] [--bag-out]``.
 
 Replays a real ROS 2 recording (sqlite3 or MCAP bag) through the 5 Hz loop of
 ``uwbledger run`` and writes the same ``summary.json``, ``positions.csv``,
@@ -21,8 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mapping", type=Path, required=True,
                         help="mapping TOML: node -> mocap body, fixed nodes, topics (e.g. examples/tiers-shortbag.toml)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<name>-<UTC time>)")
-    parser.add_argument("--ledger", choices=("none", "embedded", "fabric"), default="none",
-                        help="record positions and roles on a ledger like 'run' does (default: none)")
+    parser.add_argument("--ledger", choices=("embedded", "fabric", "none"), default="embedded",
+                        help="ledger backend for positions and roles, as in 'run' (default: embedded; "
+                             "'none' runs in-process only)")
     parser.add_argument("--variants", default="improved,paper", help="UWB chains, primary first")
     parser.add_argument("--mcap", action="store_true", help="also write DIR/run.mcap (ROS 2 messages for Foxglove)")
     parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
