@@ -1,0 +1,178 @@
+"""``uwbledger ledger init|verify|show|history|invoke`` -- the embedded ledger from the shell.
+
+- ``init DIR [--scenario FILE] [--policy P]``: organisations, CAs, identities, genesis
+  block and deployed contracts (node owners, role configuration) for a scenario
+  (default: the paper's layout).
+- ``verify DIR``: re-check every block hash, signature, endorsement and the
+  replayed state; exit 0 only if everything holds, else name the first bad block.
+- ``show DIR [--blocks N]``: channel, organisations, height, latest blocks,
+  configuration and latest assignment.
+- ``history DIR KEY``: every committed write of a key (``CHAINCODE:KEY``, or just
+  ``KEY`` to search both chaincodes).
+- ``invoke DIR --identity ORG/USER CHAINCODE FUNCTION [ARGS...] [--evaluate]``:
+  submit (default; waits for commit) or evaluate a transaction, like
+  ``peer chaincode invoke`` / ``query``; prints the result or the error and
+  exits non-zero on rejection.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, GatewayError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="ledger_cmd", required=True, metavar="ACTION")
+    p = sub.add_parser("init", help="create organisations, identities and deployed contracts")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--scenario", default=None, help="scenario TOML file or shipped name (default: paper)")
+    p.add_argument("--policy", default="majority", help="endorsement policy: majority (default), all, any or N")
+    p = sub.add_parser("verify", help="re-check hashes, signatures, endorsements and state; exit 0 iff valid")
+    p.add_argument("dir", type=Path)
+    p = sub.add_parser("show", help="summary of the ledger")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--blocks", type=int, default=5, help="how many of the latest blocks to list")
+    p = sub.add_parser("history", help="every committed write of a key")
+    p.add_argument("dir", type=Path)
+    p.add_argument("key", help="CHAINCODE:KEY (e.g. pathtracking:latest/uwb/0000000003) or KEY")
+    p = sub.add_parser("invoke", help="submit (or --evaluate) a transaction as an identity")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--identity", required=True, help="ORG/USER, e.g. Org1/client")
+    p.add_argument("--evaluate", "--query", action="store_true", help="evaluate only (no commit)")
+    p.add_argument("chaincode", choices=[PATH_TRACKING, ROLE_ALLOCATION])
+    p.add_argument("function")
+    p.add_argument("args", nargs="*")
+
+
+def main(args: argparse.Namespace) -> int:
+    return {"init": _init, "verify": _verify, "show": _show, "history": _history,
+            "invoke": _invoke}[args.ledger_cmd](args)
+
+
+def _err(msg: str) -> int:
+    print(f"uwbledger ledger: {msg}", file=sys.stderr)
+    return 1
+
+
+def _init(args: argparse.Namespace) -> int:
+    from uwbledger.ledger.embedded import EmbeddedLedger, LedgerError, create_ledger
+    from uwbledger.scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+        create_ledger(args.dir, scenario, policy=args.policy)
+    except (LedgerError, ScenarioError, ValueError) as exc:
+        return _err(str(exc))
+    with EmbeddedLedger(args.dir) as led:
+        print(f"created embedded ledger {args.dir} for scenario {scenario.name!r}: channel {led.config.channel}, "
+              f"{len(led.config.orgs)} organisations, policy {led.config.policy} "
+              f"({led.config.required_endorsements()} endorsements), height {led.height}")
+        print("identities: " + ", ".join(led.identities))
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from uwbledger.ledger.embedded.verify import verify_ledger
+
+    rep = verify_ledger(args.dir)
+    print(rep.summary(), file=sys.stdout if rep.ok else sys.stderr)
+    return 0 if rep.ok else 1
+
+
+def _readonly(path: Path):
+    from uwbledger.ledger.embedded.store import DB_NAME, Store
+
+    db = path / DB_NAME
+    if not db.exists():
+        raise FileNotFoundError(f"{path}: no embedded ledger here")
+    return Store(db, readonly=True)
+
+
+def _show(args: argparse.Namespace) -> int:
+    from uwbledger.ledger.embedded import blocks as B
+
+    try:
+        store = _readonly(args.dir)
+    except FileNotFoundError as exc:
+        return _err(str(exc))
+    try:
+        height = store.height()
+        _, data, _ = store.block(0)  # type: ignore[misc]
+        cfg = B.ChannelConfig.from_json(json.loads(B.unpack_data(data)[0]))
+        print(f"ledger {args.dir}: channel {cfg.channel}, scenario {cfg.scenario!r}, height {height}")
+        print(f"endorsement policy {cfg.policy} ({cfg.required_endorsements()} of {len(cfg.orgs)} organisations); "
+              f"chaincodes {', '.join(cfg.chaincodes)}")
+        print("organisations: " + ", ".join(f"{o.name} ({o.msp_id})" for o in cfg.orgs))
+        for number in range(max(0, height - args.blocks), height):
+            header, data, meta = store.block(number)  # type: ignore[misc]
+            h = json.loads(header)
+            codes = json.loads(meta)["validation"]
+            envs = B.unpack_data(data)
+            fns = []
+            for env in envs:
+                obj = json.loads(env)
+                if obj["type"] == "tx":
+                    p = json.loads(obj["proposal"])
+                    fns.append(f"{p['chaincode']}:{p['function']}")
+                else:
+                    fns.append("config")
+            print(f"  block {number}: hash {B.block_hash(header)[:16]} prev {h['previous_hash'][:16]} "
+                  f"{len(envs)} tx {sorted(set(codes))} {sorted(set(fns))}")
+        for ns, key, label in ((ROLE_ALLOCATION, "config", "role config"),
+                               (PATH_TRACKING, "nodes", "node owners"),
+                               (ROLE_ALLOCATION, "assign/latest", "latest assignment")):
+            got = store.get(ns, key)
+            print(f"{label}: {got[0].decode() if got else '(none)'}")
+    finally:
+        store.close()
+    return 0
+
+
+def _history(args: argparse.Namespace) -> int:
+    try:
+        store = _readonly(args.dir)
+    except FileNotFoundError as exc:
+        return _err(str(exc))
+    try:
+        if ":" in args.key and args.key.split(":", 1)[0] in (PATH_TRACKING, ROLE_ALLOCATION):
+            targets = [tuple(args.key.split(":", 1))]
+        else:
+            targets = [(PATH_TRACKING, args.key), (ROLE_ALLOCATION, args.key)]
+        found = 0
+        for ns, key in targets:
+            rows = store.db.execute("SELECT block, txnum, tx_id, ts_s, ts_ns, value FROM history "
+                                    "WHERE ns=? AND key=? ORDER BY block, txnum", (ns, key)).fetchall()
+            for b, t, tx, s, n, v in rows:
+                found += 1
+                print(f"{ns}:{key} block {b} tx {t} {tx[:16]} ts {s}.{n:09d} {bytes(v).decode()}")
+        if not found:
+            return _err(f"key {args.key!r} has no history")
+    finally:
+        store.close()
+    return 0
+
+
+def _invoke(args: argparse.Namespace) -> int:
+    from uwbledger.ledger.embedded import EmbeddedLedger, LedgerError
+    from uwbledger.ledger.identity import IdentityError
+
+    try:
+        with EmbeddedLedger(args.dir) as led:
+            contract = led.gateway(args.identity).get_network().get_contract(args.chaincode)
+            if args.evaluate:
+                result = contract.evaluate_transaction(args.function, *args.args)
+            else:
+                sub = contract.submit_async(args.function, *args.args)
+                status = sub.get_status()
+                if not status.successful:
+                    return _err(f"transaction {status.transaction_id} invalidated at commit: {status.code}")
+                print(f"committed tx {status.transaction_id} in block {status.block_number}", file=sys.stderr)
+                result = sub.result
+    except (GatewayError, LedgerError, IdentityError) as exc:
+        return _err(f"rejected: {exc}")
+    print(result.decode("utf-8", "replace"))
+    return 0
