@@ -151,3 +151,62 @@ def z_array(z: float | Mapping[int, float] | ArrayLike, ids: list[int]) -> Float
     if not np.all(np.isfinite(out)):
         raise ValueError("z: heights must be finite")
     return out
+
+
+def levenberg_marquardt(fun_jac, x0: FloatArray, *, max_iter: int = 100,
+                        xtol: float = 1e-13, ftol: float = 1e-15) -> tuple[FloatArray, bool, str]:
+    """Small dense Levenberg-Marquardt for the plain (linear-loss) least-squares solves.
+
+    Written by hand on purpose: ``scipy.optimize.least_squares`` spends
+    about a millisecond of fixed overhead per call on these 2-15 unknown
+    problems, and the 5 Hz loop makes many such calls per tick. The robust
+    losses still go through scipy. ``fun_jac(x) -> (residuals, jacobian)``.
+    Returns (x, converged, message).
+    """
+    x = np.asarray(x0, dtype=np.float64).copy()
+    r, J = fun_jac(x)
+    cost = float(r @ r)
+    lam = 1e-3
+    n = len(x)
+    for _ in range(max_iter):
+        g = J.T @ r
+        H = J.T @ J
+        d = np.diag(H).copy()
+        d[d <= 0] = 1.0
+        try:
+            step = np.linalg.solve(H + lam * np.diag(d) + 1e-15 * np.eye(n), -g)
+        except np.linalg.LinAlgError:
+            lam *= 10.0
+            continue
+        xn = x + step
+        rn, Jn = fun_jac(xn)
+        cn = float(rn @ rn)
+        if np.isfinite(cn) and cn <= cost:
+            small_step = float(np.linalg.norm(step)) <= xtol * (1.0 + float(np.linalg.norm(x)))
+            small_gain = cost - cn <= ftol * max(cost, 1e-300)
+            x, r, J, cost = xn, rn, Jn, cn
+            lam = max(lam * 0.1, 1e-12)
+            if small_step or small_gain or cost < 1e-28:
+                return x, True, "converged"
+        else:
+            lam *= 10.0
+            if lam > 1e12:
+                # no descent direction left: at a (local) minimum to machine precision
+                return x, True, "converged (no further decrease)"
+    return x, False, f"no convergence in {max_iter} iterations"
+
+
+def robust_cost(resid: FloatArray, loss: str, f_scale: float) -> float:
+    """The cost scipy's ``least_squares`` minimises for ``loss`` (0.5 * f^2 * sum rho((r/f)^2))."""
+    zz = (resid / f_scale) ** 2
+    if loss == "linear":
+        rho = zz
+    elif loss == "huber":
+        rho = np.where(zz <= 1, zz, 2 * np.sqrt(zz) - 1)
+    elif loss == "soft_l1":
+        rho = 2 * (np.sqrt(1 + zz) - 1)
+    elif loss == "cauchy":
+        rho = np.log1p(zz)
+    else:  # pragma: no cover - validated by check_loss
+        raise ValueError(loss)
+    return float(0.5 * f_scale ** 2 * np.sum(rho))

@@ -36,6 +36,8 @@ from uwbledger.localization.estimate import (
     embed_cov,
     failed,
     geometry_rank,
+    levenberg_marquardt,
+    robust_cost,
     z_array,
 )
 
@@ -128,16 +130,25 @@ def multilaterate(anchors: ArrayLike, ranges: ArrayLike, x0: ArrayLike | None = 
         return (x - ax) / np.maximum(d, 1e-12)[:, None]
 
     starts = [_multilat_closed_form(ax, r_h)]
+    if loss != "linear" and m >= dim + 2:
+        # a robust loss is non-convex: NLOS ranges pull the all-range closed form away, so
+        # also start from the leave-one-out closed forms and keep the lowest robust cost
+        for q in range(m):
+            keep = np.arange(m) != q
+            if geometry_rank(ax[keep]) == dim:
+                starts.append(_multilat_closed_form(ax[keep], r_h[keep]))
     if prior is not None:
         starts.append(prior[:dim])
     starts = [s for s in starts if np.all(np.isfinite(s))]
     if not starts:
         return failed(fallback, f"closed-form initialisation failed; position is the {fb_name}", m)
-    x_init = min(starts, key=lambda s: float(np.sum(fun(s) ** 2)))
-    method = "lm" if loss == "linear" else "trf"
-    res = least_squares(fun, x_init, jac=jac, method=method, loss=loss, f_scale=f_scale,
-                        max_nfev=max_nfev, **_TOL)
-    x = res.x
+    x_init = min(starts, key=lambda s: robust_cost(fun(s), loss, f_scale))
+    if loss == "linear":
+        x, success, message = levenberg_marquardt(lambda v: (fun(v), jac(v)), x_init, max_iter=max_nfev)
+    else:
+        res = least_squares(fun, x_init, jac=jac, method="trf", loss=loss, f_scale=f_scale,
+                            max_nfev=max_nfev, **_TOL)
+        x, success, message = res.x, bool(res.success), str(res.message)
     if not np.all(np.isfinite(x)):
         return failed(fallback, f"solver diverged; position is the {fb_name}", m)
     resid = fun(x)
@@ -147,8 +158,8 @@ def multilaterate(anchors: ArrayLike, ranges: ArrayLike, x0: ArrayLike | None = 
     if not good:
         return Estimate(pos, np.diag([np.inf] * 3), float("inf"), False,
                         "ill-conditioned geometry at the solution (position poorly determined)", rms, m)
-    reason = "ok" if res.success else f"solver stopped early: {res.message}"
-    return Estimate(pos, embed_cov(cov, dim), dop, bool(res.success), reason, rms, m)
+    reason = "ok" if success else f"solver stopped early: {message}"
+    return Estimate(pos, embed_cov(cov, dim), dop, bool(success), reason, rms, m)
 
 
 # ---------------------------------------------------------------------------
@@ -213,8 +224,8 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
        that is clearly off the axis gets y > 0 (the ``reason`` says so).
 
     A node is flagged ``ok=False`` when it has fewer than 3 finite ranges to
-    other active nodes (flip ambiguity; the frame nodes and the single free
-    node of a 3-node network excepted), when the geometry does not determine it
+    other active nodes (flip ambiguity; excepted: the frame nodes, and a free
+    node ranged to both frame nodes when it is the only free node with ranges), when the geometry does not determine it
     (e.g. all nodes collinear), or when the solve fails. Positions are never NaN.
 
     Returns a mapping node id -> :class:`Estimate`.
@@ -255,52 +266,22 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
     deg = np.bincount(np.concatenate([pi, pj]), minlength=k)
 
     # ---- initial guess ----------------------------------------------------
-    P0 = np.full((k, 3), np.nan)
-    P0[:, 2] = Z if dim == 2 else 0.0
-    P0[0, :] = [0.0, 0.0, Z[0] if dim == 2 else 0.0]
-    for n, nid in enumerate(order[1:], start=1):
-        if nid in priors:
-            P0[n, :2] = priors[nid][:2]
-            if dim == 3:
-                P0[n, 2] = priors[nid][2]
-    if np.isnan(P0[1, 0]):
-        r12 = S[0, 1]
-        if np.isnan(r12):
-            cand = S[0, 2:][~np.isnan(S[0, 2:])]
-            r12 = float(np.median(cand)) if len(cand) else 1.0
-        P0[1, 0] = np.sqrt(max(r12 ** 2 - (Z[1] - Z[0]) ** 2, 0.0)) if dim == 2 else r12
-    P0[1, 0] = abs(P0[1, 0]) if abs(P0[1, 0]) > 1e-9 else 1e-3
-    P0[1, 1] = 0.0
-    if dim == 3:
-        P0[1, 2] = 0.0
-    placed = [n for n in range(k) if not np.isnan(P0[n, 0])]
-    todo = [n for n in range(k) if n not in placed]
-    while todo:
-        # next: the node with most ranges to placed nodes
-        scores = [int(np.sum(~np.isnan(S[n, placed]))) for n in todo]
-        n = todo[int(np.argmax(scores))]
-        nb = [q for q in placed if not np.isnan(S[n, q])]
-        rh = np.array([np.sqrt(max(S[n, q] ** 2 - (P0[n, 2] - P0[q, 2]) ** 2, 0.0)) for q in nb])
-        pts = P0[nb, :2]
-        if len(nb) >= 3 and geometry_rank(pts) == 2:
-            xy = _multilat_closed_form(pts, rh)
-        elif len(nb) >= 2:
-            cands = _circle_candidates(pts[0], rh[0], pts[1], rh[1])
-            if len(nb) > 2:
-                cost = [np.sum((np.hypot(*(c - pts).T) - rh) ** 2) for c in cands]
-                xy = cands[int(np.argmin(cost))]
-            else:
-                xy = cands[0]
-        elif len(nb) == 1:
-            xy = pts[0] + np.array([0.0, max(rh[0], 1e-3)])
-        else:
-            xy = np.array([0.0, 1.0])
-        P0[n, :2] = xy
-        placed.append(n)
-        todo.remove(n)
-    if dim == 3:
-        # break the planar symmetry of a flat start so z can move off the plane
-        P0[2:, 2] += 1e-3
+    seeds: dict[int, FloatArray] = {}
+    if priors:
+        pri = {n: priors[nid].copy() for n, nid in enumerate(order) if nid in priors}
+        if dim == 3 and 2 in pri:
+            # express the priors in the solve's gauge: node index 2 in the z = 0 plane, y > 0
+            ang = np.arctan2(pri[2][2], pri[2][1])
+            c, s_ = np.cos(-ang), np.sin(-ang)
+            Rx = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+            pri = {n: Rx @ v for n, v in pri.items()}
+        seeds = pri
+    P0 = _sequential_init(S, Z, dim, seeds)
+    if seeds:
+        # the priors may be stale or in a poor basin: keep the better of both starts
+        P_seq = _sequential_init(S, Z, dim, {})
+        if len(pr) and _frame_cost(P_seq, pi, pj, pr) < _frame_cost(P0, pi, pj, pr):
+            P0 = P_seq
 
     # ---- least squares ---------------------------------------------------------
     # unknowns: x of the axis node; (x, y) [dim 2] or (x, y, z) [dim 3] of the others.
@@ -311,8 +292,6 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
         free_cols += [(n, 0), (n, 1)]
         if dim == 3 and n != 2:
             free_cols.append((n, 2))
-    if dim == 3 and k > 2:
-        P0[2, 2] = 0.0
     rows, cols = np.array([c[0] for c in free_cols], int), np.array([c[1] for c in free_cols], int)
 
     def unpack(v: FloatArray) -> FloatArray:
@@ -345,14 +324,16 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
         success = False
         reasons_global = "no finite ranges among the active nodes"
     else:
-        method = "lm" if (loss == "linear" and len(pr) >= nv) else "trf"
-        res = least_squares(fun, v0, jac=jac, method=method, loss=loss, f_scale=f_scale,
-                            max_nfev=max_nfev, **_TOL)
-        if np.all(np.isfinite(res.x)):
-            P = unpack(res.x)
-            success = bool(res.success)
+        if loss == "linear":
+            v, success, message = levenberg_marquardt(lambda q: (fun(q), jac(q)), v0, max_iter=max_nfev)
+        else:
+            res = least_squares(fun, v0, jac=jac, method="trf", loss=loss, f_scale=f_scale,
+                                max_nfev=max_nfev, **_TOL)
+            v, success, message = res.x, bool(res.success), str(res.message)
+        if np.all(np.isfinite(v)):
+            P = unpack(v)
             if not success:
-                reasons_global = f"solver stopped early: {res.message}"
+                reasons_global = f"solver stopped early: {message}"
         else:
             P = P0
             success = False
@@ -380,6 +361,9 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
     else:
         inv = np.linalg.inv(JtJ) if nv else np.zeros((0, 0))
 
+    # a free node ranged only to the two frame nodes is fixed up to the frame's own mirror
+    # (resolved by the rule) when it is the only free node with ranges at all
+    lone_free = int(np.sum(deg[2:] > 0)) == 1
     out: dict[int, Estimate] = {}
     for n, nid in enumerate(order):
         sel = (pi == n) | (pj == n)
@@ -401,7 +385,7 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
             problems.append(reasons_global)
         if n >= 1 and m_n == 0:
             problems.append("no ranges to any other active node")
-        elif n >= 2 and m_n < 3 and not (k == 3 and m_n == 2):
+        elif n >= 2 and m_n < 3 and not (m_n == 2 and lone_free and set(pi[sel]) | set(pj[sel]) == {0, 1, n}):
             problems.append(f"only {m_n} range(s) to other active nodes: flip ambiguity")
         if n in weak_nodes:
             problems.append("geometry does not determine this node (e.g. collinear with its neighbours)")
@@ -418,6 +402,67 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
                 note += f"; {frame_note}"
             out[nid] = Estimate(pos, cov3, dop, True, note, rms, m_n)
     return {nid: out[nid] for nid in ids}
+
+
+def _frame_cost(P: FloatArray, pi: np.ndarray, pj: np.ndarray, pr: FloatArray) -> float:
+    return float(np.sum((np.linalg.norm(P[pi] - P[pj], axis=1) - pr) ** 2))
+
+
+def _sequential_init(S: FloatArray, Z: FloatArray, dim: int, seeds: Mapping[int, FloatArray]) -> FloatArray:
+    """Initial positions (k, 3) in the solve's gauge by sequential trilateration.
+
+    Index 0 is the origin node, index 1 the axis node. ``seeds`` (index ->
+    position) are taken as given; the rest are placed one by one, the node
+    with most ranges to already placed nodes first: linear multilateration
+    with >= 3 non-collinear placed neighbours, else a two-circle intersection
+    (the candidate that best fits further neighbours), else a guess.
+    """
+    k = len(S)
+    P0 = np.full((k, 3), np.nan)
+    P0[:, 2] = Z if dim == 2 else 0.0
+    P0[0, :] = [0.0, 0.0, Z[0] if dim == 2 else 0.0]
+    for n, v in seeds.items():
+        if n >= 1:
+            P0[n, :2] = v[:2]
+            if dim == 3:
+                P0[n, 2] = v[2]
+    if np.isnan(P0[1, 0]):
+        r12 = S[0, 1]
+        if np.isnan(r12):
+            cand = S[0, 2:][~np.isnan(S[0, 2:])]
+            r12 = float(np.median(cand)) if len(cand) else 1.0
+        P0[1, 0] = np.sqrt(max(r12 ** 2 - (Z[1] - Z[0]) ** 2, 0.0)) if dim == 2 else r12
+    P0[1, 0] = abs(P0[1, 0]) if abs(P0[1, 0]) > 1e-9 else 1e-3
+    P0[1, 1] = 0.0
+    if dim == 3:
+        P0[1, 2] = 0.0
+    placed = [n for n in range(k) if not np.isnan(P0[n, 0])]
+    todo = [n for n in range(k) if n not in placed]
+    while todo:
+        scores = [int(np.sum(~np.isnan(S[n, placed]))) for n in todo]
+        n = todo[int(np.argmax(scores))]
+        nb = [q for q in placed if not np.isnan(S[n, q])]
+        rh = np.array([np.sqrt(max(S[n, q] ** 2 - (P0[n, 2] - P0[q, 2]) ** 2, 0.0)) for q in nb])
+        pts = P0[nb, :2]
+        if len(nb) >= 3 and geometry_rank(pts) == 2:
+            xy = _multilat_closed_form(pts, rh)
+        elif len(nb) >= 2:
+            cands = _circle_candidates(pts[0], rh[0], pts[1], rh[1])
+            cost = [float(np.sum((np.hypot(*(c - pts).T) - rh) ** 2)) for c in cands]
+            xy = cands[int(np.argmin(cost))]
+        elif len(nb) == 1:
+            xy = pts[0] + np.array([0.0, max(rh[0], 1e-3)])
+        else:
+            xy = np.array([0.0, 1.0])
+        P0[n, :2] = xy
+        placed.append(n)
+        todo.remove(n)
+    if dim == 3:
+        # gauge: node index 2 in the z = 0 plane; nudge the others off it so z can move
+        if k > 2:
+            P0[2, 2] = 0.0
+        P0[3:, 2] += 1e-3
+    return P0
 
 
 def _resolve_mirror(P: FloatArray, order: list[int], priors: Mapping[int, FloatArray],

@@ -36,6 +36,7 @@ from uwbledger.localization.estimate import (
     embed_cov,
     failed,
     geometry_rank,
+    levenberg_marquardt,
 )
 
 _TOL = dict(xtol=1e-12, ftol=1e-12, gtol=1e-12)
@@ -210,15 +211,18 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
     costs = [float(np.sum(fun(c) ** 2)) for c in cands]
     best = min(costs)
     thr = max(4.0 * best, P * (3.0 * sigma_m) ** 2, 1e-18)
-    method = "lm" if (loss == "linear" and P >= dim) else "trf"
     sols: list[tuple[float, FloatArray, bool, str]] = []
     for c, cst in sorted(zip(cands, costs), key=lambda t: t[1]):
         if cst > thr or any(np.linalg.norm(c - s[1]) < 1e-3 for s in sols):
             continue
-        res = least_squares(fun, c, jac=jac, method=method, loss=loss, f_scale=f_scale,
-                            max_nfev=max_nfev, **_TOL)
-        if np.all(np.isfinite(res.x)):
-            sols.append((float(np.sum(fun(res.x) ** 2)), res.x, bool(res.success), str(res.message)))
+        if loss == "linear":
+            xs, success, message = levenberg_marquardt(lambda v: (fun(v), jac(v)), c, max_iter=max_nfev)
+        else:
+            res = least_squares(fun, c, jac=jac, method="trf", loss=loss, f_scale=f_scale,
+                                max_nfev=max_nfev, **_TOL)
+            xs, success, message = res.x, bool(res.success), str(res.message)
+        if np.all(np.isfinite(xs)):
+            sols.append((float(np.sum(fun(xs) ** 2)), xs, success, message))
     if not sols:
         return failed(fallback, f"solver diverged; position is the {fb_name}", P)
     sols.sort(key=lambda s: s[0])
