@@ -99,9 +99,16 @@ def test_subscribe_ranges_from_other_process() -> None:
         while len(got) < 4 and time.monotonic() < deadline:
             got += bridge.take_ranges()
             time.sleep(0.02)
+        rec = bridge.recording()
     assert [(s.i, s.j) for s in got] == [(3, 5)] * 4
     assert [s.range_m for s in got] == pytest.approx([2.5, 3.5, 4.5, 5.5])
     assert [s.t_s for s in got] == pytest.approx([100.0, 101.0, 102.0, 103.0])
+    # the received ranges feed the replay's measurement builder (live pipeline input)
+    from uwbledger.io.replay import tick_measurements
+
+    assert list(rec.ranges) == [(3, 5)]
+    m = tick_measurements(rec, 0, 101.5, 103.0, (3, 5), [3, 5], 0.3)
+    assert m.tof_range.tolist() == pytest.approx([4.5, 5.5]) and m.tof_i.tolist() == [3, 3]
 
 
 def test_refuses_nan_position() -> None:

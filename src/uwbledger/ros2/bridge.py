@@ -115,6 +115,7 @@ class Ros2Bridge:
         self._readers: list[RawDataReader] = []
         self._lock = threading.Lock()
         self._ranges: list[RangeSample] = []
+        self._history: list[RangeSample] = []
 
     # -- publishing ----------------------------------------------------------
     def _topic(self, ros_topic: str, msgtype: str) -> Topic:
@@ -182,7 +183,31 @@ class Ros2Bridge:
         """Ranges received since the last call (thread-safe)."""
         with self._lock:
             out, self._ranges = self._ranges, []
+        self._history.extend(out)
         return out
+
+    def recording(self, keep_s: float = 10.0):
+        """Everything received in the last ``keep_s`` seconds (header clock) as a :class:`uwbledger.io.bags.Recording`.
+
+        Feed it to :func:`uwbledger.io.replay.tick_measurements` to run the
+        pipeline on live ranges. Pairs are normalised to ``i < j``.
+        """
+        import numpy as np
+
+        from uwbledger.io.bags import Recording
+
+        self.take_ranges()
+        if self._history:
+            newest = max(s.t_s for s in self._history)
+            self._history = [s for s in self._history if s.t_s > newest - keep_s]
+        by_pair: dict[tuple[int, int], list[tuple[float, float]]] = {}
+        for s in self._history:
+            by_pair.setdefault((min(s.i, s.j), max(s.i, s.j)), []).append((s.t_s, s.range_m))
+        ranges = {}
+        for pair, rows in sorted(by_pair.items()):
+            a = np.array(sorted(set(rows)), dtype=np.float64)
+            ranges[pair] = (a[:, 0].copy(), a[:, 1].copy())
+        return Recording("dds", ranges, {})
 
     def close(self) -> None:
         self._readers.clear()
