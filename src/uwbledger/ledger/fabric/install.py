@@ -5,6 +5,7 @@ What it produces, all outside the checkout, under :func:`fabric_home`
 variable ``UWBLEDGER_FABRIC_HOME``)::
 
     bin/peer, bin/orderer, bin/configtxgen, bin/osnadmin, bin/cryptogen
+    bin/fabric-ca-server, bin/fabric-ca-client   (fabric-ca v1.5.21, cgo; if it builds)
     config/           Fabric's sampleconfig (core.yaml, orderer.yaml, configtx.yaml)
     builders/ccaas/   the chaincode-as-a-service external builder (detect/build/release)
     src/fabric/       the Fabric source tree the binaries were built from
@@ -58,6 +59,14 @@ BINARIES: dict[str, str] = {
     "cryptogen": "./cmd/cryptogen",
 }
 SAMPLECONFIG_FILES = ("core.yaml", "orderer.yaml", "configtx.yaml")
+FABRIC_CA_MODULE = "github.com/hyperledger/fabric-ca"
+FABRIC_CA_VERSION = "1.5.21"
+#: One CA server per organisation (needs cgo: gcc), and the client to enroll identities.
+CA_BINARIES: dict[str, str] = {
+    "fabric-ca-server": f"{FABRIC_CA_MODULE}/cmd/fabric-ca-server",
+    "fabric-ca-client": f"{FABRIC_CA_MODULE}/cmd/fabric-ca-client",
+}
+CA_LDFLAGS = f"-X {FABRIC_CA_MODULE}/lib/metadata.Version={FABRIC_CA_VERSION}"
 LDFLAGS = f"-X {FABRIC_MODULE}/common/metadata.Version={FABRIC_VERSION}"
 
 
@@ -85,6 +94,11 @@ class Installation:
 
     def binary(self, name: str) -> Path:
         return self.bin_dir / name
+
+    @property
+    def has_fabric_ca(self) -> bool:
+        """True if fabric-ca-server and fabric-ca-client were built (see install.json)."""
+        return _ca_ok(self)
 
 
 def _installation(home: Path) -> Installation:
@@ -272,6 +286,55 @@ def _stamp_ok(inst: Installation) -> bool:
     return all((inst.config_dir / f).is_file() for f in SAMPLECONFIG_FILES)
 
 
+def _read_stamp(inst: Installation) -> dict:
+    try:
+        return json.loads((inst.home / "install.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _ca_ok(inst: Installation) -> bool:
+    ca = _read_stamp(inst).get("fabric_ca", {})
+    return bool(ca.get("ok")) and ca.get("version") == FABRIC_CA_VERSION and all(
+        os.access(inst.binary(b), os.X_OK) for b in CA_BINARIES)
+
+
+def _install_ca(inst: Installation, go: str) -> dict:
+    """``go install`` fabric-ca-server/-client @v1.5.21 (tagged release, cgo). Never raises:
+    a failure is recorded and reported, and the network falls back to cryptogen."""
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        _log("fabric-ca NOT built: it needs cgo and no C compiler (gcc) is on PATH; the network will use cryptogen")
+        return {"ok": False, "version": FABRIC_CA_VERSION, "error": "no C compiler for cgo"}
+    # 'go install ...@v1.5.21' would be the one-liner, but it also asks the proxy for the
+    # module's version list (deprecation check), which some proxies refuse; downloading
+    # the tagged release and building in its module-cache directory needs only the tag.
+    env = _go_env("-mod=mod")
+    env["CGO_ENABLED"] = "1"
+    dl = subprocess.run([go, "mod", "download", "-json", f"{FABRIC_CA_MODULE}@v{FABRIC_CA_VERSION}"],
+                        env=env, cwd=tempfile.gettempdir(), capture_output=True, text=True)
+    try:
+        src = json.loads(dl.stdout).get("Dir") if dl.stdout.strip() else None
+    except json.JSONDecodeError:
+        src = None
+    if not src:
+        err = (dl.stdout + dl.stderr).strip()
+        _log(f"fabric-ca NOT built: go mod download of v{FABRIC_CA_VERSION} failed; the network will use "
+             f"cryptogen instead:\n{err[-2000:]}")
+        return {"ok": False, "version": FABRIC_CA_VERSION, "error": err[-2000:]}
+    _log(f"building fabric-ca {FABRIC_CA_VERSION} ({', '.join(CA_BINARIES)}, cgo); minutes on 2 cores")
+    t0 = time.monotonic()
+    pkgs = ["./" + m.removeprefix(FABRIC_CA_MODULE + "/") for m in CA_BINARIES.values()]
+    cmd = [go, "build", "-ldflags", CA_LDFLAGS, "-o", str(inst.bin_dir) + os.sep, *pkgs]
+    proc = subprocess.run(cmd, env=env, cwd=src, capture_output=True, text=True)
+    if proc.returncode != 0:
+        err = (proc.stderr or proc.stdout).strip()
+        _log(f"fabric-ca NOT built (exit {proc.returncode}); the network will use cryptogen instead:\n{err[-2000:]}")
+        return {"ok": False, "version": FABRIC_CA_VERSION, "error": err[-2000:]}
+    _log(f"fabric-ca built in {time.monotonic() - t0:.0f} s")
+    return {"ok": True, "version": FABRIC_CA_VERSION,
+            "sha256": {b: hashlib.sha256(inst.binary(b).read_bytes()).hexdigest() for b in CA_BINARIES}}
+
+
 def installed(home: Path | None = None) -> Installation:
     """The installation under ``home``; raises :class:`InstallError` if incomplete."""
     inst = _installation(home or fabric_home())
@@ -289,6 +352,16 @@ def install(home: Path | None = None, force: bool = False) -> Installation:
     if not force and _stamp_ok(inst):
         _write_builder(inst.builder_dir)
         _log(f"cached: Fabric {FABRIC_VERSION} ({FABRIC_COMMIT[:12]}) in {inst.bin_dir}: {', '.join(BINARIES)}")
+        stamp = _read_stamp(inst)
+        ca = stamp.get("fabric_ca", {})
+        if ca.get("version") != FABRIC_CA_VERSION:
+            stamp["fabric_ca"] = _install_ca(inst, _go())
+            (inst.home / "install.json").write_text(json.dumps(stamp, indent=2))
+        elif _ca_ok(inst):
+            _log(f"cached: fabric-ca {FABRIC_CA_VERSION}: {', '.join(CA_BINARIES)}")
+        else:
+            _log(f"fabric-ca {FABRIC_CA_VERSION} did not build earlier (the network uses cryptogen); "
+                 "'uwbledger fabric install --force' retries")
         return inst
     go = _go()
     inst.home.mkdir(parents=True, exist_ok=True)
@@ -310,10 +383,12 @@ def install(home: Path | None = None, force: bool = False) -> Installation:
     if f"Version: {FABRIC_VERSION}" not in ver.stdout:
         raise InstallError(f"built peer does not report version {FABRIC_VERSION}: {ver.stdout}{ver.stderr}")
     digest = {b: hashlib.sha256(inst.binary(b).read_bytes()).hexdigest() for b in BINARIES}
+    ca = _install_ca(inst, go)
     (inst.home / "install.json").write_text(json.dumps({
         "version": FABRIC_VERSION, "tag": FABRIC_TAG, "commit": FABRIC_COMMIT,
         "go": go_version, "binaries": list(BINARIES), "sha256": digest,
         "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "fabric_ca": ca,
     }, indent=2))
     _log(f"installed Fabric {FABRIC_VERSION} in {inst.bin_dir}")
     return inst

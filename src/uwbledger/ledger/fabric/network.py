@@ -125,11 +125,19 @@ class Ports:
     def chaincode_server(self, k: int) -> int:
         return self.base + 900 + k
 
+    def ca(self, i: int) -> int:
+        """fabric-ca-server of organisation ``i`` (1..6); ``i = 0``: the orderer organisation's CA."""
+        return self.base + 54 + 100 * i
+
+    def ca_operations(self, i: int) -> int:
+        return self.ca(i) + 1
+
     def all(self) -> list[int]:
         ports = [self.orderer, self.orderer_admin, self.orderer_operations]
         for i in range(1, N_ORGS + 1):
             ports += [self.peer(i), self.peer_chaincode(i), self.peer_operations(i)]
         ports += [self.chaincode_server(k) for k in range(len(CHAINCODES))]
+        ports += [p for i in range(N_ORGS + 1) for p in (self.ca(i), self.ca_operations(i))]
         return ports
 
 
@@ -534,6 +542,137 @@ def _crypto_config(ports: Ports) -> dict[str, Any]:
     }
 
 
+# -- crypto material from one fabric-ca-server per organisation -------------------
+
+
+_NODE_OU_TYPES = (("ClientOUIdentifier", "client"), ("PeerOUIdentifier", "peer"),
+                  ("AdminOUIdentifier", "admin"), ("OrdererOUIdentifier", "orderer"))
+
+
+def _node_ou_config(ca_file: str) -> str:
+    cfg = {"NodeOUs": {"Enable": True, **{
+        key: {"Certificate": f"cacerts/{ca_file}", "OrganizationalUnitIdentifier": ou} for key, ou in _NODE_OU_TYPES
+    }}}
+    return yaml.safe_dump(cfg, sort_keys=False)
+
+
+@dataclass(frozen=True)
+class _CaOrg:
+    """One organisation as its CA sees it; ``i = 0`` is the orderer organisation."""
+
+    i: int
+    ca_name: str
+    domain: str
+    org_dir: Path  #: crypto/{peer,orderer}Organizations/<domain>
+    node_kind: str  #: "peer" or "orderer"
+    node_host: str
+    users: tuple[tuple[str, str], ...]  #: (directory user name, fabric-ca identity type)
+
+
+def _ca_orgs(lay: _Layout) -> list[_CaOrg]:
+    orgs = [_CaOrg(0, "ca-orderer", DOMAIN, lay.orderer_org_dir, "orderer", lay.orderer_host,
+                   (("Admin", "admin"),))]
+    for i in range(1, N_ORGS + 1):
+        orgs.append(_CaOrg(i, f"ca-org{i}", lay.org_domain(i), lay.org_dir(i), "peer", lay.peer_host(i),
+                           (("Admin", "admin"), ("User1", "client"))))
+    return orgs
+
+
+def _ca_specs(inst: Installation, lay: _Layout, ports: Ports, bootstrap_secret: str) -> dict[str, dict[str, Any]]:
+    specs = {}
+    for org in _ca_orgs(lay):
+        home = lay.d / "ca" / org.ca_name
+        home.mkdir(parents=True, exist_ok=True)
+        cn = f"ca.{org.domain}"
+        specs[org.ca_name] = {
+            "argv": [str(inst.binary("fabric-ca-server")), "start", "--home", str(home),
+                     "-b", f"registrar:{bootstrap_secret}", "--address", "127.0.0.1", "--port", str(ports.ca(org.i)),
+                     "--ca.name", org.ca_name, "--csr.cn", cn, "--csr.hosts", f"127.0.0.1,localhost,{cn}",
+                     "--tls.enabled"],
+            "cwd": str(home),
+            "env": {"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"127.0.0.1:{ports.ca_operations(org.i)}",
+                    "FABRIC_CA_SERVER_METRICS_PROVIDER": "disabled"},
+            "log": str(lay.logs / f"{org.ca_name}.log"), "ports": [ports.ca(org.i)],
+            "marker": str(inst.binary("fabric-ca-server")),
+        }
+    return specs
+
+
+def _enroll_org(admin: "_Admin", lay: _Layout, ports: Ports, org: _CaOrg, bootstrap_secret: str) -> None:
+    """Register and enroll the node, admin and client identities of one organisation at its CA,
+    each with an enrollment (MSP) certificate and a TLS certificate (the CA's ``tls`` profile)."""
+    import secrets
+
+    home = lay.d / "ca" / org.ca_name
+    ca_cert = home / "ca-cert.pem"
+    client_home = lay.d / "ca" / "clients" / org.ca_name
+    client_home.mkdir(parents=True, exist_ok=True)
+    url = f"127.0.0.1:{ports.ca(org.i)}"
+    ca_client = str(admin.inst.binary("fabric-ca-client"))
+    env = {"FABRIC_CA_CLIENT_HOME": str(client_home)}
+    common = ["--caname", org.ca_name, "--tls.certfiles", str(ca_cert)]
+
+    def run(*args: str) -> None:
+        admin.run([ca_client, *args, *common], env=env, retries=5, retry_on=("connection refused",))
+
+    run("enroll", "-u", f"https://registrar:{bootstrap_secret}@{url}", "-M", str(client_home / "msp"))
+    ca_file = "ca.pem"
+    ou_config = _node_ou_config(ca_file)
+
+    def enroll(name: str, id_type: str, dest: Path, hosts: list[str], tls_names: tuple[str, str]) -> None:
+        secret = secrets.token_hex(16)
+        run("register", "-u", f"https://{url}", "--id.name", name, "--id.secret", secret, "--id.type", id_type)
+        msp = dest / "msp"
+        run("enroll", "-u", f"https://{name}:{secret}@{url}", "-M", str(msp), "--csr.hosts", ",".join(hosts))
+        # name the CA file predictably so msp/config.yaml (NodeOUs) can point at it
+        cacerts = sorted((msp / "cacerts").glob("*.pem"))
+        if len(cacerts) != 1:
+            raise FabricNetworkError(f"enrollment of {name} at {org.ca_name}: expected one CA cert, got {cacerts}")
+        cacerts[0].rename(msp / "cacerts" / ca_file)
+        (msp / "config.yaml").write_text(ou_config)
+        tmp = dest / "tls-enroll"
+        run("enroll", "-u", f"https://{name}:{secret}@{url}", "-M", str(tmp), "--enrollment.profile", "tls",
+            "--csr.hosts", ",".join(hosts))
+        tls = dest / "tls"
+        tls.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(_single(tmp / "signcerts", "*.pem"), tls / tls_names[0])
+        shutil.copyfile(_single(tmp / "keystore", "*_sk"), tls / tls_names[1])
+        (tls / tls_names[1]).chmod(0o600)
+        shutil.copyfile(_single(tmp / "tlscacerts", "*.pem"), tls / "ca.crt")
+        shutil.rmtree(tmp)
+
+    node_dir = org.org_dir / ("orderers" if org.node_kind == "orderer" else "peers") / org.node_host
+    enroll(org.node_host.split(".")[0], org.node_kind, node_dir, [org.node_host, "127.0.0.1", "localhost"],
+           ("server.crt", "server.key"))
+    for user, id_type in org.users:
+        enroll(f"{user.lower()}.{org.domain}", id_type, org.org_dir / "users" / f"{user}@{org.domain}",
+               [f"{user.lower()}.{org.domain}"], ("client.crt", "client.key"))
+    # the organisation's MSP as written into the channel configuration
+    msp = org.org_dir / "msp"
+    for sub in ("cacerts", "tlscacerts"):
+        (msp / sub).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ca_cert, msp / sub / ca_file)  # one CA per org issues both enrollment and TLS certs
+    (msp / "config.yaml").write_text(ou_config)
+
+
+def _crypto_fabric_ca(d: Path, inst: Installation, lay: _Layout, ports: Ports, admin: "_Admin",
+                      specs: dict[str, dict[str, Any]]) -> None:
+    import secrets
+
+    bootstrap_secret = secrets.token_hex(16)
+    secret_file = d / "ca" / "registrar.secret"
+    secret_file.parent.mkdir(parents=True, exist_ok=True)
+    secret_file.write_text(bootstrap_secret + "\n")
+    secret_file.chmod(0o600)
+    ca_specs = _ca_specs(inst, lay, ports, bootstrap_secret)
+    specs.update(ca_specs)
+    _write_json(d / "processes.json", specs)
+    with ThreadPoolExecutor(len(ca_specs)) as pool:
+        list(pool.map(lambda n: _launch(d, n, ca_specs[n]), ca_specs))
+    with ThreadPoolExecutor(len(ca_specs)) as pool:
+        list(pool.map(lambda org: _enroll_org(admin, lay, ports, org, bootstrap_secret), _ca_orgs(lay)))
+
+
 def _sig(rule: str) -> dict[str, str]:
     return {"Type": "Signature", "Rule": rule}
 
@@ -892,6 +1031,7 @@ def up(
     max_message_count: int = DEFAULT_MAX_MESSAGE_COUNT,
     chaincode_servers: bool = True,
     chaincode_tls: bool = True,
+    crypto: str = "auto",
     fabric_home: Path | None = None,
     log: Callable[[str], None] | None = None,
 ) -> NetworkInfo:
@@ -918,6 +1058,14 @@ def up(
             "install uwbledger[fabric] or pass --no-chaincode-servers for a lifecycle-only network"
         )
     inst = installed(fabric_home)
+    if crypto == "auto":
+        crypto = "fabric-ca" if inst.has_fabric_ca else "cryptogen"
+        if crypto == "cryptogen":
+            say("fabric-ca is not installed (see 'uwbledger fabric install'): crypto material from cryptogen")
+    if crypto not in ("fabric-ca", "cryptogen"):
+        raise FabricNetworkError(f"crypto must be 'auto', 'fabric-ca' or 'cryptogen', not {crypto!r}")
+    if crypto == "fabric-ca" and not inst.has_fabric_ca:
+        raise FabricNetworkError("crypto='fabric-ca' but fabric-ca-server/-client are not installed")
     ports = Ports(port_base if port_base is not None else int(os.environ.get("UWBLEDGER_FABRIC_PORT_BASE",
                                                                                 DEFAULT_PORT_BASE)))
     busy = [p for p in ports.all() if _port_open(p)]
@@ -928,7 +1076,7 @@ def up(
     t_start = time.monotonic()
     try:
         return _bring_up(d, inst, ports, batch_timeout, max_message_count, chaincode_servers, chaincode_tls,
-                         say, t_start)
+                         crypto, say, t_start)
     except BaseException:
         try:
             down(d, wipe=False)
@@ -938,7 +1086,7 @@ def up(
 
 
 def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max_message_count: int,
-              chaincode_servers: bool, chaincode_tls: bool, say: Callable[[str], None],
+              chaincode_servers: bool, chaincode_tls: bool, crypto: str, say: Callable[[str], None],
               t_start: float) -> NetworkInfo:
     lay = _Layout(d)
     for sub in (lay.config, lay.channel, lay.chaincode, lay.logs, lay.run, lay.orderer_home):
@@ -948,11 +1096,16 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
     def step(msg: str) -> None:
         say(f"[{time.monotonic() - t_start:6.1f} s] {msg}")
 
-    # 1. crypto material (cryptogen, NodeOUs on)
-    step("crypto material (cryptogen, NodeOUs enabled)")
-    cc_path = lay.config / "crypto-config.yaml"
-    cc_path.write_text(yaml.safe_dump(_crypto_config(ports), sort_keys=False))
-    admin.run([str(inst.binary("cryptogen")), "generate", f"--config={cc_path}", f"--output={lay.crypto}"])
+    specs: dict[str, dict[str, Any]] = {}
+    # 1. crypto material, NodeOUs on
+    if crypto == "fabric-ca":
+        step(f"crypto material: {N_ORGS + 1} fabric-ca-servers (one per organisation), register + enroll")
+        _crypto_fabric_ca(d, inst, lay, ports, admin, specs)
+    else:
+        step("crypto material (cryptogen, NodeOUs enabled)")
+        cc_path = lay.config / "crypto-config.yaml"
+        cc_path.write_text(yaml.safe_dump(_crypto_config(ports), sort_keys=False))
+        admin.run([str(inst.binary("cryptogen")), "generate", f"--config={cc_path}", f"--output={lay.crypto}"])
 
     # 2. channel genesis block
     step(f"genesis block of {CHANNEL} (etcdraft, BatchTimeout {batch_timeout}, MaxMessageCount {max_message_count})")
@@ -964,7 +1117,6 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
                "-channelID", CHANNEL, "-configPath", str(ctx_dir)])
 
     # 3. process specs
-    specs: dict[str, dict[str, Any]] = {}
     (lay.orderer_home / "orderer.yaml").write_text(yaml.safe_dump(_orderer_yaml(inst, lay, ports), sort_keys=False))
     specs["orderer"] = {
         "argv": [str(inst.binary("orderer"))], "cwd": str(lay.orderer_home),
@@ -1070,7 +1222,7 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
                    *peer_args, retries=5, retry_on=retry_on)
 
     # 9. network.json
-    info = _write_network_json(d, inst, lay, ports, chaincodes, batch_timeout, max_message_count)
+    info = _write_network_json(d, inst, lay, ports, chaincodes, batch_timeout, max_message_count, crypto)
     _wait_committed_everywhere(admin)
     step(f"network up ({len(specs)} processes)")
     return info
@@ -1105,12 +1257,13 @@ def _wait_committed_everywhere(admin: _Admin, timeout: float = 60.0) -> None:
 
 
 def _write_network_json(d: Path, inst: Installation, lay: _Layout, ports: Ports, chaincodes: dict[str, Any],
-                        batch_timeout: str, max_message_count: int) -> NetworkInfo:
+                        batch_timeout: str, max_message_count: int, crypto: str) -> NetworkInfo:
     orgs = {}
     for i in range(1, N_ORGS + 1):
         m = f"Org{i}MSP"
         orgs[f"Org{i}"] = {
             "msp_id": m,
+            "ca": _ca_entry(lay, ports, i, f"ca-org{i}") if crypto == "fabric-ca" else None,
             "peer": {
                 "name": f"peer{i}", "endpoint": f"127.0.0.1:{ports.peer(i)}",
                 "tls_ca_cert": str(lay.peer_dir(i) / "tls" / "ca.crt"), "host_override": lay.peer_host(i),
@@ -1125,7 +1278,7 @@ def _write_network_json(d: Path, inst: Installation, lay: _Layout, ports: Ports,
         "bin_dir": str(inst.bin_dir),
         "fabric_home": str(inst.home),
         "port_base": ports.base,
-        "crypto": "cryptogen",
+        "crypto": crypto,
         "endorsement_policy": ENDORSEMENT_POLICY,
         "endorsement_policy_reference": ENDORSEMENT_POLICY_REF,
         "orderer": {
@@ -1135,6 +1288,7 @@ def _write_network_json(d: Path, inst: Installation, lay: _Layout, ports: Ports,
             "admin_endpoint": f"127.0.0.1:{ports.orderer_admin}",
             "operations": f"127.0.0.1:{ports.orderer_operations}",
             "msp_id": "OrdererMSP",
+            "ca": _ca_entry(lay, ports, 0, "ca-orderer") if crypto == "fabric-ca" else None,
             "admin": _identity_dict("OrdererMSP", lay.orderer_admin_dir),
             "batch_timeout": batch_timeout,
             "max_message_count": max_message_count,
@@ -1146,10 +1300,16 @@ def _write_network_json(d: Path, inst: Installation, lay: _Layout, ports: Ports,
     return load_network(d)
 
 
+def _ca_entry(lay: _Layout, ports: Ports, i: int, name: str) -> dict[str, str]:
+    return {"name": name, "endpoint": f"127.0.0.1:{ports.ca(i)}",
+            "tls_ca_cert": str(lay.d / "ca" / name / "ca-cert.pem")}
+
+
 def _restart(d: Path, say: Callable[[str], None]) -> NetworkInfo:
     """Start every stopped process of an existing network (its ledgers are kept)."""
     specs = _read_specs(d)
-    order = ["orderer"] + [n for n in specs if n.startswith("peer")] + [n for n in specs if n in CHAINCODES]
+    order = ([n for n in specs if n.startswith("ca-")] + ["orderer"] + [n for n in specs if n.startswith("peer")]
+             + [n for n in specs if n in CHAINCODES])
     started = []
     for name in order:
         if _running_pid(d, name, specs[name]) is None:
@@ -1171,7 +1331,7 @@ def down(directory: str | os.PathLike[str] | None = None, wipe: bool = False) ->
     if (d / "processes.json").is_file():
         specs = _read_specs(d)
         # chaincode servers and peers first, orderer last
-        for name in sorted(specs, key=lambda n: (n == "orderer", n)):
+        for name in sorted(specs, key=lambda n: (n.startswith("ca-"), n == "orderer", n)):
             pid = _running_pid(d, name, specs[name])
             if pid is not None:
                 _terminate(pid, specs[name]["marker"])
