@@ -115,3 +115,28 @@ def test_refuses_nan_position() -> None:
     with Ros2Bridge(_domain()) as bridge:
         with pytest.raises(ValueError, match="non-finite"):
             bridge.publish_positions(0.0, {4: (float("nan"), 0.0, 0.0)})
+
+
+def test_run_cli_publishes_to_ros2(tmp_path: Path) -> None:
+    from uwbledger import cli
+
+    dom = _domain()
+    peer = _peer("listen", str(dom), "/uwbledger/roles", msgs.ROLES_TYPE, "15")
+    try:
+        assert peer.stdout is not None and peer.stdout.readline().strip() == "READY"
+        rc = cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(tmp_path / "run"), "--quiet",
+                       "--ros2", str(dom)])
+        out, err = peer.communicate(timeout=30)
+    finally:
+        if peer.poll() is None:
+            peer.kill()
+    assert rc == 0
+    got = [msgs.deserialize(bytes.fromhex(line.split()[1]), msgs.ROLES_TYPE)
+           for line in out.splitlines() if line.startswith("DATA")]
+    # discovery on loopback is fast, but a volatile writer may miss the first tick(s) before matching
+    assert len(got) >= 10, err
+    ticks = [m.tick for m in got]
+    assert ticks == sorted(ticks) and ticks[-1] == 14
+    for m in got:
+        assert list(m.node_ids) == list(range(1, 9)) and int(sum(m.roles)) == 4  # k = 4 active
+        assert m.roles[0] == 1 and m.roles[1] == 1  # frame nodes always active

@@ -135,28 +135,10 @@ class LiveView:
 
 @contextlib.contextmanager
 def live_pipeline(view: LiveView, node_ids: tuple[int, ...]) -> Iterator[Callable[..., None]]:
-    """Make ``uwbledger.pipeline.run.run_experiment`` report every tick to ``view`` while in the block.
-
-    Coordination note for the Pipeline engineer: ``run_experiment`` has no
-    per-tick callback; rather than editing ``pipeline/run.py`` this wraps the
-    :class:`~uwbledger.pipeline.loop.Pipeline` class it uses, for the duration
-    of the block only (``Pipeline.step(tick, t, measurements, truth)`` is the
-    documented seam). If ``run_experiment`` gains an ``on_tick(result, truth)``
-    parameter, pass the yielded callback there instead.
-    """
-    import uwbledger.pipeline.run as run_mod
+    """Make ``uwbledger.pipeline.run.run_experiment`` report every tick to ``view`` while in the block
+    (see :mod:`uwbledger.ros2.hooks`)."""
+    from uwbledger.ros2.hooks import tick_hook
 
     cb = view.on_tick(node_ids)
-    base = run_mod.Pipeline
-
-    class _LivePipeline(base):  # type: ignore[misc, valid-type]
-        def step(self, tick, t, measurements, truth=None):  # noqa: ANN001
-            res = super().step(tick, t, measurements, truth)
-            cb(res, truth)
-            return res
-
-    run_mod.Pipeline = _LivePipeline
-    try:
+    with tick_hook(cb):
         yield cb
-    finally:
-        run_mod.Pipeline = base

@@ -1,0 +1,37 @@
+"""Per-tick hook into ``uwbledger run`` without changing the pipeline's code.
+
+Coordination note for the Pipeline engineer: ``run_experiment`` has no
+per-tick callback, so :func:`tick_hook` wraps the
+:class:`~uwbledger.pipeline.loop.Pipeline` class that ``uwbledger.pipeline.run``
+uses, for the duration of a ``with`` block only. ``Pipeline.step(tick, t,
+measurements, truth)`` is the documented seam. Should ``run_experiment`` gain
+an ``on_tick(result, truth)`` parameter, pass the callbacks there instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any, Callable, Iterator
+
+TickCallback = Callable[[Any, Any], None]  #: cb(TickResult, truth (n, 3) metres or None)
+
+
+@contextlib.contextmanager
+def tick_hook(*callbacks: TickCallback) -> Iterator[None]:
+    """While in the block, every ``Pipeline.step`` of ``run_experiment`` also calls ``cb(result, truth)``."""
+    import uwbledger.pipeline.run as run_mod
+
+    base = run_mod.Pipeline
+
+    class _HookedPipeline(base):  # type: ignore[misc, valid-type]
+        def step(self, tick, t, measurements, truth=None):  # noqa: ANN001
+            res = super().step(tick, t, measurements, truth)
+            for cb in callbacks:
+                cb(res, truth)
+            return res
+
+    run_mod.Pipeline = _HookedPipeline
+    try:
+        yield
+    finally:
+        run_mod.Pipeline = base
