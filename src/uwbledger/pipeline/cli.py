@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
                         help="serve a Foxglove WebSocket on 127.0.0.1:PORT (default 8765) with the nodes coloured "
                              "by role, updated every tick (uwbledger.ros2.foxglove_live)")
+    parser.add_argument("--ros2", type=int, default=None, metavar="DOMAIN",
+                        help="publish positions and roles to ROS 2 over DDS on this domain id, loopback only "
+                             "(uwbledger.ros2.bridge; topics /uwbledger/n_<id>/pose|reference, /uwbledger/roles)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -72,6 +75,16 @@ def main(args: argparse.Namespace) -> int:
         view = LiveView(port=args.live)
         print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
         live_cm = live_pipeline(view, scenario.node_ids)
+    bridge = None
+    if getattr(args, "ros2", None) is not None:  # ROS 2 DDS bridge (ecosystem room)
+        from uwbledger.ros2.bridge import Ros2Bridge
+        from uwbledger.ros2.hooks import tick_hook
+
+        bridge = Ros2Bridge(args.ros2)
+        outer = live_cm
+        live_cm = contextlib.ExitStack()
+        live_cm.enter_context(outer)
+        live_cm.enter_context(tick_hook(bridge.on_tick(scenario.node_ids)))
     try:
         with live_cm:
             outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
@@ -85,6 +98,8 @@ def main(args: argparse.Namespace) -> int:
             bar.close()
         if view is not None:
             view.close()
+        if bridge is not None:
+            bridge.close()
     if getattr(args, "mcap", False):  # ecosystem room: MCAP built from the run's files
         from uwbledger.io.mcap_export import export_mcap
 
