@@ -29,3 +29,35 @@ def test_cli_lists_commands():
     with pytest.raises(SystemExit) as exc:
         parser.parse_args(["--help"])
     assert exc.value.code == 0
+
+
+def test_run_rejects_bad_input_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert cli.main(["run", "no-such-scenario", "--out", str(out), "--quiet"]) == 2
+    assert "no-such-scenario" in capsys.readouterr().err
+    assert cli.main(["run", "--duration", "-5", "--out", str(out), "--quiet"]) == 2
+    assert "--duration" in capsys.readouterr().err
+    assert cli.main(["run", "--duration", "2", "--variants", "magic", "--out", str(out), "--quiet"]) == 2
+    assert "magic" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_paper_waypoints_switch_between_inner_and_outer():
+    """Every robot's waypoints include one inside and one outside the team's convex envelope."""
+    import numpy as np
+    from scipy.spatial import ConvexHull
+
+    sc = load_scenario("paper")
+    robots = [nd for nd in sc.nodes if not nd.fixed]
+    rounds = max(len(nd.waypoints) for nd in robots)
+    on_hull = {nd.id: [] for nd in robots}
+    for w in range(rounds):
+        pts = np.array([nd.position[:2] for nd in sc.nodes if nd.fixed] +
+                       [nd.waypoints[w % len(nd.waypoints)] for nd in robots])
+        hull = set(ConvexHull(pts).vertices)
+        for a, nd in enumerate(robots, start=2):
+            on_hull[nd.id].append(a in hull)
+    for nid, flags in on_hull.items():
+        assert any(flags) and not all(flags), (nid, flags)
+    area = ConvexHull(np.array([w for nd in robots for w in nd.waypoints] + [[0, 0], [3.4, 0]])).volume
+    assert 12 < area < 30  # "about 20 m^2"

@@ -58,7 +58,7 @@ def test_summary_fields_present_and_sane(summary):
     assert len(ledger_labels) == 3
     for k in ledger_labels:
         assert lat[k]["n"] == s["ticks"] and 0 < lat[k]["p50"] <= lat[k]["p99"]
-    assert set(s["variants"]) == {"improved", "paper"} and s["primary_variant"] == "improved"
+    assert set(s["variants"]) == {"improved", "paper", "improved-crlb"} and s["primary_variant"] == "improved"
     assert s["variants"]["improved"]["nodes"] == s["nodes"]
     assert s["ledger_check"]["roles_match_ledger"] is True
     assert s["ledger_check"]["assignments_on_ledger"] == s["ticks"]
@@ -132,7 +132,7 @@ def test_report_sections_and_self_contained(run_dir):
     html = (run_dir / "report.html").read_text()
     for section in ("Table I analogue", "Fig. 3 analogue", "Fig. 4 analogue", "RMSE over time", "<svg"):
         assert section in html, section
-    assert html.count("UWB node ") >= 12  # six robots x two chains
+    assert html.count("UWB node ") >= 18  # six robots x three chains
     low = html.lower()
     assert "<script" not in low and "<link" not in low and "<img" not in low and "@import" not in low
     assert "url(" not in low and "src=" not in low

@@ -80,16 +80,23 @@ def paper_estimator(scenario: Scenario) -> EstimatorConfig:
         cost=scenario.cost, solver=scenario.solver, hysteresis=scenario.hysteresis)
 
 
-def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float = 0.05) -> EstimatorConfig:
-    """Bias-calibrated, tick-median, robust (soft-L1) estimation; allocation with hysteresis."""
+def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float = 0.0, *,
+                       cost: str | None = None, name: str = "improved") -> EstimatorConfig:
+    """Bias-calibrated, tick-median, robust (soft-L1) estimation; the scenario's allocation unless ``cost`` is given.
+
+    ``cost="tdoa-crlb"`` makes the allocation uncertainty-aware (the TDoA
+    Cramer-Rao bound of the listeners), at the price of agreeing less with the
+    reference, which always uses the authors' ``tiers-triangles``.
+    """
+    c = scenario.cost if cost is None else cost
     return EstimatorConfig(
-        name="improved",
-        description=(f"improved: ToF bias {radio.tof_bias_m:.3f} m subtracted (radio calibration), median of all "
+        name=name,
+        description=(f"{name}: ToF bias {radio.tof_bias_m:.3f} m subtracted (radio calibration), median of all "
                      f"exchanges of the tick per pair, soft-L1 robust least squares, allocation "
-                     f"{scenario.cost!r} with hysteresis {hysteresis:g}"),
+                     f"{c!r} with hysteresis {hysteresis:g}"),
         aggregate="median", range_bias_m=radio.tof_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
         sigma_tof_m=radio.tof_sigma_m, sigma_tdoa_m=radio.tdoa_sigma_m,
-        cost=scenario.cost, solver=scenario.solver, hysteresis=hysteresis)
+        cost=c, solver=scenario.solver, hysteresis=hysteresis)
 
 
 # ---------------------------------------------------------------------------

@@ -30,6 +30,7 @@ from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, sample_mocap
 from uwbledger.sim.robots import RobotLimits, simulate_trajectories
 
 LEDGERS = ("embedded", "fabric", "none")
+VARIANTS = ("improved", "paper", "improved-crlb")
 
 
 @dataclass
@@ -45,7 +46,7 @@ def _child_rng(seed: int, *labels: int) -> np.random.Generator:
 
 def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
                    duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
-                   hysteresis: float = 0.05, progress: Callable[[int], None] | None = None,
+                   hysteresis: float = 0.0, progress: Callable[[int], None] | None = None,
                    command: str = "") -> RunOutcome:
     """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
 
@@ -79,8 +80,11 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
             cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis))
         elif v == "paper":
             cfgs.append(paper_estimator(scenario))
+        elif v == "improved-crlb":
+            cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis, cost="tdoa-crlb",
+                                           name="improved-crlb"))
         else:
-            raise ValueError(f"unknown variant {v!r}; choose from 'improved', 'paper'")
+            raise ValueError(f"unknown variant {v!r}; choose from {list(VARIANTS)}")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
