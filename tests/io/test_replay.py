@@ -129,3 +129,22 @@ def test_tdoa_emulation_from_tof() -> None:
     for i, j, diff in zip(m.tdoa_i, m.tdoa_j, m.tdoa_diff):
         assert diff == pytest.approx(d[(min(j, 4), 4)] - d[(min(i, 4), 4)])
     assert np.all(m.tdoa_l == 4)
+
+
+def test_exported_mcap_reads_back_as_a_bag(replayed: Path) -> None:
+    """run.mcap of a replay is itself a valid input: same ranges as the recording (float32 precision)."""
+    mp = load_mapping(MAPPING)
+    orig = read_bag(BAG, mp.topics)
+    again = read_bag(replayed / "run.mcap", mp.topics)
+    assert list(again.ranges) == list(orig.ranges)
+    for pair, (t, r) in orig.ranges.items():
+        t2, r2 = again.ranges[pair]
+        assert len(t2) == len(t) and np.allclose(r2, r, atol=1e-6) and np.allclose(t2, t, atol=1e-6)
+    from rosbags.highlevel import AnyReader
+
+    from uwbledger.ros2 import msgs
+
+    with AnyReader([replayed / "rosbag2"], default_typestore=msgs.typestore()) as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+    s = json.loads((replayed / "summary.json").read_text())
+    assert counts["/uwbledger/roles"] == s["ticks"] and counts["/uwbledger/n_7/reference"] == s["ticks"]
