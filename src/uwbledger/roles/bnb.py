@@ -27,6 +27,8 @@ When the budget runs out the best set found and a proven global lower bound
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations
+from math import comb
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,6 +37,10 @@ from .costs import CRLB_EPS, batch_cost, crlb_from_sums, unit_vectors
 from .heuristic import tie_tol
 
 FloatArray = NDArray[np.float64]
+
+
+#: subproblems with at most this many completions are evaluated in one vectorised batch
+LEAF_BATCH = 400
 
 
 @dataclass(frozen=True)
@@ -132,6 +138,106 @@ def _lb_crlb(u: FloatArray, In: list[int], Out: list[int], U: np.ndarray, r: int
     return lb
 
 
+def _dist_to(p2: FloatArray, cent: FloatArray, cols) -> FloatArray:
+    """Distances from centroids (..., 2) to the nodes ``cols``: shape (..., len(cols))."""
+    d = cent[..., None, :] - p2[cols]
+    return np.sqrt((d * d).sum(axis=-1))
+
+
+def _tri_bnb(p2: FloatArray, k: int, aa: tuple[int, ...], free: list[int], offer, offer_many, best_ref,
+             max_expanded: int):
+    """Branch and bound for tiers-triangles with incrementally updated bound terms.
+
+    Per subproblem: ``lb0 = sum_{T in In, p in Out} d(T, p)``, ``g[u] = sum_{T in In} d(T, u)``,
+    ``h[u] = sum_{pairs in In} sum_{p in Out} d({u} + pair, p)`` for every node u; moving one
+    node into In or Out updates them with O(n |In| |Out|) distances.
+    """
+    n = p2.shape[0]
+    all_nodes = np.arange(n)
+    n_tri = comb(k, 3)
+
+    def weber_lb(Out: list[int], c: FloatArray) -> tuple[float, FloatArray]:
+        """Lower bound on min_c sum_{p in Out} |p - c| (Weiszfeld steps, then a convexity bound)."""
+        po = p2[Out]
+        for _ in range(4):
+            d = np.sqrt(((po - c) ** 2).sum(axis=1))
+            w = 1.0 / np.maximum(d, 1e-12)
+            c = (po * w[:, None]).sum(axis=0) / w.sum()
+        diff = c - po
+        d = np.sqrt((diff * diff).sum(axis=1))
+        nz = d > 1e-12
+        grad = (diff[nz] / d[nz, None]).sum(axis=0)  # a subgradient (0 for a coinciding point)
+        lb = float(d.sum()) - float(np.sqrt(grad @ grad)) * float(d.max())
+        return max(lb, 0.0), c
+
+    def include(state, x):
+        In, Out, lb0, g, h, wl, c = state
+        lb0 = lb0 + h[x]
+        if len(In) >= 2:
+            pairs = [(In[a], In[b]) for a in range(len(In)) for b in range(a + 1, len(In))]
+            pi = np.asarray(pairs)
+            cent = (p2[x] + p2[pi[:, 0]] + p2[pi[:, 1]]) / 3.0  # (q, 2)
+            g = g + _dist_to(p2, cent, all_nodes).sum(axis=0)
+        if In and Out:
+            ii = np.asarray(In)
+            cent = (p2[:, None, :] + p2[x] + p2[ii][None, :, :]) / 3.0  # (n, |In|, 2)
+            h = h + _dist_to(p2, cent, Out).sum(axis=(1, 2))
+        return (In + [x], Out, lb0, g, h, wl, c)
+
+    def exclude(state, y):
+        In, Out, lb0, g, h, wl, c = state
+        lb0 = lb0 + g[y]
+        if len(In) >= 2:
+            pairs = np.asarray([(In[a], In[b]) for a in range(len(In)) for b in range(a + 1, len(In))])
+            cent = (p2[:, None, :] + p2[pairs[:, 0]][None] + p2[pairs[:, 1]][None]) / 3.0  # (n, q, 2)
+            dy = cent - p2[y]
+            h = h + np.sqrt((dy * dy).sum(axis=-1)).sum(axis=1)
+        Out = Out + [y]
+        wl, c = weber_lb(Out, p2[y] if len(Out) == 1 else c)
+        return (In, Out, lb0, g, h, wl, c)
+
+    state = (list(), list(), 0.0, np.zeros(n), np.zeros(n), 0.0, p2.mean(axis=0))
+    for x in aa:
+        state = include(state, x)
+    stack = [(0, state, 0.0)]
+    expanded = 0
+    while stack:
+        if expanded >= max_expanded:
+            return False, min(e[2] for e in stack), expanded
+        pos, st, parent_lb = stack.pop()
+        best = best_ref()
+        if parent_lb > best + tie_tol(best):
+            continue
+        In, Out, lb0, g, h, wl, _ = st
+        r = k - len(In)
+        rest = free[pos:]
+        if r == 0 or len(rest) == r:
+            act = tuple(sorted(In + (rest if r else [])))
+            offer(act)
+            continue
+        expanded += 1
+        U = np.asarray(rest, dtype=np.intp)
+        if comb(len(rest), r) <= LEAF_BATCH:
+            # few completions left: evaluate them all at once (vectorised) instead of branching
+            offer_many(In, rest, r)
+            continue
+        gu = g[U]
+        # every completion: lb0 + (g over the nodes of U that end passive) + (the new
+        # triangles' distances to Out), the latter >= both sum of h over the new actives
+        # and (number of new triangles) x (Weber minimum of Out)
+        a1 = float(gu.sum()) + float(np.sort(h[U] - gu)[:r].sum())
+        a2 = float(np.sort(gu)[:len(rest) - r].sum()) + (n_tri - comb(len(In), 3)) * wl
+        lb = lb0 + max(a1, a2)
+        if lb > best + tie_tol(best):
+            continue
+        x = rest[0]
+        # free nodes come outermost first: explore "active" first (the likely optimum)
+        if len(rest) - 1 >= r:
+            stack.append((pos + 1, exclude(st, x), lb))
+        stack.append((pos + 1, include(st, x), lb))
+    return True, best_ref(), expanded
+
+
 def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
                      incumbent: tuple[int, ...] | None = None, max_expanded: int = 100_000) -> BnbResult:
     """Exact minimum (ties: lexicographically smallest) or, past the budget, best + lower bound."""
@@ -162,8 +268,28 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
         if c <= best + tie_tol(best):
             ties.append((active, c))
 
+    def offer_many(In: list[int], rest: list[int], r: int) -> None:
+        """Offer the best of all completions In + (r of rest), evaluated in one batch."""
+        combos = np.asarray(list(combinations(rest, r)), dtype=np.intp).reshape(-1, r)
+        sets = np.sort(np.hstack([np.broadcast_to(np.asarray(In, dtype=np.intp), (len(combos), len(In))),
+                                  combos]), axis=1)
+        costs = batch_cost(p2, sets, cost)
+        cmin = float(costs.min())
+        for i in np.flatnonzero(costs <= cmin + tie_tol(cmin)):
+            offer(tuple(int(v) for v in sets[i]), float(costs[i]))
+
     if incumbent is not None:
         offer(tuple(sorted(incumbent)), exact(tuple(sorted(incumbent))))
+    if cost == "tiers-triangles":
+        # decide outer nodes first (deterministic order: distance from the centroid, then index)
+        d = ((p2[free] - p2.mean(axis=0)) ** 2).sum(axis=1)
+        order = [free[i] for i in np.lexsort((np.asarray(free), -d))]
+        finished, lb, expanded = _tri_bnb(p2, k, aa, order, lambda a: offer(a, exact(a)), offer_many,
+                                          lambda: best, max_expanded)
+        act, c = min(ties, key=lambda t: t[0]) if ties else ((), np.inf)
+        if not finished:
+            return BnbResult(tuple(act), float(c), False, float(min(lb, best)), expanded)
+        return BnbResult(tuple(act), float(c), True, float(best), expanded)
     # stack entries: (position in free, In, Out, parent bound)
     stack: list[tuple[int, list[int], list[int], float]] = [(0, list(aa), [], 0.0)]
     expanded = 0
