@@ -204,13 +204,20 @@ class LedgerClient:
             self._roles[org] = net.get_contract(ROLE_ALLOCATION)
         self.allocator_org = allocator_org or scenario.orgs[0].name
         self.latency = LatencyLog()
+        #: the backend can report "committed, not yet fsynced" (embedded only)
+        self._visible_ok = getattr(session, "backend", "") == "embedded"
 
     def record_tick(self, tick: int, t_s: float,
-                    by_source: Mapping[str, Mapping[int, Sequence[float]]]) -> list[Status]:
+                    by_source: Mapping[str, Mapping[int, Sequence[float]]], *,
+                    durable: bool = True) -> list[Status]:
         """Record ``{source: {node: (x, y, z, quality)}}`` for one tick; wait until all are committed.
 
-        Every payload is validated before the first transaction is sent.
-        Raises :class:`CommitError` if any transaction was invalidated.
+        One transaction per (owning organisation, source), all in flight at
+        once so they share one block. Every payload is validated before the
+        first transaction is sent. Raises :class:`CommitError` if any
+        transaction was invalidated. ``durable=False`` (embedded backend only)
+        returns once the block is committed and visible but before its fsync;
+        the next durable commit (e.g. :meth:`allocate_roles`) acknowledges it.
         """
         t0 = time.perf_counter()
         payloads: list[tuple[str, bytes]] = []
@@ -223,7 +230,10 @@ class LedgerClient:
             for org in sorted(per_org):
                 payloads.append((org, encode_positions(tick, t_s, source, per_org[org])))
         subs = [self._path[org].submit_async("RecordPositions", body) for org, body in payloads]
-        statuses = [_check(s.get_status()) for s in subs]
+        if durable or not self._visible_ok:
+            statuses = [_check(s.get_status()) for s in subs]
+        else:
+            statuses = [_check(s.get_status(durable=False)) for s in subs]  # type: ignore[call-arg]
         self.latency.add("record_tick", time.perf_counter() - t0)
         return statuses
 
@@ -232,6 +242,18 @@ class LedgerClient:
         out = allocate_roles(self._roles[self.allocator_org], tick)
         self.latency.add("allocate_roles", time.perf_counter() - t0)
         return out
+
+    def step(self, tick: int, t_s: float,
+             by_source: Mapping[str, Mapping[int, Sequence[float]]]) -> Assignment:
+        """One 5 Hz tick: record the positions, then allocate roles from them.
+
+        Both are acknowledged together: on the embedded backend the records'
+        block is committed without fsync and the allocation's durable commit
+        makes both durable (one fsync per tick). When this returns, every
+        transaction of the tick is durably committed.
+        """
+        self.record_tick(tick, t_s, by_source, durable=False)
+        return self.allocate_roles(tick)
 
     def get_assignment(self, tick: int | None = None) -> Assignment:
         return get_assignment(self._roles[self.allocator_org], tick)

@@ -83,7 +83,19 @@ class EmbeddedLedger:
     backend = "embedded"
 
     def __init__(self, path: str | os.PathLike[str], *, verify_signatures_at_commit: bool = False,
-                 max_batch: int | None = None) -> None:
+                 max_batch: int | None = None, execution: str = "each") -> None:
+        """Open the ledger at ``path``.
+
+        ``execution``: ``"each"`` (default) -- every endorsing peer executes the
+        chaincode itself, as in Fabric; ``"once"`` -- one execution whose
+        response every endorsing peer signs (all in-process peers read the same
+        state database, so repeated execution can only expose a
+        non-deterministic contract; it is an explicit speed option, not a
+        default).
+        """
+        if execution not in ("each", "once"):
+            raise ValueError(f"execution must be 'each' or 'once', got {execution!r}")
+        self.execution = execution
         self._closed = True
         self.path = Path(path)
         db = self.path / DB_NAME
@@ -116,6 +128,8 @@ class EmbeddedLedger:
         self.verify_signatures_at_commit = verify_signatures_at_commit
         self.contracts = all_contracts()
         self._height = self.store.height()
+        self.store.sync()  # blocks a crashed process committed without fsync become durable now
+        self._durable_height = self._height
         last = self.store.block(self._height - 1)
         assert last is not None
         self._last_hash = B.block_hash(last[0])
@@ -229,6 +243,10 @@ class EmbeddedLedger:
             resp: dict[str, Any] = {}
             result = b""
             for org in self._endorsers(creator.msp_id):
+                if responses and self.execution == "once":
+                    endorsements.append({"msp_id": org.msp_id, "peer": org.peer_label,
+                                         "signature": B.b64(self._peers[org.msp_id].sign(responses[0]))})
+                    continue
                 try:
                     result, rw = simulate(self.store, self.contracts, chaincode, function, args, creator,
                                           tx_id, ts, self.config.channel)
@@ -260,10 +278,17 @@ class EmbeddedLedger:
                 self.flush()
         return EmbeddedSubmitted(self, parts.tx_id, result)
 
-    def flush(self) -> int:
-        """Cut a block of everything queued, validate, commit durably; returns the block number or -1."""
+    def flush(self, durable: bool = True) -> int:
+        """Cut a block of everything queued, validate and commit it; returns the block number or -1.
+
+        ``durable=False`` commits without fsync (visible to later simulations,
+        survives a crash of this process); the next durable commit or
+        :meth:`sync` makes it durable too.
+        """
         with self._lock:
             if not self._queue:
+                if durable:
+                    self.sync()
                 return -1
             queue, self._queue = self._queue, []
             number = self._height
@@ -285,12 +310,15 @@ class EmbeddedLedger:
             header = B.make_header(number, self._last_hash, data)
             try:
                 self.store.append_block(number, header, data, B.make_metadata(codes), writes,
-                                        [(p.tx_id, i, c) for i, ((p, _), c) in enumerate(zip(queue, codes))])
+                                        [(p.tx_id, i, c) for i, ((p, _), c) in enumerate(zip(queue, codes))],
+                                        durable=durable)
             except Exception as exc:
                 for parts, _ in queue:
                     self._queued_ids.discard(parts.tx_id)
                 raise CommitStatusError(f"block {number} could not be written: {exc}") from exc
             self._height = number + 1
+            if durable:
+                self._durable_height = self._height
             self._last_hash = B.block_hash(header)
             for (parts, _), code in zip(queue, codes):
                 self._queued_ids.discard(parts.tx_id)
@@ -299,12 +327,27 @@ class EmbeddedLedger:
                 self._status.clear()  # still answerable from the tx index
             return number
 
-    def status(self, tx_id: str) -> Status:
+    def sync(self) -> None:
+        """Make every committed block durable (one fsync) if some are not yet."""
+        with self._lock:
+            if self._durable_height < self._height:
+                self.store.sync()
+                self._durable_height = self._height
+
+    def status(self, tx_id: str, durable: bool = True) -> Status:
+        """Commit status of ``tx_id``; cuts a block if it is still queued.
+
+        With ``durable`` (the default, and what "acknowledged" means) it returns
+        only once the block is fsynced; ``durable=False`` returns as soon as the
+        block is validated and visible to later transactions.
+        """
         with self._lock:
             if tx_id in self._queued_ids:
-                self.flush()
+                self.flush(durable)
             st = self._status.get(tx_id)
             if st is not None:
+                if durable and st.block_number >= self._durable_height:
+                    self.sync()
                 return st
             row = self.store.tx_code(tx_id)
             if row is None:
@@ -363,9 +406,9 @@ class EmbeddedSubmitted:
         self.transaction_id = tx_id
         self.result = result
 
-    def get_status(self, timeout_s: float | None = None) -> Status:
-        """Block until the transaction's block is durably committed; return its validation status."""
-        return self._ledger.status(self.transaction_id)
+    def get_status(self, timeout_s: float | None = None, *, durable: bool = True) -> Status:
+        """Block until the transaction's block is committed (and fsynced, unless ``durable=False``)."""
+        return self._ledger.status(self.transaction_id, durable)
 
 
 class EmbeddedContract:

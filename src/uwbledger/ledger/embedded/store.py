@@ -35,6 +35,7 @@ CREATE TABLE IF NOT EXISTS history (ns TEXT NOT NULL, key TEXT NOT NULL, block I
                                     txnum INTEGER NOT NULL, tx_id TEXT NOT NULL, ts_s INTEGER NOT NULL,
                                     ts_ns INTEGER NOT NULL, value BLOB NOT NULL,
                                     PRIMARY KEY (ns, key, block, txnum)) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value INTEGER NOT NULL) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS txs (tx_id TEXT PRIMARY KEY, block INTEGER NOT NULL, txnum INTEGER NOT NULL,
                                 code TEXT NOT NULL) WITHOUT ROWID;
 """
@@ -59,6 +60,8 @@ class Store:
                 raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode})")
             self.db.execute("PRAGMA synchronous=FULL")
             self.db.executescript(_SCHEMA)
+            self.db.execute("INSERT OR IGNORE INTO meta(name, value) VALUES ('durable_height', 0)")
+        self._sync = "FULL"
         self._cache: dict[tuple[str, str], object] = {}
 
     def close(self) -> None:
@@ -106,16 +109,35 @@ class Store:
         row = self.db.execute("SELECT block, txnum, code FROM txs WHERE tx_id=?", (tx_id,)).fetchone()
         return None if row is None else (int(row[0]), int(row[1]), str(row[2]))
 
+    def _set_sync(self, durable: bool) -> None:
+        mode = "FULL" if durable else "NORMAL"
+        if mode != self._sync:
+            self.db.execute(f"PRAGMA synchronous={mode}")
+            self._sync = mode
+
+    def sync(self) -> None:
+        """Make every earlier commit durable: one fsynced (synchronous=FULL) WAL commit.
+
+        In WAL mode the fsync of a commit covers all frames appended before it,
+        including those of commits made with ``durable=False``.
+        """
+        self._set_sync(True)
+        self.db.execute("UPDATE meta SET value = value + 1 WHERE name = 'durable_height'")
+
     def append_block(self, number: int, header: bytes, data: bytes, metadata: bytes,
                      writes: Iterable[tuple[str, str, bytes, int, int, str, int, int]],
-                     txs: Iterable[tuple[str, int, str]]) -> None:
-        """Write one block and its effects atomically and durably.
+                     txs: Iterable[tuple[str, int, str]], *, durable: bool = True) -> None:
+        """Write one block and its effects atomically; fsynced before returning if ``durable``.
 
         ``writes`` rows are (ns, key, value, block, txnum, tx_id, ts_s, ts_ns) in
-        commit order; ``txs`` rows are (tx_id, txnum, code).
+        commit order; ``txs`` rows are (tx_id, txnum, code). A non-durable
+        commit (``synchronous=NORMAL``) is atomic and survives a crash of this
+        process (the WAL frames are in the OS), but not a power loss until the
+        next durable commit or :meth:`sync`.
         """
         writes = list(writes)
         db = self.db
+        self._set_sync(durable)
         db.execute("BEGIN IMMEDIATE")
         try:
             db.execute("INSERT INTO blocks(number, header, data, metadata) VALUES (?,?,?,?)",
