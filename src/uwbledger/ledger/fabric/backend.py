@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import re
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +74,8 @@ def connect(
 
 
 POINTER_FILE = "fabric-network.json"
+#: The gateway's error while discovery cannot (yet) satisfy the endorsement policy.
+NO_PLAN = "no combination of peers can be derived"
 
 
 def resolve_network_dir(path: str | os.PathLike[str] | None) -> Path:
@@ -142,6 +145,33 @@ class FabricLedgerSession:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def wait_ready(self, timeout_s: float = 60.0, label: str = "Org1/client") -> None:
+        """Wait until the gateway can plan endorsements for both chaincodes.
+
+        Right after ``fabric up`` service discovery may not yet know every
+        peer (gossip membership takes a few seconds) and the gateway answers
+        "no combination of peers can be derived which satisfy the endorsement
+        policy". A read-only proposal is endorsed (never submitted) until that
+        stops; raises :class:`FabricBackendError` after ``timeout_s`` seconds.
+        """
+        from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION, EndorseError
+
+        net = self.gateway(label).get_network(CHANNEL)
+        deadline = time.monotonic() + timeout_s
+        for cc, fn in ((PATH_TRACKING, "GetNodes"), (ROLE_ALLOCATION, "GetConfig")):
+            while True:
+                try:
+                    net.get_contract(cc).new_proposal(fn).endorse()
+                    break
+                except EndorseError as exc:
+                    if NO_PLAN not in str(exc):
+                        break  # the chaincode answered (e.g. no configuration yet): planning works
+                    if time.monotonic() > deadline:
+                        raise FabricBackendError(
+                            f"Fabric network {self.info.dir}: no endorsement plan for {cc} after {timeout_s:.0f} s: {exc}"
+                        ) from exc
+                time.sleep(0.25)
 
     # -- set-up for a scenario, as the embedded ledger does at creation -----------------
     def prepare(self, scenario: Any, *, require_fresh: bool = True) -> None:
@@ -221,6 +251,7 @@ def open_fabric_ledger(path: str | os.PathLike[str] | None, scenario: Any = None
                        "fabric_version": session.info.fabric_version,
                        "chaincodes": {n: c.package_id for n, c in session.info.chaincodes.items()}}
             (Path(path) / POINTER_FILE).write_text(json.dumps(pointer, indent=2) + "\n")
+        session.wait_ready()
         if create and scenario is not None:
             session.prepare(scenario, require_fresh=require_fresh)
     except BaseException:
