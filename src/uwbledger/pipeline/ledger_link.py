@@ -6,11 +6,10 @@ Per tick (Algorithm 1 with the two contracts of the paper):
    (``pathtracking:RecordPositions``, one transaction per organisation, signed
    by ``OrgN/client`` -- the contract's ACL); all are submitted with
    ``submit_async`` before any commit status is awaited, so a tick's records
-   share one block;
-2. one member (rotating over the organisations, to show any member may)
-   triggers ``roleallocation:AllocateRoles(tick)``; the contract computes the
-   roles from the latest positions on the ledger with the on-ledger
-   configuration;
+   share one block (:meth:`uwbledger.ledger.client.LedgerClient.record_tick`);
+2. a member (``Org1/client``) triggers ``roleallocation:AllocateRoles(tick)``;
+   the contract computes the roles from the latest positions on the ledger
+   with the on-ledger configuration;
 3. the roles for the next tick are read back with
    ``roleallocation:GetAssignment(tick)`` (evaluate) -- these, not the
    in-process allocation, are what the nodes switch to.
@@ -35,7 +34,7 @@ from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION, Gatewa
 from uwbledger.scenario import Scenario
 
 LABEL_RECORD = "ledger: record positions (submit→commit)"
-LABEL_ALLOCATE = "ledger: allocate roles (submit→commit)"
+LABEL_ALLOCATE = "ledger: allocate roles (submit→durable commit)"
 LABEL_READ = "ledger: read back roles (evaluate)"
 LABELS = (LABEL_RECORD, LABEL_ALLOCATE, LABEL_READ)
 QUALITY_SCALE_M = 0.1
@@ -68,10 +67,12 @@ def quality_ppm(ok: np.ndarray, sigma: np.ndarray) -> np.ndarray:
 
 
 class LedgerLink:
-    """Connects one UWB chain to a ledger session (embedded or Fabric)."""
+    """Connects one UWB chain to a ledger session (embedded or Fabric) through :class:`LedgerClient`."""
 
     def __init__(self, session: Any, scenario: Scenario, cfg: Any, latency: dict[str, list[float]],
                  source: str = "uwb"):
+        from uwbledger.ledger.client import LedgerClient
+
         self.session = session
         self.scenario = scenario
         self.cfg = cfg
@@ -80,19 +81,7 @@ class LedgerLink:
             latency.setdefault(lab, [])
         self.source = source
         self.node_ids = scenario.node_ids
-        orgs_with_nodes = []
-        for o in scenario.orgs:
-            mine = [i for i, nid in enumerate(self.node_ids) if scenario.owner_of(nid).name == o.name]
-            if mine:
-                orgs_with_nodes.append((o.name, np.array(mine)))
-        self._owned = orgs_with_nodes
-        self._path = {}
-        self._roles = {}
-        for name, _ in orgs_with_nodes:
-            net = session.gateway(f"{name}/client").get_network(CHANNEL)
-            self._path[name] = net.get_contract(PATH_TRACKING)
-            self._roles[name] = net.get_contract(ROLE_ALLOCATION)
-        self._org_names = [o.name for o in scenario.orgs if o.name in self._roles]
+        self.client = LedgerClient(session, scenario)
         self._ensure_config()
         self.ticks = 0
 
@@ -103,6 +92,8 @@ class LedgerLink:
 
     def _ensure_config(self) -> None:
         """Make the on-ledger role configuration the chain's (an admin transaction, on the record)."""
+        from uwbledger.ledger.client import set_config
+
         want = self._wanted_config()
         first = self.scenario.orgs[0].name
         roles = self.session.gateway(f"{first}/admin").get_network(CHANNEL).get_contract(ROLE_ALLOCATION)
@@ -111,7 +102,7 @@ class LedgerLink:
         except GatewayError:
             have = {}
         if any(have.get(k) != v for k, v in want.items()):
-            roles.submit_transaction("SetConfig", json.dumps(want, sort_keys=True))
+            set_config(roles, **want)
             have = json.loads(roles.evaluate_transaction("GetConfig"))
             if any(have.get(k) != v for k, v in want.items()):
                 raise LedgerLinkError(f"ledger role configuration {have} does not match the chain's {want}")
@@ -126,53 +117,40 @@ class LedgerLink:
         """
         if not np.all(np.isfinite(est)):
             raise LedgerLinkError(f"tick {tick}: refusing to put a non-finite position on the ledger")
-        mm = to_mm(est)
-        q = quality_ppm(ok, sigma)
-        t_ms = int(round(t * 1000.0))
-        lat: dict[str, float] = {}
-        t0 = time.perf_counter()
-        pending = []
+        q = quality_ppm(ok, sigma) / 1e6
+        positions = {int(nid): (float(est[i, 0]), float(est[i, 1]), float(est[i, 2]), float(q[i]))
+                     for i, nid in enumerate(self.node_ids)}
         try:
-            for name, idx in self._owned:
-                body = {"tick": int(tick), "t_ms": t_ms, "source": self.source,
-                        "positions": [{"node": int(self.node_ids[i]), "x_mm": int(mm[i, 0]), "y_mm": int(mm[i, 1]),
-                                       "z_mm": int(mm[i, 2]), "quality_ppm": int(q[i])} for i in idx]}
-                pending.append(self._path[name].submit_async("RecordPositions", json.dumps(body, sort_keys=True)))
-            for p in pending:
-                st = p.get_status()
-                if not st.successful:
-                    raise LedgerLinkError(f"tick {tick}: RecordPositions {st.transaction_id} invalid: {st.code}")
-        except GatewayError as exc:
-            raise LedgerLinkError(f"tick {tick}: recording positions failed: {exc}") from exc
-        t1 = time.perf_counter()
-        org = self._org_names[tick % len(self._org_names)]
-        try:
-            self._roles[org].submit_transaction("AllocateRoles", str(int(tick)))
+            t0 = time.perf_counter()
+            # records of all owning organisations in one block, committed (visible); the
+            # allocation's durable commit below makes both durable (embedded: one fsync per tick)
+            self.client.record_tick(int(tick), float(t), {self.source: positions}, durable=False)
+            t1 = time.perf_counter()
+            self.client.allocate_roles(int(tick))
             t2 = time.perf_counter()
-            raw = self._roles[org].evaluate_transaction("GetAssignment", str(int(tick)))
+            a = self.client.get_assignment(int(tick))
             t3 = time.perf_counter()
-        except GatewayError as exc:
-            raise LedgerLinkError(f"tick {tick}: role allocation on the ledger failed: {exc}") from exc
-        a = json.loads(raw)
-        if int(a["tick"]) != tick:
-            raise LedgerLinkError(f"tick {tick}: ledger returned the assignment of tick {a['tick']}")
+        except (GatewayError, ValueError) as exc:
+            raise LedgerLinkError(f"tick {tick}: ledger call failed: {exc}") from exc
+        if int(a.tick) != tick:
+            raise LedgerLinkError(f"tick {tick}: ledger returned the assignment of tick {a.tick}")
         lat = {LABEL_RECORD: t1 - t0, LABEL_ALLOCATE: t2 - t1, LABEL_READ: t3 - t2}
         for k, v in lat.items():
             self.latency[k].append(v)
         self.ticks += 1
-        return tuple(int(x) for x in a["active"]), lat
+        return tuple(int(x) for x in a.active), lat
 
     def read_assignments(self, t0: int, t1: int) -> dict[int, tuple[int, ...]]:
         """Assignments of ticks ``t0..t1`` (inclusive) as stored on the ledger: tick -> active ids."""
-        org = self._org_names[0]
+        roles = self.client._roles[self.client.allocator_org]
         out: dict[int, tuple[int, ...]] = {}
         step = 5000
         for a in range(t0, t1 + 1, step):
             b = min(t1, a + step - 1)
-            raw = self._roles[org].evaluate_transaction("GetAssignments", str(a), str(b))
+            raw = roles.evaluate_transaction("GetAssignments", str(a), str(b))
             for x in json.loads(raw)["assignments"]:
                 out[int(x["tick"])] = tuple(int(v) for v in x["active"])
         return out
 
     def finish(self) -> None:
-        """Nothing is left in flight after :meth:`publish`; kept for symmetry with other sinks."""
+        """Nothing is left in flight after :meth:`publish` (every tick ends with a durable commit)."""
