@@ -154,44 +154,48 @@ def z_array(z: float | Mapping[int, float] | ArrayLike, ids: list[int]) -> Float
 
 
 def levenberg_marquardt(fun_jac, x0: FloatArray, *, max_iter: int = 100,
-                        xtol: float = 1e-13, ftol: float = 1e-15) -> tuple[FloatArray, bool, str]:
+                        xtol: float = 1e-10, ftol: float = 1e-14) -> tuple[FloatArray, bool, str]:
     """Small dense Levenberg-Marquardt for the plain (linear-loss) least-squares solves.
 
     Written by hand on purpose: ``scipy.optimize.least_squares`` spends
     about a millisecond of fixed overhead per call on these 2-15 unknown
     problems, and the 5 Hz loop makes many such calls per tick. The robust
     losses still go through scipy. ``fun_jac(x) -> (residuals, jacobian)``.
-    Returns (x, converged, message).
+    Stops when a step is below ``xtol`` (relative to |x|, i.e. ~1e-10 m) or an
+    accepted step gains less than ``ftol`` of the cost. Returns (x, converged, message).
     """
     x = np.asarray(x0, dtype=np.float64).copy()
     r, J = fun_jac(x)
     cost = float(r @ r)
-    lam = 1e-3
+    lam = 1e-4
     n = len(x)
+    eye = np.eye(n)
     for _ in range(max_iter):
+        if cost < 1e-30:
+            return x, True, "converged (zero residual)"
         g = J.T @ r
         H = J.T @ J
         d = np.diag(H).copy()
         d[d <= 0] = 1.0
         try:
-            step = np.linalg.solve(H + lam * np.diag(d) + 1e-15 * np.eye(n), -g)
+            step = np.linalg.solve(H + lam * np.diag(d) + 1e-15 * eye, -g)
         except np.linalg.LinAlgError:
             lam *= 10.0
             continue
+        if float(np.linalg.norm(step)) <= xtol * (1.0 + float(np.linalg.norm(x))):
+            return x, True, "converged (step below xtol)"
         xn = x + step
         rn, Jn = fun_jac(xn)
         cn = float(rn @ rn)
         if np.isfinite(cn) and cn <= cost:
-            small_step = float(np.linalg.norm(step)) <= xtol * (1.0 + float(np.linalg.norm(x)))
-            small_gain = cost - cn <= ftol * max(cost, 1e-300)
+            gain = cost - cn
             x, r, J, cost = xn, rn, Jn, cn
             lam = max(lam * 0.1, 1e-12)
-            if small_step or small_gain or cost < 1e-28:
-                return x, True, "converged"
+            if gain <= ftol * max(cost, 1e-300):
+                return x, True, "converged (cost gain below ftol)"
         else:
             lam *= 10.0
-            if lam > 1e12:
-                # no descent direction left: at a (local) minimum to machine precision
+            if lam > 1e10:
                 return x, True, "converged (no further decrease)"
     return x, False, f"no convergence in {max_iter} iterations"
 

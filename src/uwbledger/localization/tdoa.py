@@ -211,10 +211,10 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
     costs = [float(np.sum(fun(c) ** 2)) for c in cands]
     best = min(costs)
     thr = max(4.0 * best, P * (3.0 * sigma_m) ** 2, 1e-18)
-    sols: list[tuple[float, FloatArray, bool, str]] = []
+    sols: list[tuple[float, FloatArray, bool, str, FloatArray]] = []  # cost, x, ok, message, start
     for c, cst in sorted(zip(cands, costs), key=lambda t: t[1]):
-        if cst > thr or any(np.linalg.norm(c - s[1]) < 1e-3 for s in sols):
-            continue
+        if cst > thr or any(min(np.linalg.norm(c - s[1]), np.linalg.norm(c - s[4])) < 0.1 for s in sols):
+            continue  # too poor a start, or the basin of a solution already found
         if loss == "linear":
             xs, success, message = levenberg_marquardt(lambda v: (fun(v), jac(v)), c, max_iter=max_nfev)
         else:
@@ -222,13 +222,14 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
                                 max_nfev=max_nfev, **_TOL)
             xs, success, message = res.x, bool(res.success), str(res.message)
         if np.all(np.isfinite(xs)):
-            sols.append((float(np.sum(fun(xs) ** 2)), xs, success, message))
+            sols.append((float(np.sum(fun(xs) ** 2)), xs, success, message, c))
     if not sols:
         return failed(fallback, f"solver diverged; position is the {fb_name}", P)
     sols.sort(key=lambda s: s[0])
-    # distinct solutions that fit (nearly) equally well: the hyperbolae intersect twice
+    # distinct solutions that fit equally well within the noise (chi^2 differs by < 1):
+    # the hyperbolae intersect twice and the data cannot tell which crossing is the listener
     tie = [s for s in sols[1:] if np.linalg.norm(s[1] - sols[0][1]) > 0.05
-           and s[0] <= sols[0][0] + max(P * sigma_m ** 2, 1e-12)]
+           and s[0] <= sols[0][0] + max(sigma_m ** 2, 1e-12)]
     chosen = sols[0]
     notes: list[str] = []
     ok = chosen[2]
