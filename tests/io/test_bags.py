@@ -127,3 +127,21 @@ def test_rigid_align_3d_and_nan_rows() -> None:
     assert al.n_points == 9 and np.allclose(al.R, R) and al.rms_m < 1e-9
     with pytest.raises(ValueError, match="at least"):
         rigid_align(np.full((3, 3), np.nan), dst[:3])
+
+
+def test_estimate_lag_recovers_synthetic_lag() -> None:
+    from uwbledger.io.bags import Recording, estimate_lag
+
+    rng = np.random.default_rng(3)
+    tm = np.arange(0.0, 20.0, 1 / 60)
+    a = np.stack([2 * np.cos(0.8 * tm), 2 * np.sin(0.5 * tm), np.zeros_like(tm)], axis=1)
+    b = np.zeros_like(a)
+    b[:, 0] = 4.0
+    tr = np.sort(rng.uniform(1.0, 19.0, 150))
+    lag = 0.15
+    d = np.linalg.norm(mocap_at(tm, a, tr - lag) - mocap_at(tm, b, tr - lag), axis=1)
+    rec = Recording("syn", {(1, 2): (tr, d + 0.3 + rng.normal(0, 0.02, len(tr)))}, {"A": (tm, a), "B": (tm, b)})
+    got, sp_lag, sp0 = estimate_lag(rec, {1: "A", 2: "B"})
+    assert abs(got - lag) <= 0.03 and sp_lag < sp0
+    with pytest.raises(BagError, match="cannot be estimated"):
+        estimate_lag(Recording("s", {(1, 2): (tr, d)}, {"A": (tm, b), "B": (tm, b + 1)}), {1: "A", 2: "B"})

@@ -100,6 +100,11 @@ def test_mapping_errors(tmp_path: Path) -> None:
         parse_mapping({**base, "roles": {"k": 9}})
     with pytest.raises(MappingError, match="always_active"):
         parse_mapping({**base, "roles": {"always_active": [7]}})
+    with pytest.raises(MappingError, match="mocap_lag_s"):
+        parse_mapping({**base, "recording": {"mocap_lag_s": "soon"}})
+    with pytest.raises(MappingError, match="range_bias_m"):
+        parse_mapping({**base, "estimation": {"range_bias_m": "big"}})
+    assert parse_mapping({**base, "recording": {"mocap_lag_s": "estimate"}}).mocap_lag_s is None
     bad = tmp_path / "bad.toml"
     bad.write_text("nodes = [")
     with pytest.raises(MappingError, match="not valid TOML"):

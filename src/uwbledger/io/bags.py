@@ -317,3 +317,40 @@ def rigid_align(src: FloatArray, dst: FloatArray, dim: int = 2) -> RigidAlignmen
         return float(np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
 
     return RigidAlignment(R, t, dim, rms(Rp), rms(Rr), int(len(a)))
+
+
+def estimate_lag(rec: Recording, node_body: Mapping[int, str], max_lag_s: float = 0.5,
+                 step_s: float = 0.01) -> tuple[float, float, float]:
+    """Time lag of the ranges behind the mocap (seconds): range stamped ``t`` matches mocap at ``t - lag``.
+
+    Grid search over ``[-max_lag_s, max_lag_s]``: the lag minimising the pooled
+    spread of (UWB range - mocap distance) about each pair's median, over the
+    pairs of mocap nodes whose distance changes (> 5 cm). Returns
+    ``(lag_s, spread_at_lag_m, spread_at_zero_m)``. Raises :class:`BagError`
+    when no pair moves (the lag is then unobservable).
+    """
+    pairs = []
+    for a, b in itertools.combinations(sorted(node_body), 2):
+        if (a, b) not in rec.ranges:
+            continue
+        t, r = rec.ranges[(a, b)]
+        d = np.linalg.norm(mocap_at(*rec.mocap[node_body[a]], t) - mocap_at(*rec.mocap[node_body[b]], t), axis=1)
+        if np.nanmax(d) - np.nanmin(d) > 0.05:
+            pairs.append((a, b, t, r))
+    if not pairs:
+        raise BagError("no pair of mocap nodes changes its distance: the mocap/UWB time lag cannot be estimated")
+
+    def spread(lag: float) -> float:
+        res = []
+        for a, b, t, r in pairs:
+            d = np.linalg.norm(mocap_at(*rec.mocap[node_body[a]], t - lag)
+                               - mocap_at(*rec.mocap[node_body[b]], t - lag), axis=1)
+            e = (r - d)[np.isfinite(d)]
+            res.append(e - np.median(e))
+        allres = np.concatenate(res)
+        return float(np.sqrt(np.mean(allres ** 2)))
+
+    lags = np.arange(-max_lag_s, max_lag_s + step_s / 2, step_s)
+    sp = np.array([spread(float(lg)) for lg in lags])
+    k = int(np.argmin(sp))
+    return float(round(lags[k], 6)), float(sp[k]), spread(0.0)

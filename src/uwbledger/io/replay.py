@@ -51,6 +51,7 @@ from uwbledger.io.bags import (
     BagError,
     Recording,
     RigidAlignment,
+    estimate_lag,
     TopicPatterns,
     mapping_residuals,
     mocap_at,
@@ -94,6 +95,8 @@ class Mapping:
     #: True: range_bias_m is calibrated at replay time as the median over mocap pairs of the
     #: median (UWB range - mocap distance) -- in-sample, stated in the summary
     range_bias_from_mocap: bool = False
+    #: seconds the ranges lag the mocap (range stamped t <-> mocap at t - lag); None = estimate it
+    mocap_lag_s: float | None = 0.0
     source: str = ""
 
     @property
@@ -153,6 +156,16 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         raise MappingError(f"roles.k = {k} must be between max(3, len(always_active)) and the number of nodes {len(nodes)}")
     loop_hz = float(data.get("rates", {}).get("loop_hz", 5.0))
     age = float(rec.get("max_range_age_s", 0.3))
+    lag_raw = rec.get("mocap_lag_s", 0.0)
+    if lag_raw == "estimate":
+        lag = None
+    else:
+        try:
+            lag = float(lag_raw)
+        except (TypeError, ValueError):
+            raise MappingError(f"recording.mocap_lag_s must be a number (seconds) or \"estimate\", got {lag_raw!r}") from None
+        if not (math.isfinite(lag) and abs(lag) <= 2.0):
+            raise MappingError(f"recording.mocap_lag_s must be finite and within +-2 s, got {lag_raw!r}")
     bias_raw = est.get("range_bias_m", 0.0)
     bias_auto = bias_raw == "mocap"
     try:
@@ -176,7 +189,7 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         always_active=always, cost=str(roles.get("cost", "tiers-triangles")),
         solver=str(roles.get("solver", "exhaustive")), hysteresis=float(roles.get("hysteresis", 0.05)),
         range_bias_m=bias, range_bias_note=str(est.get("range_bias_note", "")), range_bias_from_mocap=bias_auto,
-        source=source,
+        mocap_lag_s=lag, source=source,
     )
 
 
@@ -312,6 +325,12 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     rec_abs = read_bag(bag, mapping.topics, time_source=mapping.time_source)
     check_mapping(mapping, rec_abs)
     rec, t_origin = _relative(rec_abs)
+    lag_info: dict[str, Any] = {"mode": "fixed", "lag_s": mapping.mocap_lag_s}
+    if mapping.mocap_lag_s is None:
+        lag_s, sp_lag, sp0 = estimate_lag(rec, mapping.bodies)
+        lag_info = {"mode": "estimated (grid search +-0.5 s, 0.01 s: min spread of UWB - mocap on moving pairs)",
+                    "lag_s": lag_s, "spread_at_lag_m": round(sp_lag, 4), "spread_at_zero_m": round(sp0, 4)}
+    lag = float(lag_info["lag_s"])
     bias_res = mapping_residuals(rec, mapping.bodies)
     if mapping.range_bias_from_mocap:
         if not bias_res:
@@ -387,7 +406,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
 
     mocap_t = np.full((T, n, 3), np.nan)
     for nid, b in bodies.items():
-        mocap_t[:, index[nid]] = mocap_at(*rec.mocap[b], t)
+        mocap_t[:, index[nid]] = mocap_at(*rec.mocap[b], t - lag)
     est = {c.name: np.empty((T, n, 3)) for c in cfgs}
     ok = {c.name: np.zeros((T, n), bool) for c in cfgs}
     used = {c.name: np.zeros((T, n), bool) for c in cfgs}
@@ -445,6 +464,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
         "bag": str(bag),
         "mapping": mapping.source,
         "time_source": mapping.time_source,
+        "mocap_lag": lag_info,
         "t_origin_s": round(t_origin, 6),
         "duration_s": round(rec.t_end - rec.t_start, 3),
         "pairs": len(rec.ranges),
