@@ -128,6 +128,7 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
     alloc_s: list[float] = []
     whole: list[float] = []
     busy = 0.0
+    cpu = 0.0
     n_tx = 0
     period = 1.0 / hz if hz > 0 else 0.0
     start = time.perf_counter()
@@ -142,6 +143,7 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         for node, p in pos.items():
             owners.setdefault(client.owner[node], {})[node] = p
         t_s = tick / (hz or 5.0)
+        c0 = time.process_time()
         t0 = time.perf_counter()
         subs = []
         for org in sorted(owners):
@@ -158,6 +160,7 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         t2 = time.perf_counter()
         alloc_s.append(t2 - t1)
         whole.append(t2 - t0)
+        cpu += time.process_time() - c0
         busy += t2 - t0
         n_tx += len(subs) + 1
         if progress:
@@ -179,7 +182,9 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         _row(backend, "tick_acknowledged", whole, commit="records + allocation durably committed"),
         _row(backend, "record_tx_alone", alone, commit="durably committed, own block"),
         {"backend": backend, "op": "throughput", "tx_per_s": round(n_tx / busy, 1), "n": n_tx,
-         "busy_s": round(busy, 3), "ticks": ticks, "hz": hz},
+         "busy_s": round(busy, 3), "ticks": ticks, "hz": hz,
+         # CPU time of this process per tick (all threads): robust to other load on the machine
+         "cpu_ms_per_tick": round(cpu / ticks * 1e3, 3), "cpu_ms_per_tx": round(cpu / n_tx * 1e3, 3)},
     ]
 
 
@@ -236,7 +241,8 @@ def main(args: argparse.Namespace) -> int:
     for r in rows:
         if r["op"] == "throughput":
             print(f"  {r['backend']:9s} {'throughput':22s} {r['tx_per_s']:9.1f} tx/s over {r['n']} tx "
-                  f"({r['busy_s']} s busy)")
+                  f"({r['busy_s']} s busy); CPU {r.get('cpu_ms_per_tick', float('nan')):.3f} ms/tick, "
+                  f"{r.get('cpu_ms_per_tx', float('nan')):.3f} ms/tx")
             continue
         line = f"  {r['backend']:9s} {r['op']:22s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  n={r['n']}"
         if r["backend"] != "baseline":

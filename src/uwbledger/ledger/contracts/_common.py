@@ -100,6 +100,8 @@ def parse_int_arg(function: str, what: str, raw: bytes, lo: int = 0, hi: int = M
 
 def check_int(function: str, what: str, value: Any, lo: int = 0, hi: int = MAX_INT) -> int:
     """``value`` must be a JSON integer (not a bool, not a float) within ``[lo, hi]``."""
+    if type(value) is int and lo <= value <= hi:  # fast path
+        return value
     if isinstance(value, bool) or not isinstance(value, int):
         raise ContractError(f"{function}: {what} must be an integer, got {value!r}")
     if not (lo <= value <= hi):

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import re
+from functools import lru_cache
 from typing import Any, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ChaincodeStub, ContractError
@@ -78,12 +79,19 @@ def _source(function: str, raw: Any) -> str:
     return s
 
 
+@lru_cache(maxsize=16)
+def _decode_nodes(raw: bytes) -> tuple[tuple[int, str], ...]:
+    # Pure function of the stored bytes, memoised (immutable result): the
+    # registry is read by every transaction and changes rarely.
+    return tuple((int(k), v) for k, v in json.loads(raw)["nodes"].items())
+
+
 def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
     """The node registry as ``{node id: owner MSP id}`` (empty if never set)."""
     raw = stub.get_state(NODES_KEY)
     if raw is None:
         return {}
-    return {int(k): v for k, v in json.loads(raw)["nodes"].items()}
+    return dict(_decode_nodes(bytes(raw)))
 
 
 class PathTrackingContract:

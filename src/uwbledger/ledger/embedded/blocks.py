@@ -26,7 +26,7 @@ import datetime as _dt
 import hashlib
 import json
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from uwbledger.ledger.contracts._common import canonical_json
 from uwbledger.ledger.embedded.stub import RWSet, StateView, Version, mvcc_conflict
@@ -215,13 +215,21 @@ def check_creator(config: ChannelConfig, msp_id: str, cert_pem: bytes, at: _dt.d
     return role
 
 
-def check_signatures(config: ChannelConfig, parts: TxParts) -> str | None:
-    """Cryptographic checks of a transaction; returns a problem description or None."""
+def check_signatures(config: ChannelConfig, parts: TxParts,
+                     creators_ok: set[tuple[str, bytes]] | None = None) -> str | None:
+    """Cryptographic checks of a transaction; returns a problem description or None.
+
+    ``creators_ok`` memoises creator certificates already chain-checked in this
+    run (the certificate check is a pure function of the cert and the CA).
+    """
     msp_id, cert_pem = parts.creator
-    try:
-        check_creator(config, msp_id, cert_pem)
-    except IdentityError as exc:
-        return f"creator: {exc}"
+    if creators_ok is None or (msp_id, cert_pem) not in creators_ok:
+        try:
+            check_creator(config, msp_id, cert_pem)
+        except IdentityError as exc:
+            return f"creator: {exc}"
+        if creators_ok is not None:
+            creators_ok.add((msp_id, cert_pem))
     if not verify_signature(cert_pem, parts.signature, parts.proposal_bytes):
         return "client signature of the proposal does not verify"
     for e in parts.endorsements:
@@ -286,7 +294,8 @@ class Overlay:
 
 
 def validate_tx(config: ChannelConfig, parts: TxParts, overlay: Overlay, seen_tx: set[str],
-                committed_tx: "callable", signatures: bool) -> tuple[str, str]:
+                committed_tx: Callable[[str], bool], signatures: bool,
+                creators_ok: set[tuple[str, bytes]] | None = None) -> tuple[str, str]:
     """Validation code of one ordered transaction (and why), like Fabric's committer."""
     if parts.tx_id in seen_tx or committed_tx(parts.tx_id):
         return DUPLICATE_TXID, f"tx id {parts.tx_id} already ordered"
@@ -294,7 +303,7 @@ def validate_tx(config: ChannelConfig, parts: TxParts, overlay: Overlay, seen_tx
     if bad is not None:
         return bad
     if signatures:
-        why = check_signatures(config, parts)
+        why = check_signatures(config, parts, creators_ok)
         if why is not None:
             return (BAD_PROPOSAL if why.startswith(("creator", "client")) else ENDORSEMENT_POLICY_FAILURE), why
     conflict = mvcc_conflict(overlay, parts.rwset)

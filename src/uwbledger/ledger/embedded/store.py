@@ -35,7 +35,6 @@ CREATE TABLE IF NOT EXISTS history (ns TEXT NOT NULL, key TEXT NOT NULL, block I
                                     txnum INTEGER NOT NULL, tx_id TEXT NOT NULL, ts_s INTEGER NOT NULL,
                                     ts_ns INTEGER NOT NULL, value BLOB NOT NULL,
                                     PRIMARY KEY (ns, key, block, txnum)) WITHOUT ROWID;
-CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value INTEGER NOT NULL) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS txs (tx_id TEXT PRIMARY KEY, block INTEGER NOT NULL, txnum INTEGER NOT NULL,
                                 code TEXT NOT NULL) WITHOUT ROWID;
 """
@@ -60,7 +59,6 @@ class Store:
                 raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode})")
             self.db.execute("PRAGMA synchronous=FULL")
             self.db.executescript(_SCHEMA)
-            self.db.execute("INSERT OR IGNORE INTO meta(name, value) VALUES ('durable_height', 0)")
         self._sync = "FULL"
         self._cache: dict[tuple[str, str], object] = {}
 
@@ -119,10 +117,12 @@ class Store:
         """Make every earlier commit durable: one fsynced (synchronous=FULL) WAL commit.
 
         In WAL mode the fsync of a commit covers all frames appended before it,
-        including those of commits made with ``durable=False``.
+        including those of commits made with ``durable=False``. The commit is a
+        no-op rewrite of the last block row (SQLite still appends its page to
+        the WAL and fsyncs it), so no bookkeeping data is added to the ledger.
         """
         self._set_sync(True)
-        self.db.execute("UPDATE meta SET value = value + 1 WHERE name = 'durable_height'")
+        self.db.execute("UPDATE blocks SET number = number WHERE number = (SELECT MAX(number) FROM blocks)")
 
     def append_block(self, number: int, header: bytes, data: bytes, metadata: bytes,
                      writes: Iterable[tuple[str, str, bytes, int, int, str, int, int]],

@@ -78,6 +78,7 @@ def _verify(store: Store, report: VerifyReport) -> VerifyReport:
     config: B.ChannelConfig | None = None
     prev_hash = B.ZERO_HASH
     expected = 0
+    creators_ok: set[tuple[str, bytes]] = set()
     for number, header_bytes, data, metadata in store.blocks():
         report.blocks += 1
         if number != expected:
@@ -127,7 +128,8 @@ def _verify(store: Store, report: VerifyReport) -> VerifyReport:
                 return report.fail(number, f"transaction {txnum} is malformed: {exc}")
             if env != parts.envelope():
                 return report.fail(number, f"transaction {txnum} bytes are not canonical")
-            code, why = B.validate_tx(config, parts, overlay, seen, lambda t: t in txs, signatures=True)
+            code, why = B.validate_tx(config, parts, overlay, seen, lambda t: t in txs, signatures=True,
+                                      creators_ok=creators_ok)
             if code in (B.BAD_PROPOSAL, B.ENDORSEMENT_POLICY_FAILURE, B.BAD_RESPONSE) and codes[txnum] == B.VALID:
                 return report.fail(number, f"transaction {txnum} ({parts.tx_id[:16]}...): {why}")
             if code != codes[txnum]:
