@@ -65,6 +65,10 @@ def test_network_json_describes_every_org_and_process(fabric_network: net.Networ
     assert sorted(info.chaincodes) == ["pathtracking", "roleallocation"]
     st = net.status(info.dir)
     expected = {"orderer", *(f"peer{i}" for i in range(1, 7)), "pathtracking", "roleallocation"}
+    if info.raw["crypto"] == "fabric-ca":
+        expected |= {"ca-orderer", *(f"ca-org{i}" for i in range(1, 7))}
+    else:
+        assert info.raw["crypto"] == "cryptogen"
     assert set(st["processes"]) == expected
     not_running = [n for n, p in st["processes"].items() if not p["running"]]
     assert not not_running, f"not running: {not_running}"
@@ -88,6 +92,26 @@ def test_identities_carry_node_ous(fabric_network: net.NetworkInfo) -> None:
         assert node_ous["Enable"] is True
         assert {node_ous[f"{k}OUIdentifier"]["OrganizationalUnitIdentifier"]
                 for k in ("Admin", "Client", "Peer", "Orderer")} == {"admin", "client", "peer", "orderer"}
+
+
+def test_each_org_has_its_own_ca(fabric_network: net.NetworkInfo) -> None:
+    """Every certificate of an organisation (enrollment and TLS) chains to that organisation's CA."""
+    from cryptography import x509
+
+    if fabric_network.raw["crypto"] != "fabric-ca":
+        pytest.fail("fabric-ca did not build, the network runs on cryptogen material (see install.json)")
+    issuers = set()
+    for name, org in fabric_network.orgs.items():
+        ca_entry = fabric_network.raw["orgs"][name]["ca"]
+        ca = x509.load_pem_x509_certificate(Path(ca_entry["tls_ca_cert"]).read_bytes())
+        for path in (org.admin.cert, org.client.cert, org.admin.tls_cert, org.peer.tls_ca_cert):
+            cert = x509.load_pem_x509_certificate(path.read_bytes())
+            if path == org.peer.tls_ca_cert:
+                assert cert == ca
+            else:
+                cert.verify_directly_issued_by(ca)
+        issuers.add(ca.subject.rfc4514_string())
+    assert len(issuers) == 6, issuers
 
 
 def test_every_peer_joined_the_channel_at_the_same_height(fabric_network: net.NetworkInfo) -> None:
@@ -224,7 +248,8 @@ def test_down_stops_everything_restart_keeps_ledger_and_wipe_removes_state(tmp_p
         net.up(d, port_base=base, chaincode_servers=False)
         st = net.status(d)
         pids = [p["pid"] for p in st["processes"].values()]
-        assert len(pids) == 7 and all(_alive(p) for p in pids)
+        assert len(pids) == (14 if net.load_network(d).raw["crypto"] == "fabric-ca" else 7)
+        assert all(_alive(p) for p in pids)
         height = net.channel_height(d, 1)
         stopped = net.down(d)
         assert sorted(stopped) == sorted(st["processes"])

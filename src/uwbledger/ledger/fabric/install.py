@@ -347,8 +347,23 @@ def installed(home: Path | None = None) -> Installation:
 
 
 def install(home: Path | None = None, force: bool = False) -> Installation:
-    """Build (or find cached) Fabric binaries; idempotent. Raises :class:`InstallError`."""
-    inst = _installation(home or fabric_home())
+    """Build (or find cached) Fabric binaries; idempotent. Raises :class:`InstallError`.
+
+    Concurrent installs into the same home wait for each other (a file lock).
+    """
+    import fcntl
+
+    h = home or fabric_home()
+    if shutil.which("go") is None and not _stamp_ok(_installation(h)):
+        _go()  # raises the clear error before anything is created
+    h.mkdir(parents=True, exist_ok=True)
+    with open(h / ".install.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _install_locked(h, force)
+
+
+def _install_locked(home: Path, force: bool) -> Installation:
+    inst = _installation(home)
     if not force and _stamp_ok(inst):
         _write_builder(inst.builder_dir)
         _log(f"cached: Fabric {FABRIC_VERSION} ({FABRIC_COMMIT[:12]}) in {inst.bin_dir}: {', '.join(BINARIES)}")

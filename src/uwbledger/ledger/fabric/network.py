@@ -14,8 +14,10 @@ Topology (one channel, ``uwbchannel``):
   endorsement policy ``/Channel/Application/Endorsement`` = ``MAJORITY
   Endorsement`` (4 of 6 organisations).
 
-Crypto material comes from ``cryptogen`` (see docs/fabric.md for why not
-fabric-ca). All configuration is generated here from Fabric's sampleconfig
+Crypto material comes from one ``fabric-ca-server`` per organisation
+(``ca-org1`` .. ``ca-org6``, ``ca-orderer``) when fabric-ca was built by
+``uwbledger fabric install``, otherwise from ``cryptogen`` (same directory
+layout; ``network.json`` says which). All configuration is generated here from Fabric's sampleconfig
 files (installed by :mod:`uwbledger.ledger.fabric.install`), overriding paths,
 ports, TLS, NodeOUs and builders.
 
@@ -29,7 +31,8 @@ State directory layout (default ``~/.local/state/uwbledger/fabric-network``,
     crypto/ config/ channel/ chaincode/ orderer/ peers/
 
 Process names: ``orderer``, ``peer1`` .. ``peer6``, ``pathtracking``,
-``roleallocation`` (the chaincode servers).
+``roleallocation`` (the chaincode servers), ``ca-org1`` .. ``ca-org6``,
+``ca-orderer`` (with fabric-ca).
 """
 
 from __future__ import annotations
