@@ -25,6 +25,12 @@ def _need_bag() -> None:
 
 
 @pytest.fixture(scope="module")
+def recording() -> Recording:
+    _need_bag()
+    return read_bag(BAG, load_mapping(MAPPING).topics)
+
+
+@pytest.fixture(scope="module")
 def replayed(tmp_path_factory: pytest.TempPathFactory):
     _need_bag()
     out = tmp_path_factory.mktemp("replay") / "run"
@@ -33,10 +39,9 @@ def replayed(tmp_path_factory: pytest.TempPathFactory):
     return out
 
 
-def test_shipped_mapping_is_the_best_assignment() -> None:
-    _need_bag()
+def test_shipped_mapping_is_the_best_assignment(recording: Recording) -> None:
     mp = load_mapping(MAPPING)
-    rec = read_bag(BAG, mp.topics)
+    rec = recording
     ranked = best_mapping(rec, sorted(mp.bodies), sorted(set(mp.bodies.values())))
     assert ranked[0][1] == mp.bodies == {3: "turtlebot3_cap", 4: "turtlebot4_cap", 5: "turtlebot5_cap",
                                          7: "turtlebot1_cap"}
@@ -111,14 +116,13 @@ def test_mapping_errors(tmp_path: Path) -> None:
         load_mapping(bad)
 
 
-def test_unknown_body_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    _need_bag()
+def test_unknown_body_is_a_clear_error(tmp_path: Path, recording: Recording) -> None:
     text = MAPPING.read_text().replace('"turtlebot3_cap"', '"turtlebot9_cap"')
     m = tmp_path / "m.toml"
     m.write_text(text)
     out = tmp_path / "out"
-    rc = cli.main(["replay", str(BAG), "--mapping", str(m), "--out", str(out), "--ledger", "none"])
-    assert rc == 2 and "turtlebot9_cap" in capsys.readouterr().err
+    with pytest.raises(MappingError, match="turtlebot9_cap"):
+        replay(BAG, load_mapping(m), out, ledger="none", recording=recording)
     assert not out.exists()
 
 
@@ -136,10 +140,10 @@ def test_tdoa_emulation_from_tof() -> None:
     assert np.all(m.tdoa_l == 4)
 
 
-def test_exported_mcap_reads_back_as_a_bag(replayed: Path) -> None:
+def test_exported_mcap_reads_back_as_a_bag(replayed: Path, recording: Recording) -> None:
     """run.mcap of a replay is itself a valid input: same ranges as the recording (float32 precision)."""
     mp = load_mapping(MAPPING)
-    orig = read_bag(BAG, mp.topics)
+    orig = recording
     again = read_bag(replayed / "run.mcap", mp.topics)
     assert list(again.ranges) == list(orig.ranges)
     for pair, (t, r) in orig.ranges.items():

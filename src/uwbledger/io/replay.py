@@ -306,12 +306,14 @@ class ReplayOutcome:
 
 def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "none",
            variants: Sequence[str] = ("improved", "paper"), command: str = "",
-           on_tick: Callable[[Any], None] | None = None) -> ReplayOutcome:
+           on_tick: Callable[[Any], None] | None = None, recording: Recording | None = None) -> ReplayOutcome:
     """Replay ``bag`` with ``mapping``; write ``summary.json``, CSVs and ``report.html`` into ``out_dir``.
 
     ``variants``: "improved" (median of the tick's ranges, configured bias,
     soft-L1, hysteresis) and/or "paper" (latest range, no bias, plain LS).
     ``ledger``: "none", or "embedded"/"fabric" to record positions/roles as ``run`` does.
+    ``recording``: an already read :class:`~uwbledger.io.bags.Recording` of ``bag`` (absolute
+    stamps, as :func:`~uwbledger.io.bags.read_bag` returns it) to skip reading the file again.
     """
     from uwbledger.pipeline.loop import EstimatorConfig, Pipeline, UwbChain, reference_allocation
     from uwbledger.report.summary import ChainData, RunData, build_summary, write_positions_csv, write_roles_csv
@@ -322,7 +324,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
         if (out_dir / name).exists():
             raise FileExistsError(f"{out_dir / name} already exists; choose a new --out folder (nothing was changed)")
     wall0 = time.perf_counter()
-    rec_abs = read_bag(bag, mapping.topics, time_source=mapping.time_source)
+    rec_abs = recording if recording is not None else read_bag(bag, mapping.topics, time_source=mapping.time_source)
     check_mapping(mapping, rec_abs)
     rec, t_origin = _relative(rec_abs)
     lag_info: dict[str, Any] = {"mode": "fixed", "lag_s": mapping.mocap_lag_s}
