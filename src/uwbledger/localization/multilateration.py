@@ -277,11 +277,9 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
             pri = {n: Rx @ v for n, v in pri.items()}
         seeds = pri
     P0 = _sequential_init(S, Z, dim, seeds)
-    if seeds:
-        # the priors may be stale or in a poor basin: keep the better of both starts
-        P_seq = _sequential_init(S, Z, dim, {})
-        if len(pr) and _frame_cost(P_seq, pi, pj, pr) < _frame_cost(P0, pi, pj, pr):
-            P0 = P_seq
+    # with priors, also solve from the prior-free sequential start (the priors may be stale);
+    # the two solutions are compared after the solve (temporal continuity breaks near-ties)
+    starts = [P0, _sequential_init(S, Z, dim, {})] if seeds else [P0]
 
     # ---- least squares ---------------------------------------------------------
     # unknowns: x of the axis node; (x, y) [dim 2] or (x, y, z) [dim 3] of the others.
@@ -303,20 +301,17 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
         P = unpack(v)
         return np.linalg.norm(P[pi] - P[pj], axis=1) - pr
 
-    col_of = {c: q for q, c in enumerate(free_cols)}
+    # d r_p / d P[n, ax] = +u_p[ax] if n == pi[p], -u_p[ax] if n == pj[p]: a constant sign
+    # pattern times the unit vectors, so the Jacobian is one vectorised product
+    sign = (pi[:, None] == rows[None, :]).astype(float) - (pj[:, None] == rows[None, :]).astype(float)
 
     def jac(v: FloatArray) -> FloatArray:
         P = unpack(v)
         D = P[pi] - P[pj]
         u = D / np.maximum(np.linalg.norm(D, axis=1), 1e-12)[:, None]
-        J = np.zeros((len(pr), len(free_cols)))
-        for c, q in col_of.items():
-            n, ax = c
-            J[:, q] = np.where(pi == n, u[:, ax], 0.0) - np.where(pj == n, u[:, ax], 0.0)
-        return J
+        return sign * u[:, cols]
 
-    v0 = P0[rows, cols]
-    nv = len(v0)
+    nv = len(rows)
     reasons_global = ""
     if len(pr) == 0:
         P = P0
@@ -324,20 +319,38 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
         success = False
         reasons_global = "no finite ranges among the active nodes"
     else:
-        if loss == "linear":
-            v, success, message = levenberg_marquardt(lambda q: (fun(q), jac(q)), v0, max_iter=max_nfev)
-        else:
-            res = least_squares(fun, v0, jac=jac, method="trf", loss=loss, f_scale=f_scale,
-                                max_nfev=max_nfev, **_TOL)
-            v, success, message = res.x, bool(res.success), str(res.message)
-        if np.all(np.isfinite(v)):
-            P = unpack(v)
-            if not success:
-                reasons_global = f"solver stopped early: {message}"
-        else:
+        sols = []
+        for start in starts:
+            v0 = start[rows, cols]
+            if loss == "linear":
+                v, ok_, message = levenberg_marquardt(lambda q: (fun(q), jac(q)), v0, max_iter=max_nfev)
+            else:
+                res = least_squares(fun, v0, jac=jac, method="trf", loss=loss, f_scale=f_scale,
+                                    max_nfev=max_nfev, **_TOL)
+                v, ok_, message = res.x, bool(res.success), str(res.message)
+            if np.all(np.isfinite(v)):
+                sols.append((robust_cost(fun(v), loss, f_scale), unpack(v), ok_, message))
+        if not sols:
             P = P0
             success = False
             reasons_global = "solver diverged; positions are the initial guess"
+        else:
+            best = min(s_[0] for s_ in sols)
+            # solutions whose fit is as good within the noise (cost within 2 sigma^2, i.e.
+            # chi^2 within 4): prefer the one that agrees with the priors
+            near = [s_ for s_ in sols if s_[0] <= best + 2.0 * sigma_m ** 2]
+            if len(near) > 1:
+                def prior_err(sol_: tuple) -> float:
+                    T_, _ = _resolve_mirror(sol_[1], order, priors, y_sign, dim, sigma_m)
+                    Q = sol_[1] @ T_.T
+                    return sum(float(np.sum((Q[n] - priors[order[n]]) ** 2))
+                               for n in range(k) if order[n] in priors)
+                chosen = min(near, key=prior_err)
+            else:
+                chosen = near[0]
+            _, P, success, message = chosen
+            if not success:
+                reasons_global = f"solver stopped early: {message}"
         J = jac(P[rows, cols])
 
     # ---- mirror / rotation rule -------------------------------------------------------
