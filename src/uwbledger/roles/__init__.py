@@ -5,7 +5,7 @@
 See docs/roles.md.
 """
 
-from .allocate import (AUTO_BNB_BUDGET, AUTO_BNB_MAX_N, SOLVERS, Allocation, AllocationError, allocate,
+from .api import (AUTO_BNB_BUDGET, AUTO_BNB_MAX_N, SOLVERS, Allocation, AllocationError, allocate,
                        validate)
 from .baseline import baseline_allocate
 from .costs import COSTS, batch_cost, set_cost

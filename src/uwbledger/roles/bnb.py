@@ -18,7 +18,7 @@ bounds on the cost of every completion:
   Out costs at least its bound with anchors In + U, and each undecided node
   that ends passive at least its bound with anchors In + U - {u}.
 
-The search is limited by a deterministic work budget (subproblems expanded),
+The search is limited by a deterministic work budget (:data:`work units <WORK_TERMS>`),
 never by wall-clock time, so every endorsing peer stops at the same point.
 When the budget runs out the best set found and a proven global lower bound
 (the smallest bound over the unexplored subproblems) are returned.
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import combinations
+import math
 from math import comb
 
 import numpy as np
@@ -41,6 +42,9 @@ FloatArray = NDArray[np.float64]
 
 #: subproblems with at most this many completions are evaluated in one vectorised batch
 LEAF_BATCH = 400
+#: one work unit = one expanded subproblem, or this many cost terms evaluated in leaf batches
+#: (about 3 ms on the reference machine either way; see docs/roles.md)
+WORK_TERMS = 100_000
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,7 @@ class BnbResult:
     finished: bool  #: True when the optimum is proven
     lower_bound: float  #: proven lower bound on the optimum (== cost when finished)
     expanded: int  #: subproblems expanded
+    work: float  #: work units spent (see :data:`WORK_TERMS`)
 
 
 class _Tri:
@@ -145,7 +150,7 @@ def _dist_to(p2: FloatArray, cent: FloatArray, cols) -> FloatArray:
 
 
 def _tri_bnb(p2: FloatArray, k: int, aa: tuple[int, ...], free: list[int], offer, offer_many, best_ref,
-             max_expanded: int):
+             max_work: float, work: list[float]):
     """Branch and bound for tiers-triangles with incrementally updated bound terms.
 
     Per subproblem: ``lb0 = sum_{T in In, p in Out} d(T, p)``, ``g[u] = sum_{T in In} d(T, u)``,
@@ -202,7 +207,7 @@ def _tri_bnb(p2: FloatArray, k: int, aa: tuple[int, ...], free: list[int], offer
     stack = [(0, state, 0.0)]
     expanded = 0
     while stack:
-        if expanded >= max_expanded:
+        if expanded + work[0] >= max_work:
             return False, min(e[2] for e in stack), expanded
         pos, st, parent_lb = stack.pop()
         best = best_ref()
@@ -239,7 +244,7 @@ def _tri_bnb(p2: FloatArray, k: int, aa: tuple[int, ...], free: list[int], offer
 
 
 def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
-                     incumbent: tuple[int, ...] | None = None, max_expanded: int = 100_000) -> BnbResult:
+                     incumbent: tuple[int, ...] | None = None, max_work: float = 100_000) -> BnbResult:
     """Exact minimum (ties: lexicographically smallest) or, past the budget, best + lower bound."""
     n = p2.shape[0]
     aa = tuple(sorted(always_active))
@@ -268,12 +273,16 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
         if c <= best + tie_tol(best):
             ties.append((active, c))
 
+    work = [0.0]
+    terms = (comb(k, 3) if cost == "tiers-triangles" else k) * (n - k)
+
     def offer_many(In: list[int], rest: list[int], r: int) -> None:
         """Offer the best of all completions In + (r of rest), evaluated in one batch."""
         combos = np.asarray(list(combinations(rest, r)), dtype=np.intp).reshape(-1, r)
         sets = np.sort(np.hstack([np.broadcast_to(np.asarray(In, dtype=np.intp), (len(combos), len(In))),
                                   combos]), axis=1)
         costs = batch_cost(p2, sets, cost)
+        work[0] += len(sets) * terms / WORK_TERMS
         cmin = float(costs.min())
         for i in np.flatnonzero(costs <= cmin + tie_tol(cmin)):
             offer(tuple(int(v) for v in sets[i]), float(costs[i]))
@@ -285,19 +294,19 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
         d = ((p2[free] - p2.mean(axis=0)) ** 2).sum(axis=1)
         order = [free[i] for i in np.lexsort((np.asarray(free), -d))]
         finished, lb, expanded = _tri_bnb(p2, k, aa, order, lambda a: offer(a, exact(a)), offer_many,
-                                          lambda: best, max_expanded)
+                                          lambda: best, max_work, work)
         act, c = min(ties, key=lambda t: t[0]) if ties else ((), np.inf)
         if not finished:
-            return BnbResult(tuple(act), float(c), False, float(min(lb, best)), expanded)
-        return BnbResult(tuple(act), float(c), True, float(best), expanded)
+            return BnbResult(tuple(act), float(c), False, float(min(lb, best)), expanded, expanded + work[0])
+        return BnbResult(tuple(act), float(c), True, float(best), expanded, expanded + work[0])
     # stack entries: (position in free, In, Out, parent bound)
     stack: list[tuple[int, list[int], list[int], float]] = [(0, list(aa), [], 0.0)]
     expanded = 0
     while stack:
-        if expanded >= max_expanded:
+        if expanded + work[0] >= max_work:
             lb = min(best, min(e[3] for e in stack))
             act, c = min(ties, key=lambda t: t[0]) if ties else ((), np.inf)
-            return BnbResult(tuple(act), float(c), False, float(lb), expanded)
+            return BnbResult(tuple(act), float(c), False, float(lb), expanded, expanded + work[0])
         pos, In, Out, parent_lb = stack.pop()
         if parent_lb > best + tie_tol(best):
             continue
@@ -308,6 +317,9 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
             offer(act, exact(act))
             continue
         expanded += 1
+        if comb(len(rest), r) <= LEAF_BATCH:
+            offer_many(In, rest, r)
+            continue
         U = np.asarray(rest, dtype=np.intp)
         lb = bound(In, Out, U, r)
         if lb > best + tie_tol(best):
@@ -318,4 +330,70 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
             stack.append((pos + 1, In, Out + [x], lb))
         stack.append((pos + 1, In + [x], Out, lb))
     act, c = min(ties, key=lambda t: t[0])
-    return BnbResult(tuple(act), float(c), True, float(best), expanded)
+    return BnbResult(tuple(act), float(c), True, float(best), expanded, expanded + work[0])
+
+
+def _min_trimmed_weber_lb(pts: FloatArray, m: int, lo: FloatArray, hi: FloatArray,
+                          rounds: int = 12, rel_tol: float = 5e-3, max_cells: int = 4096) -> float:
+    """Proven lower bound on ``min_{c in box} S(c)``, S(c) = sum of the m smallest |p - c| over pts.
+
+    Cell refinement: on a square cell with centre b and half-diagonal rho, S(c) >= S(b) - m rho
+    (S is m-Lipschitz); cells whose bound exceeds the best centre value are dropped, the rest
+    split in four. Deterministic (fixed grid, fixed rounds).
+    """
+    side = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-9))
+    g = 8
+    xs = lo[0] + (np.arange(g) + 0.5) * side / g
+    ys = lo[1] + (np.arange(g) + 0.5) * side / g
+    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    half = side / g / 2.0
+    lb = 0.0
+    for _ in range(rounds):
+        d = np.sqrt(((centres[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1))
+        if m < pts.shape[0]:
+            d = np.partition(d, m - 1, axis=1)[:, :m]
+        val = d.sum(axis=1)
+        ub = float(val.min())
+        cell_lb = val - m * half * math.sqrt(2.0)
+        lb = max(lb, float(cell_lb.min()))
+        if ub - lb <= rel_tol * ub:
+            break
+        keep = centres[cell_lb <= ub]
+        if 4 * len(keep) > max_cells:
+            break
+        half /= 2.0
+        offs = np.array([[-half, -half], [-half, half], [half, -half], [half, half]])
+        centres = (keep[:, None, :] + offs[None, :, :]).reshape(-1, 2)
+    return max(lb, 0.0)
+
+
+def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> float:
+    """A proven lower bound on the tiers-triangles optimum, cheap at any n.
+
+    Each triangle T of A contributes ``S(c_T)``, the sum of distances from its centroid to the
+    passive nodes, which is at least the sum of the m = n - k smallest distances from c_T to
+    the nodes that may be passive (all but ``always_active``). Triangles are grouped by the
+    subset F of always-active nodes they contain: there are C(k - |aa|, 3 - |F|) of them and
+    their centroid lies in ``(sum_F p + (3 - |F|) * box) / 3`` (box: bounding box of the free
+    nodes). The bound is the sum over groups of count x (lower bound of min S over that region,
+    :func:`_min_trimmed_weber_lb`).
+    """
+    n = p2.shape[0]
+    m = n - k
+    aa = tuple(sorted(always_active))
+    if k < 3 or m == 0:
+        return 0.0
+    cand = p2[[i for i in range(n) if i not in set(aa)]]
+    blo, bhi = cand.min(axis=0), cand.max(axis=0)
+    total = 0.0
+    kf = k - len(aa)
+    for j in range(0, min(len(aa), 3) + 1):
+        count = comb(kf, 3 - j)
+        if count == 0:
+            continue
+        for F in combinations(aa, j):
+            base = p2[list(F)].sum(axis=0) if F else np.zeros(2)
+            lo = (base + (3 - j) * blo) / 3.0
+            hi = (base + (3 - j) * bhi) / 3.0
+            total += count * _min_trimmed_weber_lb(cand, m, lo, hi)
+    return total

@@ -28,11 +28,12 @@ SOLVERS: tuple[str, ...] = ("exhaustive", "branch-and-bound", "heuristic", "auto
 #: (sets x terms per set; about 10 ms on the reference machine, see docs/roles.md).
 AUTO_EXHAUSTIVE_TERMS = 1_500_000
 #: ``auto`` tries branch and bound (after the heuristic) only up to this many nodes ...
-AUTO_BNB_MAX_N = 40
-#: ... and with this work budget (subproblems expanded), about one 5 Hz tick.
-AUTO_BNB_BUDGET = 3_000
+AUTO_BNB_MAX_N = 60
+#: ... and with this work budget (``bnb.WORK_TERMS`` units), about 200 ms (one 5 Hz tick) on the
+#: reference machine. A work count, not a clock: every endorsing peer stops at the same point.
+AUTO_BNB_BUDGET = 60.0
 #: default work budget of ``solver="branch-and-bound"`` (it raises if not proven within it).
-BNB_BUDGET = 2_000_000
+BNB_BUDGET = 200_000.0
 
 
 class AllocationError(ValueError):
@@ -155,7 +156,7 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
         prev_cost = float(costs[table.index[prev]]) if prev is not None else None
     else:
         if solver == "branch-and-bound":
-            res = branch_and_bound(xy, k, aa, cost, max_expanded=BNB_BUDGET)
+            res = branch_and_bound(xy, k, aa, cost, max_work=BNB_BUDGET)
             if not res.finished:
                 raise AllocationError(
                     f"branch-and-bound: optimum not proven within {BNB_BUDGET} subproblems "
@@ -166,7 +167,7 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
             h_active, _, _ = heuristic_solve(xy, k, aa, cost)
             active, used, optimal, lower_bound = h_active, "heuristic", False, None
             if solver == "auto" and n <= AUTO_BNB_MAX_N:
-                res = branch_and_bound(xy, k, aa, cost, incumbent=h_active, max_expanded=AUTO_BNB_BUDGET)
+                res = branch_and_bound(xy, k, aa, cost, incumbent=h_active, max_work=AUTO_BNB_BUDGET)
                 if res.finished:
                     active, used, optimal, lower_bound = res.active, "branch-and-bound", True, res.cost
                 else:
