@@ -333,9 +333,14 @@ def reference_allocation(scenario: Scenario, truth: np.ndarray) -> tuple[int, ..
     """
     ids = scenario.node_ids
     index = {nid: a for a, nid in enumerate(ids)}
+    always = tuple(index[a] for a in scenario.always_active)
+    # (roles engineer) swarm scenarios: C(n, k) is beyond the exhaustive solver there; "auto"
+    # then gives the proven optimum where branch and bound finishes, else the swap-optimal set.
+    from uwbledger.roles.exhaustive import EXHAUSTIVE_MAX_SETS, n_candidate_sets
+    solver = "exhaustive" if n_candidate_sets(len(ids), scenario.k, len(always)) <= EXHAUSTIVE_MAX_SETS // 100 \
+        else "auto"
     alloc = allocate(np.asarray(truth)[:, :2], scenario.k, cost="tiers-triangles",
-                     always_active=tuple(index[a] for a in scenario.always_active), solver="exhaustive",
-                     previous=None, hysteresis=0.0)
+                     always_active=always, solver=solver, previous=None, hysteresis=0.0)
     return tuple(sorted(ids[a] for a in alloc.active))
 
 
