@@ -157,3 +157,16 @@ def test_exported_mcap_reads_back_as_a_bag(replayed: Path, recording: Recording)
         counts = {c.topic: c.msgcount for c in r.connections}
     s = json.loads((replayed / "summary.json").read_text())
     assert counts["/uwbledger/roles"] == s["ticks"] and counts["/uwbledger/n_7/reference"] == s["ticks"]
+
+
+def test_replay_feeds_live_view_every_tick(tmp_path: Path, recording: Recording) -> None:
+    from uwbledger.ros2.foxglove_live import LiveView
+
+    mp = load_mapping(MAPPING)
+    with LiveView(port=0) as view:
+        cb = view.on_tick(mp.node_ids)
+        seen = []
+        out = replay(BAG, mp, tmp_path / "r", ledger="none", variants=("improved",), recording=recording,
+                     on_tick=lambda res: (seen.append(res.tick), cb(res, None)))
+        assert view.ticks == out.summary["ticks"] == len(seen)
+    assert seen == list(range(len(seen)))

@@ -1,4 +1,4 @@
-"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger embedded|fabric|none] [--mcap] [--bag-out]``.
+"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger ...] [--mcap] [--bag-out] [--live [PORT]] [--ros2 DOMAIN] [--realtime]``.
 
 Replays a real ROS 2 recording (sqlite3 or MCAP bag) through the 5 Hz loop of
 ``uwbledger run`` and writes the same ``summary.json``, ``positions.csv``,
@@ -27,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default="improved,paper", help="UWB chains, primary first")
     parser.add_argument("--mcap", action="store_true", help="also write DIR/run.mcap (ROS 2 messages for Foxglove)")
     parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
+    parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
+                        help="serve a Foxglove WebSocket on 127.0.0.1:PORT (default 8765) during the replay "
+                             "(estimates in the UWB frame, coloured by role)")
+    parser.add_argument("--ros2", type=int, default=None, metavar="DOMAIN",
+                        help="publish estimates and roles to ROS 2 over DDS (loopback) during the replay")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace the ticks at the recording's speed (for --live / --ros2 viewers)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -44,11 +51,44 @@ def main(args: argparse.Namespace) -> int:
         out = Path("runs") / f"{mapping.name}-{stamp}"
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     command = "uwbledger replay " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    callbacks = []
+    view = bridge = None
+    if args.live is not None:
+        from uwbledger.ros2.foxglove_live import LiveView
+
+        view = LiveView(port=args.live)
+        print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
+        callbacks.append(view.on_tick(mapping.node_ids))
+    if args.ros2 is not None:
+        from uwbledger.ros2.bridge import Ros2Bridge
+
+        bridge = Ros2Bridge(args.ros2)
+        callbacks.append(bridge.on_tick(mapping.node_ids))
+    pace = {"wall0": None, "t0": None}
+
+    def on_tick(res) -> None:
+        if args.realtime:
+            import time
+
+            if pace["wall0"] is None:
+                pace["wall0"], pace["t0"] = time.monotonic(), float(res.t)
+            delay = (float(res.t) - pace["t0"]) - (time.monotonic() - pace["wall0"])
+            if delay > 0:
+                time.sleep(delay)
+        for cb in callbacks:
+            cb(res, None)
+
     try:
-        outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command)
+        outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
+                         on_tick=on_tick if (callbacks or args.realtime) else None)
     except (BagError, MappingError, ValueError, FileExistsError, RuntimeError) as exc:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if view is not None:
+            view.close()
+        if bridge is not None:
+            bridge.close()
     s = outcome.summary
     print(f"{s['ticks']} ticks at {s['rate_hz']:g} Hz from {args.bag} ({s['replay']['duration_s']:g} s recorded), "
           f"ledger {s['ledger']}")
