@@ -58,7 +58,7 @@ def test_summary_fields_present_and_sane(summary):
     assert len(ledger_labels) == 3
     for k in ledger_labels:
         assert lat[k]["n"] == s["ticks"] and 0 < lat[k]["p50"] <= lat[k]["p99"]
-    assert set(s["variants"]) == {"improved", "paper", "improved-crlb"} and s["primary_variant"] == "improved"
+    assert set(s["variants"]) == {"improved", "paper"} and s["primary_variant"] == "improved"
     assert s["variants"]["improved"]["nodes"] == s["nodes"]
     assert s["ledger_check"]["roles_match_ledger"] is True
     assert s["ledger_check"]["assignments_on_ledger"] == s["ticks"]
@@ -132,7 +132,7 @@ def test_report_sections_and_self_contained(run_dir):
     html = (run_dir / "report.html").read_text()
     for section in ("Table I analogue", "Fig. 3 analogue", "Fig. 4 analogue", "RMSE over time", "<svg"):
         assert section in html, section
-    assert html.count("UWB node ") >= 18  # six robots x three chains
+    assert html.count("UWB node ") >= 12  # six robots x two chains
     low = html.lower()
     assert "<script" not in low and "<link" not in low and "<img" not in low and "@import" not in low
     assert "url(" not in low and "src=" not in low
@@ -145,3 +145,12 @@ def test_existing_output_is_refused_and_untouched(run_dir, capsys):
     assert cli.main(["run", "--duration", "2", "--out", str(run_dir), "--quiet"]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (run_dir / "summary.json").read_bytes() == before
+
+
+def test_crlb_variant_as_primary_goes_on_the_ledger_config(tmp_path):
+    out = tmp_path / "crlb"
+    assert cli.main(["run", "--duration", "3", "--out", str(out), "--quiet", "--variants", "improved-crlb"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["primary_variant"] == "improved-crlb" and list(s["variants"]) == ["improved-crlb"]
+    assert s["ledger_check"]["config_on_ledger"]["cost"] == "tdoa-crlb"
+    assert s["ledger_check"]["roles_match_ledger"] is True

@@ -31,6 +31,7 @@ from uwbledger.sim.robots import RobotLimits, simulate_trajectories
 
 LEDGERS = ("embedded", "fabric", "none")
 VARIANTS = ("improved", "paper", "improved-crlb")
+SIM_DT_S = 0.02
 
 
 @dataclass
@@ -90,7 +91,9 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     wall0 = time.perf_counter()
     dt_tick = 1.0 / scenario.loop_hz
     t_end = ticks * dt_tick
-    traj = simulate_trajectories(scenario, t_end, min(1.0 / scenario.mocap_hz, 0.02), limits)
+    # kinematics integrated at 50 Hz (5 mm steps at full speed); mocap samples at mocap_hz are
+    # interpolated from it (the motion is smooth at that scale)
+    traj = simulate_trajectories(scenario, t_end, SIM_DT_S, limits)
     mocap = sample_mocap(traj, scenario.mocap_hz, _child_rng(seed, 1), mocap_noise)
     biases = draw_node_biases(scenario.node_ids, _child_rng(seed, 2), radio)
     sims = {c.name: MeasurementSimulator(traj, radio, _child_rng(seed, 3, i), scenario.f_uwb_max_hz, biases)

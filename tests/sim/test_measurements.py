@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+from uwbledger.radio import RadioParams
+from uwbledger.scenario import load_scenario
+from uwbledger.sim.measurements import MeasurementSimulator
+from uwbledger.sim.robots import simulate_trajectories
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return simulate_trajectories(load_scenario("paper"), 4.0, 0.02)
+
+
+def test_noise_free_measurements_equal_geometry_on_the_schedule(traj):
+    sim = MeasurementSimulator(traj, RadioParams.noise_free(), np.random.default_rng(0), 200.0, node_biases={})
+    m = sim.measure(3, 0.6, 0.8, [1, 2, 5, 8])
+    assert m.active_ids == (1, 2, 5, 8) and m.passive_ids == (3, 4, 6, 7)
+    assert len(m.tof_t) == 40  # 0.2 s at 200 exchanges/s
+    assert np.all((m.tof_t >= 0.6) & (m.tof_t < 0.8))
+    assert set(zip(m.tof_i, m.tof_j)) == {(1, 2), (1, 5), (1, 8), (2, 5), (2, 8), (5, 8)}
+    idx = {nid: a for a, nid in enumerate(traj.node_ids)}
+    P = traj.at(m.tof_t)
+    e = np.arange(len(m.tof_t))
+    d = np.linalg.norm(P[e, [idx[i] for i in m.tof_i]] - P[e, [idx[j] for j in m.tof_j]], axis=-1)
+    assert np.allclose(m.tof_range, d)
+    assert len(m.tdoa_t) == 40 * 4 and set(m.tdoa_l) == {3, 4, 6, 7}
+    Pt = traj.at(m.tdoa_t)
+    e = np.arange(len(m.tdoa_t))
+    pl = Pt[e, [idx[x] for x in m.tdoa_l]]
+    pi = Pt[e, [idx[x] for x in m.tdoa_i]]
+    pj = Pt[e, [idx[x] for x in m.tdoa_j]]
+    assert np.allclose(m.tdoa_diff, np.linalg.norm(pl - pj, axis=-1) - np.linalg.norm(pl - pi, axis=-1))
+
+
+def test_default_radio_bias_and_noise_visible(traj):
+    rp = RadioParams()
+    sim = MeasurementSimulator(traj, rp, np.random.default_rng(1), 200.0, node_biases={})
+    errs = []
+    for s in range(10):
+        m = sim.measure(s, 0.2 * s, 0.2 * s + 0.2, [1, 2, 3, 4])
+        idx = {nid: a for a, nid in enumerate(traj.node_ids)}
+        P = traj.at(m.tof_t)
+        e = np.arange(len(m.tof_t))
+        d = np.linalg.norm(P[e, [idx[i] for i in m.tof_i]] - P[e, [idx[j] for j in m.tof_j]], axis=-1)
+        errs.append(m.tof_range - d)
+    err = np.concatenate(errs)
+    assert abs(np.median(err) - rp.tof_bias_m) < 0.03
+    assert 0.5 * rp.tof_sigma_m < np.std(err[np.abs(err - rp.tof_bias_m) < 5 * rp.tof_sigma_m]) < 1.5 * rp.tof_sigma_m
+
+
+def test_same_rng_same_measurements_and_bad_ids(traj):
+    a = MeasurementSimulator(traj, RadioParams(), np.random.default_rng(5), 200.0).measure(0, 0, 0.2, [1, 2, 3])
+    b = MeasurementSimulator(traj, RadioParams(), np.random.default_rng(5), 200.0).measure(0, 0, 0.2, [1, 2, 3])
+    assert np.array_equal(a.tof_range, b.tof_range) and np.array_equal(a.tdoa_diff, b.tdoa_diff)
+    with pytest.raises(ValueError, match="99"):
+        MeasurementSimulator(traj, RadioParams(), np.random.default_rng(5), 200.0).measure(0, 0, 0.2, [1, 2, 99])
