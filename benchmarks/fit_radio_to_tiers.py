@@ -35,6 +35,11 @@ Method (also in docs/radio.md):
    pipeline sees on moving robots); ``node_bias_sigma_m`` as above;
    ``outlier_prob`` = pooled outlier rate (with a floor of one outlier in the
    sample, reported as an upper bound when none was seen).
+6. The moving samples have a heavy, one-sided (positive) tail: beyond 3 robust
+   sigma, 6 % of them lie above and under 1 % below. It is modelled as the
+   NLOS term of ``RadioParams`` (exponential excess, memoryless): the mean
+   excess beyond the threshold gives ``nlos_bias_mean_m``, and the tail
+   fraction divided by P(Exp > threshold) gives ``nlos_prob``.
 
 The recording holds only two-way ranges, no TDoA: the TDoA default (5 cm)
 comes from the paper's authors, not from this fit.
@@ -205,11 +210,30 @@ def analyse(path: Path, max_lag: float = 0.3, speed_static: float = 0.05) -> dic
     mv_all = np.concatenate(all_moving) if all_moving else np.zeros(0)
     biases_a = np.array(biases)
     outlier_rate = n_out / n_tot if n_tot else float("nan")
+    # positive tail of the moving samples -> NLOS-like excess (exponential, memoryless:
+    # the mean excess beyond a threshold estimates its mean; the tail fraction, scaled by
+    # P(Exp > thr), estimates how often it occurs)
+    sig_mv = robust_sigma(mv_all) if len(mv_all) >= 10 else float("nan")
+    thr = 3.0 * sig_mv
+    pos = mv_all[mv_all > thr] - thr if len(mv_all) else np.zeros(0)
+    neg_frac = float(np.mean(mv_all < -thr)) if len(mv_all) else float("nan")
+    pos_frac = float(len(pos) / len(mv_all)) if len(mv_all) else float("nan")
+    if len(pos) >= 5:
+        nlos_mean = float(np.mean(pos))
+        nlos_prob = float(min(1.0, pos_frac / np.exp(-thr / nlos_mean)))
+    else:
+        nlos_mean, nlos_prob = float("nan"), 0.0
     fitted = {
         "tof_bias_m": round(float(np.median(biases_a)), 3),
         "tof_sigma_m": round(robust_sigma(mv_all), 3) if len(mv_all) >= 10 else None,
         "tof_sigma_static_m": round(robust_sigma(st_all), 3) if len(st_all) >= 10 else None,
         "node_bias_sigma_m": round(float(np.std(biases_a, ddof=1) / np.sqrt(2)), 3) if len(biases_a) > 1 else None,
+        "nlos_prob": round(nlos_prob, 3),
+        "nlos_bias_mean_m": round(nlos_mean, 3) if np.isfinite(nlos_mean) else None,
+        "tail_moving": {"threshold_m": thr, "positive_fraction": pos_frac, "negative_fraction": neg_frac,
+                        "std_m": float(np.std(mv_all)) if len(mv_all) else None,
+                        "abs_percentiles_50_90_99_m": [float(v) for v in np.percentile(np.abs(mv_all), [50, 90, 99])]
+                        if len(mv_all) else None},
         "outlier_prob": outlier_rate if n_out else 0.0,
         "outlier_prob_95_upper_bound": ((n_out + 3) / n_tot) if n_tot else None,
         # what a single constant bias + white noise would need to match all pairs at once

@@ -28,5 +28,7 @@ def test_fit_reproduces_defaults_and_node_map():
     assert f["tof_bias_m"] == pytest.approx(p.tof_bias_m, abs=5e-4)
     assert f["tof_sigma_m"] == pytest.approx(p.tof_sigma_m, abs=5e-4)
     assert f["node_bias_sigma_m"] == pytest.approx(p.node_bias_sigma_m, abs=5e-4)
+    assert f["nlos_prob"] == pytest.approx(p.nlos_prob, abs=5e-4)
+    assert f["nlos_bias_mean_m"] == pytest.approx(p.nlos_bias_mean_m, abs=5e-4)
     assert p.outlier_prob <= f["outlier_prob_95_upper_bound"]
     assert 0.15 < min(q["bias_m"] for q in res["pairs"]) and max(q["bias_m"] for q in res["pairs"]) < 0.5

@@ -100,6 +100,20 @@ def test_defaults_are_the_fitted_values():
     p = RadioParams()
     # fitted by benchmarks/fit_radio_to_tiers.py (see tests/radio/test_fit_tiers.py for the re-fit)
     assert (p.tof_bias_m, p.tof_sigma_m, p.node_bias_sigma_m) == (0.377, 0.057, 0.054)
+    assert (p.nlos_prob, p.nlos_bias_mean_m) == (0.148, 0.197)
+
+
+def test_default_model_reproduces_the_recorded_moving_error_tail():
+    # recorded (benchmarks/fit_radio_to_tiers.py, moving samples about each pair's bias):
+    # std 0.116 m, 6.2 % above +3 robust sigma (0.171 m), 0.9 % below -0.171 m
+    rng = np.random.default_rng(8)
+    p = RadioParams().with_(outlier_prob=0.0, tof_bias_m=0.0)
+    n = 100_000
+    e = simulate_tof(np.zeros((n, 3)), np.tile([4.0, 0, 0], (n, 1)), rng, p) - 4.0
+    e = e - np.median(e)
+    assert 0.10 < np.std(e) < 0.13
+    assert 0.04 < np.mean(e > 0.171) < 0.08
+    assert np.mean(e < -0.171) < 0.02
     assert p.tdoa_sigma_m == 0.05
 
 

@@ -64,11 +64,12 @@ class RadioParams:
     #: spread of a per-node constant bias (antenna delay), metres; 0 disables.
     #: Used by :func:`draw_node_biases`. Fitted: std of the pair biases / sqrt(2).
     node_bias_sigma_m: float = 0.054
-    #: probability that a range is non-line-of-sight (extra positive delay).
-    #: The recording is an open lab (LOS): 0 by default; raise it to study NLOS.
-    nlos_prob: float = 0.0
-    #: mean of the exponential excess length of an NLOS range, metres.
-    nlos_bias_mean_m: float = 0.5
+    #: probability that a range carries an extra positive delay (NLOS / body
+    #: shadowing). Fitted to the one-sided positive tail of the moving samples
+    #: (6 % beyond 3 sigma above, < 1 % below): 0.148.
+    nlos_prob: float = 0.148
+    #: mean of the exponential excess length of such a range, metres. Fitted: 0.197.
+    nlos_bias_mean_m: float = 0.197
     #: probability of a gross outlier on a range. None seen in the recording
     #: (95 % upper bound 3/868 = 0.0035); 0.001 keeps the rare outlier in play.
     outlier_prob: float = 0.001
