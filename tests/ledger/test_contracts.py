@@ -265,3 +265,16 @@ def test_property_roleallocation_rejects_cleanly(ids, fn, args):
     except ContractError as exc:
         assert str(exc).startswith(fn + ":") or "JSON" in str(exc)
         assert h.snapshot() == before
+
+
+@settings(max_examples=200, deadline=None)
+@given(rec=st.fixed_dictionaries({
+    "msp": st.text(min_size=1, max_size=12), "node": st.integers(1, 10**6),
+    "quality_ppm": st.integers(0, 10**6), "source": st.sampled_from(["uwb", "reference"]),
+    "t_ms": st.integers(0, 10**15 - 1), "tick": st.integers(0, 10**15 - 1), "tx_id": st.text(max_size=70),
+    "tx_ts": st.lists(st.integers(0, 2**40), min_size=2, max_size=2),
+    "x_mm": st.integers(-10**8, 10**8), "y_mm": st.integers(-10**8, 10**8), "z_mm": st.integers(-10**8, 10**8)}))
+def test_record_encoder_equals_canonical_json(rec):
+    from uwbledger.ledger.contracts.pathtracking import encode_record
+
+    assert encode_record(rec) == canonical_json(rec)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import os
 import json
 import shutil
 import sqlite3
@@ -249,3 +250,20 @@ def test_verify_detects_raw_byte_flip_in_file(ledger_copy):
     (ledger_copy / "ledger.sqlite").write_bytes(_flip(raw, i + 3))
     rep = verify_ledger(ledger_copy)
     assert not rep.ok and rep.first_bad_block is not None and rep.first_bad_block >= 3, rep.summary()
+
+
+def test_non_deterministic_chaincode_is_refused(ledger_copy):
+    class Flaky:
+        name = "roleallocation"
+
+        def invoke(self, stub, function, args):
+            stub.put_state("x", os.urandom(8))
+            return b"ok"
+
+    with EmbeddedLedger(ledger_copy) as led:
+        led.contracts["roleallocation"] = Flaky()
+        c = led.gateway("Org1/client").get_network().get_contract("roleallocation")
+        h0 = led.height
+        with pytest.raises(EndorseError, match="endorsements differ between peers"):
+            c.submit_transaction("Anything")
+        assert led.height == h0

@@ -94,6 +94,23 @@ def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
     return dict(_decode_nodes(bytes(raw)))
 
 
+def encode_record(rec: dict[str, Any]) -> bytes:
+    """``canonical_json(rec)`` for a position record, formatted directly.
+
+    The record layout is fixed (sorted keys; integers; strings escaped by
+    ``json.dumps``), so formatting it directly gives byte-identical output at a
+    fraction of the cost of the generic encoder, on the hot path that every
+    endorsing peer runs for every node of every tick. ``tests/ledger`` checks
+    equality with :func:`canonical_json` on generated records.
+    """
+    dumps = json.dumps
+    s, ns = rec["tx_ts"]
+    return (f'{{"msp":{dumps(rec["msp"])},"node":{rec["node"]:d},"quality_ppm":{rec["quality_ppm"]:d},'
+            f'"source":{dumps(rec["source"])},"t_ms":{rec["t_ms"]:d},"tick":{rec["tick"]:d},'
+            f'"tx_id":{dumps(rec["tx_id"])},"tx_ts":[{s:d},{ns:d}],"x_mm":{rec["x_mm"]:d},'
+            f'"y_mm":{rec["y_mm"]:d},"z_mm":{rec["z_mm"]:d}}}').encode("ascii")
+
+
 class PathTrackingContract:
     """Positions of the nodes per tick, and which organisation owns each node."""
 
@@ -193,7 +210,7 @@ class PathTrackingContract:
             rec["msp"] = msp
             rec["tx_id"] = tx_id
             rec["tx_ts"] = ts
-            value = canonical_json(rec)
+            value = encode_record(rec)
             stub.put_state(pos_key(source, node, t_ms), value)
             stub.put_state(latest_key(source, node), value)
         return canonical_json({"tick": tick, "t_ms": t_ms, "source": source, "nodes": sorted(seen)})

@@ -239,7 +239,7 @@ class EmbeddedLedger:
             prop_hash = B.sha256_hex(pb)
             responses: list[bytes] = []
             endorsements: list[dict[str, str]] = []
-            rwset = None
+            rwset: Any = None
             resp: dict[str, Any] = {}
             result = b""
             for org in self._endorsers(creator.msp_id):
@@ -248,21 +248,23 @@ class EmbeddedLedger:
                                          "signature": B.b64(self._peers[org.msp_id].sign(responses[0]))})
                     continue
                 try:
-                    result, rw = simulate(self.store, self.contracts, chaincode, function, args, creator,
-                                          tx_id, ts, self.config.channel)
+                    out, rw = simulate(self.store, self.contracts, chaincode, function, args, creator,
+                                       tx_id, ts, self.config.channel)
                 except ContractError as exc:
                     raise EndorseError(str(exc), transaction_id=tx_id,
                                        details=[f"{org.peer_label}: chaincode response 500"]) from None
-                resp = {"proposal_hash": prop_hash, "chaincode": chaincode, "status": 200,
-                        "payload": B.b64(result), "rwset": rw.to_json()}
-                rb = canonical_json(resp)
-                if responses and rb != responses[0]:
+                if rwset is None:
+                    result, rwset = out, rw
+                    resp = {"proposal_hash": prop_hash, "chaincode": chaincode, "status": 200,
+                            "payload": B.b64(result), "rwset": rw.to_json()}
+                    responses.append(canonical_json(resp))
+                elif out != result or rw != rwset:
+                    # The response bytes are a pure function of (result, rwset): equal
+                    # structures serialise identically, unequal ones must be refused.
                     raise EndorseError("endorsements differ between peers (non-deterministic chaincode)",
                                        transaction_id=tx_id, details=[org.peer_label])
-                responses.append(rb)
-                rwset = rw
                 endorsements.append({"msp_id": org.msp_id, "peer": org.peer_label,
-                                     "signature": B.b64(self._peers[org.msp_id].sign(rb))})
+                                     "signature": B.b64(self._peers[org.msp_id].sign(responses[0]))})
             assert rwset is not None
             parts = B.TxParts(tx_id, pb, sig, prop, responses[0], resp, endorsements, rwset)
             return parts, result
