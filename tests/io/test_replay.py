@@ -170,3 +170,23 @@ def test_replay_feeds_live_view_every_tick(tmp_path: Path, recording: Recording)
                      on_tick=lambda res: (seen.append(res.tick), cb(res, None)))
         assert view.ticks == out.summary["ticks"] == len(seen)
     assert seen == list(range(len(seen)))
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_scalar = st.one_of(st.none(), st.booleans(), st.integers(-3, 12), st.floats(allow_nan=True), st.text(max_size=8))
+_node = st.dictionaries(st.sampled_from(["id", "body", "fixed", "owner", "height_m"]), _scalar, max_size=5)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_node, max_size=9), st.dictionaries(st.sampled_from(["k", "always_active", "hysteresis"]),
+                                                    st.one_of(_scalar, st.lists(st.integers(0, 9), max_size=4))),
+       st.dictionaries(st.sampled_from(["mocap_lag_s", "max_range_age_s", "range_topic"]), _scalar))
+def test_mapping_validation_only_raises_mapping_error(nodes, roles, recording) -> None:
+    try:
+        mp = parse_mapping({"nodes": nodes, "roles": roles, "recording": recording})
+    except MappingError:
+        return
+    assert len(mp.nodes) >= 3 and all(n.body is not None or n.fixed for n in mp.nodes)
+    assert all(math.isfinite(n.height_m) for n in mp.nodes)

@@ -108,38 +108,75 @@ class Mapping:
         return {n.id: n.body for n in self.nodes if n.body is not None}
 
 
+def _table(data: dict[str, Any], key: str) -> dict[str, Any]:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise MappingError(f"[{key}] must be a table, got {type(v).__name__}")
+    return v
+
+
+def _int(v: Any, where: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MappingError(f"{where} must be an integer, got {v!r}")
+    return v
+
+
+def _num(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise MappingError(f"{where} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _bool(v: Any, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise MappingError(f"{where} must be true or false, got {v!r}")
+    return v
+
+
+def _str(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not v:
+        raise MappingError(f"{where} must be a non-empty string, got {v!r}")
+    return v
+
+
 def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
-    """Validate a mapping dictionary (as read from TOML)."""
-    rec = data.get("recording", {})
-    roles = data.get("roles", {})
-    est = data.get("estimation", {})
-    orgs = tuple(str(o["name"]) for o in data.get("orgs", [])) or ("Org1",)
+    """Validate a mapping dictionary (as read from TOML); raises :class:`MappingError` naming the field."""
+    if not isinstance(data, dict):
+        raise MappingError("a mapping must be a TOML table")
+    rec = _table(data, "recording")
+    roles = _table(data, "roles")
+    est = _table(data, "estimation")
+    rates = _table(data, "rates")
+    org_list = data.get("orgs", [])
+    if not isinstance(org_list, list) or not all(isinstance(o, dict) for o in org_list):
+        raise MappingError("[[orgs]] must be a list of tables with a 'name'")
+    orgs = tuple(_str(o.get("name"), f"orgs[{i}].name") for i, o in enumerate(org_list)) or ("Org1",)
+    node_list = data.get("nodes", [])
+    if not isinstance(node_list, list) or not all(isinstance(nd, dict) for nd in node_list):
+        raise MappingError("[[nodes]] must be a list of tables")
     nodes = []
     seen: set[int] = set()
     bodies: set[str] = set()
-    for k, nd in enumerate(data.get("nodes", [])):
+    for k, nd in enumerate(node_list):
         where = f"nodes[{k}]"
         if "id" not in nd:
             raise MappingError(f"{where}: missing 'id'")
-        nid = int(nd["id"])
+        nid = _int(nd["id"], f"{where}.id")
         if nid < 1 or nid in seen:
             raise MappingError(f"{where}: node id {nid} is duplicated or not positive")
         seen.add(nid)
-        body = nd.get("body")
-        fixed = bool(nd.get("fixed", body is None))
+        body = None if nd.get("body") is None else _str(nd["body"], f"{where}.body")
+        fixed = _bool(nd.get("fixed", body is None), f"{where}.fixed")
         if body is not None:
-            body = str(body)
             if body in bodies:
                 raise MappingError(f"{where}: body {body!r} is mapped to two nodes")
             bodies.add(body)
         if body is None and not fixed:
             raise MappingError(f"{where}: node {nid} has no mocap body, so it must be fixed (located from ranges)")
-        owner = str(nd.get("owner", orgs[0]))
+        owner = _str(nd.get("owner", orgs[0]), f"{where}.owner")
         if owner not in orgs:
             raise MappingError(f"{where}: owner {owner!r} is not one of the orgs {list(orgs)}")
-        h = float(nd.get("height_m", 0.0))
-        if not math.isfinite(h):
-            raise MappingError(f"{where}: height_m must be finite")
+        h = _num(nd.get("height_m", 0.0), f"{where}.height_m")
         nodes.append(NodeMap(nid, owner, body, fixed, h))
     if len(nodes) < 3:
         raise MappingError("nodes: need at least 3 nodes")
@@ -147,47 +184,65 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
     if not any(n.body for n in nodes):
         raise MappingError("nodes: no node carries a mocap body; errors could not be measured")
     ids = [n.id for n in nodes]
-    always = tuple(int(a) for a in roles.get("always_active", ids[:2]))
+    always_raw = roles.get("always_active", ids[:2])
+    if not isinstance(always_raw, list):
+        raise MappingError(f"roles.always_active must be a list of node ids, got {always_raw!r}")
+    always = tuple(_int(a, "roles.always_active[]") for a in always_raw)
     for a in always:
         if a not in seen:
             raise MappingError(f"roles.always_active: node {a} is not in nodes")
-    k = int(roles.get("k", 4))
+    if len(set(always)) != len(always):
+        raise MappingError(f"roles.always_active has duplicates: {list(always)}")
+    k = _int(roles.get("k", 4), "roles.k")
     if not (max(len(always), 3) <= k <= len(nodes)):
         raise MappingError(f"roles.k = {k} must be between max(3, len(always_active)) and the number of nodes {len(nodes)}")
-    loop_hz = float(data.get("rates", {}).get("loop_hz", 5.0))
-    age = float(rec.get("max_range_age_s", 0.3))
+    from uwbledger.roles import COSTS, SOLVERS
+
+    cost = _str(roles.get("cost", "tiers-triangles"), "roles.cost")
+    if cost not in COSTS:
+        raise MappingError(f"roles.cost {cost!r} is not one of {sorted(COSTS)}")
+    solver = _str(roles.get("solver", "exhaustive"), "roles.solver")
+    if solver not in SOLVERS:
+        raise MappingError(f"roles.solver {solver!r} is not one of {list(SOLVERS)}")
+    hyst = _num(roles.get("hysteresis", 0.05), "roles.hysteresis")
+    if not 0 <= hyst < 1:
+        raise MappingError(f"roles.hysteresis must be in [0, 1), got {hyst}")
+    loop_hz = _num(rates.get("loop_hz", 5.0), "rates.loop_hz")
+    age = _num(rec.get("max_range_age_s", 0.3), "recording.max_range_age_s")
+    for name, v in (("rates.loop_hz", loop_hz), ("recording.max_range_age_s", age)):
+        if v <= 0:
+            raise MappingError(f"{name} must be positive, got {v!r}")
     lag_raw = rec.get("mocap_lag_s", 0.0)
     if lag_raw == "estimate":
         lag = None
     else:
-        try:
-            lag = float(lag_raw)
-        except (TypeError, ValueError):
-            raise MappingError(f"recording.mocap_lag_s must be a number (seconds) or \"estimate\", got {lag_raw!r}") from None
+        if isinstance(lag_raw, bool) or not isinstance(lag_raw, (int, float)):
+            raise MappingError(f"recording.mocap_lag_s must be a number (seconds) or \"estimate\", got {lag_raw!r}")
+        lag = float(lag_raw)
         if not (math.isfinite(lag) and abs(lag) <= 2.0):
             raise MappingError(f"recording.mocap_lag_s must be finite and within +-2 s, got {lag_raw!r}")
     bias_raw = est.get("range_bias_m", 0.0)
     bias_auto = bias_raw == "mocap"
+    if not bias_auto and (isinstance(bias_raw, bool) or not isinstance(bias_raw, (int, float))
+                          or not math.isfinite(bias_raw)):
+        raise MappingError(f"estimation.range_bias_m must be a finite number (metres) or \"mocap\", got {bias_raw!r}")
+    bias = 0.0 if bias_auto else float(bias_raw)
+    time_source = rec.get("time_source", "header")
+    if time_source not in ("header", "receive"):
+        raise MappingError(f"recording.time_source must be 'header' or 'receive', got {time_source!r}")
+    pats = {}
+    for k1, k2 in (("range_topic", "ranges"), ("mocap_topic", "mocap")):
+        if k1 in rec:
+            pats[k2] = _str(rec[k1], f"recording.{k1}")
     try:
-        bias = 0.0 if bias_auto else float(bias_raw)
-    except (TypeError, ValueError):
-        raise MappingError(f"estimation.range_bias_m must be a number (metres) or \"mocap\", got {bias_raw!r}") from None
-    for name, v, lo in (("rates.loop_hz", loop_hz, 0.0), ("recording.max_range_age_s", age, 0.0)):
-        if not (math.isfinite(v) and v > lo):
-            raise MappingError(f"{name} must be a positive number, got {v!r}")
-    if not math.isfinite(bias):
-        raise MappingError("estimation.range_bias_m must be finite")
-    try:
-        topics = TopicPatterns(**{k2: rec[k1] for k1, k2 in (("range_topic", "ranges"), ("mocap_topic", "mocap"))
-                                  if k1 in rec})
+        topics = TopicPatterns(**pats)
     except BagError as exc:
         raise MappingError(f"recording: {exc}") from exc
     return Mapping(
         name=str(data.get("name", Path(source).stem if source else "replay")),
         description=str(data.get("description", "")), nodes=tuple(nodes), orgs=orgs, topics=topics,
-        time_source=str(rec.get("time_source", "header")), max_range_age_s=age, loop_hz=loop_hz, k=k,
-        always_active=always, cost=str(roles.get("cost", "tiers-triangles")),
-        solver=str(roles.get("solver", "exhaustive")), hysteresis=float(roles.get("hysteresis", 0.05)),
+        time_source=time_source, max_range_age_s=age, loop_hz=loop_hz, k=k,
+        always_active=always, cost=cost, solver=solver, hysteresis=hyst,
         range_bias_m=bias, range_bias_note=str(est.get("range_bias_note", "")), range_bias_from_mocap=bias_auto,
         mocap_lag_s=lag, source=source,
     )
