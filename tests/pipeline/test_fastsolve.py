@@ -65,7 +65,10 @@ def test_tdoa_batch_agrees_with_tdoa_locate_and_handles_missing():
     dist = np.linalg.norm(X[:, None, :] - A[None, :, :2], axis=-1)
     D = dist[:, pairs[:, 1]] - dist[:, pairs[:, 0]] + rng.normal(0, 0.03, (2, len(pairs)))
     D[1, 2] = np.nan
+    r = tdoa_batch(A, pairs, D, X, np.zeros(2), loss="soft_l1")
+    assert r.ok.all()  # a missing difference does not invalidate the fix
     r = tdoa_batch(A, pairs, D, X, np.zeros(2))
+    assert r.ok.all()
     for q in range(2):
         m = np.isfinite(D[q])
         e = tdoa_locate(A, pairs[m], D[q, m], np.append(X[q], 0.0), dim=2)

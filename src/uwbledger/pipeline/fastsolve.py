@@ -80,20 +80,25 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     def wcost(r: np.ndarray, w: np.ndarray) -> np.ndarray:
         return (w * r * r).sum(-1)
 
+    def normal(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        wJ = J * w[..., None]
+        return np.matmul(wJ.transpose(0, 2, 1), J), (wJ * r[..., None]).sum(axis=1)
+
     r, J = resid(x)
     converged = np.zeros(L, bool)
+    eye = np.eye(2)[None]
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale) * mask
-        H = np.einsum("lp,lpa,lpb->lab", w, J, J)
-        g = np.einsum("lp,lpa,lp->la", w, J, r)
-        Hd = H + lam[:, None, None] * np.eye(2)[None] * (np.trace(H, axis1=1, axis2=2)[:, None, None] / 2 + 1e-12)
+        H, g = normal(r, J, w)
+        Hd = H + (lam * (0.5 * (H[:, 0, 0] + H[:, 1, 1]) + 1e-12))[:, None, None] * eye
         det = Hd[:, 0, 0] * Hd[:, 1, 1] - Hd[:, 0, 1] * Hd[:, 1, 0]
         det = np.where(np.abs(det) > 1e-18, det, np.inf)
-        dx = -np.stack([Hd[:, 1, 1] * g[:, 0] - Hd[:, 0, 1] * g[:, 1],
-                        -Hd[:, 1, 0] * g[:, 0] + Hd[:, 0, 0] * g[:, 1]], axis=1) / det[:, None]
+        dx = np.empty_like(g)
+        dx[:, 0] = -(Hd[:, 1, 1] * g[:, 0] - Hd[:, 0, 1] * g[:, 1]) / det
+        dx[:, 1] = -(Hd[:, 0, 0] * g[:, 1] - Hd[:, 1, 0] * g[:, 0]) / det
         xn = x + dx
         rn, Jn = resid(xn)
-        better = wcost(rn, w) <= wcost(r, w)
+        better = (w * rn * rn).sum(-1) <= (w * r * r).sum(-1)
         x = np.where(better[:, None], xn, x)
         r = np.where(better[:, None], rn, r)
         J = np.where(better[:, None, None], Jn, J)
@@ -102,7 +107,7 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         if converged.all():
             break
     w = irls_weights(r, loss, f_scale) * mask
-    H = np.einsum("lp,lpa,lpb->lab", w, J, J)
+    H, _ = normal(r, J, w)
     det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] ** 2
     tr = H[:, 0, 0] + H[:, 1, 1]
     wellcond = det > 1e-8 * np.maximum(tr, 1e-300) ** 2
@@ -110,12 +115,14 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     safe = np.where(wellcond, det, 1.0)
     inv[:, 0, 0], inv[:, 1, 1] = H[:, 1, 1] / safe, H[:, 0, 0] / safe
     inv[:, 0, 1] = inv[:, 1, 0] = -H[:, 0, 1] / safe
-    cnt = np.maximum(mask.sum(-1), 1)
-    rms = np.sqrt((r * r).sum(-1) / cnt)
-    ok = converged & wellcond & (mask.sum(-1) >= 2) & np.all(np.isfinite(x), axis=1)
-    # a residual far above the noise (robust losses: of the median) means a wrong basin or bad data
-    med = np.median(np.where(mask, np.abs(r), np.nan), axis=1) if mask.any() else np.zeros(L)
-    ok &= np.nan_to_num(med, nan=np.inf) <= max_rms_sigma * sigma_m
+    cnt = mask.sum(-1)
+    rms = np.sqrt((r * r).sum(-1) / np.maximum(cnt, 1))
+    ok = converged & wellcond & (cnt >= 2) & np.all(np.isfinite(x), axis=1)
+    # a residual far above the noise (robust losses: the median one) means a wrong basin or bad data
+    srt = np.sort(np.where(mask, np.abs(r), np.inf), axis=1)
+    mid = np.maximum(cnt - 1, 0) // 2
+    med = np.where(cnt > 0, srt[np.arange(L), mid], np.inf)
+    ok &= med <= max_rms_sigma * sigma_m
     if loss == "linear":
         ok &= rms <= max_rms_sigma * sigma_m
     cov = sigma_m ** 2 * inv
