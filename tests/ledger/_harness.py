@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
+from dataclasses import dataclass
 from typing import Sequence
+
+import numpy as np
 
 from uwbledger.ledger.api import CHANNEL, Creator
 from uwbledger.ledger.contracts import all_contracts
@@ -42,3 +46,29 @@ class Harness:
 
     def snapshot(self) -> dict:
         return {k: v for k, v in self.state.values.items()}
+
+
+# Kept for tests/ledger/fabric (they import it); the ledger tests use the real uwbledger.roles.
+@dataclass(frozen=True)
+class _Alloc:
+    active: tuple[int, ...]
+    passive: tuple[int, ...]
+    cost: float
+
+
+def standin_allocate(positions, k, *, cost="tiers-triangles", always_active=(), solver="exhaustive",
+                     previous=None, hysteresis=0.0):
+    """Exhaustive stand-in: minimise the squared distance of passive nodes to the active centroid."""
+    p = np.asarray(positions, dtype=float)
+    n = len(p)
+    fixed = sorted(always_active)
+    free = [i for i in range(n) if i not in fixed]
+    best = None
+    for combo in itertools.combinations(free, k - len(fixed)):
+        act = sorted(fixed + list(combo))
+        pas = [i for i in range(n) if i not in act]
+        c = float(((p[pas] - p[act].mean(axis=0)) ** 2).sum())
+        if best is None or c < best[0] - 1e-12:
+            best = (c, act, pas)
+    assert best is not None
+    return _Alloc(tuple(best[1]), tuple(best[2]), best[0])
