@@ -365,7 +365,8 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     """Replay ``bag`` with ``mapping``; write ``summary.json``, CSVs and ``report.html`` into ``out_dir``.
 
     ``variants``: "improved" (median of the tick's ranges, configured bias,
-    soft-L1, hysteresis) and/or "paper" (latest range, no bias, plain LS).
+    soft-L1, hysteresis), "paper" (latest range, no bias, plain LS) and/or
+    "improved-crlb" (improved with the ``tdoa-crlb`` allocation cost), primary first.
     ``ledger``: "none", or "embedded"/"fabric" to record positions/roles as ``run`` does.
     ``recording``: an already read :class:`~uwbledger.io.bags.Recording` of ``bag`` (absolute
     stamps, as :func:`~uwbledger.io.bags.read_bag` returns it) to skip reading the file again.
@@ -421,22 +422,31 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
                   for nd in mapping.nodes],
     }
     scenario = parse_scenario(scen_dict, source=mapping.source)
+    from dataclasses import replace as _dc_replace
+
+    improved = EstimatorConfig(
+        name="improved", description=(
+            f"improved: range bias {mapping.range_bias_m:.3f} m subtracted "
+            f"({mapping.range_bias_note or 'from the mapping'}), median of the tick's ranges per pair, soft-L1 "
+            f"robust least squares, allocation {mapping.cost!r} with hysteresis {mapping.hysteresis:g}"),
+        aggregate="median", range_bias_m=mapping.range_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
+        cost=mapping.cost, solver=mapping.solver, hysteresis=mapping.hysteresis)
+    makers = {
+        "improved": lambda: improved,
+        "paper": lambda: EstimatorConfig(
+            name="paper", description="plain (as in the paper): latest range of each pair, no bias "
+            "calibration, linear least squares, no hysteresis", cost=mapping.cost, solver=mapping.solver),
+        # as 'run': the improved chain with the uncertainty-aware allocation cost
+        "improved-crlb": lambda: _dc_replace(improved, name="improved-crlb", cost="tdoa-crlb",
+                                             description=improved.description.replace(
+                                                 "improved:", "improved-crlb:").replace(
+                                                 f"allocation {mapping.cost!r}", "allocation 'tdoa-crlb'")),
+    }
     cfgs: list[EstimatorConfig] = []
     for v in variants:
-        if v == "improved":
-            cfgs.append(EstimatorConfig(
-                name="improved", description=(
-                    f"improved: range bias {mapping.range_bias_m:.3f} m subtracted ({mapping.range_bias_note or 'from the mapping'}), "
-                    f"median of the tick's ranges per pair, soft-L1 robust least squares, allocation "
-                    f"{mapping.cost!r} with hysteresis {mapping.hysteresis:g}"),
-                aggregate="median", range_bias_m=mapping.range_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
-                cost=mapping.cost, solver=mapping.solver, hysteresis=mapping.hysteresis))
-        elif v == "paper":
-            cfgs.append(EstimatorConfig(
-                name="paper", description="plain (as in the paper): latest range of each pair, no bias "
-                "calibration, linear least squares, no hysteresis", cost=mapping.cost, solver=mapping.solver))
-        else:
-            raise ValueError(f"unknown variant {v!r}; choose from 'improved', 'paper'")
+        if v not in makers:
+            raise ValueError(f"unknown variant {v!r}; choose from {list(makers)}")
+        cfgs.append(makers[v]())
     if not cfgs or len({c.name for c in cfgs}) != len(cfgs):
         raise ValueError(f"variants must be distinct and non-empty, got {list(variants)}")
 
@@ -580,5 +590,6 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
             f"Overlap: {escape(replay_info['overlap_definition'])}.</p>")
     marker = "<h2>Role agreement"
     html = html.replace(marker, note + marker, 1) if marker in html else html.replace("<body>", "<body>" + note, 1)
+    html = html.replace(" s simulated)", " s of recording replayed)", 1)
     (out_dir / "report.html").write_text(html)
     return ReplayOutcome(out_dir, summary, run, al, mirrored, rec)
