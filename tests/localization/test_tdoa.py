@@ -98,6 +98,23 @@ def test_outside_hull_is_noted_and_worse():
     assert err["in"] < 0.1
 
 
+def test_prior_keeps_outside_listener_from_running_off():
+    A = np.array([[0, 0, 0], [3.4, 0, 0], [3.6, 3.8, 0], [-0.3, 3.5, 0]], float)
+    pairs = _all_pairs(4)
+    rng = np.random.default_rng(4)
+    plain, map_ = [], []
+    for _ in range(150):
+        x = np.array([rng.uniform(4.5, 6.5), rng.uniform(4.5, 6.0), 0.0])
+        d = _diffs(A, pairs, x) + rng.normal(0, 0.05, len(pairs))
+        x0 = x + np.append(rng.normal(0, 0.1, 2), 0.0)
+        plain.append(np.linalg.norm(tdoa_locate(A, pairs, d, x0).position - x))
+        map_.append(np.linalg.norm(tdoa_locate(A, pairs, d, x0, prior_sigma_m=0.3).position - x))
+    # measured with this seed: 0.17 m vs 0.30 m
+    assert np.sqrt(np.mean(np.square(map_))) < 0.7 * np.sqrt(np.mean(np.square(plain)))
+    with pytest.raises(ValueError, match="prior_sigma_m"):
+        tdoa_locate(A, pairs, _diffs(A, pairs, x), x0, prior_sigma_m=0.0)
+
+
 def test_grid_search_baseline_agrees_with_ls_noise_free():
     rng = np.random.default_rng(5)
     checked = 0

@@ -2,7 +2,9 @@
 
 Layouts like the paper's: node 1 at the origin, node 2 at (3.4, 0), two more
 active nodes at random in the 5 m x 4 m arena (k = 4 active), listeners at
-random inside or outside the active nodes' convex hull. Measurements come from
+random inside or outside the active nodes' convex hull. The listener's
+``x0`` (the previous tick's estimate) is the truth plus 10 cm noise per axis;
+``tdoa_ls_prior_*`` also use it as a 0.3 m Gaussian prior (MAP). Measurements come from
 :mod:`uwbledger.radio` with its default (fitted) parameters, including the
 per-node biases; the ToF solvers subtract the calibrated constant bias.
 
@@ -133,6 +135,8 @@ def run(n: int = 200, seed: int = 1, grid_step: float = 0.05, params: RadioParam
             x0 = xl + np.append(rng.normal(0, 0.1, 2), 0.0)  # the previous tick's estimate
             est, dt = _timed(lambda: tdoa_locate(A, pairs, d, x0, sigma_m=p.tdoa_sigma_m))
             rec(f"tdoa_ls_{where}", est, dt, xl)
+            est, dt = _timed(lambda: tdoa_locate(A, pairs, d, x0, sigma_m=p.tdoa_sigma_m, prior_sigma_m=0.3))
+            rec(f"tdoa_ls_prior_{where}", est, dt, xl)
             est, dt = _timed(lambda: tdoa_grid_search(A, pairs, d, step=grid_step, margin_m=2.5,
                                                       sigma_m=p.tdoa_sigma_m))
             rec(f"tdoa_grid_{where}", est, dt, xl)
@@ -141,6 +145,7 @@ def run(n: int = 200, seed: int = 1, grid_step: float = 0.05, params: RadioParam
         "tdoa_grid_over_ls_time_inside": results["tdoa_grid_inside"]["median_us"] / results["tdoa_ls_inside"]["median_us"],
         "tdoa_grid_over_ls_rmse_inside": results["tdoa_grid_inside"]["rmse_m"] / results["tdoa_ls_inside"]["rmse_m"],
         "tdoa_ls_rmse_outside_over_inside": results["tdoa_ls_outside"]["rmse_m"] / results["tdoa_ls_inside"]["rmse_m"],
+        "tdoa_ls_prior_over_ls_rmse_outside": results["tdoa_ls_prior_outside"]["rmse_m"] / results["tdoa_ls_outside"]["rmse_m"],
         "released_two_anchor_over_ls_rmse": results["released_two_anchor_acos"]["rmse_m"] / results["multilaterate_ls"]["rmse_m"],
     }
     return {

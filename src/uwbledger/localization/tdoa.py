@@ -148,7 +148,8 @@ def _closed_form(a: FloatArray, pairs: np.ndarray, d: FloatArray, dim: int, z: f
 
 def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: ArrayLike | None = None, *,
                 dim: int = 2, z: float = 0.0, loss: Loss = "linear", f_scale: float = 0.1,
-                sigma_m: float = 0.05, max_nfev: int = 200) -> Estimate:
+                sigma_m: float = 0.05, prior_sigma_m: float | None = None,
+                max_nfev: int = 200) -> Estimate:
     """Position of a passive listener from TDoA range differences (metres, frame of ``anchors``).
 
     Parameters
@@ -161,6 +162,10 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
     dim: 2 = planar with the listener height ``z`` known; 3 = full 3-D.
     loss, f_scale: robust loss for ``scipy.optimize.least_squares`` (metres).
     sigma_m: TDoA noise used to scale the covariance, metres.
+    prior_sigma_m: if given (metres) with ``x0``, ``x0`` also enters the fit as
+        a Gaussian prior of that standard deviation per axis (a MAP estimate):
+        temporal continuity that keeps a listener outside the anchors' hull,
+        where the hyperbolae are nearly parallel, from running off.
 
     Needs ``dim + 1`` anchors in the pairs, not collinear (2-D) / coplanar
     (3-D), and at least ``dim`` independent differences; else ``ok=False``.
@@ -193,15 +198,29 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
     else:
         dzi2 = dzj2 = np.zeros(P)
     ai2, aj2 = ai[:, :dim], aj[:, :dim]
+    if prior_sigma_m is not None and not (np.isfinite(prior_sigma_m) and prior_sigma_m > 0):
+        raise ValueError(f"prior_sigma_m must be a positive length in metres, got {prior_sigma_m!r}")
+    use_prior = prior_sigma_m is not None and prior is not None
+    w_prior = sigma_m / prior_sigma_m if use_prior else 0.0  # prior rows in TDoA-residual units
+    eye = np.eye(dim)
 
-    def fun(x: FloatArray) -> FloatArray:
+    def fun_tdoa(x: FloatArray) -> FloatArray:
         return (np.sqrt(np.sum((x - aj2) ** 2, axis=1) + dzj2)
                 - np.sqrt(np.sum((x - ai2) ** 2, axis=1) + dzi2) - d)
 
-    def jac(x: FloatArray) -> FloatArray:
+    def jac_tdoa(x: FloatArray) -> FloatArray:
         rj = np.sqrt(np.sum((x - aj2) ** 2, axis=1) + dzj2)
         ri = np.sqrt(np.sum((x - ai2) ** 2, axis=1) + dzi2)
         return (x - aj2) / np.maximum(rj, 1e-12)[:, None] - (x - ai2) / np.maximum(ri, 1e-12)[:, None]
+
+    if use_prior:
+        def fun(x: FloatArray) -> FloatArray:
+            return np.concatenate([fun_tdoa(x), w_prior * (x - prior[:dim])])
+
+        def jac(x: FloatArray) -> FloatArray:
+            return np.vstack([jac_tdoa(x), w_prior * eye])
+    else:
+        fun, jac = fun_tdoa, jac_tdoa
 
     cands = _closed_form(a, pr, d, dim, z)
     if prior is not None:
@@ -241,7 +260,7 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
             ok = False
             notes.append("two solutions fit equally well and no prior x0 to choose; returned the lower-cost one")
     x = chosen[1]
-    resid = fun(x)
+    resid = fun_tdoa(x)
     rms = float(np.sqrt(np.mean(resid ** 2)))
     cov, dop, good = cov_from_jacobian(jac(x), sigma_m)
     pos = np.append(x, z) if dim == 2 else x.copy()
