@@ -82,8 +82,8 @@ def _table_one(run: RunData, summary: dict[str, Any]) -> str:
 def _trajectories(run: RunData, planned: dict[int, list[tuple[float, float]]] | None, every: int) -> str:
     xy = run.truth[:, :, :2]
     rob = np.flatnonzero(run.robot_mask)
-    lo = xy[:, rob].reshape(-1, 2).min(axis=0) - 0.3
-    hi = xy[:, rob].reshape(-1, 2).max(axis=0) + 0.3
+    lo = xy.reshape(-1, 2).min(axis=0) - 0.3  # all nodes, fixed ones included
+    hi = xy.reshape(-1, 2).max(axis=0) + 0.3
     sel = np.arange(0, run.ticks, max(every, 1))
     out = []
     for ch in run.chains:
@@ -119,12 +119,15 @@ def _trajectories(run: RunData, planned: dict[int, list[tuple[float, float]]] | 
 
 def _latency(run: RunData) -> str:
     groups: list[tuple[str, np.ndarray]] = []
+    short: list[str] = []
     for ch in run.chains:
         if ch.alloc_latency_s:
             groups.append((f"allocate() in-process ({ch.name})", np.asarray(ch.alloc_latency_s) * 1e3))
+            short.append(f"in-process {ch.name}")
     for label, s in run.latency_s.items():
         if s:
             groups.append((label, np.asarray(s) * 1e3))
+            short.append(label.replace("ledger: ", "").split(" (")[0])
     if not groups:
         return "<p class=bad>No latency samples were collected.</p>"
     allv = np.concatenate([g[1] for g in groups] + [np.array(list(PAPER_LATENCY_MEDIAN_MS.values()))])
@@ -137,7 +140,7 @@ def _latency(run: RunData) -> str:
         ax.hline(med, "#888", label=f"paper {name} median {med:g} ms")
     for x, (label, s) in enumerate(groups, start=1):
         ax.box(x, np.maximum(s, ylo), 0.5, CHAIN_COLORS[(x - 1) % len(CHAIN_COLORS)] + "99")
-    ticks = [(x, "") for x in range(1, len(groups) + 1)]
+    ticks = [(x, f"{x}: {short[x - 1][:22]}") for x in range(1, len(groups) + 1)]
     svg = ax.svg(xticks=ticks)
     # multi-line labels under the boxes
     labels = "".join(f"<li>{x}: {escape(lab)} — median {np.median(s):.3g} ms, p99 {np.percentile(s, 99):.3g} ms, "
