@@ -808,6 +808,13 @@ def _core_yaml(inst: Installation, lay: _Layout, ports: Ports, i: int) -> dict[s
     # one peer per organisation: each pulls blocks from the orderer itself, no election delay
     gossip["useLeaderElection"] = False
     gossip["orgLeader"] = True
+    # Loopback network of 6 peers: gossip faster than the WAN-minded defaults (5 s alive,
+    # 25 s expiry, 25 s reconnect, 4 s state info) so a restarted peer is back in every
+    # gateway's discovery view (and endorses again) within a couple of seconds.
+    gossip.update({
+        "aliveTimeInterval": "1s", "aliveExpirationTimeout": "10s", "reconnectInterval": "2s",
+        "publishStateInfoInterval": "1s", "requestStateInfoInterval": "1s", "membershipTrackerInterval": "1s",
+    })
     p["tls"].update({
         "enabled": True, "clientAuthRequired": False,
         "cert": {"file": str(tls / "server.crt")}, "key": {"file": str(tls / "server.key")},
