@@ -267,3 +267,19 @@ def test_non_deterministic_chaincode_is_refused(ledger_copy):
         with pytest.raises(EndorseError, match="endorsements differ between peers"):
             c.submit_transaction("Anything")
         assert led.height == h0
+
+
+def test_open_ledger_errors(tmp_path, ledger_copy):
+    with pytest.raises(ValueError, match="unknown ledger backend 'sqlite'"):
+        open_ledger("sqlite", tmp_path / "x", SC)
+    with pytest.raises(LedgerError, match="create=False"):
+        open_ledger("embedded", tmp_path / "missing", SC, create=False)
+    from dataclasses import replace
+
+    fewer = replace(SC, orgs=SC.orgs[:5], nodes=tuple(n for n in SC.nodes if n.owner != "Org6"))
+    with pytest.raises(LedgerError, match="differ from the scenario"):
+        open_ledger("embedded", ledger_copy, fewer)
+    with pytest.raises(ValueError, match="endorsement policy must be"):
+        open_ledger("embedded", tmp_path / "p", SC, policy="most")
+    with open_ledger("embedded", ledger_copy, SC) as led:  # the failed open released the lock
+        assert led.backend == "embedded" and "Org6/client" in led.identities

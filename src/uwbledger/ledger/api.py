@@ -206,3 +206,14 @@ class LatencyLog:
 
     def add(self, label: str, seconds: float) -> None:
         self.samples.setdefault(label, []).append(seconds)
+
+
+class LedgerSession(Protocol):
+    """What :func:`uwbledger.ledger.open_ledger` returns, for either backend."""
+
+    backend: str  #: ``"embedded"`` or ``"fabric"``
+    identities: Sequence[str]  #: labels such as ``"Org1/client"``
+
+    def gateway(self, label: str) -> Gateway: ...
+
+    def close(self) -> None: ...
