@@ -118,3 +118,25 @@ def test_run_cli_writes_mcap(tmp_path: Path) -> None:
             if schema.name == "geometry_msgs/msg/PoseStamped":
                 assert m.header.frame_id == "uwb"
     assert counts == {"geometry_msgs/msg/PoseStamped": 15 * 8 * 2, "uwbledger_msgs/msg/Roles": 15 * 2}
+
+
+def test_realtime_pacer_sleeps_to_the_run_clock(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pacer asks to sleep the run time not yet elapsed (a fake clock; no wall-clock assertion)."""
+    import time as _time
+    from types import SimpleNamespace
+
+    from uwbledger.ros2.hooks import realtime_pacer
+
+    now = [100.0]
+    slept: list[float] = []
+    monkeypatch.setattr(_time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(_time, "sleep", lambda s: slept.append(s))
+    pace = realtime_pacer(2.0)
+    pace(SimpleNamespace(t=0.2), None)  # first tick sets the origin
+    now[0] = 100.05
+    pace(SimpleNamespace(t=0.4), None)  # 0.2 s of run at 2x = 0.1 s wall; 0.05 elapsed
+    now[0] = 100.5
+    pace(SimpleNamespace(t=0.6), None)  # behind schedule: no sleep
+    assert slept == [pytest.approx(0.05)]
+    with pytest.raises(ValueError):
+        realtime_pacer(0.0)

@@ -24,8 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ledger", choices=("embedded", "fabric", "none"), default="embedded",
                         help="ledger backend for positions and roles, as in 'run' (default: embedded; "
                              "'none' runs in-process only)")
-    parser.add_argument("--variants", default="improved,paper,improved-crlb",
-                        help="UWB chains, primary first: improved, paper, improved-crlb (default: all three)")
+    parser.add_argument("--variants", default="improved,paper",
+                        help="UWB chains, primary first: improved, paper, improved-crlb (default: improved,paper as run)")
     parser.add_argument("--mcap", action="store_true", help="also write DIR/run.mcap (ROS 2 messages for Foxglove)")
     parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
     parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",

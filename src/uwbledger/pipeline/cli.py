@@ -36,7 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write DIR/run.mcap (ROS 2 messages for Foxglove; uwbledger.io.mcap_export)")
     parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
                         help="serve a Foxglove WebSocket on 127.0.0.1:PORT (default 8765) with the nodes coloured "
-                             "by role, updated every tick (uwbledger.ros2.foxglove_live)")
+                             "by role, updated every tick (uwbledger.ros2.foxglove_live); the run is paced at "
+                             "--live-speed x real time, i.e. 5 Hz by default")
+    parser.add_argument("--live-speed", type=float, default=1.0, metavar="X",
+                        help="with --live: simulated seconds per wall second (default 1 = real time)")
     parser.add_argument("--ros2", type=int, default=None, metavar="DOMAIN",
                         help="publish positions and roles to ROS 2 over DDS on this domain id, loopback only "
                              "(uwbledger.ros2.bridge; topics /uwbledger/n_<id>/pose|reference, /uwbledger/roles)")
@@ -76,7 +79,11 @@ def main(args: argparse.Namespace) -> int:
 
         view = LiveView(port=args.live)
         print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
-        live_cm = live_pipeline(view, scenario.node_ids)
+        if not args.live_speed > 0:
+            print(f"uwbledger run: --live-speed must be positive, got {args.live_speed}", file=sys.stderr)
+            view.close()
+            return 2
+        live_cm = live_pipeline(view, scenario.node_ids, speed=args.live_speed)
     bridge = None
     if getattr(args, "ros2", None) is not None:  # ROS 2 DDS bridge (ecosystem room)
         from uwbledger.ros2.bridge import Ros2Bridge

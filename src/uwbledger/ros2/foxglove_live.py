@@ -134,11 +134,13 @@ class LiveView:
 
 
 @contextlib.contextmanager
-def live_pipeline(view: LiveView, node_ids: tuple[int, ...]) -> Iterator[Callable[..., None]]:
+def live_pipeline(view: LiveView, node_ids: tuple[int, ...], speed: float | None = None
+                  ) -> Iterator[Callable[..., None]]:
     """Make ``uwbledger.pipeline.run.run_experiment`` report every tick to ``view`` while in the block
-    (see :mod:`uwbledger.ros2.hooks`)."""
-    from uwbledger.ros2.hooks import tick_hook
+    (see :mod:`uwbledger.ros2.hooks`). ``speed``: pace the run at ``speed`` x real time (None: as fast as it computes)."""
+    from uwbledger.ros2.hooks import realtime_pacer, tick_hook
 
     cb = view.on_tick(node_ids)
-    with tick_hook(cb):
+    cbs = [cb] if speed is None else [realtime_pacer(speed), cb]
+    with tick_hook(*cbs):
         yield cb

@@ -35,3 +35,26 @@ def tick_hook(*callbacks: TickCallback) -> Iterator[None]:
         yield
     finally:
         run_mod.Pipeline = base
+
+
+def realtime_pacer(speed: float = 1.0) -> TickCallback:
+    """A tick callback that sleeps so the run's clock (``result.t``, seconds) advances at ``speed`` x wall time.
+
+    A simulated run computes far faster than real time; a live viewer wants
+    the ticks at the loop rate (5 Hz at ``speed=1``).
+    """
+    import time
+
+    if not (speed > 0):
+        raise ValueError(f"speed must be positive, got {speed!r}")
+    state: dict[str, float] = {}
+
+    def cb(result: Any, truth: Any = None) -> None:
+        now = time.monotonic()
+        if not state:
+            state["wall0"], state["t0"] = now, float(result.t)
+            return
+        delay = (float(result.t) - state["t0"]) / speed - (now - state["wall0"])
+        if delay > 0:
+            time.sleep(delay)
+    return cb
