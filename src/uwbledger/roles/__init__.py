@@ -5,10 +5,10 @@
 See docs/roles.md.
 """
 
-from .api import (AUTO_BNB_BUDGET, AUTO_BNB_MAX_N, SOLVERS, Allocation, AllocationError, allocate,
+from .api import (AUTO_BNB_BUDGET, AUTO_BNB_MAX_SETS, SOLVERS, Allocation, AllocationError, allocate,
                        validate)
 from .baseline import baseline_allocate
 from .costs import COSTS, batch_cost, set_cost
 
 __all__ = ["allocate", "Allocation", "AllocationError", "validate", "baseline_allocate", "COSTS", "SOLVERS",
-           "batch_cost", "set_cost", "AUTO_BNB_BUDGET", "AUTO_BNB_MAX_N"]
+           "batch_cost", "set_cost", "AUTO_BNB_BUDGET", "AUTO_BNB_MAX_SETS"]

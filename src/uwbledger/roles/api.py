@@ -27,8 +27,9 @@ SOLVERS: tuple[str, ...] = ("exhaustive", "branch-and-bound", "heuristic", "auto
 #: ``auto`` runs the exhaustive solver when it evaluates at most this many gathered terms
 #: (sets x terms per set; about 10 ms on the reference machine, see docs/roles.md).
 AUTO_EXHAUSTIVE_TERMS = 1_500_000
-#: ``auto`` tries branch and bound (after the heuristic) only up to this many nodes ...
-AUTO_BNB_MAX_N = 60
+#: ``auto`` tries branch and bound (after the heuristic) only up to this many candidate sets
+#: (beyond, it would not finish within the budget on the swarm layouts; docs/roles.md) ...
+AUTO_BNB_MAX_SETS = 100_000
 #: ... and with this work budget (``bnb.WORK_TERMS`` units), about 200 ms (one 5 Hz tick) on the
 #: reference machine. A work count, not a clock: every endorsing peer stops at the same point.
 AUTO_BNB_BUDGET = 60.0
@@ -131,6 +132,8 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
     raises if not proven within :data:`BNB_BUDGET` subproblems), ``"heuristic"``
     (swap-optimal local search) or ``"auto"`` (exact when it fits one 5 Hz tick,
     heuristic beyond; ``solver_used`` says which).
+    ``previous`` also warm-starts the heuristic (the one of ``auto`` too), so with
+    the heuristic the set found may depend on it; it is still swap-optimal.
     ``previous`` / ``hysteresis``: keep ``previous`` unless the best set found is
     cheaper by more than the relative margin ``hysteresis``
     (switch iff ``best < cost(previous) * (1 - hysteresis)`` beyond the tie tolerance).
@@ -164,9 +167,9 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
                     "use solver='heuristic' or 'auto'")
             active, used, optimal, lower_bound = res.active, "branch-and-bound", True, res.cost
         else:
-            h_active, _, _ = heuristic_solve(xy, k, aa, cost)
+            h_active, _, _ = heuristic_solve(xy, k, aa, cost, warm_start=prev)
             active, used, optimal, lower_bound = h_active, "heuristic", False, None
-            if solver == "auto" and n <= AUTO_BNB_MAX_N:
+            if solver == "auto" and n_candidate_sets(n, k, len(aa)) <= AUTO_BNB_MAX_SETS:
                 res = branch_and_bound(xy, k, aa, cost, incumbent=h_active, max_work=AUTO_BNB_BUDGET)
                 if res.finished:
                     active, used, optimal, lower_bound = res.active, "branch-and-bound", True, res.cost

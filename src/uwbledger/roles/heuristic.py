@@ -101,20 +101,38 @@ def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive:
         # centroids of {b} + pair for every b in cand, pair in A: (c, q, 2)
         c2 = (p2[B][:, None, :] + p2[pairs].sum(axis=1)[None, :, :]) / 3.0
         cflat = c2.reshape(-1, 2)
-        # squared distances by one matrix product (coordinates are centred by the caller)
+        q = pairs.shape[0]
+        # distances from every new centroid to the current passive nodes and to the
+        # out-going nodes, |c|^2 - 2 c.p + |p|^2 by one matrix product (coordinates are
+        # centred by the caller); done in cache-sized blocks of rows, ~3x faster than
+        # materialising the whole (c q, n) matrix
         cols = np.concatenate([P, Fa])
-        sqp = (p2[cols] ** 2).sum(axis=1)
-        d2 = (cflat * cflat).sum(axis=1)[:, None] - 2.0 * (cflat @ p2[cols].T) + sqp[None, :]
-        e = np.sqrt(np.maximum(d2, 0.0)).reshape(len(B), pairs.shape[0], len(cols))
         npas = len(P)
-        H = e[:, :, :npas].sum(axis=2)  # (c, q): sum over current passive
-        # correction: remove b itself from the passive set ...
+        pm = np.ascontiguousarray(-2.0 * p2[cols].T)
+        sqp = (p2[cols] ** 2).sum(axis=1)
+        cc = (cflat * cflat).sum(axis=1)
         b_pos = {x: i for i, x in enumerate(passive)}
-        b_in_p = np.asarray([b_pos.get(int(b), -1) for b in B])
-        self_d = np.where(b_in_p[:, None] >= 0, e[np.arange(len(B)), :, np.maximum(b_in_p, 0)], 0.0)
-        # ... and add a (which becomes passive): e[:, :, npas + i] for a = Fa[i]
-        add_a = e[:, :, npas:]  # (c, q, r)
-        term2 = mp @ (H - self_d).T + np.einsum("cqr,rq->rc", add_a, mp)
+        b_col = np.repeat(np.asarray([b_pos.get(int(b), -1) for b in B]), q)  # column of b itself
+        rows = cflat.shape[0]
+        h_flat = np.empty(rows)  # sum over the passive nodes except b itself
+        add_flat = np.empty((rows, len(Fa)))
+        block = max(1, 65536 // max(len(cols), 1))
+        buf = np.empty((min(block, rows), len(cols)))
+        for i in range(0, rows, block):
+            j = min(i + block, rows)
+            b = buf[:j - i]
+            np.matmul(cflat[i:j], pm, out=b)
+            b += cc[i:j, None]
+            b += sqp
+            np.maximum(b, 0.0, out=b)
+            np.sqrt(b, out=b)
+            own = b_col[i:j]
+            self_d = np.where(own >= 0, b[np.arange(j - i), np.maximum(own, 0)], 0.0)
+            h_flat[i:j] = b[:, :npas].sum(axis=1) - self_d
+            add_flat[i:j] = b[:, npas:]
+        H = h_flat.reshape(len(B), q)
+        add_a = add_flat.reshape(len(B), q, len(Fa))  # (c, q, r)
+        term2 = mp @ H.T + np.einsum("cqr,rq->rc", add_a, mp)
         return term1 + term2
     raise ValueError(f"unknown cost {cost!r}")
 
@@ -139,6 +157,10 @@ def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int
     return sorted(chosen)
 
 
+#: up to this many nodes the heuristic runs from two starts (beyond: one, for speed)
+TWO_STARTS_MAX_N = 64
+
+
 def _initial_outer(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
     """Second start: always-active nodes plus the nodes farthest from the centroid of all."""
     d = ((p2 - p2.mean(axis=0)) ** 2).sum(1)
@@ -147,10 +169,20 @@ def _initial_outer(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> li
     return sorted(int(i) for i in order[:k])
 
 
-def heuristic_solve(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str
-                    ) -> tuple[tuple[int, ...], float, int]:
-    """Swap local search from two deterministic starts; the cheaper result (ties: lexicographic)."""
+def heuristic_solve(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
+                    warm_start: tuple[int, ...] | None = None) -> tuple[tuple[int, ...], float, int]:
+    """Swap local search from two deterministic starts; the cheaper result (ties: lexicographic).
+
+    With ``warm_start`` (e.g. the previous tick's active set, which must contain the
+    always-active nodes) the search runs from that set only: between 5 Hz ticks the
+    positions move little, so it converges in one or two neighbourhood scans. The
+    result is swap-optimal either way.
+    """
+    if warm_start is not None:
+        return local_search(p2, k, always_active, cost, start=list(warm_start))
     a1, c1, i1 = local_search(p2, k, always_active, cost)
+    if p2.shape[0] > TWO_STARTS_MAX_N:
+        return a1, c1, i1
     s2 = _initial_outer(p2, k, always_active)
     if list(a1) == s2 or s2 == _initial(p2 - p2.mean(axis=0), k, always_active):
         return a1, c1, i1

@@ -109,5 +109,5 @@ if __name__ == "__main__":  # pragma: no cover - regeneration script
 
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("scenarios")
     write_swarm_scenario(out / "swarm-50.toml", 50, n_orgs=6, seed=50, duration_s=60.0)
-    write_swarm_scenario(out / "swarm-200.toml", 200, n_orgs=10, seed=200, duration_s=60.0)
+    write_swarm_scenario(out / "swarm-200.toml", 200, n_orgs=10, seed=200, duration_s=30.0)
     print(f"wrote {out / 'swarm-50.toml'} and {out / 'swarm-200.toml'}")

@@ -1,0 +1,42 @@
+"""``uwbledger bench roles --json`` prints the rows the issues ask for (figures are not asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from uwbledger.roles.scaling import scaling_rows
+
+
+def test_bench_roles_json_quick():
+    proc = subprocess.run([sys.executable, "-m", "uwbledger.cli", "bench", "roles", "--json", "--quick"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads(proc.stdout)
+    assert isinstance(rows, list) and rows
+    for r in rows:
+        assert {"n", "k", "impl", "median_us", "cost", "gap"} <= set(r)
+        assert r["median_us"] > 0
+    paper = {(r["n"], r["k"], r["impl"]) for r in rows if "setting" in r}
+    assert paper == {(6, 4, "baseline"), (6, 4, "exhaustive"), (8, 4, "baseline"), (8, 4, "exhaustive")}
+    # baseline and vectorised found the same optimum
+    for n in (6, 8):
+        costs = [r["cost"] for r in rows if "setting" in r and r["n"] == n]
+        assert abs(costs[0] - costs[1]) <= 1e-9 * costs[0]
+    scale = [r for r in rows if "setting" not in r]
+    assert {r["n"] for r in scale} == {8, 16}
+    for r in scale:
+        assert r["gap_to"] == "optimum" and r["gap"] is not None and r["gap"] >= -1e-9
+
+
+def test_scaling_rows_rates():
+    rows = scaling_rows([8, 50, 200], 200.0, 25.0)
+    assert [r["k"] for r in rows] == [8, 8, 8]
+    r8, r50, r200 = rows
+    assert abs(r8["all_active_hz"] - 2 * 200.0 / (8 * 7)) < 1e-12
+    assert abs(r50["active_hz"] - 2 * 200.0 / (8 * 7)) < 1e-12
+    # role allocation keeps every node's rate constant in n; all-active falls as 1 / n^2
+    assert r50["min_rate_allocated_hz"] == r200["min_rate_allocated_hz"]
+    assert r200["all_active_hz"] < r50["all_active_hz"] < r8["all_active_hz"]
+    assert r200["rate_gain"] > 100
