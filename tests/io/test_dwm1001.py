@@ -220,3 +220,38 @@ def test_cli_bad_port(capsys: pytest.CaptureFixture[str]) -> None:
     rc = cli.main(["dwm1001", "read", "/nonexistent/ttyX", "--count", "1"])
     assert rc == 1
     assert "cannot open serial port" in capsys.readouterr().err
+
+
+def test_cli_publishes_ranges_to_ros2(capsys: pytest.CaptureFixture[str]) -> None:
+    """DWM1001 (fake pty) -> 'uwbledger dwm1001 read --ros2' -> DDS -> a Ros2Bridge subscriber on loopback."""
+    import time
+
+    from uwbledger.ros2.bridge import Ros2Bridge
+
+    dom = 100 + (os.getpid() + 37) % 100
+    fake = FakeDwm1001(_lines())
+    try:
+        with Ros2Bridge(dom) as sub:
+            sub.subscribe_ranges([7, 1, 2], both_orders=True)
+            rc = cli.main(["dwm1001", "read", fake.path, "--count", "3", "--timeout", "0.5", "--ros2", str(dom),
+                           "--tag-id", "7", "--anchor-map", "1151:1,0CA8:2"])
+            deadline = time.monotonic() + 5
+            got = []
+            while len(got) < 5 and time.monotonic() < deadline:
+                got += sub.take_ranges()
+                time.sleep(0.02)
+    finally:
+        fake.close()
+    err = capsys.readouterr().err
+    assert rc == 0
+    # reports: 4 anchors (2 mapped), 2 anchors (both mapped), 1 anchor (mapped) -> 5 ranges published
+    assert sorted((s.i, s.j, round(s.range_m, 2)) for s in got) == sorted(
+        [(7, 1, 6.44), (7, 2, 6.5), (7, 1, 6.4), (7, 2, 6.52), (7, 1, 6.38)])
+    assert "111C is not in --anchor-map" in err
+
+
+def test_cli_ros2_argument_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["dwm1001", "read", "/dev/null", "--ros2", "5"]) == 2
+    assert "--tag-id" in capsys.readouterr().err
+    assert cli.main(["dwm1001", "read", "/dev/null", "--ros2", "5", "--tag-id", "3", "--anchor-map", "zz:1"]) == 2
+    assert "not HEX:ID" in capsys.readouterr().err

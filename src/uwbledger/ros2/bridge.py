@@ -58,6 +58,23 @@ def loopback_config(max_participants: int = 20) -> str:
     )
 
 
+_DOMAINS: dict[int, tuple[str, Any]] = {}
+_DOMAINS_LOCK = threading.Lock()
+
+
+def _domain(domain_id: int, config: str) -> Any:
+    """One configured Cyclone domain per id and process (Cyclone refuses a second one while the first lives)."""
+    with _DOMAINS_LOCK:
+        have = _DOMAINS.get(domain_id)
+        if have is not None:
+            if have[0] != config:
+                raise RuntimeError(f"DDS domain {domain_id} is already configured differently in this process")
+            return have[1]
+        dom = Domain(domain_id, config)
+        _DOMAINS[domain_id] = (config, dom)
+        return dom
+
+
 def dds_topic(ros_topic: str) -> str:
     """ROS topic name -> DDS topic name (``/a/b`` -> ``rt/a/b``)."""
     if not ros_topic.startswith("/"):
@@ -107,7 +124,7 @@ class Ros2Bridge:
     def __init__(self, domain_id: int = 0, *, config: str | None = "loopback", frame_id: str = "uwb") -> None:
         if config == "loopback":
             config = loopback_config()
-        self._domain = Domain(domain_id, config) if config is not None else None
+        self._domain = _domain(domain_id, config) if config is not None else None
         self.participant = DomainParticipant(domain_id)
         self.frame_id = frame_id
         self._topics: dict[str, Topic] = {}
@@ -134,6 +151,23 @@ class Ros2Bridge:
     def publish(self, ros_topic: str, msgtype: str, msg: Any) -> None:
         """Publish a rosbags message object (from :mod:`uwbledger.ros2.msgs`) on a ROS topic."""
         self.writer(ros_topic, msgtype).write(msgs.to_dds(msg, msgtype))
+
+    def wait_for_subscribers(self, timeout_s: float = 1.0) -> bool:
+        """Wait until every writer has at least one matched reader (DDS discovery), at most ``timeout_s``."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._writers and all(w.get_matched_subscriptions() for w in self._writers.values()):
+                return True
+            time.sleep(0.01)
+        return False
+
+    def flush(self, timeout_s: float = 2.0) -> None:
+        """Block until reliable writers' samples are acknowledged by matched readers (at most ``timeout_s`` each)."""
+        for w in self._writers.values():
+            if w.get_matched_subscriptions():
+                w.wait_for_acks(int(timeout_s * 1e9))
 
     def publish_positions(self, t_s: float, positions: dict[int, tuple[float, float, float]], *,
                           kind: str = "pose") -> None:
