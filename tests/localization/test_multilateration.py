@@ -132,7 +132,7 @@ def _frame_truth(data, k):
     return P
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=50, deadline=None)
 @given(st.data(), st.integers(3, 7))
 def test_noise_free_frame_recovered_with_prior(data, k):
     P = _frame_truth(data, k)

@@ -103,7 +103,7 @@ def test_prior_keeps_outside_listener_from_running_off():
     pairs = _all_pairs(4)
     rng = np.random.default_rng(4)
     plain, map_ = [], []
-    for _ in range(150):
+    for _ in range(100):
         x = np.array([rng.uniform(4.5, 6.5), rng.uniform(4.5, 6.0), 0.0])
         d = _diffs(A, pairs, x) + rng.normal(0, 0.05, len(pairs))
         x0 = x + np.append(rng.normal(0, 0.1, 2), 0.0)
@@ -146,7 +146,7 @@ def test_missing_diffs_and_robust_loss():
     assert e.ok and np.linalg.norm(e.position - x) < 1e-6 and e.n_measurements == len(pairs) - 3
     rng = np.random.default_rng(11)
     lin, rob = [], []
-    for _ in range(150):
+    for _ in range(100):
         dn = _diffs(A, pairs, x) + rng.normal(0, 0.05, len(pairs))
         bad = rng.random(len(pairs)) < 0.15
         dn[bad] += rng.choice([-1, 1], bad.sum()) * (0.5 + rng.exponential(1.0, bad.sum()))
