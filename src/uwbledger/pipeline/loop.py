@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Mapping, Sequence
+from concurrent.futures import Executor
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -290,32 +291,54 @@ class UwbChain:
         self.stats = SolveStats()
 
     def step(self, tick: int, t: float, meas: TickMeasurements) -> ChainTick:
+        """One tick of Algorithm 1 for this chain (localize, allocate, ledger round trip)."""
+        return self.start(tick, t, meas)()
+
+    def start(self, tick: int, t: float, meas: TickMeasurements,
+              executor: "Executor | None" = None) -> "Callable[[], ChainTick]":
+        """Localize and allocate in-process now; the ledger round trip runs on ``executor`` if given.
+
+        Returns a function that waits for the ledger (if any), updates the
+        chain's state and returns the :class:`ChainTick`. Call it before the
+        chain's next tick: the roles for tick t + 1 are those read back here.
+        """
         if tuple(sorted(meas.active_ids)) != tuple(sorted(self.next_active)):
             raise PipelineError(f"tick {tick}: measurements were taken with active set {meas.active_ids}, "
                                 f"but chain {self.cfg.name!r} allocated {self.next_active}")
         est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats)
         used = tuple(meas.active_ids)
-        t0 = time.perf_counter()
         # published positions are what the ledger holds: integer millimetres
         est = quantize_m(est)
+        t0 = time.perf_counter()
         alloc = allocate(est[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
                          solver=self.cfg.solver, previous=self._prev_alloc, hysteresis=self.cfg.hysteresis)
         dt_alloc = time.perf_counter() - t0
         local = tuple(sorted(self.node_ids[a] for a in alloc.active))
-        lat: dict[str, float] = {}
+        fut = None
         if self.ledger is not None:
-            chosen, lat = self.ledger.publish(tick, t, est, ok, sig)
-            if tuple(sorted(chosen)) != local:
-                raise PipelineError(f"tick {tick}: roles read back from the ledger {sorted(chosen)} differ from the "
-                                    f"in-process allocation {list(local)} of the same positions")
-            nxt = tuple(sorted(chosen))
-        else:
-            nxt = local
-        self.prev = est
-        self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
-        self.next_active = nxt
-        return ChainTick(est=est, ok=ok, sigma=sig, used_active=used, next_active=nxt,
-                         alloc_latency_s=dt_alloc, ledger_latency_s=lat)
+            ledger = self.ledger
+            if executor is not None:
+                fut = executor.submit(ledger.publish, tick, t, est, ok, sig)
+            else:
+                res = ledger.publish(tick, t, est, ok, sig)
+
+        def finish() -> ChainTick:
+            lat: dict[str, float] = {}
+            if self.ledger is not None:
+                chosen, lat = fut.result() if fut is not None else res
+                if tuple(sorted(chosen)) != local:
+                    raise PipelineError(f"tick {tick}: roles read back from the ledger {sorted(chosen)} differ from "
+                                        f"the in-process allocation {list(local)} of the same positions")
+                nxt = tuple(sorted(chosen))
+            else:
+                nxt = local
+            self.prev = est
+            self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
+            self.next_active = nxt
+            return ChainTick(est=est, ok=ok, sigma=sig, used_active=used, next_active=nxt,
+                             alloc_latency_s=dt_alloc, ledger_latency_s=lat)
+
+        return finish
 
 
 class LedgerLinkProtocol:  # pragma: no cover - documentation of the seam
@@ -355,7 +378,10 @@ class TickResult:
 class Pipeline:
     """Several UWB chains (the first is primary) plus the ground-truth reference allocation."""
 
-    def __init__(self, scenario: Scenario, chains: Sequence[UwbChain]):
+    def __init__(self, scenario: Scenario, chains: Sequence[UwbChain], executor: "Executor | None" = None):
+        """``executor``: if given, ledger round trips run on it while the other chains and the
+        reference compute (e.g. a one-thread pool; the ledger waits on disk or network)."""
+        self.executor = executor
         if not chains:
             raise ValueError("a pipeline needs at least one UWB chain")
         names = [c.cfg.name for c in chains]
@@ -367,6 +393,7 @@ class Pipeline:
     def step(self, tick: int, t: float, measurements: Mapping[str, TickMeasurements],
              truth: np.ndarray | None = None) -> TickResult:
         """One tick of Algorithm 1 for every chain; ``truth`` (n, 3) m enables the reference allocation."""
-        out = {c.cfg.name: c.step(tick, t, measurements[c.cfg.name]) for c in self.chains}
+        pending = [(c.cfg.name, c.start(tick, t, measurements[c.cfg.name], self.executor)) for c in self.chains]
         ref = reference_allocation(self.scenario, truth) if truth is not None else None
+        out = {name: finish() for name, finish in pending}
         return TickResult(tick, t, out, ref)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -108,7 +109,11 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
         session = open_session(ledger, out_dir / "ledger", scenario)
         link = LedgerLink(session, scenario, cfgs[0], latency)
     chains = [UwbChain(scenario, c, link if i == 0 else None) for i, c in enumerate(cfgs)]
-    pipe = Pipeline(scenario, chains)
+    # Fabric: the primary chain's ledger round trip (network waits) overlaps the other chains' work and
+    # the reference. Not for the embedded ledger: its many short GIL releases (SQLite) made a worker
+    # thread slower than running in line in our measurements.
+    executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ledger") if ledger == "fabric" else None
+    pipe = Pipeline(scenario, chains, executor)
 
     n = scenario.n
     T = ticks
@@ -152,6 +157,8 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
         else:
             ledger_check = {}
     finally:
+        if executor is not None:
+            executor.shutdown(wait=True)
         if session is not None:
             session.close()
     wall = time.perf_counter() - wall0
