@@ -102,6 +102,9 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, FileExistsError) as exc:
         print(f"uwbledger run: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:  # ledger unavailable or a ledger/pipeline consistency check failed
+        print(f"uwbledger run: FAILED: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
     finally:
         if bar is not None:
             bar.close()
