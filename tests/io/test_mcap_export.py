@@ -48,6 +48,7 @@ def test_mcap_round_trip_with_ros2_decoder(tmp_path: Path) -> None:
     poses: dict[str, list] = {}
     roles = []
     ranges = []
+    markers = []
     with open(path, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         assert reader.get_header().profile == "ros2"
@@ -61,6 +62,8 @@ def test_mcap_round_trip_with_ros2_decoder(tmp_path: Path) -> None:
                 roles.append((channel.topic, m))
             elif schema.name == msgs.RANGE:
                 ranges.append((message.log_time, m.range))
+            elif schema.name == msgs.MARKER_ARRAY:
+                markers.append(m)
     assert seen["/uwbledger/n_3/pose"] == 2 and seen["/uwbledger/n_3/reference"] == 2
     est3 = poses["/uwbledger/n_3/pose"][1]
     assert est3.pose.position.x == pytest.approx(3.01) and est3.pose.position.y == pytest.approx(0.5)
@@ -70,6 +73,11 @@ def test_mcap_round_trip_with_ros2_decoder(tmp_path: Path) -> None:
     assert list(uwb[1].roles) == [1, 1, 0] and uwb[1].source == "uwb"
     assert [r for _, r in ranges] == pytest.approx([1.5, 1.6])
     assert ranges[0][0] == 1000_100_000_000
+    assert len(markers) == 2
+    spheres = {mk.id: mk for mk in markers[1].markers if mk.ns == "nodes"}
+    labels = {mk.id: mk.text for mk in markers[1].markers if mk.ns == "labels"}
+    assert spheres[3].color.b > 0.7 and spheres[1].color.r > 0.8  # node 3 passive at tick 1
+    assert spheres[3].pose.position.x == pytest.approx(3.01) and labels[3] == "n3 passive"
     with pytest.raises(ExportError, match="already exists"):
         export_mcap(run)
 

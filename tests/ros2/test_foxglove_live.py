@@ -117,7 +117,8 @@ def test_run_cli_writes_mcap(tmp_path: Path) -> None:
             counts[schema.name] = counts.get(schema.name, 0) + 1
             if schema.name == "geometry_msgs/msg/PoseStamped":
                 assert m.header.frame_id == "uwb"
-    assert counts == {"geometry_msgs/msg/PoseStamped": 15 * 8 * 2, "uwbledger_msgs/msg/Roles": 15 * 2}
+    assert counts == {"geometry_msgs/msg/PoseStamped": 15 * 8 * 2, "uwbledger_msgs/msg/Roles": 15 * 2,
+                      "visualization_msgs/msg/MarkerArray": 15}
 
 
 def test_realtime_pacer_sleeps_to_the_run_clock(monkeypatch: pytest.MonkeyPatch) -> None:

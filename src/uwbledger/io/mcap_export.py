@@ -10,6 +10,9 @@ Foxglove and ``mcap-ros2-support`` decode them):
 * ``/uwbledger/roles`` and ``/uwbledger/roles_reference`` --
   ``uwbledger_msgs/msg/Roles`` (definition: :data:`uwbledger.ros2.msgs.ROLES_MSG`),
   the allocation computed at each tick from UWB and from the reference;
+* ``/uwbledger/markers`` -- ``visualization_msgs/msg/MarkerArray``: per node a
+  sphere at the estimate coloured by the UWB role (red active, blue passive)
+  and a label, for Foxglove's 3-D panel;
 * ``/uwb/tof/n_<i>/n_<j>/distance`` -- ``sensor_msgs/msg/Range``, only when the
   ranges are given (``replay`` passes its recording; a simulated ``run`` does
   not keep its raw ranges in the run folder).
@@ -32,6 +35,7 @@ from uwbledger.ros2 import msgs
 
 ROLES_REFERENCE_TOPIC = "/uwbledger/roles_reference"
 ROLES_TOPIC = "/uwbledger/roles"
+MARKERS_TOPIC = "/uwbledger/markers"
 
 
 class ExportError(ValueError):
@@ -68,6 +72,10 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
         out.append((f"/uwbledger/n_{nid}/pose", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, est)))
         if all(v == v for v in ref):  # no reference for a node -> no message (never NaN)
             out.append((f"/uwbledger/n_{nid}/reference", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, ref)))
+    est_by_tick: dict[int, dict[int, tuple[float, float, float]]] = {}
+    for row in pos:
+        est_by_tick.setdefault(int(row["tick"]), {})[int(row["node"])] = (
+            float(row["x_est"]), float(row["y_est"]), float(row["z_est"]))
     by_tick: dict[int, list[dict[str, str]]] = {}
     for row in roles:
         by_tick.setdefault(int(row["tick"]), []).append(row)
@@ -80,6 +88,10 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
             # roles.csv does not keep the allocation's cost: exported as 0.0 (documented in docs/ecosystem.md)
             out.append((topic, msgs.ROLES_TYPE, ns, msgs.roles_msg(t, frame, tick, ids, act, 0.0, src,
                                                                   str(tx.get(str(tick), "")))))
+        if tick in est_by_tick:  # 3-D view: estimates coloured by the UWB roles of this tick
+            out.append((MARKERS_TOPIC, msgs.MARKER_ARRAY, ns, msgs.role_markers(
+                t, frame, est_by_tick[tick], {int(r["node"]): r["role_uwb"] == "active" for r in rows},
+                lifetime_s=0.0)))
     if ranges_from is not None:
         for (i, j), (ts, rs) in ranges_from.ranges.items():
             topic = f"/uwb/tof/n_{i}/n_{j}/distance"

@@ -193,3 +193,43 @@ def to_dds(msg: Any, msgtype: str) -> Any:
 def from_dds(obj: Any, msgtype: str) -> Any:
     """Convert a cyclonedds object back into a rosbags message (via its CDR bytes)."""
     return deserialize(obj.serialize(), msgtype)
+
+
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+#: RGBA of a node's sphere by role (active red, passive blue), as in the report and the live view
+ROLE_RGBA = {True: (0.84, 0.15, 0.16, 1.0), False: (0.12, 0.47, 0.71, 1.0)}
+
+
+def role_markers(t_s: float, frame_id: str, positions: dict[int, tuple[float, float, float]],
+                 active: dict[int, bool], *, lifetime_s: float = 0.5):
+    """``visualization_msgs/MarkerArray``: per node a sphere (0.25 m) coloured by role and a text label.
+
+    Marker ids: ``node id`` for the sphere (namespace ``nodes``), the same id in
+    namespace ``labels`` for the text. Positions metres in ``frame_id``.
+    """
+    import numpy as np
+
+    ts = typestore()
+    T = ts.types
+    Marker = T["visualization_msgs/msg/Marker"]
+    hdr = header(t_s, frame_id)
+    life = T["builtin_interfaces/msg/Duration"](sec=int(lifetime_s), nanosec=int(round((lifetime_s % 1) * 1e9)))
+    empty_img = T["sensor_msgs/msg/CompressedImage"](header=header(0.0, ""), format="", data=np.zeros(0, np.uint8))
+    mesh = T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8))
+    out = []
+    for nid in sorted(positions):
+        x, y, z = (float(v) for v in positions[nid])
+        role = bool(active.get(nid, False))
+        r, g, b, a = ROLE_RGBA[role]
+        color = T["std_msgs/msg/ColorRGBA"](r=r, g=g, b=b, a=a)
+        for ns, typ, dz, scale, text in (("nodes", 2, 0.0, 0.25, ""),
+                                         ("labels", 9, 0.3, 0.2, f"n{nid} {'active' if role else 'passive'}")):
+            pose = T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=x, y=y, z=z + dz),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+            out.append(Marker(
+                header=hdr, ns=ns, id=int(nid), type=typ, action=0, pose=pose,
+                scale=T["geometry_msgs/msg/Vector3"](x=scale, y=scale, z=scale), color=color, lifetime=life,
+                frame_locked=False, points=[], colors=[], texture_resource="", texture=empty_img,
+                uv_coordinates=[], text=text, mesh_resource="", mesh_file=mesh, mesh_use_embedded_materials=False))
+    return T[MARKER_ARRAY](markers=out)
