@@ -111,6 +111,10 @@ def test_prior_keeps_outside_listener_from_running_off():
         map_.append(np.linalg.norm(tdoa_locate(A, pairs, d, x0, prior_sigma_m=0.3).position - x))
     # measured with this seed: 0.17 m vs 0.30 m
     assert np.sqrt(np.mean(np.square(map_))) < 0.7 * np.sqrt(np.mean(np.square(plain)))
+    # a solution beyond max_distance_m is a run-off: flagged, and the prior is returned instead
+    x = np.array([6.0, 5.0, 0.0])
+    e = tdoa_locate(A, pairs, _diffs(A, pairs, x), x0=x + 0.05, max_distance_m=1.0)
+    assert not e.ok and "ran off" in e.reason and np.allclose(e.position, x + 0.05)
     with pytest.raises(ValueError, match="prior_sigma_m"):
         tdoa_locate(A, pairs, _diffs(A, pairs, x), x0, prior_sigma_m=0.0)
 

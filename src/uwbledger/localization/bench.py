@@ -57,9 +57,13 @@ def _layout(rng: np.random.Generator) -> np.ndarray:
 def _stats(times_ns: list[int], errs: list[float], oks: list[bool]) -> dict[str, Any]:
     t = np.array(times_ns, dtype=float) / 1e3
     e = np.array(errs)
+    ok = np.array(oks, bool)
     return {"n": len(errs), "median_us": float(np.median(t)), "p90_us": float(np.percentile(t, 90)),
             "rmse_m": float(np.sqrt(np.mean(e ** 2))), "median_err_m": float(np.median(e)),
-            "ok_rate": float(np.mean(oks))}
+            "ok_rate": float(np.mean(ok)),
+            # accuracy of the estimates flagged ok only (a failed estimate returns its fallback,
+            # here the listener's x0 = truth + 10 cm, which would flatter the overall RMSE)
+            "rmse_ok_m": float(np.sqrt(np.mean(e[ok] ** 2))) if ok.any() else float("nan")}
 
 
 def _timed(f: Callable[[], Any]) -> tuple[Any, int]:
@@ -145,7 +149,7 @@ def run(n: int = 200, seed: int = 1, grid_step: float = 0.05, params: RadioParam
         "tdoa_grid_over_ls_time_inside": results["tdoa_grid_inside"]["median_us"] / results["tdoa_ls_inside"]["median_us"],
         "tdoa_grid_over_ls_rmse_inside": results["tdoa_grid_inside"]["rmse_m"] / results["tdoa_ls_inside"]["rmse_m"],
         "tdoa_ls_rmse_outside_over_inside": results["tdoa_ls_outside"]["rmse_m"] / results["tdoa_ls_inside"]["rmse_m"],
-        "tdoa_ls_prior_over_ls_rmse_outside": results["tdoa_ls_prior_outside"]["rmse_m"] / results["tdoa_ls_outside"]["rmse_m"],
+        "tdoa_ls_prior_over_ls_rmse_ok_outside": results["tdoa_ls_prior_outside"]["rmse_ok_m"] / results["tdoa_ls_outside"]["rmse_ok_m"],
         "released_two_anchor_over_ls_rmse": results["released_two_anchor_acos"]["rmse_m"] / results["multilaterate_ls"]["rmse_m"],
     }
     return {
@@ -165,9 +169,10 @@ def main(args: argparse.Namespace) -> int:
         return 0
     c = res["config"]
     print(f"localization bench: {c['n']} random k=4 layouts, seed {c['seed']}, radio defaults {c['radio']}")
-    print(f"{'solver':<28}{'median us':>11}{'p90 us':>10}{'RMSE m':>9}{'median m':>10}{'ok':>7}")
+    print(f"{'solver':<30} {'median us':>10} {'p90 us':>10} {'RMSE m':>9} {'median m':>9} {'ok':>5} {'RMSE(ok) m':>10}")
     for name, r in res["results"].items():
-        print(f"{name:<28}{r['median_us']:>11.0f}{r['p90_us']:>10.0f}{r['rmse_m']:>9.3f}{r['median_err_m']:>10.3f}{r['ok_rate']:>7.2f}")
+        print(f"{name:<30} {r['median_us']:>10.0f} {r['p90_us']:>10.0f} {r['rmse_m']:>9.3f} "
+              f"{r['median_err_m']:>9.3f} {r['ok_rate']:>5.2f} {r['rmse_ok_m']:>10.3f}")
     for k, v in res["ratios"].items():
         print(f"{k}: {v:.2f}")
     return 0

@@ -149,7 +149,7 @@ def _closed_form(a: FloatArray, pairs: np.ndarray, d: FloatArray, dim: int, z: f
 def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: ArrayLike | None = None, *,
                 dim: int = 2, z: float = 0.0, loss: Loss = "linear", f_scale: float = 0.1,
                 sigma_m: float = 0.05, prior_sigma_m: float | None = None,
-                max_nfev: int = 200) -> Estimate:
+                max_distance_m: float | None = None, max_nfev: int = 200) -> Estimate:
     """Position of a passive listener from TDoA range differences (metres, frame of ``anchors``).
 
     Parameters
@@ -166,6 +166,10 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
         a Gaussian prior of that standard deviation per axis (a MAP estimate):
         temporal continuity that keeps a listener outside the anchors' hull,
         where the hyperbolae are nearly parallel, from running off.
+    max_distance_m: a solution farther than this from the anchors' centroid
+        is a run-off along a hyperbola's asymptote, not a position: it is
+        flagged and replaced by ``x0`` / the centroid. Default: 5 x the largest
+        distance between two anchors.
 
     Needs ``dim + 1`` anchors in the pairs, not collinear (2-D) / coplanar
     (3-D), and at least ``dim`` independent differences; else ``ok=False``.
@@ -260,6 +264,12 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
             ok = False
             notes.append("two solutions fit equally well and no prior x0 to choose; returned the lower-cost one")
     x = chosen[1]
+    span = float(np.max(np.linalg.norm(a[used][:, None, :dim] - a[used][None, :, :dim], axis=2)))
+    limit = 5.0 * span if max_distance_m is None else float(max_distance_m)
+    off = float(np.linalg.norm(x - centroid[:dim]))
+    if off > limit:
+        return failed(fallback, f"solution ran off to {off:.1f} m from the anchors (limit {limit:.1f} m: "
+                                f"TDoA far-field ambiguity); position is the {fb_name}", P)
     resid = fun_tdoa(x)
     rms = float(np.sqrt(np.mean(resid ** 2)))
     cov, dop, good = cov_from_jacobian(jac(x), sigma_m)
