@@ -39,7 +39,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION
 from uwbledger.ledger.client import LedgerClient, encode_positions
 
 PAPER_FABRIC_MEDIAN_MS = 32.0
