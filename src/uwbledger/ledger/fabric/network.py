@@ -1340,14 +1340,23 @@ def down(directory: str | os.PathLike[str] | None = None, wipe: bool = False) ->
     stopped: list[str] = []
     if (d / "processes.json").is_file():
         specs = _read_specs(d)
-        # chaincode servers and peers first, orderer last
-        for name in sorted(specs, key=lambda n: (n.startswith("ca-"), n == "orderer", n)):
+        # in waves: chaincode servers and peers (in parallel), then the orderer, then the CAs
+        waves: dict[int, list[str]] = {}
+        for name in specs:
+            waves.setdefault(2 if name.startswith("ca-") else 1 if name == "orderer" else 0, []).append(name)
+
+        def stop_one(name: str) -> str | None:
             pid = _running_pid(d, name, specs[name])
             if pid is not None:
                 _terminate(pid, specs[name]["marker"])
-                stopped.append(name)
             (d / "run" / f"{name}.pid").unlink(missing_ok=True)
-            if name in CHAINCODES:
+            return name if pid is not None else None
+
+        for wave in sorted(waves):
+            with ThreadPoolExecutor(len(waves[wave])) as pool:
+                stopped += [n for n in pool.map(stop_one, sorted(waves[wave])) if n is not None]
+        for name in CHAINCODES:
+            if name in specs:
                 _update_chaincode_pid(d, name, None)
     if wipe and d.exists():
         if not (d / STATE_MARKER).exists():
