@@ -110,15 +110,25 @@ def test_run_cli_writes_mcap(tmp_path: Path) -> None:
     from mcap_ros2.decoder import DecoderFactory
 
     out = tmp_path / "run"
-    assert cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(out), "--mcap", "--quiet"]) == 0
+    assert cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(out), "--mcap", "--bag-out",
+                     "--quiet"]) == 0
     counts: dict[str, int] = {}
+    ranges = []
     with open(out / "run.mcap", "rb") as fh:
-        for schema, channel, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+        for schema, channel, msg, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             counts[schema.name] = counts.get(schema.name, 0) + 1
             if schema.name == "geometry_msgs/msg/PoseStamped":
                 assert m.header.frame_id == "uwb"
+            if schema.name == "sensor_msgs/msg/Range":
+                ranges.append((channel.topic, msg.log_time, m.range))
+    n_ranges = counts.pop("sensor_msgs/msg/Range")
     assert counts == {"geometry_msgs/msg/PoseStamped": 15 * 8 * 2, "uwbledger_msgs/msg/Roles": 15 * 2,
                       "visualization_msgs/msg/MarkerArray": 15}
+    # the simulated exchanges: f_uwb_max_hz = 200 exchanges/s over 3 s, between active pairs only
+    assert 540 <= n_ranges <= 615
+    assert {t for t, _, _ in ranges} <= {f"/uwb/tof/n_{i}/n_{j}/distance" for i in range(1, 9) for j in range(i + 1, 9)}
+    assert all(0.0 < r < 15.0 for _, _, r in ranges)
+    assert (out / "rosbag2" / "metadata.yaml").is_file()
 
 
 def test_realtime_pacer_sleeps_to_the_run_clock(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -34,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # Added by the Replay/ecosystem engineer (uwbledger.io / uwbledger.ros2); additive only.
     parser.add_argument("--mcap", action="store_true",
                         help="also write DIR/run.mcap (ROS 2 messages for Foxglove; uwbledger.io.mcap_export)")
+    parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
     parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
                         help="serve a Foxglove WebSocket on 127.0.0.1:PORT (default 8765) with the nodes coloured "
                              "by role, updated every tick (uwbledger.ros2.foxglove_live); the run is paced at "
@@ -94,6 +95,15 @@ def main(args: argparse.Namespace) -> int:
         live_cm = contextlib.ExitStack()
         live_cm.enter_context(outer)
         live_cm.enter_context(tick_hook(bridge.on_tick(scenario.node_ids)))
+    capture = None
+    if getattr(args, "mcap", False) or getattr(args, "bag_out", False):  # keep the ranges for the export
+        from uwbledger.ros2.hooks import RangeCapture, tick_hook
+
+        capture = RangeCapture()
+        outer_cm = live_cm
+        live_cm = contextlib.ExitStack()
+        live_cm.enter_context(outer_cm)
+        live_cm.enter_context(tick_hook(on_measurements=capture))
     try:
         with live_cm:
             outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
@@ -112,10 +122,14 @@ def main(args: argparse.Namespace) -> int:
             view.close()
         if bridge is not None:
             bridge.close()
-    if getattr(args, "mcap", False):  # ecosystem room: MCAP built from the run's files
-        from uwbledger.io.mcap_export import export_mcap
+    if capture is not None:  # ecosystem room: MCAP / ROS 2 bag built from the run's files + its ranges
+        from uwbledger.io.mcap_export import export_mcap, export_rosbag2
 
-        print(f"wrote {export_mcap(outcome.out_dir)}", file=sys.stderr)
+        rec = capture.recording()
+        if args.mcap:
+            print(f"wrote {export_mcap(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
+        if args.bag_out:
+            print(f"wrote {export_rosbag2(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
     s = outcome.summary
     robots = [nid for nid in s["nodes"] if int(nid) not in scenario.always_active]
     print(f"{s['ticks']} ticks ({s['simulated_s']:g} s simulated) in {s['wall_s']:.1f} s wall "

@@ -17,8 +17,12 @@ TickCallback = Callable[[Any, Any], None]  #: cb(TickResult, truth (n, 3) metres
 
 
 @contextlib.contextmanager
-def tick_hook(*callbacks: TickCallback) -> Iterator[None]:
-    """While in the block, every ``Pipeline.step`` of ``run_experiment`` also calls ``cb(result, truth)``."""
+def tick_hook(*callbacks: TickCallback, on_measurements: Callable[[Any], None] | None = None) -> Iterator[None]:
+    """While in the block, every ``Pipeline.step`` of ``run_experiment`` also calls ``cb(result, truth)``.
+
+    ``on_measurements(m)`` receives the primary chain's
+    :class:`~uwbledger.sim.measurements.TickMeasurements` of each tick.
+    """
     import uwbledger.pipeline.run as run_mod
 
     base = run_mod.Pipeline
@@ -26,6 +30,8 @@ def tick_hook(*callbacks: TickCallback) -> Iterator[None]:
     class _HookedPipeline(base):  # type: ignore[misc, valid-type]
         def step(self, tick, t, measurements, truth=None):  # noqa: ANN001
             res = super().step(tick, t, measurements, truth)
+            if on_measurements is not None:
+                on_measurements(measurements[self.chains[0].cfg.name])
             for cb in callbacks:
                 cb(res, truth)
             return res
@@ -58,3 +64,42 @@ def realtime_pacer(speed: float = 1.0) -> TickCallback:
         if delay > 0:
             time.sleep(delay)
     return cb
+
+
+class RangeCapture:
+    """Collects the ToF ranges of the primary chain during a run, for the MCAP / bag export.
+
+    Use as ``tick_hook(on_measurements=capture)``; :meth:`recording` returns
+    them as a :class:`uwbledger.io.bags.Recording` (seconds since the run's
+    start, metres; pairs ``i < j``).
+    """
+
+    def __init__(self) -> None:
+        self._t: list[Any] = []
+        self._i: list[Any] = []
+        self._j: list[Any] = []
+        self._r: list[Any] = []
+
+    def __call__(self, m: Any) -> None:
+        self._t.append(m.tof_t)
+        self._i.append(m.tof_i)
+        self._j.append(m.tof_j)
+        self._r.append(m.tof_range)
+
+    def recording(self):
+        import numpy as np
+
+        from uwbledger.io.bags import Recording
+
+        if not self._t:
+            return Recording("run", {}, {})
+        t, i, j, r = (np.concatenate(x) for x in (self._t, self._i, self._j, self._r))
+        ok = np.isfinite(r)
+        lo, hi = np.minimum(i, j)[ok], np.maximum(i, j)[ok]
+        t, r = t[ok], r[ok]
+        out = {}
+        for a, b in sorted(set(zip(lo.tolist(), hi.tolist()))):
+            sel = (lo == a) & (hi == b)
+            order = np.argsort(t[sel], kind="stable")
+            out[(int(a), int(b))] = (t[sel][order], r[sel][order])
+        return Recording("run", out, {})
