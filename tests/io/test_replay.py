@@ -61,6 +61,11 @@ def test_replay_writes_run_outputs(replayed: Path) -> None:
     assert rp["node_body"] == {"3": "turtlebot3_cap", "4": "turtlebot4_cap", "5": "turtlebot5_cap",
                                "7": "turtlebot1_cap"}
     assert rp["moving_mocap_nodes"] == [3, 7]
+    # fixed-node location from median ranges, checked on the two static nodes that do have mocap
+    sp = rp["static_positions_mocap_frame_m"]
+    assert sorted(sp) == ["1", "2", "4", "5", "6", "8"]
+    assert np.hypot(sp["4"][0] - 2.20, sp["4"][1] - 0.23) < 0.25
+    assert np.hypot(sp["5"][0] - 5.30, sp["5"][1] - 6.18) < 0.25
     al = rp["alignment"]
     assert al["rms_m"] < 0.3  # UWB estimates of the mocap nodes agree with mocap after alignment
     assert al["rms_other_handedness_m"] > 4 * al["rms_m"]  # the handedness is clearly decided

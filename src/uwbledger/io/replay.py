@@ -323,10 +323,14 @@ def locate_static(mp: Mapping, rec: Recording, static_ids: Sequence[int]) -> dic
     from uwbledger.localization import solve_active_frame
 
     ids = list(static_ids)
+    frame = sorted(mp.node_ids)[:2]  # the pipeline's frame nodes: the two smallest ids (always active)
+    if not set(frame) <= set(ids):
+        raise MappingError(f"the frame nodes {frame} (origin, +x axis) must be static; moving: "
+                           f"{sorted(set(frame) - set(ids))}")
     R = mean_ranges(rec.ranges, ids) - mp.range_bias_m
     heights = {n.id: n.height_m for n in mp.nodes}
     sol = solve_active_frame(ids, np.maximum(R, 0.0), None, dim=2, z={i: heights[i] for i in ids},
-                             loss="soft_l1", f_scale=0.2)
+                             loss="soft_l1", f_scale=0.2, origin_id=frame[0], axis_id=frame[1])
     bad = [i for i, e in sol.items() if not e.ok]
     if bad:
         raise MappingError(f"static nodes {bad} could not be located from their ranges: "
@@ -500,6 +504,16 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
 
     # alignment UWB frame -> mocap frame, from the primary chain's mocap-node estimates
     prim = cfgs[0].name
+    # the once-located static nodes share the pipeline's origin and axis but may be its mirror image
+    # (each solve picks the handedness by its own convention): take the one that matches the run's
+    # mean estimates of the same nodes
+    s_ids = [index[i] for i in static_ids]
+    S = np.array([static_pos[i] for i in static_ids])
+    E = est[prim][:, s_ids].mean(axis=0)
+    flip_static = bool(np.linalg.norm((S * [1.0, -1.0, 1.0] - E)[:, :2], axis=1).mean()
+                       < np.linalg.norm((S - E)[:, :2], axis=1).mean())
+    if flip_static:
+        static_pos = {i: p * np.array([1.0, -1.0, 1.0]) for i, p in static_pos.items()}
     mocap_idx = [index[i] for i in bodies]
     src = est[prim][:, mocap_idx].reshape(-1, 3)
     dst = mocap_t[:, mocap_idx].reshape(-1, 3)
@@ -543,6 +557,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
         "moving_mocap_nodes": sorted(moving),
         "static_nodes_located_once": static_ids,
         "static_positions_mocap_frame_m": static_abs,
+        "static_solution_mirrored_to_match_run": flip_static,
         "passive_measurements": "TDoA emulated from recorded ToF: d_lj - d_li at each active exchange (i, j)",
         "reference_for_fixed_nodes": "located once from median ranges over the recording, mapped into the mocap frame",
         "alignment": {
