@@ -1372,7 +1372,8 @@ def status(directory: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     procs = {}
     for name, spec in specs.items():
         pid = _running_pid(d, name, spec)
-        procs[name] = {"running": pid is not None, "pid": pid, "log": spec["log"]}
+        procs[name] = {"running": pid is not None, "pid": pid, "log": spec["log"],
+                       "listen": [f"127.0.0.1:{p}" for p in spec["ports"]]}
     heights: dict[str, int | str] = {}
     if (d / "network.json").is_file():
         for i in range(1, N_ORGS + 1):
@@ -1392,5 +1393,6 @@ def format_status(st: dict[str, Any]) -> str:
     for name, p in st["processes"].items():
         state = f"running (pid {p['pid']})" if p["running"] else "stopped"
         h = st["heights"].get(name)
-        lines.append(f"  {name:<15} {state:<22}" + (f" {CHANNEL} height {h}" if h is not None else ""))
+        listen = ",".join(p.get("listen", []))
+        lines.append(f"  {name:<15} {state:<22} {listen:<32}" + (f" {CHANNEL} height {h}" if h is not None else ""))
     return "\n".join(lines)
