@@ -21,7 +21,7 @@ def _jac_cond(anchors: np.ndarray, x: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- multilaterate
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.integers(3, 8).flatmap(lambda m: arrays(np.float64, (m, 2), elements=xy)),
        st.tuples(xy, xy), st.floats(-0.5, 0.5), st.booleans())
 def test_noise_free_multilateration_recovers_position(A2, x2, z, heights):

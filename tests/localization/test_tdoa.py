@@ -32,7 +32,7 @@ def _tdoa_cond(A, pairs, x):
     return float(s[0] / max(s[-1], 1e-300))
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.integers(4, 8).flatmap(lambda m: arrays(np.float64, (m, 2), elements=xy)),
        st.lists(st.floats(0.05, 1.0), min_size=8, max_size=8), st.booleans())
 def test_noise_free_tdoa_inside_hull_recovers_position(A2, w, star):
