@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from uwbledger.ledger import open_ledger
-from uwbledger.ledger.api import CommitError, EndorseError, EvaluateError, GatewayError
+from uwbledger.ledger.api import CommitError, EndorseError, EvaluateError, GatewayError, SubmitError
 from uwbledger.ledger.client import LedgerClient, LedgerInputError, get_latest
 from uwbledger.ledger.embedded import EmbeddedLedger, LedgerError
 from uwbledger.ledger.embedded import blocks as B
@@ -283,3 +283,40 @@ def test_open_ledger_errors(tmp_path, ledger_copy):
         open_ledger("embedded", tmp_path / "p", SC, policy="most")
     with open_ledger("embedded", ledger_copy, SC) as led:  # the failed open released the lock
         assert led.backend == "embedded" and "Org6/client" in led.identities
+
+
+def _endorsed(led, label="Org2/client", tick=20):
+    from uwbledger.ledger.client import encode_positions
+
+    return led.endorse(led.identity(label), "pathtracking", "RecordPositions",
+                       [encode_positions(tick, tick * 0.2, "uwb", {4: (1.0, 1.0, 0.0, 0.5)})])
+
+
+def test_committer_invalidates_bad_transactions(ledger_copy):
+    with EmbeddedLedger(ledger_copy, verify_signatures_at_commit=True) as led:
+        parts, result = _endorsed(led)
+        parts.signature = parts.signature[:-2] + bytes([parts.signature[-2] ^ 1, parts.signature[-1]])
+        assert led.submit(parts, result).get_status().code == "BAD_PROPOSAL"
+        parts, result = _endorsed(led)
+        parts.endorsements = parts.endorsements[:3]  # below the majority of 6
+        assert led.submit(parts, result).get_status().code == "ENDORSEMENT_POLICY_FAILURE"
+        parts, result = _endorsed(led)
+        good = led.submit(parts, result)
+        assert good.get_status().successful
+        with pytest.raises(SubmitError, match="duplicate transaction id"):
+            led.submit(parts, result)  # the same signed transaction replayed
+        assert good.get_status().successful
+        assert get_latest(led.gateway("Org1/client").get_network().get_contract("pathtracking"), 4).tick == 20
+    rep = verify_ledger(ledger_copy)
+    assert rep.ok, rep.summary()
+    assert rep.codes == {"VALID": 38, "BAD_PROPOSAL": 1, "ENDORSEMENT_POLICY_FAILURE": 1}
+
+
+def test_execution_once_produces_verifiable_ledger(tmp_path):
+    with open_ledger("embedded", tmp_path / "l", SC, execution="once") as led:
+        client = LedgerClient(led, SC)
+        for t in range(3):
+            client.step(t, 0.2 * t, {"uwb": tick_positions(t)})
+        _, data, _ = led.store.block(led.height - 2)
+        assert len(B.parse_envelope(B.unpack_data(data)[0]).endorsements) == 4
+    assert verify_ledger(tmp_path / "l").ok

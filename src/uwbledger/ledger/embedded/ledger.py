@@ -52,6 +52,7 @@ from uwbledger.ledger.api import (
     EvaluateError,
     GatewayError,
     Status,
+    SubmitError,
 )
 from uwbledger.ledger.contracts import all_contracts, canonical_json
 from uwbledger.ledger.embedded import blocks as B
@@ -274,6 +275,8 @@ class EmbeddedLedger:
         """Hand an endorsed transaction to the orderer; cut a block if the batch is full."""
         with self._lock:
             self._check_open()
+            if parts.tx_id in self._queued_ids or parts.tx_id in self._status or self._committed(parts.tx_id):
+                raise SubmitError("duplicate transaction id: already ordered", transaction_id=parts.tx_id)
             self._queue.append((parts, parts.envelope()))
             self._queued_ids.add(parts.tx_id)
             if len(self._queue) >= self.max_batch:
@@ -312,7 +315,9 @@ class EmbeddedLedger:
             header = B.make_header(number, self._last_hash, data)
             try:
                 self.store.append_block(number, header, data, B.make_metadata(codes), writes,
-                                        [(p.tx_id, i, c) for i, ((p, _), c) in enumerate(zip(queue, codes))],
+                                        # the tx index keeps the first occurrence of a tx id
+                                        [(p.tx_id, i, c) for i, ((p, _), c) in enumerate(zip(queue, codes))
+                                         if c != B.DUPLICATE_TXID],
                                         durable=durable)
             except Exception as exc:
                 for parts, _ in queue:
@@ -324,7 +329,8 @@ class EmbeddedLedger:
             self._last_hash = B.block_hash(header)
             for (parts, _), code in zip(queue, codes):
                 self._queued_ids.discard(parts.tx_id)
-                self._status[parts.tx_id] = Status(parts.tx_id, code, number)
+                if code != B.DUPLICATE_TXID:  # a tx id's status is that of its first occurrence
+                    self._status[parts.tx_id] = Status(parts.tx_id, code, number)
             if len(self._status) > 100_000:
                 self._status.clear()  # still answerable from the tx index
             return number
