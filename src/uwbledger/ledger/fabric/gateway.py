@@ -153,6 +153,8 @@ class FabricGateway:
             self._channel = grpc.secure_channel(endpoint, creds, options=options)
         self._stub = gateway_pb2_grpc.GatewayStub(self._channel)
         self._creator = identity.serialize()
+        #: re-endorsements done by :meth:`Proposal.endorse_with_retry` on this connection
+        self.endorse_retries = 0
 
     # -- Gateway protocol ---------------------------------------------------
     def get_network(self, name: str = CHANNEL) -> "FabricNetwork":
@@ -342,6 +344,7 @@ class Proposal:
                 lagging = bool(exc.details) and all(PAYLOAD_MISMATCH in d for d in exc.details)
                 if not lagging or attempt == t.endorse_retries:
                     raise
+            self._gw.endorse_retries += 1
             time.sleep(delay)
             delay *= 2
         raise AssertionError("unreachable")

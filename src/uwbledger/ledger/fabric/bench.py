@@ -1,0 +1,106 @@
+"""Fabric path of ``uwbledger bench ledger --backend fabric``.
+
+Brings up a *fresh* six-organisation network (majority endorsement, the
+Python chaincode servers) in a temporary directory -- or uses an already
+running fresh one given by ``network_dir`` -- runs the same tick loop as the
+embedded backend (:func:`uwbledger.ledger.bench.bench_session`: one record
+transaction per owning organisation, then role allocation, paced at 5 Hz),
+and returns the same latency rows, tagged with the network's orderer batch
+settings. The embedded rows measured in the same run come from
+``uwbledger.ledger.bench``; ``--backend both`` prints them side by side.
+
+Extra Fabric rows: ``endorse`` / ``submit`` / ``commit_status`` -- the three
+gateway calls of a lone record transaction, so the submit->commit time can
+be read as endorsement (4 of 6 peers execute the chaincode) + ordering
+(orderer batch timeout) + validation/commit on the gateway peer.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+#: Port block for the bench's own network (the test fixture uses 27000, a developer network 17000).
+BENCH_PORT_BASE = int(os.environ.get("UWBLEDGER_BENCH_FABRIC_PORT_BASE", "24000"))
+
+
+def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
+    from uwbledger.ledger.api import CHANNEL, PATH_TRACKING
+    from uwbledger.ledger.bench import _positions, _row
+    from uwbledger.ledger.client import encode_positions
+
+    owner = {nd.id: nd.owner for nd in scenario.nodes}
+    org = sorted(set(owner.values()))[0]
+    contract = session.gateway(f"{org}/client").get_network(CHANNEL).get_contract(PATH_TRACKING)
+    endorse, submit, commit, retries = [], [], [], 0
+    period = 1.0 / hz if hz > 0 else 0.0
+    start = time.perf_counter()
+    for j in range(n):
+        if period:
+            delay = start + j * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        tick = first_tick + j
+        mine = {k: v for k, v in _positions(scenario, tick).items() if owner[k] == org}
+        body = encode_positions(tick, tick / (hz or 5.0), "uwb", mine)
+        t0 = time.perf_counter()
+        tx = contract.new_proposal("RecordPositions", body).endorse_with_retry()
+        t1 = time.perf_counter()
+        c = tx.submit()
+        t2 = time.perf_counter()
+        c.require_valid()
+        t3 = time.perf_counter()
+        endorse.append(t1 - t0)
+        submit.append(t2 - t1)
+        commit.append(t3 - t2)
+        retries += tx.retries
+    return [
+        _row("fabric", "endorse", endorse, note="Gateway.Endorse: 4 of 6 peers run the chaincode"),
+        _row("fabric", "submit", submit, note="Gateway.Submit: to the orderer"),
+        _row("fabric", "commit_status", commit, note="Gateway.CommitStatus: ordered, validated, committed"),
+        {"backend": "fabric", "op": "re_endorsements", "n": n, "count": retries},
+    ]
+
+
+def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, network_dir: str | os.PathLike[str] | None = None,
+                 port_base: int = BENCH_PORT_BASE, **_: Any) -> list[dict[str, Any]]:
+    """Latency rows of the Fabric backend for ``scenario`` (default: paper, 6 organisations)."""
+    from uwbledger.ledger.bench import bench_session
+    from uwbledger.ledger.fabric import network as fabnet
+    from uwbledger.ledger.fabric.backend import open_fabric_ledger
+    from uwbledger.scenario import load_scenario
+
+    scenario = scenario or load_scenario()
+    tmp = None
+    if network_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="uwbledger-bench-fabric-")
+        network_dir = Path(tmp.name) / "net"
+        try:
+            fabnet.up(network_dir, port_base=port_base)
+        except fabnet.FabricNetworkError as exc:
+            fabnet.down(network_dir, wipe=False)
+            tmp.cleanup()
+            raise RuntimeError(f"cannot bring up a Fabric network for the benchmark: {exc}") from exc
+    try:
+        session = open_fabric_ledger(network_dir, scenario, require_fresh=True)
+        try:
+            info = session.info
+            rows = bench_session(session, scenario, "fabric", ticks=ticks, hz=hz)
+            rows += _phase_rows(session, scenario, first_tick=ticks + min(ticks, 100), n=min(ticks, 100), hz=hz)
+            retries = sum(gw.endorse_retries for gw in session._gateways.values())
+            rows.append({"backend": "fabric", "op": "re_endorsements_total", "count": retries,
+                         "note": "re-endorsements after a payload mismatch between peers at different heights"})
+            for r in rows:
+                r.update({"orgs": len(info.orgs), "policy": info.endorsement_policy,
+                          "batch_timeout": info.batch_timeout, "max_message_count": info.max_message_count,
+                          "fabric_version": info.fabric_version, "chaincode": "python shim (ccaas)"})
+        finally:
+            session.close()
+    finally:
+        if tmp is not None:
+            fabnet.down(network_dir, wipe=True)
+            tmp.cleanup()
+    return rows
