@@ -59,6 +59,7 @@ class FakeGateway(gateway_pb2_grpc.GatewayServicer):
         self.submitted: dict[str, bytes] = {}
         self.endorse_orgs: list[list[str]] = []
         self.committed = threading.Event()
+        self.attempts: dict[str, int] = {}
 
     def _check_proposal(self, sp: proposal_pb2.SignedProposal, tx_id: str, channel: str):
         _verify(self.pub, sp.signature, sp.proposal_bytes)
@@ -87,6 +88,11 @@ class FakeGateway(gateway_pb2_grpc.GatewayServicer):
     def Endorse(self, request, context):
         ident, args = self._check_proposal(request.proposed_transaction, request.transaction_id, request.channel_id)
         self.endorse_orgs.append(list(request.endorsing_organizations))
+        self.attempts[request.transaction_id] = self.attempts.get(request.transaction_id, 0) + 1
+        if args[0] == b"lagging" and self.attempts[request.transaction_id] <= int(args[1]):
+            _abort(context, grpc.StatusCode.ABORTED, "failed to collect enough transaction endorsements, see attached details for more info",
+                   [("peer0.org2:8051", "Org2MSP", "ProposalResponsePayloads do not match"),
+                    ("peer0.org3:9051", "Org3MSP", "ProposalResponsePayloads do not match")])
         if args[0] == b"reject":
             _abort(context, grpc.StatusCode.ABORTED, "failed to endorse transaction, see attached details for more info",
                    [("peer0.org2:8051", "Org2MSP", "chaincode response 500, node 3 is owned by Org1MSP"),
@@ -247,3 +253,26 @@ def test_to_low_s_flips_high_s():
     low = to_low_s(high)
     assert is_low_s(low)
     key.public_key().verify(low, b"m", ec.ECDSA(hashes.SHA256()))
+
+
+def test_endorse_retried_while_peers_lag(gw):
+    c = gw.get_network().get_contract("roleallocation")
+    before = gw.endorse_retries
+    tx = c.new_proposal("lagging", "2").endorse_with_retry()
+    assert tx.retries == 2 and gw.endorse_retries == before + 2
+    assert gw.fake.attempts[tx.transaction_id] == 3
+    assert c.submit_transaction("lagging", "1") == b"res:lagging,1"
+
+
+def test_endorse_mismatch_that_persists_is_raised(gw):
+    c = gw.get_network().get_contract("roleallocation")
+    with pytest.raises(EndorseError, match="ProposalResponsePayloads do not match") as ei:
+        c.submit_async("lagging", "99")
+    assert gw.fake.attempts[ei.value.transaction_id] == gw.timeouts.endorse_retries + 1
+
+
+def test_contract_rejection_is_not_retried(gw):
+    c = gw.get_network().get_contract("pathtracking")
+    with pytest.raises(EndorseError) as ei:
+        c.submit_async("reject")
+    assert gw.fake.attempts[ei.value.transaction_id] == 1
