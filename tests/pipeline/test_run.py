@@ -63,6 +63,8 @@ def test_summary_fields_present_and_sane(summary):
     assert s["ledger_check"]["roles_match_ledger"] is True
     assert s["ledger_check"]["assignments_on_ledger"] == s["ticks"]
     assert s["wall_s"] > 0
+    cal = s["calibration"]
+    assert cal["session_s"] == 2.0 and cal["max_abs_error_m"] < 0.05 and set(cal["offsets_m"]) == set(s["nodes"])
 
 
 def test_csv_headers_and_shape(run_dir, summary):

@@ -30,6 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hysteresis", type=float, default=0.0,
                         help="relative cost hysteresis of the improved chains' allocation, in [0, 1) (default 0: "
                              "measured best for agreement with the reference)")
+    parser.add_argument("--calibration-s", type=float, default=2.0, metavar="S",
+                        help="static all-pairs ranging session before the run from which the improved chains "
+                             "calibrate per-node range offsets (default 2 s; 0: subtract the radio's constant bias)")
+    parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
+                        help="improved chains: constant-position prior per tick, metres (default 0.1; 0: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     # Added by the Replay/ecosystem engineer (uwbledger.io / uwbledger.ros2); additive only.
     parser.add_argument("--mcap", action="store_true",
@@ -108,6 +113,7 @@ def main(args: argparse.Namespace) -> int:
         with live_cm:
             outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
                                      variants=variants, hysteresis=args.hysteresis,
+                                     calibration_s=args.calibration_s, motion_prior_m=args.motion_prior,
                                      progress=bar.update if bar is not None else None, command=command.strip())
     except (ValueError, FileExistsError) as exc:
         print(f"uwbledger run: {exc}", file=sys.stderr)

@@ -49,12 +49,16 @@ class BatchResult:
 
 def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np.ndarray, z: np.ndarray, *,
                loss: str = "linear", f_scale: float = 0.1, sigma_m: float = 0.05, iters: int = 12,
-               max_rms_sigma: float = 6.0) -> BatchResult:
+               max_rms_sigma: float = 6.0, prior_sigma_m: float | None = None) -> BatchResult:
     """All listeners of one tick by damped Gauss-Newton from their priors.
 
     anchors (k, 3) active positions, m; pairs (P, 2) anchor indices (i, j);
     diffs (L, P) measured ``|x - a_j| - |x - a_i|`` (m), NaN = missing;
     x0 (L, 2) start (previous estimate), m; z (L,) listener heights, m.
+    ``prior_sigma_m``: if given, ``x0`` is also a Gaussian prior of that standard
+    deviation (m) per axis (MAP), which keeps fixes outside the anchors' hull,
+    where the hyperbolae are nearly parallel, from running off along the
+    poorly determined direction.
     """
     A = np.asarray(anchors, float)
     pr = np.asarray(pairs, int)
@@ -80,16 +84,28 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     def wcost(r: np.ndarray, w: np.ndarray) -> np.ndarray:
         return (w * r * r).sum(-1)
 
-    def normal(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    xp = np.array(x0, float).reshape(L, 2)
+    wp = 0.0 if prior_sigma_m is None else (sigma_m / prior_sigma_m) ** 2  # prior weight in TDoA units
+
+    def normal(r: np.ndarray, J: np.ndarray, w: np.ndarray, xx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         wJ = J * w[..., None]
-        return np.matmul(wJ.transpose(0, 2, 1), J), (wJ * r[..., None]).sum(axis=1)
+        H = np.matmul(wJ.transpose(0, 2, 1), J)
+        g = (wJ * r[..., None]).sum(axis=1)
+        if wp:
+            H = H + wp * np.eye(2)[None]
+            g = g + wp * (xx - xp)
+        return H, g
+
+    def wcost(r: np.ndarray, w: np.ndarray, xx: np.ndarray) -> np.ndarray:
+        c = (w * r * r).sum(-1)
+        return c + wp * ((xx - xp) ** 2).sum(-1) if wp else c
 
     r, J = resid(x)
     converged = np.zeros(L, bool)
     eye = np.eye(2)[None]
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale) * mask
-        H, g = normal(r, J, w)
+        H, g = normal(r, J, w, x)
         Hd = H + (lam * (0.5 * (H[:, 0, 0] + H[:, 1, 1]) + 1e-12))[:, None, None] * eye
         det = Hd[:, 0, 0] * Hd[:, 1, 1] - Hd[:, 0, 1] * Hd[:, 1, 0]
         det = np.where(np.abs(det) > 1e-18, det, np.inf)
@@ -98,7 +114,7 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         dx[:, 1] = -(Hd[:, 0, 0] * g[:, 1] - Hd[:, 1, 0] * g[:, 0]) / det
         xn = x + dx
         rn, Jn = resid(xn)
-        better = (w * rn * rn).sum(-1) <= (w * r * r).sum(-1)
+        better = wcost(rn, w, xn) <= wcost(r, w, x)
         x = np.where(better[:, None], xn, x)
         r = np.where(better[:, None], rn, r)
         J = np.where(better[:, None, None], Jn, J)
@@ -107,7 +123,7 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         if converged.all():
             break
     w = irls_weights(r, loss, f_scale) * mask
-    H, _ = normal(r, J, w)
+    H, _ = normal(r, J, w, x)
     det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] ** 2
     tr = H[:, 0, 0] + H[:, 1, 1]
     wellcond = det > 1e-8 * np.maximum(tr, 1e-300) ** 2
@@ -133,12 +149,14 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
 
 def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: str = "linear",
                     f_scale: float = 0.2, sigma_m: float = 0.15, iters: int = 15,
-                    max_rms_sigma: float = 6.0) -> BatchResult:
+                    max_rms_sigma: float = 6.0, prior_sigma_m: float | None = None) -> BatchResult:
     """Active nodes jointly in the relative frame by damped Gauss-Newton from ``prior``.
 
     Node order: row 0 is the frame origin (x = y = 0), row 1 the axis node
     (y = 0, x > 0), the rest are free. R (k, k) symmetric ranges (m), NaN =
     missing (bias already removed); prior (k, 3) m; z (k,) heights, m.
+    ``prior_sigma_m``: if given, ``prior`` is also a Gaussian prior (MAP) of
+    that standard deviation per coordinate, metres.
     """
     k = R.shape[0]
     iu = np.triu_indices(k, 1)
@@ -180,13 +198,19 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
         J = (v[:, 0] / dd)[:, None] * Gx + (v[:, 1] / dd)[:, None] * Gy
         return r, J
 
+    th0 = th.copy()
+    wp = 0.0 if prior_sigma_m is None else (sigma_m / prior_sigma_m) ** 2
+
+    def wcost(r: np.ndarray, w: np.ndarray, t: np.ndarray) -> float:
+        return float((w * r * r).sum() + wp * ((t - th0) ** 2).sum())
+
     r, J = resid(th)
     lam = 1e-3
     converged = False
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale)
-        H = (J * w[:, None]).T @ J
-        g = J.T @ (w * r)
+        H = (J * w[:, None]).T @ J + wp * np.eye(nparam)
+        g = J.T @ (w * r) + wp * (th - th0)
         Hd = H + lam * np.diag(np.diag(H) + 1e-12)
         try:
             dth = -np.linalg.solve(Hd, g)
@@ -194,7 +218,7 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
             break
         tn = th + dth
         rn, Jn = resid(tn)
-        if (w * rn * rn).sum() <= (w * r * r).sum():
+        if wcost(rn, w, tn) <= wcost(r, w, th):
             th, r, J = tn, rn, Jn
             lam *= 0.3
         else:
@@ -203,7 +227,7 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
             converged = True
             break
     w = irls_weights(r, loss, f_scale)
-    H = (J * w[:, None]).T @ J
+    H = (J * w[:, None]).T @ J + wp * np.eye(nparam)
     P = unpack(th)
     pos = np.concatenate([P, z[:, None]], axis=1)
     cov = np.full((k, 2, 2), np.inf)

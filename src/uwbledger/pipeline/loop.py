@@ -63,6 +63,12 @@ class EstimatorConfig:
     cost: str = "tiers-triangles"
     solver: str = "exhaustive"
     hysteresis: float = 0.0
+    #: per-node range offsets c_i (m) from a calibration session; when set, r_ij - c_i - c_j
+    #: replaces r_ij - range_bias_m (see :mod:`uwbledger.pipeline.calibration`)
+    node_offsets_m: Mapping[int, float] | None = None
+    #: standard deviation of a constant-position motion prior per tick (m) for the warm-started
+    #: solves (MAP: regularises TDoA fixes outside the active nodes' hull); None = no prior
+    motion_prior_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.aggregate not in ("last", "median"):
@@ -82,22 +88,31 @@ def paper_estimator(scenario: Scenario) -> EstimatorConfig:
 
 
 def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float = 0.0, *,
-                       cost: str | None = None, name: str = "improved") -> EstimatorConfig:
+                       cost: str | None = None, name: str = "improved",
+                       node_offsets_m: Mapping[int, float] | None = None,
+                       motion_prior_m: float | None = None) -> EstimatorConfig:
     """Bias-calibrated, tick-median, robust (soft-L1) estimation; the scenario's allocation unless ``cost`` is given.
 
+    ``node_offsets_m``: per-node offsets from a calibration session (else the
+    radio's constant ``tof_bias_m`` is subtracted). ``motion_prior_m``: MAP
+    solves with a constant-position prior of that standard deviation per tick.
     ``cost="tdoa-crlb"`` makes the allocation uncertainty-aware (the TDoA
     Cramer-Rao bound of the listeners), at the price of agreeing less with the
     reference, which always uses the authors' ``tiers-triangles``.
     """
     c = scenario.cost if cost is None else cost
+    bias = (f"per-node range offsets from a static calibration session subtracted "
+            f"(mean {np.mean(list(node_offsets_m.values())):.3f} m per node)" if node_offsets_m
+            else f"ToF bias {radio.tof_bias_m:.3f} m subtracted (radio calibration)")
+    prior = f", motion prior {motion_prior_m:g} m per tick (MAP)" if motion_prior_m else ""
     return EstimatorConfig(
         name=name,
-        description=(f"{name}: ToF bias {radio.tof_bias_m:.3f} m subtracted (radio calibration), median of all "
-                     f"exchanges of the tick per pair, soft-L1 robust least squares, allocation "
-                     f"{c!r} with hysteresis {hysteresis:g}"),
+        description=(f"{name}: {bias}, median of all exchanges of the tick per pair, soft-L1 robust least "
+                     f"squares{prior}, allocation {c!r} with hysteresis {hysteresis:g}"),
         aggregate="median", range_bias_m=radio.tof_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
         sigma_tof_m=radio.tof_sigma_m, sigma_tdoa_m=radio.tdoa_sigma_m,
-        cost=c, solver=scenario.solver, hysteresis=hysteresis)
+        cost=c, solver=scenario.solver, hysteresis=hysteresis,
+        node_offsets_m=dict(node_offsets_m) if node_offsets_m else None, motion_prior_m=motion_prior_m)
 
 
 # ---------------------------------------------------------------------------
@@ -126,8 +141,12 @@ def group_reduce(keys: np.ndarray, values: np.ndarray, times: np.ndarray, how: s
     return k[starts], 0.5 * (v[lo] + v[hi])
 
 
-def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: float = 0.0) -> np.ndarray:
-    """(k, k) symmetric matrix of the tick's ranges among ``ids`` (m), NaN where missing, bias subtracted."""
+def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: float = 0.0,
+                 node_offsets_m: Mapping[int, float] | None = None) -> np.ndarray:
+    """(k, k) symmetric matrix of the tick's ranges among ``ids`` (m), NaN where missing.
+
+    Subtracts ``c_i + c_j`` with per-node offsets if given, else the constant ``bias_m``.
+    """
     pos = {nid: a for a, nid in enumerate(ids)}
     k = len(ids)
     a = np.array([pos.get(int(i), -1) for i in meas.tof_i])
@@ -136,7 +155,11 @@ def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: f
     lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
     key, val = group_reduce(lo * k + hi, meas.tof_range[keep], meas.tof_t[keep], how)
     R = np.full((k, k), np.nan)
-    r = np.maximum(val - bias_m, 0.0)
+    if node_offsets_m is not None:
+        c = np.array([node_offsets_m.get(int(nid), 0.0) for nid in ids])
+        r = np.maximum(val - c[key // k] - c[key % k], 0.0)
+    else:
+        r = np.maximum(val - bias_m, 0.0)
     R[key // k, key % k] = r
     R[key % k, key // k] = r
     return R
@@ -202,10 +225,11 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     active_set = set(meas.active_ids)
     act = [nid for nid in ids if nid in active_set]
     ai = np.array([index[a] for a in act])
-    R = range_matrix(meas, act, cfg.aggregate, cfg.range_bias_m)
+    R = range_matrix(meas, act, cfg.aggregate, cfg.range_bias_m, cfg.node_offsets_m)
     done = False
     if prev is not None and len(act) >= 3:
-        fr = active_frame_gn(R, prev[ai], heights[ai], loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m)
+        fr = active_frame_gn(R, prev[ai], heights[ai], loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m,
+                             prior_sigma_m=cfg.motion_prior_m)
         if fr.ok.all():
             est[ai] = fr.pos
             ok[ai] = True
@@ -244,7 +268,7 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
         pi = np.array([index[p] for p in passive])
         if prev is not None:
             res = tdoa_batch(anchors, pairs, D, prev[pi, :2], heights[pi], loss=cfg.tdoa_loss,
-                             f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
+                             f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m, prior_sigma_m=cfg.motion_prior_m)
             good = res.ok
             est[pi[good]] = res.pos[good]
             ok[pi[good]] = True

@@ -22,6 +22,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from uwbledger.pipeline.calibration import calibrate_node_offsets
 from uwbledger.pipeline.loop import EstimatorConfig, Pipeline, UwbChain, improved_estimator, paper_estimator
 from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
 from uwbledger.report.summary import ChainData, RunData, build_summary, write_positions_csv, write_roles_csv
@@ -49,11 +50,17 @@ def _child_rng(seed: int, *labels: int) -> np.random.Generator:
 def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
                    duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
                    hysteresis: float = 0.0, progress: Callable[[int], None] | None = None,
-                   command: str = "") -> RunOutcome:
+                   command: str = "", calibration_s: float = 2.0,
+                   motion_prior_m: float | None = 0.1) -> RunOutcome:
     """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
 
     ``variants``: UWB chains, the first is primary (on the ledger, in the CSVs
     and the top-level summary fields). ``seed`` overrides the scenario's.
+    ``calibration_s``: length (s) of the static all-pairs ranging session at the
+    start layout before the experiment, from which the improved chains
+    calibrate per-node range offsets (0: no session; they subtract the radio's
+    constant bias instead). ``motion_prior_m``: the improved chains' per-tick
+    constant-position prior (m), None or 0 for none.
     """
     if ledger not in LEDGERS:
         raise ValueError(f"ledger must be one of {LEDGERS}, got {ledger!r}")
@@ -76,17 +83,14 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     limits = RobotLimits.from_scenario(scenario)
     mocap_noise = DEFAULT_MOCAP_NOISE_M
 
-    cfgs: list[EstimatorConfig] = []
     for v in variants:
-        if v == "improved":
-            cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis))
-        elif v == "paper":
-            cfgs.append(paper_estimator(scenario))
-        elif v == "improved-crlb":
-            cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis, cost="tdoa-crlb",
-                                           name="improved-crlb"))
-        else:
+        if v not in VARIANTS:
             raise ValueError(f"unknown variant {v!r}; choose from {list(VARIANTS)}")
+    if not (np.isfinite(calibration_s) and calibration_s >= 0):
+        raise ValueError(f"calibration_s must be >= 0 seconds, got {calibration_s!r}")
+    prior = motion_prior_m if motion_prior_m else None
+    if prior is not None and not (np.isfinite(prior) and prior > 0):
+        raise ValueError(f"motion_prior_m must be a positive number of metres, got {motion_prior_m!r}")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
@@ -97,6 +101,29 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     traj = simulate_trajectories(scenario, t_end, SIM_DT_S, limits)
     mocap = sample_mocap(traj, scenario.mocap_hz, _child_rng(seed, 1), mocap_noise)
     biases = draw_node_biases(scenario.node_ids, _child_rng(seed, 2), radio)
+    offsets = None
+    calibration: dict = {}
+    if calibration_s > 0 and any(v.startswith("improved") for v in variants):
+        # static session before t = 0: every node at its start position ranges with every other
+        cal_sim = MeasurementSimulator(traj, radio, _child_rng(seed, 4), scenario.f_uwb_max_hz, biases)
+        cal = cal_sim.measure(-1, -calibration_s, 0.0, scenario.node_ids)
+        layout = {nid: tuple(traj.pos[0, a]) for a, nid in enumerate(scenario.node_ids)}
+        offsets = calibrate_node_offsets(cal, layout)
+        true_c = {nid: radio.tof_bias_m / 2 + biases[nid] for nid in scenario.node_ids}
+        calibration = {"session_s": calibration_s, "exchanges": int(len(cal.tof_t)),
+                       "offsets_m": {str(k): round(v, 5) for k, v in offsets.items()},
+                       "true_offsets_m": {str(k): round(v, 5) for k, v in true_c.items()},
+                       "max_abs_error_m": round(max(abs(offsets[k] - true_c[k]) for k in offsets), 5)}
+    cfgs: list[EstimatorConfig] = []
+    for v in variants:
+        if v == "improved":
+            cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis, node_offsets_m=offsets,
+                                           motion_prior_m=prior))
+        elif v == "paper":
+            cfgs.append(paper_estimator(scenario))
+        else:
+            cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis, cost="tdoa-crlb",
+                                           name="improved-crlb", node_offsets_m=offsets, motion_prior_m=prior))
     sims = {c.name: MeasurementSimulator(traj, radio, _child_rng(seed, 3, i), scenario.f_uwb_max_hz, biases)
             for i, c in enumerate(cfgs)}
 
@@ -180,6 +207,7 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                "waypoint_rounds": int(np.count_nonzero(np.diff(traj.target_index))),
                "ledger_path": "ledger" if ledger == "embedded" else None,
                "ledger_check": ledger_check,
+               "calibration": calibration,
                "solver_stats": {c.cfg.name: dict(vars(c.stats)) for c in chains}},
     )
     summary = build_summary(run)
