@@ -168,6 +168,21 @@ def _rmse_over_time(run: RunData, window_s: float = 2.0) -> str:
     return ax.svg() + f"<p class=legend>{leg}</p>"
 
 
+def _calibration(s: dict[str, Any]) -> str:
+    cal = s.get("calibration") or {}
+    if not cal:
+        return ""
+    rows = "".join(f"<tr><td>Node {k}</td><td>{v:.4f}</td><td>{cal['true_offsets_m'].get(k, float('nan')):.4f}</td>"
+                   f"<td>{1000 * (v - cal['true_offsets_m'].get(k, float('nan'))):+.1f}</td></tr>"
+                   for k, v in cal["offsets_m"].items())
+    return (f"<h2>Range-offset calibration</h2><p>Static all-pairs session of {cal['session_s']:g} s "
+            f"({cal['exchanges']} two-way ranges) at the start layout, before the run; the improved chains subtract "
+            "c_i + c_j from every range. True offsets: half the radio's SS-TWR bias plus the node's simulated "
+            "antenna-delay bias (known only to the simulator, shown for validation).</p>"
+            "<table><tr><th>node</th><th>calibrated c_i [m]</th><th>true [m]</th><th>error [mm]</th></tr>"
+            f"{rows}</table>")
+
+
 def render_report(run: RunData, summary: dict[str, Any], *, planned: dict[int, list[tuple[float, float]]] | None = None,
                   mark_every: int = 5, command: str = "") -> str:
     """The whole report as one HTML string (no external resources)."""
@@ -195,6 +210,7 @@ def render_report(run: RunData, summary: dict[str, Any], *, planned: dict[int, l
         f"<table><tr><th>call</th><th>n</th><th>p50 [ms]</th><th>p99 [ms]</th></tr>{lat_rows}</table>",
         "<h2>RMSE over time</h2>",
         _rmse_over_time(run),
+        _calibration(s),
         "<h2>summary.json</h2>",
         f"<pre>{escape(json.dumps(s, indent=1)[:20000])}</pre>",
     ]
