@@ -263,3 +263,32 @@ def test_down_stops_everything_restart_keeps_ledger_and_wipe_removes_state(tmp_p
         net.down(d, wipe=True)
     assert not any(_alive(p) for p in pids), "down --wipe left processes behind"
     assert not d.exists()
+
+
+def test_up_refuses_busy_ports_and_changes_nothing(tmp_path: Path) -> None:
+    import socket
+
+    from .conftest import TEST_PORT_BASE
+
+    base = TEST_PORT_BASE + 2000
+    d = tmp_path / "net3"
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", base + 50))  # the orderer's port
+        s.listen()
+        with pytest.raises(net.FabricNetworkError, match=rf"ports already in use on 127.0.0.1: \[{base + 50}\]"):
+            net.up(d, port_base=base)
+    assert not d.exists()
+
+
+def test_up_and_wipe_refuse_a_foreign_directory(tmp_path: Path) -> None:
+    d = tmp_path / "not-a-network"
+    d.mkdir()
+    (d / "precious.txt").write_text("keep me")
+    with pytest.raises(net.FabricNetworkError, match="not a uwbledger Fabric network directory"):
+        net.up(d)
+    with pytest.raises(net.FabricNetworkError, match="refusing to remove"):
+        net.down(d, wipe=True)
+    assert (d / "precious.txt").read_text() == "keep me"
+    with pytest.raises(net.FabricNetworkError, match="network.json does not exist"):
+        net.load_network(d)
