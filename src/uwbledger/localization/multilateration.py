@@ -198,7 +198,7 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
                        z: float | Mapping[int, float] | ArrayLike = 0.0, loss: Loss = "linear",
                        f_scale: float = 0.2, bias_m: float = 0.0, sigma_m: float = 0.15,
                        origin_id: int | None = None, axis_id: int | None = None,
-                       y_sign: Mapping[int, int] | None = None, max_nfev: int = 400) -> dict[int, Estimate]:
+                       y_sign: Mapping[int, int] | None = None, max_nfev: int = 100) -> dict[int, Estimate]:
     """Positions of all active nodes in the relative UWB frame, from the ranges among them.
 
     Frame: the origin node (``origin_id``, default ``node_ids[0]``, node 1 in
@@ -353,6 +353,10 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
                 reasons_global = f"solver stopped early: {message}"
         J = jac(P[rows, cols])
 
+    # ---- x > 0 for the axis node: x -> -x is range-preserving too --------------------
+    if P[1, 0] < 0:
+        P = P * np.array([-1.0, 1.0, 1.0])
+        J = J * np.where(cols == 0, -1.0, 1.0)[None, :]
     # ---- mirror / rotation rule -------------------------------------------------------
     T, frame_note = _resolve_mirror(P, order, priors, y_sign, dim, sigma_m)
     P = P @ T.T
@@ -406,6 +410,12 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
             fb = priors.get(nid)
             pos = fb.copy() if fb is not None else np.array([0.0, 0.0, Z[n] if dim == 2 else 0.0])
             problems.append("non-finite solution replaced by " + ("the prior" if fb is not None else "the origin"))
+        if n == 0:
+            # the origin is the origin by definition, whatever happened to the solve
+            out[nid] = Estimate(pos, np.zeros((3, 3)), 0.0, True,
+                                "frame origin (by definition)" + (f"; {'; '.join(problems)}" if problems else ""),
+                                rms, m_n)
+            continue
         if problems:
             cov_bad = np.diag([np.inf, np.inf, np.inf if dim == 3 else 0.0])
             out[nid] = Estimate(pos, cov_bad, float("inf"), False, "; ".join(problems), rms, m_n)
