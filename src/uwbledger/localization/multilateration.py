@@ -211,8 +211,9 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
 
     Solved jointly by least squares over **all** finite ranges (r_ij and r_ji
     are averaged), started from ``prior`` (mapping id -> previous position,
-    metres, in this frame) where given and from a sequential trilateration
-    otherwise.
+    metres, in this frame) where given, and also from a sequential
+    trilateration; of two solutions that fit equally well within the noise,
+    the one nearer the prior wins.
 
     Mirror ambiguity (ranges cannot tell y from -y; in 3-D also any rotation
     about the x axis): the first applicable rule wins --
@@ -225,8 +226,10 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
 
     A node is flagged ``ok=False`` when it has fewer than 3 finite ranges to
     other active nodes (flip ambiguity; excepted: the frame nodes, and a free
-    node ranged to both frame nodes when it is the only free node with ranges), when the geometry does not determine it
-    (e.g. all nodes collinear), or when the solve fails. Positions are never NaN.
+    node ranged to both frame nodes when it is the only free node with
+    ranges), when the geometry does not determine it (e.g. all nodes
+    collinear), or when the solve fails. The origin node is always ``ok``.
+    Positions are never NaN.
 
     Returns a mapping node id -> :class:`Estimate`.
     """
