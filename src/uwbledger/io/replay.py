@@ -365,7 +365,8 @@ class ReplayOutcome:
 
 def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "none",
            variants: Sequence[str] = ("improved", "paper"), command: str = "",
-           on_tick: Callable[[Any], None] | None = None, recording: Recording | None = None) -> ReplayOutcome:
+           on_tick: Callable[[Any], None] | None = None, recording: Recording | None = None,
+           motion_prior_m: float | None = 0.1) -> ReplayOutcome:
     """Replay ``bag`` with ``mapping``; write ``summary.json``, CSVs and ``report.html`` into ``out_dir``.
 
     ``variants``: "improved" (median of the tick's ranges, configured bias,
@@ -374,6 +375,9 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     ``ledger``: "none", or "embedded"/"fabric" to record positions/roles as ``run`` does.
     ``recording``: an already read :class:`~uwbledger.io.bags.Recording` of ``bag`` (absolute
     stamps, as :func:`~uwbledger.io.bags.read_bag` returns it) to skip reading the file again.
+    ``motion_prior_m``: the improved chains' constant-position prior per tick (m), as ``run``'s
+    default; None turns it off. Unlike ``run``, no per-node offset calibration: the fixed nodes
+    have no surveyed positions, so the improved chains subtract one constant bias.
     """
     from uwbledger.pipeline.loop import EstimatorConfig, Pipeline, UwbChain, reference_allocation
     from uwbledger.report.summary import ChainData, RunData, build_summary, write_positions_csv, write_roles_csv
@@ -435,6 +439,11 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
             f"robust least squares, allocation {mapping.cost!r} with hysteresis {mapping.hysteresis:g}"),
         aggregate="median", range_bias_m=mapping.range_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
         cost=mapping.cost, solver=mapping.solver, hysteresis=mapping.hysteresis)
+    if motion_prior_m is not None:
+        if not (math.isfinite(motion_prior_m) and motion_prior_m > 0):
+            raise ValueError(f"motion_prior_m must be a positive number of metres, got {motion_prior_m!r}")
+        improved = _dc_replace(improved, motion_prior_m=float(motion_prior_m),
+                               description=improved.description + f", motion prior {motion_prior_m:g} m per tick (MAP)")
     makers = {
         "improved": lambda: improved,
         "paper": lambda: EstimatorConfig(

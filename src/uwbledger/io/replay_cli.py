@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "'none' runs in-process only)")
     parser.add_argument("--variants", default="improved,paper",
                         help="UWB chains, primary first: improved, paper, improved-crlb (default: improved,paper as run)")
+    parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
+                        help="improved chains: constant-position prior per tick, metres (0 = off; default 0.1 as run)")
     parser.add_argument("--mcap", action="store_true", help="also write DIR/run.mcap (ROS 2 messages for Foxglove)")
     parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
     parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
@@ -81,7 +83,8 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
-                         on_tick=on_tick if (callbacks or args.realtime) else None)
+                         on_tick=on_tick if (callbacks or args.realtime) else None,
+                         motion_prior_m=args.motion_prior if args.motion_prior else None)
     except (BagError, MappingError, ValueError, FileExistsError, RuntimeError) as exc:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return 2
