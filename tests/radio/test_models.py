@@ -146,3 +146,18 @@ def test_correct_range_bias():
     assert r[0] == pytest.approx(0.7) and np.isnan(r[1]) and r[2] == 0.0
     with pytest.raises(ValueError):
         correct_range_bias([1.0], float("nan"))
+
+
+@given(st.dictionaries(st.sampled_from(["tof_bias_m", "tof_sigma_m", "nlos_prob", "outlier_prob", "tdoa_sigma_m",
+                                        "f_uwb_max_hz", "node_bias_sigma_m"]),
+                       st.floats(allow_nan=True, allow_infinity=True), max_size=4))
+def test_radio_params_validation_property(overrides):
+    """Any overrides either build valid parameters or raise RadioParamsError naming a field."""
+    try:
+        p = RadioParams.from_mapping(overrides)
+    except RadioParamsError as exc:
+        assert any(k in str(exc) for k in overrides)
+        return
+    for k, v in overrides.items():
+        assert getattr(p, k) == v and np.isfinite(v)
+    assert p.tof_sigma_m >= 0 and 0 <= p.nlos_prob <= 1 and 0 <= p.outlier_prob <= 1 and p.f_uwb_max_hz > 0
