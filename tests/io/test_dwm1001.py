@@ -117,6 +117,7 @@ class FakeDwm1001:
         self.tlv_answer = tlv_answer
         self.answer_shell = answer_shell
         self.received = bytearray()
+        self.streaming = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
@@ -141,9 +142,11 @@ class FakeDwm1001:
                 os.write(self.master, b"\r\nDWM1001 TWR Real Time Location System\r\n\r\nCopyright :  2016-2019 LEAPS and Decawave\r\n\r\ndwm> ")
             elif b"lec\r" in buf:
                 buf.clear()
-                os.write(self.master, b"lec\r\n")
-                for ln in self.lines:
-                    os.write(self.master, ln.encode("latin-1") + b"\r\n")
+                self.streaming = not self.streaming  # the shell's stream commands toggle
+                if self.streaming:
+                    os.write(self.master, b"lec\r\n")
+                    for ln in self.lines:
+                        os.write(self.master, ln.encode("latin-1") + b"\r\n")
 
     def close(self) -> None:
         self._stop.set()
@@ -174,7 +177,12 @@ def test_shell_reader_skips_garbled_lines() -> None:
         assert [len(r.ranges) for r in reps] == [4, 2, 1]
         assert reps[2].position == (2.5, 2.0, 1.7)
         assert dev.stats.rejected_count == 3
-        assert b"\r\r" in fake.received and b"lec\r" in fake.received
+        import time
+
+        deadline = time.monotonic() + 3
+        while fake.received.count(b"lec\r") < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)  # the fake reads asynchronously
+        assert b"\r\r" in fake.received and fake.received.count(b"lec\r") == 2  # on, then off when leaving
     finally:
         fake.close()
 

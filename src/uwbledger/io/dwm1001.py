@@ -256,7 +256,8 @@ class Dwm1001Shell:
     """Shell-mode client: enter the shell, start ``lec``, iterate parsed reports.
 
     ``port`` is a device path / pyserial URL or an already open pyserial-like
-    object. Use as a context manager; leaving stops ``lec`` (a lone CR).
+    object. Use as a context manager; leaving stops ``lec`` (the shell's stream
+    commands toggle: sending ``lec`` again turns the stream off).
     """
 
     PROMPT = b"dwm>"
@@ -277,7 +278,7 @@ class Dwm1001Shell:
     def close(self) -> None:
         try:
             if self._streaming:
-                self.port.write(b"\r")
+                self.port.write(b"lec\r")
                 self._streaming = False
         finally:
             if self._own:
