@@ -145,3 +145,28 @@ def test_estimate_lag_recovers_synthetic_lag() -> None:
     assert abs(got - lag) <= 0.03 and sp_lag < sp0
     with pytest.raises(BagError, match="cannot be estimated"):
         estimate_lag(Recording("s", {(1, 2): (tr, d)}, {"A": (tm, b), "B": (tm, b + 1)}), {1: "A", 2: "B"})
+
+
+def test_custom_topic_patterns(tmp_path: Path) -> None:
+    """Another lab's naming: /ranges/<i>_<j> and /mocap/<body>; the defaults find nothing there."""
+    from rosbags.rosbag2 import Writer
+
+    ts = msgs.typestore()
+    bag = tmp_path / "bag"
+    with Writer(bag, version=8) as w:
+        cr = w.add_connection("/ranges/4_2", msgs.RANGE, typestore=ts)
+        cm = w.add_connection("/mocap/robot_a", msgs.POSE_STAMPED, typestore=ts)
+        for k in range(3):
+            t = 5.0 + 0.1 * k
+            w.write(cr, int(t * 1e9), msgs.serialize(msgs.range_msg(t, "", 2.0 + k), msgs.RANGE))
+            w.write(cm, int(t * 1e9), msgs.serialize(msgs.pose_stamped(t, "w", (1.0, 2.0, 0.0)), msgs.POSE_STAMPED))
+    with pytest.raises(BagError, match="no range topics"):
+        read_bag(bag)
+    rec = read_bag(bag, TopicPatterns(ranges=r"^/ranges/(?P<i>\d+)_(?P<j>\d+)$", mocap=r"^/mocap/(?P<body>\w+)$"))
+    assert list(rec.ranges) == [(2, 4)] and rec.ranges[(2, 4)][1].tolist() == [2.0, 3.0, 4.0]
+    assert list(rec.mocap) == ["robot_a"]
+    # receive-time clock instead of header stamps
+    rec2 = read_bag(bag, TopicPatterns(ranges=r"^/ranges/(?P<i>\d+)_(?P<j>\d+)$"), time_source="receive")
+    assert rec2.ranges[(2, 4)][0] == pytest.approx([5.0, 5.1, 5.2])
+    with pytest.raises(BagError, match="time_source"):
+        read_bag(bag, time_source="wall")
