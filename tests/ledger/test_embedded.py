@@ -194,12 +194,16 @@ def test_verify_names_first_tampered_block(ledger_copy, what, sql, value, block)
     assert not rep.ok and rep.first_bad_block == block, rep.summary()
 
 
-@pytest.mark.parametrize("table", ["state", "history", "txs", "missing block"])
+@pytest.mark.parametrize("table", ["state", "state insert", "history", "history delete", "txs", "missing block"])
 def test_verify_detects_derived_table_changes(ledger_copy, table):
     db = sqlite3.connect(ledger_copy / "ledger.sqlite")
     if table == "state":
         db.execute("UPDATE state SET value=replace(value, '\"quality_ppm\":950000', '\"quality_ppm\":950001') "
                    "WHERE key='latest/uwb/0000000005'")
+    elif table == "state insert":
+        db.execute("INSERT INTO state VALUES ('pathtracking', 'latest/uwb/0000000099', x'7b7d', 5, 0)")
+    elif table == "history delete":
+        db.execute("DELETE FROM history WHERE key='latest/uwb/0000000005' AND block=7")
     elif table == "history":
         db.execute("UPDATE history SET ts_ns=ts_ns+1 WHERE key='latest/uwb/0000000005' AND block=5")
     elif table == "txs":
