@@ -55,3 +55,14 @@ def test_same_rng_same_measurements_and_bad_ids(traj):
     assert np.array_equal(a.tof_range, b.tof_range) and np.array_equal(a.tdoa_diff, b.tdoa_diff)
     with pytest.raises(ValueError, match="99"):
         MeasurementSimulator(traj, RadioParams(), np.random.default_rng(5), 200.0).measure(0, 0, 0.2, [1, 2, 99])
+
+
+def test_exchanges_follow_the_radio_schedule_exactly(traj):
+    from uwbledger.radio import Schedule
+
+    sim = MeasurementSimulator(traj, RadioParams(), np.random.default_rng(0), 200.0)
+    for active, (t0, t1) in [((1, 2, 3, 4), (0.0, 0.2)), ((1, 2, 5, 7, 8), (1.4, 1.6)), (tuple(range(1, 9)), (-2.0, 0.0))]:
+        m = sim.measure(0, t0, t1, active)
+        ex = list(Schedule(active, 200.0).exchanges(t0, t1))
+        assert list(m.tof_t) == [e.t_s for e in ex]
+        assert list(zip(m.tof_i.tolist(), m.tof_j.tolist())) == [(e.initiator, e.responder) for e in ex]

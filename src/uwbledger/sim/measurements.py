@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from uwbledger.radio import RadioParams, Schedule, draw_node_biases, simulate_tdoa, simulate_tof
+from uwbledger.radio import RadioParams, Schedule, draw_node_biases, round_pairs, simulate_tdoa, simulate_tof
 from uwbledger.sim.robots import Trajectory
 
 
@@ -63,6 +63,15 @@ class MeasurementSimulator:
         self._index = {nid: i for i, nid in enumerate(self.node_ids)}
         self.node_biases = dict(node_biases) if node_biases is not None else draw_node_biases(self.node_ids, rng, params)
         self._bias = np.array([self.node_biases.get(nid, 0.0) for nid in self.node_ids])
+        self._rounds: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _round(self, active: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        got = self._rounds.get(active)
+        if got is None:
+            pairs = round_pairs(active)
+            got = (np.array([self._index[i] for i, _ in pairs]), np.array([self._index[j] for _, j in pairs]))
+            self._rounds[active] = got
+        return got
 
     def measure(self, tick: int, t0: float, t1: float, active_ids: Sequence[int]) -> TickMeasurements:
         """Measurements of the exchanges starting in ``[t0, t1)`` (s) among ``active_ids``."""
@@ -71,13 +80,22 @@ class MeasurementSimulator:
         if unknown:
             raise ValueError(f"active node(s) {unknown} are not nodes of the trajectory {self.node_ids}")
         passive = tuple(nid for nid in self.node_ids if nid not in active)
-        sched = Schedule(active, self.f_uwb_max_hz)
-        ex = list(sched.exchanges(t0, t1))
-        if not ex:
+        # the exchanges of Schedule(active).exchanges(t0, t1), vectorised: rounds back to back from t0,
+        # exchange n at t0 + n * slot on pair n mod (pairs per round)
+        pair_i, pair_j = self._round(active)
+        slot = Schedule(active, self.f_uwb_max_hz).slot_s
+        n_ex = 0
+        while t0 + n_ex * slot < t1:
+            n_ex += 1
+            if n_ex > 10_000_000:
+                raise ValueError("measurement window too long")
+        if n_ex == 0:
             raise ValueError(f"window [{t0}, {t1}) s is shorter than one exchange slot")
-        te = np.array([e.t_s for e in ex])
-        ii = np.array([self._index[e.initiator] for e in ex])
-        jj = np.array([self._index[e.responder] for e in ex])
+        nn = np.arange(n_ex)
+        te = t0 + nn * slot
+        ii = pair_i[nn % len(pair_i)]
+        jj = pair_j[nn % len(pair_j)]
+        ex = te
         pos = self.traj.at(te)  # (E, n, 3)
         e_idx = np.arange(len(ex))
         pi, pj = pos[e_idx, ii], pos[e_idx, jj]
