@@ -122,6 +122,9 @@ def read_bag(path: str | Path, topics: TopicPatterns | None = None, *, time_sour
                     if c.msgtype != "geometry_msgs/msg/PoseStamped":
                         raise BagError(f"{p}: topic {c.topic} has type {c.msgtype}, expected geometry_msgs/msg/PoseStamped")
                     conns.append(c)
+            if not conns:  # rosbags reads *every* connection when given an empty list
+                raise BagError(f"{p}: no range topics match {topics.ranges!r} "
+                               f"(topics: {sorted(c.topic for c in reader.connections)[:10]})")
             for c, t_ns, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, c.msgtype)
                 t = _stamp(msg) if time_source == "header" else t_ns * 1e-9
