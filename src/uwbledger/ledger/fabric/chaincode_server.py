@@ -45,7 +45,7 @@ def load_contract(name: str) -> SmartContract:
 class ChaincodeService(chaincode_shim_pb2_grpc.ChaincodeServicer):
     """gRPC servicer: one :class:`ChaincodeHandler` per peer stream."""
 
-    def __init__(self, contract: SmartContract, package_id: str, *, tx_workers: int = 16):
+    def __init__(self, contract: SmartContract, package_id: str, *, tx_workers: int = 64):
         self.contract = contract
         self.package_id = package_id
         self.executor = ThreadPoolExecutor(max_workers=tx_workers, thread_name_prefix="cc-tx")
@@ -75,9 +75,13 @@ def build_server(
     tls_cert: bytes | None = None,
     tls_key: bytes | None = None,
     client_ca: bytes | None = None,
-    max_streams: int = 16,
+    max_streams: int = 64,
 ) -> tuple[grpc.Server, int]:
     """Create (not start) the server; returns ``(server, bound_port)``.
+
+    Each peer stream holds one of the ``max_streams`` server threads for its
+    whole life (a restarted peer opens a new one while the old one is torn
+    down), so the pool is sized well above the six peers.
 
     With ``tls_cert``/``tls_key`` the server speaks TLS; with ``client_ca`` it
     also requires the peer's client certificate signed by that CA.
