@@ -71,6 +71,11 @@ def _rot(theta: float) -> np.ndarray:
        st.tuples(coord, coord))
 def test_invariant_under_rotation_and_translation(problem, cost, theta, shift):
     pos, k, aa = problem
+    if cost == "tdoa-crlb" and len(pos) > 1:
+        # directions between nodes closer than a millimetre are rounding noise (no UWB
+        # antennas are that close); the bound is then not a well-posed function of the layout
+        d = np.sqrt(((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1))
+        assume(d[np.triu_indices(len(pos), 1)].min() > 1e-3)
     moved = pos @ _rot(theta).T + np.asarray(shift)
     a = allocate(pos, k, cost=cost, always_active=aa)
     b = allocate(moved, k, cost=cost, always_active=aa)

@@ -67,8 +67,10 @@ def _run_available() -> bool:
 def test_swarm_scenario_runs_end_to_end(tmp_path, name):
     assert _run_available(), "uwbledger run (uwbledger.pipeline.cli) is missing"
     out = tmp_path / "run"
+    # --calibration-s 0: the pipeline's static all-pairs calibration session (default 2 s) cannot
+    # range all n (n - 1) / 2 pairs of a swarm in 2 s at 200 exchanges/s (pipeline's to scale)
     proc = subprocess.run([sys.executable, "-m", "uwbledger.cli", "run", name, "--ledger", "none",
-                           "--duration", "2.2", "--out", str(out), "--quiet"],
+                           "--duration", "2.2", "--calibration-s", "0", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())

@@ -11,7 +11,9 @@ Rows (one JSON object each): ``{"n", "k", "impl", "median_us", "cost", "gap", ..
   25 Hz (k = 8); n = 8 uses the paper's own rates (200 / 50 Hz, k = 4).
   Layout: :func:`uwbledger.roles.swarm.swarm_positions` (n = 8: the paper's),
   nodes 0 and 1 always active. Solvers: exhaustive and branch and bound where
-  they are practical, the heuristic and auto everywhere. ``gap`` is the
+  they are practical, the heuristic and auto everywhere, and for n >= 50
+  ``heuristic-warm`` (warm start from the previous tick's set, as in the 5 Hz
+  loop, found on positions perturbed by 5 cm). ``gap`` is the
   relative cost gap to the exact optimum (``gap_to = "optimum"``) or, where no
   exact solver ran, to the proven lower bound of
   :func:`uwbledger.roles.bnb.triangles_global_lower_bound` (``gap_to =
@@ -135,6 +137,14 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[d
             med, nruns, out = _time(lambda: allocate(pos, k, cost=cost, always_active=aa, solver=impl), runs,
                                     2.0 if quick else 5.0)
             results[impl] = (med, nruns, out, _time.last_wall_us)  # type: ignore[attr-defined]
+        if n >= 50:
+            # steady state of the 5 Hz loop: warm start from the previous tick's set, found on
+            # positions 5 cm (1 sigma) away
+            prev_pos = pos + np.random.default_rng(n).normal(0.0, 0.05, pos.shape)
+            prev = allocate(prev_pos, k, cost=cost, always_active=aa, solver="heuristic").active
+            med, nruns, out = _time(lambda: allocate(pos, k, cost=cost, always_active=aa, solver="heuristic",
+                                                     previous=prev), 3 if quick else 50, 2.0 if quick else 5.0)
+            results["heuristic-warm"] = (med, nruns, out, _time.last_wall_us)  # type: ignore[attr-defined]
         exact = [out.cost for (_, _, out, _) in results.values() if out.optimal]
         if exact:
             ref, ref_kind = min(exact), "optimum"

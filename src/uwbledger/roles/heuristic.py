@@ -21,6 +21,7 @@ swap-optimal over all moves.
 from __future__ import annotations
 
 from itertools import combinations
+from math import comb
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +32,13 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 TIE_RTOL = 1e-9
+#: full neighbourhood scans (tiers-triangles, many candidates) first screen in float32 and
+#: re-evaluate in float64 every swap whose screened cost is below cost + margin. Margin: a
+#: float32 distance from |c|^2 - 2 c.p + |p|^2 (|c|, |p| <= R after centring) is off by at most
+#: sqrt(8 eps32 (2R)^2) ~ 1.4e-3 R; a swap cost has C(k-1, 2) (n - k + 1) such terms, plus the
+#: float32 summation error (< SCREEN_RTOL relative). So no improving swap is screened out.
+SCREEN_RTOL = 1e-4
+SCREEN_TERM_R = 1.5e-3
 TIE_ATOL = 1e-12
 
 
@@ -40,8 +48,12 @@ def tie_tol(c: float) -> float:
 
 
 def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive: list[int],
-                cand: list[int], cost: str, cache: dict) -> FloatArray:
-    """New cost for every swap (a in free_act) -> (b in cand); shape (len(free_act), len(cand))."""
+                cand: list[int], cost: str, cache: dict, dtype: type = np.float64) -> FloatArray:
+    """New cost for every swap (a in free_act) -> (b in cand); shape (len(free_act), len(cand)).
+
+    ``dtype=np.float32`` (tiers-triangles only) computes the new-triangle distances in single
+    precision, for screening: see :data:`SCREEN_RTOL`.
+    """
     n = p2.shape[0]
     k = len(active)
     A = np.asarray(active, dtype=np.intp)
@@ -108,16 +120,17 @@ def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive:
         # materialising the whole (c q, n) matrix
         cols = np.concatenate([P, Fa])
         npas = len(P)
-        pm = np.ascontiguousarray(-2.0 * p2[cols].T)
-        sqp = (p2[cols] ** 2).sum(axis=1)
-        cc = (cflat * cflat).sum(axis=1)
+        pm = np.ascontiguousarray(-2.0 * p2[cols].T, dtype=dtype)
+        sqp = (p2[cols] ** 2).sum(axis=1).astype(dtype)
+        cc = (cflat * cflat).sum(axis=1).astype(dtype)
+        cflat = cflat.astype(dtype)
         b_pos = {x: i for i, x in enumerate(passive)}
         b_col = np.repeat(np.asarray([b_pos.get(int(b), -1) for b in B]), q)  # column of b itself
         rows = cflat.shape[0]
         h_flat = np.empty(rows)  # sum over the passive nodes except b itself
         add_flat = np.empty((rows, len(Fa)))
         block = max(1, 65536 // max(len(cols), 1))
-        buf = np.empty((min(block, rows), len(cols)))
+        buf = np.empty((min(block, rows), len(cols)), dtype=dtype)
         for i in range(0, rows, block):
             j = min(i + block, rows)
             b = buf[:j - i]
@@ -216,6 +229,32 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
         cand = passive if full else sorted(b for b in cand_list if b not in in_a)
         if not cand:
             cand, full = passive, True
+        if full and cost == "tiers-triangles" and len(cand) > 2 * n_cand:
+            sc32 = _swap_costs(p2, active, free_act, passive, cand, cost, cache, dtype=np.float32)
+            col_best = sc32.min(axis=0)
+            if n_cand < len(passive):
+                order = np.argsort(col_best, kind="stable")[:n_cand]
+                cand_list = [cand[i] for i in order]
+            radius = float(np.sqrt((p2 * p2).sum(axis=1).max()))
+            margin = (SCREEN_TERM_R * radius * comb(len(active) - 1, 2) * (n - len(active) + 1)
+                      + SCREEN_RTOL * abs(cur))
+            keep = [cand[j] for j in np.flatnonzero(col_best < cur + margin)]
+            if not keep:
+                break  # no swap can improve: swap-optimal
+            cand = keep
+            sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
+            flat = int(np.argmin(sc))
+            best = float(sc.flat[flat])
+            if best < cur - tie_tol(cur):
+                ia, ib = divmod(flat, sc.shape[1])
+                out_node = free_act[ia]
+                active = sorted(set(active) - {out_node} | {cand[ib]})
+                cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
+                if out_node not in cand_list:
+                    cand_list.append(out_node)
+                full = n_cand >= n - k
+                continue
+            break
         sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
         flat = int(np.argmin(sc))
         best = float(sc.flat[flat])
