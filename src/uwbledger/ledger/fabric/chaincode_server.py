@@ -15,6 +15,7 @@ concurrent transactions.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import signal
 import sys
@@ -136,6 +137,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
     contract = load_contract(args.chaincode)
+    if args.chaincode == "roleallocation":
+        # Warm up: the contract imports the role engine (numpy) on its first
+        # AllocateRoles; doing it now keeps that import out of an endorsement.
+        try:
+            importlib.import_module("uwbledger.roles")
+        except ImportError as exc:  # the contract itself reports this on every call
+            log.error("role allocation engine unavailable: %s", exc)
     server, port = build_server(
         contract,
         args.package_id,
@@ -146,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     server.start()
     log.info("chaincode %s (package %s) listening on %s (port %d, tls=%s)", args.chaincode, args.package_id, args.address, port, bool(args.tls_cert))
-    print(f"listening {args.address}", flush=True)
+    print(f"listening {args.address.rsplit(':', 1)[0]}:{port}", flush=True)
 
     stop = threading.Event()
 
