@@ -151,3 +151,14 @@ def test_realtime_pacer_sleeps_to_the_run_clock(monkeypatch: pytest.MonkeyPatch)
     assert slept == [pytest.approx(0.05)]
     with pytest.raises(ValueError):
         realtime_pacer(0.0)
+
+
+def test_run_cli_live_flag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(tmp_path / "r"), "--quiet",
+                   "--live", "0", "--live-speed", "1000"])
+    err = capsys.readouterr().err
+    assert rc == 0 and "Foxglove WebSocket on ws://127.0.0.1:" in err
+    assert cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(tmp_path / "s"), "--quiet",
+                     "--live", "0", "--live-speed", "0"]) == 2
+    assert "--live-speed must be positive" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
