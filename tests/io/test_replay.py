@@ -45,7 +45,7 @@ def test_shipped_mapping_is_the_best_assignment(recording: Recording) -> None:
     ranked = best_mapping(rec, sorted(mp.bodies), sorted(set(mp.bodies.values())))
     assert ranked[0][1] == mp.bodies == {3: "turtlebot3_cap", 4: "turtlebot4_cap", 5: "turtlebot5_cap",
                                          7: "turtlebot1_cap"}
-    assert ranked[1][0] > 1.5 * ranked[0][0]  # clearly better than the runner-up
+    assert ranked[1][0] > 3 * ranked[0][0]  # clearly better than the runner-up (0.85 vs 3.99 m)
     assert len(rec.ranges) == 28 and rec.node_ids == tuple(range(1, 9))
 
 
