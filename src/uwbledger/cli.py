@@ -32,6 +32,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "roles": ("uwbledger.roles.bench", "role allocation latency, baseline vs vectorised vs scalable solvers"),
     "ledger": ("uwbledger.ledger.bench", "submit->commit latency of the ledger backends"),
     "localization": ("uwbledger.localization.bench", "multilateration and TDoA solver latency and accuracy"),
+    "pipeline": ("uwbledger.pipeline.bench", "uwbledger run speed: in-process only vs on the embedded ledger"),
 }
 
 
