@@ -39,7 +39,7 @@ from uwbledger.ledger.api import (
 )
 from uwbledger.ledger.client import LedgerClient, encode_positions
 from uwbledger.ledger.fabric import network as fabnet
-from uwbledger.ledger.fabric.backend import connect, open_fabric_ledger
+from uwbledger.ledger.fabric.backend import FabricBackendError, connect, open_fabric_ledger
 from uwbledger.ledger.fabric.gateway import FabricGateway, Timeouts
 from uwbledger.ledger.fabric.signing import Identity, Signer
 from uwbledger.scenario import parse_scenario
@@ -163,6 +163,23 @@ def test_submit_and_evaluate_both_contracts(session):
     assert sorted(back["active"] + back["passive"]) == [1, 2, 3, 4, 5, 6]
     latest3 = json.loads(reader.network.get_contract(PATH_TRACKING).evaluate_transaction("GetLatest", "3", "uwb"))
     assert (latest3["t_ms"], latest3["msp"], latest3["x_mm"]) == (t_ms, "Org2MSP", round(_positions(tick)[3][0] * 1000))
+
+
+def test_used_network_is_refused_for_a_new_run(fabric_network, scenario, tmp_path):
+    """Fabric state cannot be reset: a second run on the same network fails loudly, naming the fix."""
+    with pytest.raises(FabricBackendError, match="already holds role assignments.*fabric down --wipe"):
+        open_fabric_ledger(fabric_network.dir, scenario)
+    smaller = parse_scenario({
+        "name": "smaller", "roles": {"k": 2, "always_active": [1, 2]},
+        "orgs": [{"name": f"Org{i}"} for i in range(1, 7)],
+        "nodes": [{"id": 1, "owner": "Org1", "fixed": True, "position": [0, 0, 0]},
+                  {"id": 2, "owner": "Org1", "fixed": True, "position": [3.4, 0, 0]}],
+    })
+    with pytest.raises(FabricBackendError, match=r"registers node\(s\) \['3', '4', '5', '6'\]"):
+        open_fabric_ledger(fabric_network.dir, smaller, require_fresh=False)
+    # a run folder records which network held its ledger
+    with open_fabric_ledger(fabric_network.dir, scenario, create=False) as s:
+        assert s.identities[:2] == ("Org1/admin", "Org1/client") and len(s.identities) == 12
 
 
 def test_org2_cannot_record_org1_robot(session):

@@ -276,3 +276,18 @@ def test_contract_rejection_is_not_retried(gw):
     with pytest.raises(EndorseError) as ei:
         c.submit_async("reject")
     assert gw.fake.attempts[ei.value.transaction_id] == 1
+
+
+def test_backend_rejects_bad_identity_labels(tmp_path, monkeypatch):
+    from uwbledger.ledger.fabric.backend import FabricBackendError, connect, open_fabric_ledger
+
+    class _Info:  # the two fields connect() reads before dialling
+        dir = tmp_path
+        orgs = {"Org1": None}
+
+    for label in ("Org1/peer", "org1/client", "Org1", "Org7/client"):
+        with pytest.raises(FabricBackendError, match="identity|no organisation"):
+            connect(None, label, network=_Info())
+    monkeypatch.setenv("UWBLEDGER_FABRIC_DIR", str(tmp_path / "no-network"))
+    with pytest.raises(FabricBackendError, match="network.json"):
+        open_fabric_ledger(tmp_path / "run" / "ledger")
