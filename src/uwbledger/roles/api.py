@@ -27,9 +27,9 @@ SOLVERS: tuple[str, ...] = ("exhaustive", "branch-and-bound", "heuristic", "auto
 #: ``auto`` runs the exhaustive solver when it evaluates at most this many gathered terms
 #: (sets x terms per set; about 10 ms on the reference machine, see docs/roles.md).
 AUTO_EXHAUSTIVE_TERMS = 1_500_000
-#: ``auto`` tries branch and bound (after the heuristic) only up to this many candidate sets
-#: (beyond, it would not finish within the budget on the swarm layouts; docs/roles.md) ...
-AUTO_BNB_MAX_SETS = 100_000
+#: ``auto`` tries branch and bound (after the heuristic) only up to this many candidate sets,
+#: per cost (beyond, it did not finish within the budget on the swarm layouts; docs/roles.md) ...
+AUTO_BNB_MAX_SETS: dict[str, int] = {"tiers-triangles": 5_000, "centroid-squared": 20_000, "tdoa-crlb": 100_000}
 #: ... and with this work budget (``bnb.WORK_TERMS`` units), about 200 ms (one 5 Hz tick) on the
 #: reference machine. A work count, not a clock: every endorsing peer stops at the same point.
 AUTO_BNB_BUDGET = 60.0
@@ -169,7 +169,7 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
         else:
             h_active, _, _ = heuristic_solve(xy, k, aa, cost, warm_start=prev)
             active, used, optimal, lower_bound = h_active, "heuristic", False, None
-            if solver == "auto" and n_candidate_sets(n, k, len(aa)) <= AUTO_BNB_MAX_SETS:
+            if solver == "auto" and n_candidate_sets(n, k, len(aa)) <= AUTO_BNB_MAX_SETS[cost]:
                 res = branch_and_bound(xy, k, aa, cost, incumbent=h_active, max_work=AUTO_BNB_BUDGET)
                 if res.finished:
                     active, used, optimal, lower_bound = res.active, "branch-and-bound", True, res.cost
