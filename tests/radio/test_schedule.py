@@ -19,6 +19,13 @@ from uwbledger.radio import (
 )
 
 
+def test_numpy_integers_accepted():
+    import numpy as np
+
+    assert localization_rates(np.int64(8), np.int32(4), 200.0) == localization_rates(8, 4, 200.0)
+    assert exchanges_per_round(np.int64(5)) == 10
+
+
 def test_paper_numbers():
     assert k_for_rates(200.0, 50.0) == 4
     assert exchanges_per_round(4) == 6

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Iterator, NamedTuple, Sequence
 
@@ -46,8 +47,9 @@ def k_for_rates(f_uwb_max_hz: float, f_loc_min_hz: float) -> int:
 
 def exchanges_per_round(k: int) -> int:
     """Two-way-ranging exchanges in one round among ``k`` active nodes: k (k - 1) / 2."""
-    if not isinstance(k, (int,)) or isinstance(k, bool) or k < 0:
+    if not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < 0:
         raise ValueError(f"k must be a non-negative integer number of active nodes, got {k!r}")
+    k = int(k)
     return k * (k - 1) // 2
 
 
@@ -82,8 +84,9 @@ def localization_rates(n: int, k: int, f_uwb_max_hz: float) -> LocalizationRates
     Needs ``2 <= k <= n``; with ``k == n`` there are no listeners and
     ``passive_hz`` is still reported as the rate a listener would get.
     """
-    if not (isinstance(n, int) and isinstance(k, int)) or not (2 <= k <= n):
+    if not (isinstance(n, numbers.Integral) and isinstance(k, numbers.Integral)) or not (2 <= k <= n):
         raise ValueError(f"need integers 2 <= k <= n, got n={n!r}, k={k!r}")
+    n, k = int(n), int(k)
     _check_rate("f_uwb_max_hz", f_uwb_max_hz)
     active = f_uwb_max_hz / exchanges_per_round(k)
     return LocalizationRates(active, active, f_uwb_max_hz / exchanges_per_round(n))
