@@ -34,7 +34,7 @@ from typing import Iterator, NamedTuple, Sequence
 
 
 def _check_rate(name: str, v: float) -> None:
-    if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+    if not (isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be a positive finite frequency in Hz, got {v!r}")
 
 
