@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fabric": ("uwbledger.ledger.fabric.cli", "Hyperledger Fabric network: install, up, down, status"),
     "dwm1001": ("uwbledger.io.dwm1001_cli", "read a Decawave DWM1001 module over its serial port"),
     "demo": ("uwbledger.pipeline.demo", "small core demo: localize a static layout and allocate roles"),
+    "ros2": ("uwbledger.ros2.cli", "ROS 2 over DDS: run the 5 Hz loop on live ranges, publish positions and roles"),
 }
 
 # ``uwbledger bench <what>``: what -> (module, help)

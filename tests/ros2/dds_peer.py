@@ -2,6 +2,8 @@
 
 usage: dds_peer.py listen DOMAIN TOPIC MSGTYPE N   -> prints N raw CDR payloads (hex) and the writer's user data
        dds_peer.py publish DOMAIN TOPIC RANGE_M N  -> publishes N sensor_msgs/Range, then waits for acks
+       dds_peer.py tiers DOMAIN BAG SECONDS        -> publishes the first SECONDS of the bag's ranges, once
+                                                      every pair topic has a subscriber
 """
 
 import sys
@@ -50,6 +52,24 @@ def main() -> int:
             time.sleep(0.02)
         w.wait_for_acks(2_000_000_000)
         time.sleep(0.3)
+        return 0
+    if mode == "tiers":
+        from uwbledger.io.bags import read_bag
+
+        rec = read_bag(topic)  # the TOPIC argument is the bag path here
+        secs = float(sys.argv[4])
+        t0 = rec.t_start
+        writers = {p: bridge.writer(f"/uwb/tof/n_{p[0]}/n_{p[1]}/distance", msgs.RANGE) for p in rec.ranges}
+        while not all(w.get_matched_subscriptions() for w in writers.values()) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        samples = sorted((float(t), p, float(r)) for p, (ts, rs) in rec.ranges.items() for t, r in zip(ts, rs)
+                         if t < t0 + secs)
+        for k, (t, p, r) in enumerate(samples):
+            bridge.publish(f"/uwb/tof/n_{p[0]}/n_{p[1]}/distance", msgs.RANGE, msgs.range_msg(t, f"n_{p[0]}", r))
+            if k % 50 == 49:
+                time.sleep(0.01)
+        bridge.flush()
+        print("SENT", len(samples), flush=True)
         return 0
     return 2
 

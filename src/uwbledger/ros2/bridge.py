@@ -219,7 +219,8 @@ class Ros2Bridge:
             pairs += [(j, i) for i, j in pairs]
         for i, j in pairs:
             topic = self._topic(pattern.format(i=i, j=j), msgs.RANGE)
-            self._readers.append(RawDataReader(self.participant, topic, qos=ros2_qos(msgs.RANGE),
+            # deeper reader history than ROS's default 10, so bursts are not dropped before the listener runs
+            self._readers.append(RawDataReader(self.participant, topic, qos=ros2_qos(msgs.RANGE, depth=200),
                                                listener=Listener(on_data_available=self._make_cb(i, j, on_range))))
 
     def _make_cb(self, i: int, j: int, on_range: Callable[[RangeSample], None] | None):
