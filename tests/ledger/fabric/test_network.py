@@ -169,6 +169,25 @@ def test_channel_config_endorsement_is_majority_with_six_anchor_peers(fabric_net
     assert ocfg.BatchTimeout.FromString(orderer.values["BatchTimeout"].value).timeout == fabric_network.batch_timeout
 
 
+def test_peers_have_no_docker_only_the_ccaas_builder_and_tls(fabric_network: net.NetworkInfo) -> None:
+    import yaml
+
+    for i in range(1, 7):
+        core = yaml.safe_load((fabric_network.dir / "peers" / f"peer{i}" / "core.yaml").read_text())
+        assert core["vm"]["endpoint"] == ""
+        builders = core["chaincode"]["externalBuilders"]
+        assert [b["name"] for b in builders] == ["ccaas"]
+        assert all((Path(builders[0]["path"]) / "bin" / x).is_file() for x in ("detect", "build", "release"))
+        assert core["peer"]["tls"]["enabled"] is True
+        assert core["peer"]["localMspId"] == f"Org{i}MSP"
+        assert core["peer"]["listenAddress"].startswith("127.0.0.1:")
+    orderer = yaml.safe_load((fabric_network.dir / "orderer" / "orderer.yaml").read_text())
+    assert orderer["General"]["TLS"]["Enabled"] is True
+    assert orderer["General"]["BootstrapMethod"] == "none"  # no system channel
+    assert orderer["ChannelParticipation"]["Enabled"] is True
+    assert orderer["Admin"]["TLS"]["ClientAuthRequired"] is True
+
+
 def test_chaincode_package_is_ccaas_with_tls(fabric_network: net.NetworkInfo) -> None:
     for name, cc in fabric_network.chaincodes.items():
         pkg = Path(fabric_network.raw["chaincodes"][name]["package"])
