@@ -83,27 +83,34 @@ def validate(positions: ArrayLike, k: int, always_active: Sequence[int], cost: s
     if pos.ndim != 2 or pos.shape[1] not in (2, 3) or pos.shape[0] < 1:
         raise AllocationError(f"positions: expected shape (n, 2) or (n, 3) with n >= 1, got {pos.shape}")
     flat = pos.ravel()
-    if not math.isfinite(float(flat @ flat)):  # one reduction; NaN/inf (or overflow) propagate
+    if not math.isfinite(flat @ flat):  # one reduction; NaN/inf (or overflow) propagate
         finite = np.isfinite(pos).all(axis=1)
         if not finite.all():
             bad = int(np.flatnonzero(~finite)[0])
             raise AllocationError(f"positions: node index {bad} has a non-finite coordinate {pos[bad].tolist()}")
         raise AllocationError("positions: coordinates too large (their squares overflow)")
     n = pos.shape[0]
-    try:
-        k = operator.index(k)
-    except TypeError:
-        raise AllocationError(f"k: {k!r} is not an integer") from None
+    if k.__class__ is not int:
+        try:
+            if isinstance(k, bool):
+                raise TypeError
+            k = operator.index(k)
+        except TypeError:
+            raise AllocationError(f"k: {k!r} is not an integer") from None
     if cost not in COSTS:
         raise AllocationError(f"cost: unknown cost {cost!r}; choose one of {COSTS}")
     if solver not in SOLVERS:
         raise AllocationError(f"solver: unknown solver {solver!r}; choose one of {SOLVERS}")
-    aa = _check_indices(always_active, n, "always_active")
+    aa = () if always_active.__class__ is tuple and not always_active else \
+        _check_indices(always_active, n, "always_active")
     if not (1 <= k <= n):
         raise AllocationError(f"k = {k} must satisfy 1 <= k <= n = {n}")
     if len(aa) > k:
         raise AllocationError(f"always_active has {len(aa)} nodes, more than k = {k}")
-    if not (isinstance(hysteresis, (int, float)) and math.isfinite(hysteresis) and 0.0 <= hysteresis < 1.0):
+    if hysteresis.__class__ is float and 0.0 <= hysteresis < 1.0:
+        pass  # the common case, checked first (NaN fails the comparisons)
+    elif not (isinstance(hysteresis, (int, float)) and not isinstance(hysteresis, bool)
+              and math.isfinite(hysteresis) and 0.0 <= hysteresis < 1.0):
         raise AllocationError(f"hysteresis: {hysteresis!r} must be a finite relative margin in [0, 1)")
     prev = None
     if previous is not None:
@@ -155,8 +162,10 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
             row = int((costs <= cmin + (TIE_RTOL * abs(cmin) + TIE_ATOL)).argmax())
         active = table.rows[row]
         best = float(costs[row])
-        used, optimal, lower_bound = "exhaustive", True, float(cmin)
-        prev_cost = float(costs[table.index[prev]]) if prev is not None else None
+        if prev is None:  # the hot path of the 5 Hz loop, kept short
+            return Allocation(active, table.passives[row], best, "exhaustive", True, cmin, False, best)
+        used, optimal, lower_bound = "exhaustive", True, cmin
+        prev_cost = float(costs[table.index[prev]])
     else:
         if solver == "branch-and-bound":
             res = branch_and_bound(xy, k, aa, cost, max_work=BNB_BUDGET)
