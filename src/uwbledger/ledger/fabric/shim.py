@@ -237,9 +237,15 @@ def _check_key(key: str) -> None:
 class ChaincodeHandler:
     """The chaincode end of one peer stream.
 
-    ``run(incoming)`` is a generator of outgoing messages suitable as the
-    return value of a gRPC bidirectional-streaming servicer method; incoming
-    messages are read on a background thread.
+    Two ways to drive it:
+
+    * ``run(incoming)``: a generator of outgoing messages (the return value of
+      a synchronous gRPC streaming method); incoming messages are read on a
+      background thread;
+    * ``sender=`` + :meth:`feed`: for a transport that pushes messages, it
+      calls ``feed(msg)`` for each incoming message (never blocks) and the
+      handler calls ``sender(msg)``, from any thread, for each outgoing one
+      (``sender(None)`` when the stream is closed).
     """
 
     def __init__(
@@ -249,6 +255,7 @@ class ChaincodeHandler:
         *,
         executor: ThreadPoolExecutor | None = None,
         call_timeout_s: float = DEFAULT_CALL_TIMEOUT_S,
+        sender: Callable[[Msg | None], None] | None = None,
     ):
         self.contract = contract
         self.chaincode_id = chaincode_id
@@ -256,6 +263,7 @@ class ChaincodeHandler:
         self._own_executor = executor is None
         self._executor = executor or ThreadPoolExecutor(max_workers=16, thread_name_prefix="cc-tx")
         self._out: "queue.Queue[Msg | None]" = queue.Queue()
+        self._sender: Callable[[Msg | None], None] = sender or self._out.put
         self._pending: dict[tuple[str, str], "queue.Queue[Msg | None]"] = {}
         self._lock = threading.Lock()
         self._closed = threading.Event()
@@ -268,7 +276,7 @@ class ChaincodeHandler:
     def _send(self, msg: Msg) -> None:
         if self._closed.is_set():
             raise StreamClosed("peer stream closed")
-        self._out.put(msg)
+        self._sender(msg)
 
     def call(self, channel_id: str, tx_id: str, msg_type: int, payload: bytes) -> bytes:
         """Send one request for transaction ``(channel_id, tx_id)``, wait for its answer.
@@ -341,14 +349,29 @@ class ChaincodeHandler:
         else:
             raise ShimError(f"cannot handle {Msg.Type.Name(msg.type)} in state {self.state}")
 
+    def register_message(self) -> Msg:
+        """The first message of the stream: ``REGISTER`` with our package id."""
+        return Msg(type=T.REGISTER, payload=chaincode_pb2.ChaincodeID(name=self.chaincode_id).SerializeToString())
+
+    def feed(self, msg: Msg) -> bool:
+        """Handle one incoming message; False if the stream must end (protocol error sent)."""
+        try:
+            self._handle(msg)
+            return True
+        except StreamClosed:
+            return False
+        except ShimError as exc:
+            log.error("protocol error: %s", exc)
+            try:
+                self._send(Msg(type=T.ERROR, payload=str(exc).encode(), txid=msg.txid, channel_id=msg.channel_id))
+            except StreamClosed:
+                pass
+            return False
+
     def _reader(self, incoming: Iterable[Msg]) -> None:
         try:
             for msg in incoming:
-                try:
-                    self._handle(msg)
-                except ShimError as exc:
-                    log.error("protocol error: %s", exc)
-                    self._out.put(Msg(type=T.ERROR, payload=str(exc).encode(), txid=msg.txid, channel_id=msg.channel_id))
+                if not self.feed(msg):
                     break
         except Exception as exc:  # grpc cancellation / stream reset
             log.info("peer stream ended: %s", exc)
@@ -367,15 +390,16 @@ class ChaincodeHandler:
                 box.put_nowait(None)
             except queue.Full:
                 pass
-        self._out.put(None)
+        try:
+            self._sender(None)
+        except RuntimeError:  # the transport (event loop) is already gone
+            pass
         if self._own_executor:
             self._executor.shutdown(wait=False)
 
     def run(self, incoming: Iterable[Msg]) -> Iterator[Msg]:
         """Register, then pump outgoing messages until the stream ends."""
-        self._out.put(
-            Msg(type=T.REGISTER, payload=chaincode_pb2.ChaincodeID(name=self.chaincode_id).SerializeToString())
-        )
+        self._sender(self.register_message())
         threading.Thread(target=self._reader, args=(incoming,), name="cc-stream-reader", daemon=True).start()
         while True:
             msg = self._out.get()
