@@ -567,3 +567,21 @@ def test_real_contracts_match_embedded_simulator(monkeypatch):
         assert len(mp.state["roleallocation"]) == 6  # config, 4 ticks, latest
     finally:
         mp.close()
+
+
+def test_push_transport_with_feed_and_sender():
+    sent: "queue.Queue[Msg | None]" = queue.Queue()
+    h = ChaincodeHandler(ToyContract(), PACKAGE_ID, sender=sent.put)
+    assert h.register_message().type == Msg.REGISTER
+    assert h.feed(Msg(type=Msg.REGISTERED)) and h.feed(Msg(type=Msg.READY))
+    assert h.feed(Msg(type=Msg.TRANSACTION, txid="tf", channel_id=CHANNEL, proposal=signed_proposal("tf", CHANNEL, "Org1MSP", (1, 2)),
+                      payload=chaincode_pb2.ChaincodeInput(args=[b"get", b"k"]).SerializeToString()))
+    req = sent.get(timeout=5)
+    assert req.type == Msg.GET_STATE and req.txid == "tf"
+    assert h.feed(Msg(type=Msg.RESPONSE, txid="tf", channel_id=CHANNEL, payload=b"val"))
+    assert completed(sent.get(timeout=5)).payload == b"val"
+    # a message that is wrong for the state ends the stream with an ERROR
+    assert not h.feed(Msg(type=Msg.REGISTERED, txid="x"))
+    assert sent.get(timeout=5).type == Msg.ERROR
+    h.close()
+    assert sent.get(timeout=5) is None
