@@ -145,6 +145,14 @@ def run(n: int = 200, seed: int = 1, grid_step: float = 0.05, params: RadioParam
                                                       sigma_m=p.tdoa_sigma_m))
             rec(f"tdoa_grid_{where}", est, dt, xl)
     results = {k: _stats(*v) for k, v in acc.items()}
+    # load gauge measured in the same run: one small numpy call (np.linalg.solve, 2x2);
+    # on an idle modern core it takes a few microseconds, so latencies above scale with it
+    M, b = np.eye(2) + 0.1, np.ones(2)
+    ref = []
+    for _ in range(2000):
+        t0 = time.perf_counter_ns()
+        np.linalg.solve(M, b)
+        ref.append(time.perf_counter_ns() - t0)
     ratios = {
         "tdoa_grid_over_ls_time_inside": results["tdoa_grid_inside"]["median_us"] / results["tdoa_ls_inside"]["median_us"],
         "tdoa_grid_over_ls_rmse_inside": results["tdoa_grid_inside"]["rmse_m"] / results["tdoa_ls_inside"]["rmse_m"],
@@ -153,6 +161,7 @@ def run(n: int = 200, seed: int = 1, grid_step: float = 0.05, params: RadioParam
         "released_two_anchor_over_ls_rmse": results["released_two_anchor_acos"]["rmse_m"] / results["multilaterate_ls"]["rmse_m"],
     }
     return {
+        "reference_numpy_solve_2x2_us": float(np.median(ref) / 1e3),
         "config": {"n": n, "seed": seed, "grid_step_m": grid_step, "k": 4,
                    "radio": {"tof_bias_m": p.tof_bias_m, "tof_sigma_m": p.tof_sigma_m,
                              "node_bias_sigma_m": p.node_bias_sigma_m, "tdoa_sigma_m": p.tdoa_sigma_m,
@@ -175,4 +184,6 @@ def main(args: argparse.Namespace) -> int:
               f"{r['median_err_m']:>9.3f} {r['ok_rate']:>5.2f} {r['rmse_ok_m']:>10.3f}")
     for k, v in res["ratios"].items():
         print(f"{k}: {v:.2f}")
+    print(f"load gauge: np.linalg.solve(2x2) median {res['reference_numpy_solve_2x2_us']:.1f} us in this run "
+          f"(a few us on an idle core; latencies above scale with it)")
     return 0
