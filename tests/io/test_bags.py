@@ -170,3 +170,16 @@ def test_custom_topic_patterns(tmp_path: Path) -> None:
     assert rec2.ranges[(2, 4)][0] == pytest.approx([5.0, 5.1, 5.2])
     with pytest.raises(BagError, match="time_source"):
         read_bag(bag, time_source="wall")
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(0, 10, allow_nan=False), min_size=1, max_size=30, unique=True),
+       st.lists(st.floats(-1, 11, allow_nan=False), min_size=1, max_size=20), st.floats(0.01, 2.0))
+def test_ranges_at_matches_brute_force(stamps: list[float], ticks: list[float], age: float) -> None:
+    t = np.array(sorted(stamps))
+    r = np.arange(len(t), dtype=float) + 1.0
+    got = ranges_at({(1, 2): (t, r)}, [1, 2], np.array(ticks), max_age_s=age)[:, 0, 1]
+    for k, tk in enumerate(ticks):
+        ok = (t <= tk) & (tk - t < age)
+        want = r[ok][-1] if ok.any() and t[t <= tk][-1] == t[ok][-1] else np.nan
+        assert (np.isnan(got[k]) and np.isnan(want)) or got[k] == want
