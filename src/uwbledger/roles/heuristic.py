@@ -96,22 +96,32 @@ def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive:
     if cost == "tiers-triangles":
         if k < 3:
             return np.zeros((len(Fa), len(B)))
-        tri = np.asarray(list(combinations(active, 3)), dtype=np.intp)  # (t, 3)
-        cent = p2[tri].sum(axis=1) / 3.0
-        dt = np.sqrt(((cent[:, None, :] - p2[None, :, :]) ** 2).sum(-1))  # (t, n)
-        G = dt[:, P].sum(axis=1)  # (t,)
-        pos_in_a = {x: i for i, x in enumerate(active)}
-        fa_local = [pos_in_a[a] for a in free_act]
-        tri_local = np.asarray(list(combinations(range(k), 3)), dtype=np.intp)
-        not_in_t = ~(tri_local[None, :, :] == np.asarray(fa_local)[:, None, None]).any(-1)  # (r, t)
-        mt = not_in_t.astype(float)
-        term1 = (mt @ G)[:, None] - mt @ dt[:, B] + (mt * dt[:, Fa].T).sum(axis=1)[:, None]
-        pairs_local = np.asarray(list(combinations(range(k), 2)), dtype=np.intp)  # (q, 2)
-        pairs = A[pairs_local]
-        not_in_pair = ~(pairs_local[None, :, :] == np.asarray(fa_local)[:, None, None]).any(-1)  # (r, q)
-        mp = not_in_pair.astype(float)
+        key = ("tri", k, tuple(active), tuple(free_act))
+        per_set = cache.get(key)
+        if per_set is None:  # depends on the active set only: shared by full and restricted scans
+            loc = cache.get(("loc", k))
+            if loc is None:
+                loc = cache[("loc", k)] = (np.asarray(list(combinations(range(k), 3)), dtype=np.intp),
+                                           np.asarray(list(combinations(range(k), 2)), dtype=np.intp))
+            tri_local, pairs_local = loc
+            tri = A[tri_local]  # (t, 3)
+            cent = p2[tri].sum(axis=1) / 3.0
+            dt = np.abs((cent[:, 0] + 1j * cent[:, 1])[:, None] - (p2[:, 0] + 1j * p2[:, 1])[None, :])  # (t, n)
+            G = dt[:, P].sum(axis=1)  # (t,)
+            fa_local = np.searchsorted(A, Fa)  # active is sorted
+            mt = (~(tri_local[None, :, :] == fa_local[:, None, None]).any(-1)).astype(float)  # (r, t)
+            mp = (~(pairs_local[None, :, :] == fa_local[:, None, None]).any(-1)).astype(float)  # (r, q)
+            base = (mt @ G)[:, None] + (mt * dt[:, Fa].T).sum(axis=1)[:, None]
+            pairs = A[pairs_local]
+            psum = p2[pairs].sum(axis=1)
+            per_set = cache[key] = (dt, mt, mp, base, pairs, psum)
+            if len(cache) > 64:
+                cache.clear()
+                cache[key] = per_set
+        dt, mt, mp, base, pairs, psum = per_set
+        term1 = base - mt @ dt[:, B]
         # centroids of {b} + pair for every b in cand, pair in A: (c, q, 2)
-        c2 = (p2[B][:, None, :] + p2[pairs].sum(axis=1)[None, :, :]) / 3.0
+        c2 = (p2[B][:, None, :] + psum[None, :, :]) / 3.0
         cflat = c2.reshape(-1, 2)
         q = pairs.shape[0]
         # distances from every new centroid to the current passive nodes and to the
@@ -205,10 +215,20 @@ def heuristic_solve(p2: FloatArray, k: int, always_active: tuple[int, ...], cost
     return a1, c1, i1 + i2
 
 
+def _exact(p2: FloatArray, active: list[int], cost: str) -> float:
+    return float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
+
+
 def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
                  start: list[int] | None = None, candidates: int | None = None,
                  max_iter: int = 10_000) -> tuple[tuple[int, ...], float, int]:
-    """Swap local search to a swap-optimal set. Returns (active, cost, iterations)."""
+    """Swap local search to a swap-optimal set. Returns (active, cost, iterations).
+
+    For tiers-triangles the running cost is the accepted swap's incremental float64 value
+    (its error, ~1e-15 relative, is far below the tie tolerance); the other costs are
+    re-evaluated exactly after every swap (the CRLB's incremental form is ill-conditioned
+    near degenerate geometries). The returned cost is always a fresh exact evaluation.
+    """
     n = p2.shape[0]
     p2 = p2 - p2.mean(axis=0)  # centred: better conditioned squared-distance products
     aa = set(always_active)
@@ -221,6 +241,7 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     it = 0
     cand_list: list[int] = []  # promising incoming nodes, ranked by the last full scan
     full = True
+    screen = start is not None
     while it < max_iter:
         it += 1
         in_a = set(active)
@@ -229,7 +250,8 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
         cand = passive if full else sorted(b for b in cand_list if b not in in_a)
         if not cand:
             cand, full = passive, True
-        if full and cost == "tiers-triangles" and len(cand) > 2 * n_cand:
+        # screening pays near a local optimum (few survivors): not on a cold start's first scan
+        if full and screen and cost == "tiers-triangles" and len(cand) > 2 * n_cand:
             sc32 = _swap_costs(p2, active, free_act, passive, cand, cost, cache, dtype=np.float32)
             col_best = sc32.min(axis=0)
             if n_cand < len(passive):
@@ -249,7 +271,7 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
                 ia, ib = divmod(flat, sc.shape[1])
                 out_node = free_act[ia]
                 active = sorted(set(active) - {out_node} | {cand[ib]})
-                cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
+                cur = best if cost == "tiers-triangles" else _exact(p2, active, cost)
                 if out_node not in cand_list:
                     cand_list.append(out_node)
                 full = n_cand >= n - k
@@ -258,6 +280,8 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
         sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
         flat = int(np.argmin(sc))
         best = float(sc.flat[flat])
+        if full:
+            screen = True
         if full and n_cand < len(passive):
             # rank incoming nodes by their best swap; the top ones form the restricted list
             best_b = sc.min(axis=0)
@@ -267,7 +291,7 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
             ia, ib = divmod(flat, sc.shape[1])
             out_node = free_act[ia]
             active = sorted(set(active) - {out_node} | {cand[ib]})
-            cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
+            cur = best if cost == "tiers-triangles" else _exact(p2, active, cost)
             if out_node not in cand_list:
                 cand_list.append(out_node)
             full = n_cand >= n - k
@@ -275,4 +299,5 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
         if full:
             break
         full = True  # verify over the whole neighbourhood before stopping
+    cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
     return tuple(active), cur, it
