@@ -278,3 +278,56 @@ def test_record_encoder_equals_canonical_json(rec):
     from uwbledger.ledger.contracts.pathtracking import encode_record
 
     assert encode_record(rec) == canonical_json(rec)
+
+
+# -- hand-assembled outputs equal the generic canonical encoder (speed paths) ------
+
+@settings(max_examples=200, deadline=None)
+@given(text=st.text(max_size=20))
+def test_json_str_equals_json_dumps(text):
+    from uwbledger.ledger.contracts._common import json_str
+
+    assert json_str(text) == json.dumps(text)
+
+
+def test_get_latest_all_bytes_equal_canonical_json(ids):
+    h = setup_ledger(ids, with_positions=False)
+    record_tick(h, 0, 1000)
+    h.call("Org1/client", "pathtracking", "RecordPositions", record_payload(1, 1200, [1, 3], dx=-7))
+    for source in ("uwb", "reference"):  # reference: every record is null
+        got = h.call("Org2/client", "pathtracking", "GetLatestAll", source, commit=False)
+        want = []
+        for node in sorted(OWNERS):
+            hit = h.state.get("pathtracking", f"latest/{source}/{node:010d}")
+            want.append({"node": node, "record": None if hit is None else json.loads(hit[0])})
+        assert got == canonical_json({"source": source, "positions": want})
+
+
+def test_record_result_bytes_equal_canonical_json(ids):
+    h = setup_ledger(ids, with_positions=False)
+    got = h.call("Org1/client", "pathtracking", "RecordPositions", record_payload(12, 3400, [3, 1, 2]))
+    assert got == canonical_json({"tick": 12, "t_ms": 3400, "source": "uwb", "nodes": [1, 2, 3]})
+
+
+@pytest.mark.parametrize("raw, msg", [
+    (b'{"a":1,"a":2}', "duplicate key 'a'"),
+    (b'{"a":{"b":1,"c":2,"b":3}}', "duplicate key 'b'"),
+    ("\ufeff{}".encode(), "Unexpected UTF-8 BOM"),
+    (b'{"a":NaN}', "non-finite number NaN"),
+    (b'{"a":1e999}', "non-finite number 1e999"),
+])
+def test_parse_json_stays_strict(raw, msg):
+    from uwbledger.ledger.contracts._common import parse_json
+
+    with pytest.raises(ContractError, match=msg):
+        parse_json("F", "argument", raw)
+    assert parse_json("F", "argument", b'{"a":[1,{"b":2.5}],"c":null}') == {"a": [1, {"b": 2.5}], "c": None}
+
+
+def test_allocation_reads_positions_after_each_new_record(ids):
+    """The memoised decoding of GetLatestAll must follow the state: new positions, new inputs hash."""
+    h = setup_ledger(ids)
+    a0 = json.loads(h.call("Org1/client", "roleallocation", "AllocateRoles", "0"))
+    record_tick(h, 1, 1200, dx=400)
+    a1 = json.loads(h.call("Org1/client", "roleallocation", "AllocateRoles", "1"))
+    assert a0["inputs_hash"] != a1["inputs_hash"]

@@ -172,11 +172,26 @@ def cert_role(cert_pem: bytes) -> str:
     return str(ous[0].value) if ous else ""
 
 
-def public_key_of(cert_pem: bytes) -> ec.EllipticCurvePublicKey:
+@lru_cache(maxsize=256)
+def _public_key(cert_pem: bytes) -> ec.EllipticCurvePublicKey | None:
+    # Parsed once per certificate (a pure function of its bytes); None if not P-256.
     key = _load_cert(cert_pem).public_key()
     if not isinstance(key, ec.EllipticCurvePublicKey) or not isinstance(key.curve, ec.SECP256R1):
+        return None
+    return key
+
+
+def public_key_of(cert_pem: bytes) -> ec.EllipticCurvePublicKey:
+    key = _public_key(bytes(cert_pem))
+    if key is None:
         raise IdentityError("certificate key is not ECDSA P-256")
     return key
+
+
+def validity_of(cert_pem: bytes) -> tuple[_dt.datetime, _dt.datetime]:
+    """(not valid before, not valid after) of a certificate, UTC."""
+    cert = _load_cert(bytes(cert_pem))
+    return cert.not_valid_before_utc, cert.not_valid_after_utc
 
 
 def verify_issued_by(cert_pem: bytes, ca_pem: bytes, at: _dt.datetime | None = None) -> None:

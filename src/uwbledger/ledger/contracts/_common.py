@@ -35,6 +35,13 @@ ROLE_PEER = "peer"
 ROLE_ORDERER = "orderer"
 
 
+def json_str(text: Any) -> str:
+    """``json.dumps(text)`` (ASCII output), without the encoder's overhead for plain strings."""
+    if type(text) is str and text.isascii() and text.isprintable() and '"' not in text and "\\" not in text:
+        return f'"{text}"'
+    return json.dumps(text)
+
+
 def canonical_json(obj: Any) -> bytes:
     """Canonical JSON bytes: sorted keys, compact separators, ASCII, no NaN/inf."""
     try:
@@ -72,20 +79,31 @@ def check_args(function: str, args: Sequence[bytes], expected: int | tuple[int, 
         raise ContractError(f"{function}: arguments total {total} bytes, over the limit of {MAX_TOTAL_BYTES}")
 
 
+def _no_dupes(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) == len(pairs):  # fast path: no key repeated (built in C)
+        return out
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"duplicate key {k!r}")
+        out[k] = v
+    return out
+
+
+#: One strict decoder, built once (``json.loads(text, **options)`` would build a
+#: new JSONDecoder on every call); decoding keeps no state between calls.
+_STRICT = json.JSONDecoder(parse_constant=_reject_constant, parse_float=_finite_float,
+                           object_pairs_hook=_no_dupes)
+
+
 def parse_json(function: str, what: str, raw: bytes) -> Any:
     """Parse one JSON argument strictly (UTF-8, no NaN/Infinity, no duplicate keys)."""
-    def no_dupes(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in pairs:
-            if k in out:
-                raise ValueError(f"duplicate key {k!r}")
-            out[k] = v
-        return out
-
     try:
         text = bytes(raw).decode("utf-8")
-        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float,
-                          object_pairs_hook=no_dupes)
+        if text.startswith("\ufeff"):  # what json.loads says for a str with a BOM
+            raise json.JSONDecodeError("Unexpected UTF-8 BOM (decode using utf-8-sig)", text, 0)
+        return _STRICT.decode(text)
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ContractError(f"{function}: {what} is not valid JSON: {exc}") from None
 

@@ -47,6 +47,7 @@ from uwbledger.ledger.contracts._common import (
     check_int,
     check_keys,
     check_msp_id,
+    json_str,
     parse_int_arg,
     parse_json,
     require_role,
@@ -62,6 +63,7 @@ MAX_T_MS = MAX_INT
 MAX_PATH_RECORDS = 20000
 NODES_KEY = "nodes"
 _NODE_KEY_RE = re.compile(r"[1-9][0-9]{0,6}")
+_POSITION_FIELDS = frozenset({"node", "x_mm", "y_mm", "z_mm", "quality_ppm"})
 
 
 def pos_key(source: str, node: int, t_ms: int) -> str:
@@ -94,6 +96,19 @@ def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
     return dict(_decode_nodes(bytes(raw)))
 
 
+@lru_cache(maxsize=4096)
+def _record_t_ms(raw: bytes) -> Any:
+    # Pure function of the stored bytes, memoised (immutable result): every
+    # endorsing peer reads the same latest record of each node.
+    return json.loads(raw)["t_ms"]
+
+
+@lru_cache(maxsize=4096)
+def _canonical_record(raw: bytes) -> str:
+    """``canonical_json(json.loads(raw))`` as text, memoised (pure function of the stored bytes)."""
+    return canonical_json(json.loads(raw)).decode("ascii")
+
+
 def encode_record(rec: dict[str, Any]) -> bytes:
     """``canonical_json(rec)`` for a position record, formatted directly.
 
@@ -103,7 +118,7 @@ def encode_record(rec: dict[str, Any]) -> bytes:
     endorsing peer runs for every node of every tick. ``tests/ledger`` checks
     equality with :func:`canonical_json` on generated records.
     """
-    dumps = json.dumps
+    dumps = json_str
     s, ns = rec["tx_ts"]
     return (f'{{"msp":{dumps(rec["msp"])},"node":{rec["node"]:d},"quality_ppm":{rec["quality_ppm"]:d},'
             f'"source":{dumps(rec["source"])},"t_ms":{rec["t_ms"]:d},"tick":{rec["tick"]:d},'
@@ -174,7 +189,8 @@ class PathTrackingContract:
         records: list[tuple[int, dict[str, Any]]] = []
         for i, p in enumerate(positions):
             where = f"positions[{i}]"
-            check_keys(fn, where, p, {"node", "x_mm", "y_mm", "z_mm", "quality_ppm"})
+            if type(p) is not dict or p.keys() != _POSITION_FIELDS:  # the check's fast path
+                check_keys(fn, where, p, set(_POSITION_FIELDS))
             node = check_int(fn, f"{where}.node", p["node"], 1, MAX_NODE_ID)
             if node not in nodes:
                 raise ContractError(f"{fn}: {where}: unknown node {node} (registered: {sorted(nodes)})")
@@ -199,7 +215,7 @@ class PathTrackingContract:
         for node, _ in records:
             prev = stub.get_state(latest_key(source, node))
             if prev is not None:
-                prev_t = json.loads(prev)["t_ms"]
+                prev_t = _record_t_ms(bytes(prev))
                 if t_ms <= prev_t:
                     raise ContractError(
                         f"{fn}: node {node} ({source}): t_ms = {t_ms} is not later than its latest record "
@@ -213,7 +229,9 @@ class PathTrackingContract:
             value = encode_record(rec)
             stub.put_state(pos_key(source, node, t_ms), value)
             stub.put_state(latest_key(source, node), value)
-        return canonical_json({"tick": tick, "t_ms": t_ms, "source": source, "nodes": sorted(seen)})
+        # == canonical_json({"tick", "t_ms", "source", "nodes": sorted}) (keys in sorted order)
+        return (f'{{"nodes":[{",".join(map(str, sorted(seen)))}],"source":{json_str(source)},'
+                f'"t_ms":{t_ms:d},"tick":{tick:d}}}').encode("ascii")
 
     def _node_arg(self, stub: ChaincodeStub, fn: str, raw: bytes) -> int:
         node = parse_int_arg(fn, "node", raw, 1, MAX_NODE_ID)
@@ -234,11 +252,16 @@ class PathTrackingContract:
         """``{"source", "positions": [record or null, ...]}`` for every registered node, by node id."""
         check_args(fn, args, 1)
         source = _source(fn, args[0])
-        out = []
+        # Byte-identical to canonical_json({"source": source, "positions": [{"node": id,
+        # "record": json.loads(value) or None}, ...]}) (sorted keys: "positions" <
+        # "source", "node" < "record"), assembled from memoised canonical records;
+        # tests/ledger/test_contracts.py checks the equality.
+        parts = []
         for node in sorted(read_nodes(stub)):
             value = stub.get_state(latest_key(source, node))
-            out.append({"node": node, "record": None if value is None else json.loads(value)})
-        return canonical_json({"source": source, "positions": out})
+            rec = "null" if value is None else _canonical_record(bytes(value))
+            parts.append(f'{{"node":{node:d},"record":{rec}}}')
+        return f'{{"positions":[{",".join(parts)}],"source":{json.dumps(source)}}}'.encode("ascii")
 
     def _fn_GetPath(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
         check_args(fn, args, 4)

@@ -28,7 +28,9 @@ import hashlib
 import importlib
 import json
 import math
-from typing import Any, Sequence
+from functools import lru_cache
+from types import MappingProxyType
+from typing import Any, Mapping, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
@@ -72,6 +74,18 @@ def _roles_module():
         return roles
     except (ImportError, AttributeError) as exc:
         raise ContractError(f"role allocation engine uwbledger.roles is not available: {exc}") from None
+
+
+@lru_cache(maxsize=64)
+def _decode_latest_all(raw: bytes) -> tuple[tuple[Any, Mapping[str, Any] | None], ...]:
+    """``[(e["node"], e["record"]) for e in json.loads(raw)["positions"]]``, memoised.
+
+    A pure function of the ``GetLatestAll`` bytes with an immutable result
+    (records are read-only mappings): every endorsing peer decodes the same
+    bytes. Its cost was a large share of an allocation.
+    """
+    return tuple((e["node"], MappingProxyType(e["record"]) if isinstance(e["record"], dict) else e["record"])
+                 for e in json.loads(raw)["positions"])
 
 
 class RoleAllocationContract:
@@ -158,16 +172,17 @@ class RoleAllocationContract:
         prev = json.loads(prev_raw) if prev_raw is not None else None
         if prev is not None and tick <= prev["tick"]:
             raise ContractError(f"{fn}: tick {tick} is not after the latest assignment (tick {prev['tick']})")
-        latest = json.loads(stub.invoke_chaincode(PATH_TRACKING, [b"GetLatestAll", cfg["source"].encode()]))
-        entries = latest["positions"]
-        ids = [e["node"] for e in entries]
+        entries = _decode_latest_all(bytes(stub.invoke_chaincode(
+            PATH_TRACKING, [b"GetLatestAll", cfg["source"].encode()])))
+        ids = [node for node, _ in entries]
         if len(ids) != cfg["n"]:
             raise ContractError(f"{fn}: configuration is for n = {cfg['n']} nodes but {len(ids)} are "
                                 f"registered; an admin must call SetConfig again")
-        missing = [e["node"] for e in entries if e["record"] is None]
+        missing = [node for node, rec in entries if rec is None]
         if missing:
             raise ContractError(f"{fn}: no {cfg['source']} position recorded yet for node(s) {missing}")
-        pos_mm = [[e["record"]["x_mm"], e["record"]["y_mm"], e["record"]["z_mm"]] for e in entries]
+        records = [rec for _, rec in entries]
+        pos_mm = [[r["x_mm"], r["y_mm"], r["z_mm"]] for r in records]  # type: ignore[index]
         index = {nid: i for i, nid in enumerate(ids)}
         always_idx = [index[a] for a in cfg["always_active"]]
         previous_idx = None
@@ -175,7 +190,7 @@ class RoleAllocationContract:
             previous_idx = sorted(index[a] for a in prev["active"])
         inputs = {
             "config": cfg,
-            "positions": [[e["node"], e["record"]["t_ms"], *p] for e, p in zip(entries, pos_mm)],
+            "positions": [[node, r["t_ms"], *p] for node, r, p in zip(ids, records, pos_mm)],  # type: ignore[index]
             "previous_active": None if prev is None else prev["active"],
         }
         inputs_hash = hashlib.sha256(canonical_json(inputs)).hexdigest()

@@ -66,6 +66,7 @@ from uwbledger.ledger.identity import (
     load_identity,
     save_ca,
     save_identity,
+    validity_of,
     verify_signature,
 )
 
@@ -140,7 +141,8 @@ class EmbeddedLedger:
         self._status: dict[str, Status] = {}
         self._identities: dict[str, Identity] = {}
         self._peers: dict[str, Identity] = {}
-        self._known_certs: dict[tuple[str, bytes], str] = {}
+        #: creator certificates that passed the MSP check -> their validity window
+        self._known_certs: dict[tuple[str, bytes], tuple[_dt.datetime, _dt.datetime]] = {}
         for org in self.config.orgs:
             peer = self.identity(org.peer_label)
             if peer.cert_pem != org.peer_cert_pem:
@@ -192,12 +194,20 @@ class EmbeddedLedger:
         tx_id = prop["tx_id"]
         msp_id, cert = prop["creator"]["msp_id"], prop["creator"]["cert_pem"].encode()
         key = (msp_id, cert)
-        if key not in self._known_certs:
+        now = _dt.datetime.now(_dt.timezone.utc)
+        window = self._known_certs.get(key)
+        if window is None:
+            # Chain (issued by the org's CA), NodeOU role and validity, checked once per
+            # certificate: the result is a pure function of (msp id, cert, channel CAs)
+            # except for the validity period, which is re-checked below on every use.
             try:
-                self._known_certs[key] = B.check_creator(self.config, msp_id, cert,
-                                                         _dt.datetime.now(_dt.timezone.utc))
+                B.check_creator(self.config, msp_id, cert, now)
+                window = self._known_certs[key] = validity_of(cert)
             except IdentityError as exc:
                 raise err(f"access denied: {exc}", transaction_id=tx_id) from None
+        elif not window[0] <= now <= window[1]:
+            raise err(f"access denied: creator certificate of {msp_id} is not valid at {now.isoformat()}",
+                      transaction_id=tx_id)
         if not verify_signature(cert, sig, pb):
             raise err("access denied: proposal signature does not verify", transaction_id=tx_id)
         if prop["channel"] != self.config.channel:
