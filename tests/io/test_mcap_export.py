@@ -29,13 +29,15 @@ def _fake_run(d: Path, replay: bool) -> None:
         w.writerow(("tick", "t", "node", "role", "x_true", "y_true", "z_true", "x_est", "y_est", "z_est"))
         for s in range(2):
             for nid in (1, 2, 3):
-                w.writerow((s, f"{0.2 * (s + 1):.3f}", nid, "active", nid, 0.5 * s, 0.1, nid + 0.01, 0.5 * s, 0.0))
+                role = "passive" if nid == 3 and s == 1 else "active"
+                w.writerow((s, f"{0.2 * (s + 1):.3f}", nid, role, nid, 0.5 * s, 0.1, nid + 0.01, 0.5 * s, 0.0))
     with open(d / "roles.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(("tick", "t", "node", "role_reference", "role_uwb"))
         for s in range(2):
             for nid in (1, 2, 3):
-                w.writerow((s, f"{0.2 * (s + 1):.3f}", nid, "active", "passive" if nid == 3 and s == 1 else "active"))
+                # the allocation computed at tick 0 makes node 3 passive (it measures passively at tick 1)
+                w.writerow((s, f"{0.2 * (s + 1):.3f}", nid, "active", "passive" if nid == 3 and s == 0 else "active"))
 
 
 def test_mcap_round_trip_with_ros2_decoder(tmp_path: Path) -> None:
@@ -70,7 +72,7 @@ def test_mcap_round_trip_with_ros2_decoder(tmp_path: Path) -> None:
     assert est3.header.stamp.sec == 1000 and est3.header.stamp.nanosec == pytest.approx(400_000_000, abs=1)
     uwb = [m for t, m in roles if t == "/uwbledger/roles"]
     assert [list(m.node_ids) for m in uwb] == [[1, 2, 3]] * 2
-    assert list(uwb[1].roles) == [1, 1, 0] and uwb[1].source == "uwb"
+    assert list(uwb[0].roles) == [1, 1, 0] and list(uwb[1].roles) == [1, 1, 1] and uwb[0].source == "uwb"
     assert [r for _, r in ranges] == pytest.approx([1.5, 1.6])
     assert ranges[0][0] == 1000_100_000_000
     assert len(markers) == 2

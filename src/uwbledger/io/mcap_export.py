@@ -11,7 +11,7 @@ Foxglove and ``mcap-ros2-support`` decode them):
   ``uwbledger_msgs/msg/Roles`` (definition: :data:`uwbledger.ros2.msgs.ROLES_MSG`),
   the allocation computed at each tick from UWB and from the reference;
 * ``/uwbledger/markers`` -- ``visualization_msgs/msg/MarkerArray``: per node a
-  sphere at the estimate coloured by the UWB role (red active, blue passive)
+  sphere at the estimate coloured by the role it measured with (red active, blue passive)
   and a label, for Foxglove's 3-D panel;
 * ``/uwb/tof/n_<i>/n_<j>/distance`` -- ``sensor_msgs/msg/Range``, only when the
   ranges are given (``replay`` passes its recording; a simulated ``run`` does
@@ -73,9 +73,11 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
         if all(v == v for v in ref):  # no reference for a node -> no message (never NaN)
             out.append((f"/uwbledger/n_{nid}/reference", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, ref)))
     est_by_tick: dict[int, dict[int, tuple[float, float, float]]] = {}
+    role_by_tick: dict[int, dict[int, bool]] = {}  # role while measuring (positions.csv), as the live view
     for row in pos:
         est_by_tick.setdefault(int(row["tick"]), {})[int(row["node"])] = (
             float(row["x_est"]), float(row["y_est"]), float(row["z_est"]))
+        role_by_tick.setdefault(int(row["tick"]), {})[int(row["node"])] = row["role"] == "active"
     by_tick: dict[int, list[dict[str, str]]] = {}
     for row in roles:
         by_tick.setdefault(int(row["tick"]), []).append(row)
@@ -88,10 +90,9 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
             # roles.csv does not keep the allocation's cost: exported as 0.0 (documented in docs/ecosystem.md)
             out.append((topic, msgs.ROLES_TYPE, ns, msgs.roles_msg(t, frame, tick, ids, act, 0.0, src,
                                                                   str(tx.get(str(tick), "")))))
-        if tick in est_by_tick:  # 3-D view: estimates coloured by the UWB roles of this tick
+        if tick in est_by_tick:  # 3-D view: estimates coloured by the role each node measured with
             out.append((MARKERS_TOPIC, msgs.MARKER_ARRAY, ns, msgs.role_markers(
-                t, frame, est_by_tick[tick], {int(r["node"]): r["role_uwb"] == "active" for r in rows},
-                lifetime_s=0.0)))
+                t, frame, est_by_tick[tick], role_by_tick[tick], lifetime_s=0.0)))
     if ranges_from is not None:
         for (i, j), (ts, rs) in ranges_from.ranges.items():
             topic = f"/uwb/tof/n_{i}/n_{j}/distance"
