@@ -324,3 +324,46 @@ def test_execution_once_produces_verifiable_ledger(tmp_path):
         _, data, _ = led.store.block(led.height - 2)
         assert len(B.parse_envelope(B.unpack_data(data)[0]).endorsements) == 4
     assert verify_ledger(tmp_path / "l").ok
+
+
+def test_cached_creator_check_still_rejects_unknown_ca_and_expiry(ledger_copy, monkeypatch):
+    """The per-certificate MSP check is cached; the cache must not let anything else through."""
+    import datetime as dt
+    from types import SimpleNamespace
+
+    import uwbledger.ledger.embedded.ledger as L
+
+    rogue_ca = create_ca("Org1", "Org1MSP")
+    save_identity(ledger_copy / "crypto", issue_identity(rogue_ca, "mallory", "client"))
+    with EmbeddedLedger(ledger_copy) as led:
+        good = led.gateway("Org1/client").get_network().get_contract("pathtracking")
+        good.evaluate_transaction("GetNodes")  # Org1/client's certificate is now cached
+        assert len(led._known_certs) == 1
+        bad = led.gateway("Org1/mallory").get_network().get_contract("pathtracking")
+        for _ in range(2):  # a rejection is never cached as a pass
+            with pytest.raises(EvaluateError, match="not issued by CA"):
+                bad.evaluate_transaction("GetNodes")
+        assert len(led._known_certs) == 1
+        # The cached certificate is rejected once its validity period has ended.
+        later = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=20 * 365)
+
+        class FutureDatetime(dt.datetime):
+            @classmethod
+            def now(cls, tz=None):
+                return later
+
+        monkeypatch.setattr(L, "_dt", SimpleNamespace(datetime=FutureDatetime, timezone=dt.timezone))
+        h0 = led.height
+        with pytest.raises(EndorseError, match="not valid at"):
+            good.submit_transaction("GetNodes")
+        assert led.height == h0
+
+
+def test_tampered_proposal_signature_rejected_with_cached_certificate(ledger_copy):
+    with EmbeddedLedger(ledger_copy) as led:
+        ident = led.identity("Org1/client")
+        led.gateway(ident).get_network().get_contract("pathtracking").evaluate_transaction("GetNodes")
+        pb, sig, prop = led._proposal(ident, "pathtracking", "GetNodes", [], None)
+        led._check_proposal(pb, sig, prop, EndorseError)  # valid
+        with pytest.raises(EndorseError, match="signature does not verify"):
+            led._check_proposal(pb.replace(b"GetNodes", b"GetNodez"), sig, prop, EndorseError)
