@@ -138,6 +138,10 @@ class EmbeddedLedger:
         self._lock = threading.RLock()
         self._queue: list[tuple[B.TxParts, bytes]] = []
         self._queued_ids: set[str] = set()
+        #: tx ids endorse() found in no block (nor queued) and not committed since: only this
+        #: process writes the database (lock file) and every commit removes its ids from here,
+        #: so for these the tx index need not be asked again at submit and at commit
+        self._fresh_ids: set[str] = set()
         self._status: dict[str, Status] = {}
         self._identities: dict[str, Identity] = {}
         self._peers: dict[str, Identity] = {}
@@ -246,6 +250,9 @@ class EmbeddedLedger:
             creator = self._check_proposal(pb, sig, prop, EndorseError)
             if tx_id in self._queued_ids or tx_id in self._status or self.store.tx_code(tx_id):
                 raise EndorseError("duplicate transaction id", transaction_id=tx_id)
+            if len(self._fresh_ids) > 100_000:  # endorsed, never submitted: bound the memory
+                self._fresh_ids.clear()
+            self._fresh_ids.add(tx_id)
             ts = (int(prop["timestamp"][0]), int(prop["timestamp"][1]))
             prop_hash = B.sha256_hex(pb)
             responses: list[bytes] = []
@@ -285,7 +292,8 @@ class EmbeddedLedger:
         """Hand an endorsed transaction to the orderer; cut a block if the batch is full."""
         with self._lock:
             self._check_open()
-            if parts.tx_id in self._queued_ids or parts.tx_id in self._status or self._committed(parts.tx_id):
+            if parts.tx_id in self._queued_ids or parts.tx_id in self._status or (
+                    parts.tx_id not in self._fresh_ids and self._committed(parts.tx_id)):
                 raise SubmitError("duplicate transaction id: already ordered", transaction_id=parts.tx_id)
             self._queue.append((parts, parts.envelope()))
             self._queued_ids.add(parts.tx_id)
@@ -306,13 +314,14 @@ class EmbeddedLedger:
                     self.sync()
                 return -1
             queue, self._queue = self._queue, []
+            fresh = self._fresh_ids
             number = self._height
             overlay = B.Overlay(self.store)
             seen: set[str] = set()
             codes: list[str] = []
             writes: list[tuple[str, str, bytes, int, int, str, int, int]] = []
             for txnum, (parts, _) in enumerate(queue):
-                code, _why = B.validate_tx(self.config, parts, overlay, seen, self._committed,
+                code, _why = B.validate_tx(self.config, parts, overlay, seen, self._committed_at_flush,
                                            self.verify_signatures_at_commit)
                 seen.add(parts.tx_id)
                 codes.append(code)
@@ -332,6 +341,7 @@ class EmbeddedLedger:
             except Exception as exc:
                 for parts, _ in queue:
                     self._queued_ids.discard(parts.tx_id)
+                    fresh.discard(parts.tx_id)
                 raise CommitStatusError(f"block {number} could not be written: {exc}") from exc
             self._height = number + 1
             if durable:
@@ -339,6 +349,7 @@ class EmbeddedLedger:
             self._last_hash = B.block_hash(header)
             for (parts, _), code in zip(queue, codes):
                 self._queued_ids.discard(parts.tx_id)
+                fresh.discard(parts.tx_id)
                 if code != B.DUPLICATE_TXID:  # a tx id's status is that of its first occurrence
                     self._status[parts.tx_id] = Status(parts.tx_id, code, number)
             if len(self._status) > 100_000:
@@ -374,6 +385,10 @@ class EmbeddedLedger:
 
     def _committed(self, tx_id: str) -> bool:
         return self.store.tx_code(tx_id) is not None
+
+    def _committed_at_flush(self, tx_id: str) -> bool:
+        # A fresh id (see _fresh_ids) is in no earlier block; any other is looked up.
+        return tx_id not in self._fresh_ids and self.store.tx_code(tx_id) is not None
 
     @property
     def height(self) -> int:
