@@ -367,3 +367,24 @@ def test_tampered_proposal_signature_rejected_with_cached_certificate(ledger_cop
         led._check_proposal(pb, sig, prop, EndorseError)  # valid
         with pytest.raises(EndorseError, match="signature does not verify"):
             led._check_proposal(pb.replace(b"GetNodes", b"GetNodez"), sig, prop, EndorseError)
+
+
+def test_replay_refused_from_the_tx_index_alone(ledger_copy):
+    """A committed tx id is no longer 'fresh': a replay is refused from the tx index even when the
+    in-memory statuses are gone, and a replay that reaches the committer is DUPLICATE_TXID."""
+    with EmbeddedLedger(ledger_copy) as led:
+        parts, result = _endorsed(led)
+        assert parts.tx_id in led._fresh_ids
+        assert led.submit(parts, result).get_status().successful
+        assert parts.tx_id not in led._fresh_ids
+        led._status.clear()
+        with pytest.raises(SubmitError, match="duplicate transaction id"):
+            led.submit(parts, result)
+        # Past the orderer's check (as if ordered by someone else): the committer refuses it.
+        h = led.height
+        led._queue.append((parts, parts.envelope()))
+        led._queued_ids.add(parts.tx_id)
+        led.flush()
+        assert led.store.block(h) is not None
+        meta = json.loads(led.store.block(h)[2])
+        assert meta["validation"] == ["DUPLICATE_TXID"]
