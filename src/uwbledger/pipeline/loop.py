@@ -69,6 +69,9 @@ class EstimatorConfig:
     #: standard deviation of a constant-position motion prior per tick (m) for the warm-started
     #: solves (MAP: regularises TDoA fixes outside the active nodes' hull); None = no prior
     motion_prior_m: float | None = None
+    #: physical plausibility gate (m): a fresh fix more than this far from the node's previous
+    #: fresh fix is rejected (the node holds its position); robots move ~5 cm per tick. None = off
+    max_jump_m: float | None = 1.0
 
     def __post_init__(self) -> None:
         if self.aggregate not in ("last", "median"):
@@ -197,10 +200,12 @@ class SolveStats:
     passive_fast: int = 0
     passive_fallback: int = 0
     failed: int = 0  #: node-ticks that kept their previous position
+    gated: int = 0  #: fixes rejected by the plausibility gate (``max_jump_m``)
 
 
 def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.ndarray, prev: np.ndarray | None,
-                  cfg: EstimatorConfig, stats: SolveStats | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  cfg: EstimatorConfig, stats: SolveStats | None = None,
+                  prev_ok: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Positions of every node from one tick's measurements (pure; no I/O).
 
     Active nodes: joint least squares over all ranges among them in the
@@ -209,8 +214,11 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     active nodes' estimates of this tick, started from their previous estimate.
     Warm-started vectorised Gauss-Newton (:mod:`uwbledger.pipeline.fastsolve`)
     first; where it does not converge plausibly, the localization room's
-    ``solve_active_frame`` / ``tdoa_locate``. A node whose solve fails keeps
-    its previous position (``ok`` False).
+    ``solve_active_frame`` / ``tdoa_locate``. A node whose solve fails, or
+    whose fix jumps more than ``cfg.max_jump_m`` from its previous fresh fix
+    (``prev_ok``), keeps its previous position (``ok`` False) -- a wrong local
+    minimum (e.g. a node mirrored by an outlier range) must not become the
+    next tick's prior.
 
     Returns ``(est (n, 3), ok (n,), sigma_xy (n,))`` in metres.
     """
@@ -226,11 +234,18 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     act = [nid for nid in ids if nid in active_set]
     ai = np.array([index[a] for a in act])
     R = range_matrix(meas, act, cfg.aggregate, cfg.range_bias_m, cfg.node_offsets_m)
+    def jumped(rows: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        if prev is None or cfg.max_jump_m is None:
+            return np.zeros(len(rows), bool)
+        d = np.hypot(pos[:, 0] - prev[rows, 0], pos[:, 1] - prev[rows, 1])
+        fresh = np.ones(len(rows), bool) if prev_ok is None else prev_ok[rows]
+        return (d > cfg.max_jump_m) & fresh
+
     done = False
     if prev is not None and len(act) >= 3:
         fr = active_frame_gn(R, prev[ai], heights[ai], loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m,
                              prior_sigma_m=cfg.motion_prior_m)
-        if fr.ok.all():
+        if fr.ok.all() and not jumped(ai, fr.pos).any():
             est[ai] = fr.pos
             ok[ai] = True
             sig[ai] = np.sqrt(np.maximum(fr.cov_xy[:, 0, 0] + fr.cov_xy[:, 1, 1], 0.0))
@@ -244,10 +259,13 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
                                  sigma_m=cfg.sigma_tof_m)
         for nid, e in sol.items():
             a = index[nid]
-            if e.ok or prev is None:
+            good = e.ok and not jumped(np.array([a]), e.position[None, :2])[0]
+            if e.ok and not good:
+                st.gated += 1
+            if good or prev is None:
                 est[a] = e.position
-            ok[a] = e.ok
-            sig[a] = _sigma_xy(e.covariance) if e.ok else np.inf
+            ok[a] = good
+            sig[a] = _sigma_xy(e.covariance) if good else np.inf
     passive = [nid for nid in ids if nid not in active_set]
     if passive and len(act) >= 3 and len(meas.tdoa_l):
         k = len(act)
@@ -269,7 +287,8 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
         if prev is not None:
             res = tdoa_batch(anchors, pairs, D, prev[pi, :2], heights[pi], loss=cfg.tdoa_loss,
                              f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m, prior_sigma_m=cfg.motion_prior_m)
-            good = res.ok
+            jump = jumped(pi, res.pos)
+            good = res.ok & ~jump
             est[pi[good]] = res.pos[good]
             ok[pi[good]] = True
             sig[pi[good]] = np.sqrt(np.maximum(res.cov_xy[good, 0, 0] + res.cov_xy[good, 1, 1], 0.0))
@@ -283,10 +302,13 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
             x0 = est[a] if prev is not None else np.append(anchors[:, :2].mean(axis=0), heights[a])
             e = tdoa_locate(anchors, pairs[row], D[q, row], np.array([x0[0], x0[1], heights[a]]), dim=2,
                             z=float(heights[a]), loss=cfg.tdoa_loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
-            if e.ok:
+            good = e.ok and not jumped(np.array([a]), e.position[None, :2])[0]
+            if e.ok and not good:
+                st.gated += 1
+            if good:
                 est[a] = e.position
                 sig[a] = _sigma_xy(e.covariance)
-            ok[a] = e.ok
+            ok[a] = good
     est[:, 2] = heights
     st.failed += int((~ok).sum())
     if not np.all(np.isfinite(est)):  # the solvers guarantee finite positions; check anyway
@@ -310,6 +332,7 @@ class UwbChain:
         self.heights = np.array([nd.height_m for nd in scenario.nodes])
         self.always = tuple(self.index[a] for a in scenario.always_active)
         self.prev: np.ndarray | None = None
+        self.prev_ok: np.ndarray | None = None
         self.next_active: tuple[int, ...] = tuple(self.node_ids)
         self._prev_alloc: tuple[int, ...] | None = None
         self.stats = SolveStats()
@@ -329,7 +352,7 @@ class UwbChain:
         if tuple(sorted(meas.active_ids)) != tuple(sorted(self.next_active)):
             raise PipelineError(f"tick {tick}: measurements were taken with active set {meas.active_ids}, "
                                 f"but chain {self.cfg.name!r} allocated {self.next_active}")
-        est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats)
+        est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats, self.prev_ok)
         used = tuple(meas.active_ids)
         # published positions are what the ledger holds: integer millimetres
         est = quantize_m(est)
@@ -357,6 +380,7 @@ class UwbChain:
             else:
                 nxt = local
             self.prev = est
+            self.prev_ok = ok
             self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
             self.next_active = nxt
             return ChainTick(est=est, ok=ok, sigma=sig, used_active=used, next_active=nxt,
