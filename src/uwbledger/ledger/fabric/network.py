@@ -809,11 +809,13 @@ def _core_yaml(inst: Installation, lay: _Layout, ports: Ports, i: int) -> dict[s
     gossip["useLeaderElection"] = False
     gossip["orgLeader"] = True
     # Loopback network of 6 peers: gossip faster than the WAN-minded defaults (5 s alive,
-    # 25 s expiry, 25 s reconnect, 4 s state info) so a restarted peer is back in every
-    # gateway's discovery view (and endorses again) within a couple of seconds.
+    # 25 s expiry, 25 s reconnect, 4 s state info push) so a restarted peer is back in every
+    # gateway's discovery view (and endorses again) within a couple of seconds. State-info
+    # snapshot pulls stay at the default 4 s: each one costs an ECDSA verify per member, and
+    # a CPU profile of a peer under load showed gossip verification at ~25 % of its CPU.
     gossip.update({
         "aliveTimeInterval": "1s", "aliveExpirationTimeout": "10s", "reconnectInterval": "2s",
-        "publishStateInfoInterval": "1s", "requestStateInfoInterval": "1s", "membershipTrackerInterval": "1s",
+        "publishStateInfoInterval": "1s",
     })
     p["tls"].update({
         "enabled": True, "clientAuthRequired": False,
