@@ -1375,7 +1375,7 @@ def status(directory: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     for name, spec in specs.items():
         pid = _running_pid(d, name, spec)
         procs[name] = {"running": pid is not None, "pid": pid, "log": spec["log"],
-                       "listen": [f"127.0.0.1:{p}" for p in spec["ports"]]}
+                       "listen": [f"127.0.0.1:{p}" for p in spec["ports"]], **_cpu_and_rss(pid)}
     heights: dict[str, int | str] = {}
     if (d / "network.json").is_file():
         for i in range(1, N_ORGS + 1):
@@ -1390,11 +1390,26 @@ def status(directory: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     return {"dir": str(d), "processes": procs, "heights": heights}
 
 
+def _cpu_and_rss(pid: int | None) -> dict[str, float]:
+    """CPU time used so far (user + system, seconds) and resident memory (MiB) of a process."""
+    if pid is None:
+        return {}
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        tck = os.sysconf("SC_CLK_TCK")
+        page = os.sysconf("SC_PAGE_SIZE")
+        return {"cpu_s": (int(fields[11]) + int(fields[12])) / tck, "rss_mib": int(fields[21]) * page / 2**20}
+    except (OSError, IndexError, ValueError):
+        return {}
+
+
 def format_status(st: dict[str, Any]) -> str:
     lines = [f"network: {st['dir']}"]
     for name, p in st["processes"].items():
         state = f"running (pid {p['pid']})" if p["running"] else "stopped"
+        if p["running"] and "cpu_s" in p:
+            state += f" cpu {p['cpu_s']:.1f} s, {p['rss_mib']:.0f} MiB"
         h = st["heights"].get(name)
         listen = ",".join(p.get("listen", []))
-        lines.append(f"  {name:<15} {state:<22} {listen:<32}" + (f" {CHANNEL} height {h}" if h is not None else ""))
+        lines.append(f"  {name:<15} {state:<44} {listen:<32}" + (f" {CHANNEL} height {h}" if h is not None else ""))
     return "\n".join(lines)
