@@ -28,6 +28,8 @@ IntArray = NDArray[np.intp]
 EXHAUSTIVE_MAX_SETS = 2_000_000
 #: gather-table entries per chunk (bounds memory, ~ 8 bytes each).
 _CHUNK_ENTRIES = 2_000_000
+#: cached gather tables up to this many entries (x 8 bytes; at most 16 tables are cached)
+_GATHER_MAX = 2_000_000
 #: dense small-problem matrices up to this many entries
 _SMALL_DENSE = 400_000
 
@@ -55,7 +57,7 @@ class SetTable:
     term_sum: FloatArray | None = None
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=16)
 def set_table(n: int, k: int, always_active: tuple[int, ...]) -> SetTable:
     """Enumerate (and cache) the admissible sets; see :class:`SetTable`."""
     count = n_candidate_sets(n, k, len(always_active))
@@ -70,7 +72,7 @@ def set_table(n: int, k: int, always_active: tuple[int, ...]) -> SetTable:
     sets = np.asarray(rows, dtype=np.intp).reshape(len(rows), k)
     tri_mix = tri_flat = None
     m = n - k
-    if k >= 3 and m > 0 and count * math.comb(k, 3) * m <= 4 * EXHAUSTIVE_MAX_SETS:
+    if k >= 3 and m > 0 and count * math.comb(k, 3) * m <= _GATHER_MAX:
         tris = list(combinations(range(n), 3))
         tri_id = {t: i for i, t in enumerate(tris)}
         tri_mix = np.zeros((len(tris), n))
