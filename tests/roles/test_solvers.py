@@ -107,6 +107,18 @@ def test_heuristic_is_deterministic_and_translation_invariant():
     assert c[0] == a[0]
 
 
+@pytest.mark.parametrize("cost", COSTS)
+def test_heuristic_is_swap_optimal_on_a_larger_swarm(cost):
+    # n > 64: one start (the greedy construction for tiers-triangles) and float32-screened scans
+    from uwbledger.roles.swarm import swarm_positions
+
+    pos = swarm_positions(80, seed=4)
+    h = allocate(pos, 8, cost=cost, always_active=(0, 1), solver="heuristic")
+    assert _swap_optimal(pos, h.active, (0, 1), cost)
+    warm = allocate(pos + 0.03, 8, cost=cost, always_active=(0, 1), solver="heuristic", previous=h.active)
+    assert _swap_optimal(pos + 0.03, warm.active, (0, 1), cost)
+
+
 def test_auto_says_which_solver_it_used():
     rng = np.random.default_rng(5)
     small = allocate(rng.uniform(0, 5, (8, 2)), 4, solver="auto")

@@ -184,6 +184,55 @@ def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int
 TWO_STARTS_MAX_N = 64
 
 
+def _distance_sums(p2: FloatArray, cent: FloatArray, cols: IntArray, dtype: type = np.float64) -> FloatArray:
+    """``sum_{p in cols} |p - c|`` for every row c of ``cent`` (M, 2), by cache-blocked products."""
+    pm = np.ascontiguousarray(-2.0 * p2[cols].T, dtype=dtype)
+    sqp = (p2[cols] ** 2).sum(axis=1).astype(dtype)
+    cc = (cent * cent).sum(axis=1).astype(dtype)
+    cf = cent.astype(dtype)
+    rows = cent.shape[0]
+    out = np.empty(rows)
+    block = max(1, 65536 // max(len(cols), 1))
+    buf = np.empty((min(block, rows), len(cols)), dtype=dtype)
+    for i in range(0, rows, block):
+        j = min(i + block, rows)
+        b = buf[:j - i]
+        np.matmul(cf[i:j], pm, out=b)
+        b += cc[i:j, None]
+        b += sqp
+        np.maximum(b, 0.0, out=b)
+        np.sqrt(b, out=b)
+        out[i:j] = b.sum(axis=1)
+    return out
+
+
+def _initial_greedy(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
+    """tiers-triangles start: grow A one node at a time, each time adding the node that gives
+    the cheapest set so far (passive = all others). ``p2`` must be centred."""
+    n = p2.shape[0]
+    chosen = list(always_active)
+    if len(chosen) < 2:  # no triangles yet: farthest-point seeds
+        chosen = _initial(p2, min(2, k), always_active)
+    while len(chosen) < k:
+        A = sorted(chosen)
+        rest = np.asarray([i for i in range(n) if i not in set(A)], dtype=np.intp)
+        tris = np.asarray(list(combinations(A, 3)), dtype=np.intp).reshape(-1, 3)
+        pairs = np.asarray(list(combinations(A, 2)), dtype=np.intp)
+        total = np.zeros(len(rest))
+        if len(tris):
+            cent = p2[tris].sum(axis=1) / 3.0
+            dt = np.sqrt(((cent[:, None, :] - p2[rest][None, :, :]) ** 2).sum(-1))  # (t, |rest|)
+            total += dt.sum() - dt.sum(axis=0)  # old triangles, x leaves the passive set
+        psum = p2[pairs].sum(axis=1)  # (q, 2)
+        c2 = (p2[rest][:, None, :] + psum[None, :, :]) / 3.0  # (|rest|, q, 2)
+        # float32 is enough to choose a start (the local search that follows is exact)
+        w = _distance_sums(p2, c2.reshape(-1, 2), rest, np.float32).reshape(len(rest), len(pairs))
+        own = np.sqrt(((2.0 * p2[rest][:, None, :] - psum[None, :, :]) ** 2).sum(-1)) / 3.0  # |x - c|
+        total += (w - own).sum(axis=1)
+        chosen.append(int(rest[int(np.argmin(total))]))
+    return sorted(chosen)
+
+
 def _initial_outer(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
     """Second start: always-active nodes plus the nodes farthest from the centroid of all."""
     d = ((p2 - p2.mean(axis=0)) ** 2).sum(1)
@@ -232,7 +281,13 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     n = p2.shape[0]
     p2 = p2 - p2.mean(axis=0)  # centred: better conditioned squared-distance products
     aa = set(always_active)
-    active = sorted(start) if start is not None else _initial(p2, k, always_active)
+    greedy = start is None and cost == "tiers-triangles" and n > TWO_STARTS_MAX_N
+    if start is not None:
+        active = sorted(start)
+    elif greedy:
+        active = _initial_greedy(p2, k, always_active)
+    else:
+        active = _initial(p2, k, always_active)
     cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
     if k == n or len(aa) == k:
         return tuple(active), cur, 0
@@ -241,7 +296,7 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     it = 0
     cand_list: list[int] = []  # promising incoming nodes, ranked by the last full scan
     full = True
-    screen = start is not None
+    screen = start is not None or greedy  # a good start: few survivors of the screen
     while it < max_iter:
         it += 1
         in_a = set(active)
