@@ -382,9 +382,38 @@ def test_replay_refused_from_the_tx_index_alone(ledger_copy):
             led.submit(parts, result)
         # Past the orderer's check (as if ordered by someone else): the committer refuses it.
         h = led.height
-        led._queue.append((parts, parts.envelope()))
+        led._queue.append((parts, parts.envelope(), False))
         led._queued_ids.add(parts.tx_id)
         led.flush()
         assert led.store.block(h) is not None
         meta = json.loads(led.store.block(h)[2])
         assert meta["validation"] == ["DUPLICATE_TXID"]
+
+
+def test_default_commit_verifies_what_was_not_produced_here(ledger_copy, monkeypatch):
+    """Without verify_signatures_at_commit, a changed or foreign transaction is still verified at commit."""
+    calls = []
+    real = B.check_signatures
+    monkeypatch.setattr(B, "check_signatures", lambda *a, **k: calls.append(a[1].tx_id) or real(*a, **k))
+    with EmbeddedLedger(ledger_copy) as led:
+        assert not led.verify_signatures_at_commit
+        parts, result = _endorsed(led)  # produced here, unchanged: committed without re-verification
+        assert led.submit(parts, result).get_status().successful
+        assert calls == []
+        parts, result = _endorsed(led, tick=21)
+        parts.signature = parts.signature[:-2] + bytes([parts.signature[-2] ^ 1, parts.signature[-1]])
+        assert led.submit(parts, result).get_status().code == "BAD_PROPOSAL"
+        parts, result = _endorsed(led, tick=22)
+        e = dict(parts.endorsements[1])
+        sig = base64.b64decode(e["signature"])
+        e["signature"] = base64.b64encode(sig[:-1] + bytes([sig[-1] ^ 1])).decode()
+        parts.endorsements = [parts.endorsements[0], e] + parts.endorsements[2:]
+        assert led.submit(parts, result).get_status().code == "ENDORSEMENT_POLICY_FAILURE"
+        # A transaction this ledger never endorsed (parsed from bytes) is verified too, and can be valid.
+        other, res2 = _endorsed(led, tick=23)
+        foreign = B.parse_envelope(other.envelope())
+        led._produced.clear()
+        assert led.submit(foreign, res2).get_status().successful
+        assert len(calls) == 3
+    rep = verify_ledger(ledger_copy)
+    assert rep.ok, rep.summary()

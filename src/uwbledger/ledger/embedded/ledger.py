@@ -22,11 +22,18 @@ Transaction flow (as in Fabric, with all parties in one process):
    block, the valid write sets, the key history and the tx index in one SQLite
    transaction. ``get_status`` returns only after that transaction is durable.
 
-Signature re-verification at commit is off by default: here the endorsements
-were produced moments earlier by this same process with keys it holds, so
-re-verifying would only re-check our own work (Fabric's committer needs it
-because endorsements come from other machines). ``uwbledger ledger verify``
-re-verifies every client and endorsement signature from the stored bytes.
+Signatures are verified again at commit for every transaction that this
+process did not produce: one handed to :meth:`EmbeddedLedger.submit` that was
+not endorsed here, or whose proposal, client signature, response or
+endorsements differ from what :meth:`EmbeddedLedger.endorse` returned (such a
+transaction is committed as its envelope bytes say, re-parsed). A transaction
+endorsed here and submitted unchanged is not re-verified: its client signature
+was verified at endorsement and its endorsements were produced moments earlier
+by this process with keys it holds, so re-verifying would only re-check our own
+work (Fabric's committer needs it because endorsements come from other
+machines). ``verify_signatures_at_commit=True`` re-verifies everything.
+``uwbledger ledger verify`` re-verifies every client and endorsement signature
+from the stored bytes.
 """
 
 from __future__ import annotations
@@ -136,17 +143,22 @@ class EmbeddedLedger:
         assert last is not None
         self._last_hash = B.block_hash(last[0])
         self._lock = threading.RLock()
-        self._queue: list[tuple[B.TxParts, bytes]] = []
+        self._queue: list[tuple[B.TxParts, bytes, bool]] = []  # (tx, envelope, produced here)
         self._queued_ids: set[str] = set()
         #: tx ids endorse() found in no block (nor queued) and not committed since: only this
         #: process writes the database (lock file) and every commit removes its ids from here,
         #: so for these the tx index need not be asked again at submit and at commit
         self._fresh_ids: set[str] = set()
+        #: what endorse() produced, by tx id: (proposal, client signature, response, endorsements);
+        #: a submitted transaction that differs from it (or was not endorsed here) has all its
+        #: signatures verified again at commit
+        self._produced: dict[str, tuple[bytes, bytes, bytes, list[dict[str, str]]]] = {}
         self._status: dict[str, Status] = {}
         self._identities: dict[str, Identity] = {}
         self._peers: dict[str, Identity] = {}
         #: creator certificates that passed the MSP check -> their validity window
         self._known_certs: dict[tuple[str, bytes], tuple[_dt.datetime, _dt.datetime]] = {}
+        self._creators_ok: set[tuple[str, bytes]] = set()  # chain-checked at commit (validate_tx memo)
         for org in self.config.orgs:
             peer = self.identity(org.peer_label)
             if peer.cert_pem != org.peer_cert_pem:
@@ -285,6 +297,9 @@ class EmbeddedLedger:
                                      "signature": B.b64(self._peers[org.msp_id].sign(responses[0]))})
             assert rwset is not None
             parts = B.TxParts(tx_id, pb, sig, prop, responses[0], resp, endorsements, rwset)
+            if len(self._produced) > 100_000:  # endorsed, never submitted: bound the memory
+                self._produced.clear()
+            self._produced[tx_id] = (pb, sig, responses[0], [dict(e) for e in endorsements])
             return parts, result
 
     # -- ordering and commit ----------------------------------------------------
@@ -295,7 +310,18 @@ class EmbeddedLedger:
             if parts.tx_id in self._queued_ids or parts.tx_id in self._status or (
                     parts.tx_id not in self._fresh_ids and self._committed(parts.tx_id)):
                 raise SubmitError("duplicate transaction id: already ordered", transaction_id=parts.tx_id)
-            self._queue.append((parts, parts.envelope()))
+            env = parts.envelope()
+            mine = self._produced.pop(parts.tx_id, None)
+            produced_here = mine is not None and mine == (parts.proposal_bytes, parts.signature,
+                                                          parts.response_bytes, parts.endorsements)
+            if not produced_here:
+                # Not (or no longer) what this process endorsed: commit what the envelope
+                # bytes say, with every signature checked (see flush).
+                try:
+                    parts = B.parse_envelope(env)
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise SubmitError(f"malformed transaction: {exc}", transaction_id=parts.tx_id) from None
+            self._queue.append((parts, env, produced_here))
             self._queued_ids.add(parts.tx_id)
             if len(self._queue) >= self.max_batch:
                 self.flush()
@@ -320,9 +346,10 @@ class EmbeddedLedger:
             seen: set[str] = set()
             codes: list[str] = []
             writes: list[tuple[str, str, bytes, int, int, str, int, int]] = []
-            for txnum, (parts, _) in enumerate(queue):
+            for txnum, (parts, _, produced_here) in enumerate(queue):
                 code, _why = B.validate_tx(self.config, parts, overlay, seen, self._committed_at_flush,
-                                           self.verify_signatures_at_commit)
+                                           self.verify_signatures_at_commit or not produced_here,
+                                           self._creators_ok)
                 seen.add(parts.tx_id)
                 codes.append(code)
                 if code == B.VALID:
@@ -330,16 +357,16 @@ class EmbeddedLedger:
                     s, ns = parts.timestamp
                     for (cc, key), value in sorted(parts.rwset.writes.items()):
                         writes.append((cc, key, value, number, txnum, parts.tx_id, s, ns))
-            data = B.pack_data([env for _, env in queue])
+            data = B.pack_data([env for _, env, _ in queue])
             header = B.make_header(number, self._last_hash, data)
             try:
                 self.store.append_block(number, header, data, B.make_metadata(codes), writes,
                                         # the tx index keeps the first occurrence of a tx id
-                                        [(p.tx_id, i, c) for i, ((p, _), c) in enumerate(zip(queue, codes))
+                                        [(p.tx_id, i, c) for i, ((p, _, _), c) in enumerate(zip(queue, codes))
                                          if c != B.DUPLICATE_TXID],
                                         durable=durable)
             except Exception as exc:
-                for parts, _ in queue:
+                for parts, _, _ in queue:
                     self._queued_ids.discard(parts.tx_id)
                     fresh.discard(parts.tx_id)
                 raise CommitStatusError(f"block {number} could not be written: {exc}") from exc
@@ -347,7 +374,7 @@ class EmbeddedLedger:
             if durable:
                 self._durable_height = self._height
             self._last_hash = B.block_hash(header)
-            for (parts, _), code in zip(queue, codes):
+            for (parts, _, _), code in zip(queue, codes):
                 self._queued_ids.discard(parts.tx_id)
                 fresh.discard(parts.tx_id)
                 if code != B.DUPLICATE_TXID:  # a tx id's status is that of its first occurrence
