@@ -97,4 +97,5 @@ def test_ros2_live_cli_on_ranges_from_another_process(capsys: pytest.CaptureFixt
     ticks = [ln for ln in out.splitlines() if ln.startswith("tick ")]
     # 4 s of ranges at 5 Hz, minus the start-up (every pair heard) and the held-back last window
     assert len(ticks) >= 12, out
+    assert [int(ln.split()[1]) for ln in ticks] == list(range(len(ticks)))  # every tick printed once, in order
     assert all("active [1, 2," in ln for ln in ticks)  # frame nodes always active, k = 4

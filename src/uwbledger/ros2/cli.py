@@ -59,7 +59,8 @@ def main(args: argparse.Namespace) -> int:
     t_end = time.monotonic() + args.duration if args.duration else None
     try:
         while (t_end is None or time.monotonic() < t_end) and not (args.ticks and loop.tick >= args.ticks):
-            for res in loop.results[len(loop.results) - loop.poll():]:
+            ran = loop.poll()
+            for res in loop.results[len(loop.results) - ran:] if ran else ():
                 ct = res.chains[loop.chain.cfg.name]
                 print(f"tick {res.tick} t={res.t:.2f} active {list(ct.next_active)}", flush=True)
             time.sleep(0.02)
