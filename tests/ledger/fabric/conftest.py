@@ -5,8 +5,10 @@ the :class:`~uwbledger.ledger.fabric.network.NetworkInfo`, and runs
 ``down --wipe`` at the end. If anything fails the tests that use it FAIL with
 the error and the log tails; they are never skipped.
 
-Port block: ``$UWBLEDGER_TEST_FABRIC_PORT_BASE`` (default 27000, so a developer
-network on the default 17000 block can keep running).
+Port block: ``$UWBLEDGER_TEST_FABRIC_PORT_BASE`` if set, else the first free
+block of 1000 ports among 20000..39000 (starting at one picked from the pid),
+so a developer network on the default 17000 block and other test sessions on
+the same machine can keep running.
 """
 
 from __future__ import annotations
@@ -17,7 +19,18 @@ from typing import Iterator
 
 import pytest
 
-TEST_PORT_BASE = int(os.environ.get("UWBLEDGER_TEST_FABRIC_PORT_BASE", "27000"))
+
+
+def test_port_base(skip: int = 0) -> int:
+    """A free port base for a test network; ``skip`` distinct networks of the same session apart."""
+    from uwbledger.ledger.fabric.network import free_port_base
+
+    env = os.environ.get("UWBLEDGER_TEST_FABRIC_PORT_BASE")
+    if env:
+        return int(env) + 1000 * skip
+    blocks = [20000 + 1000 * k for k in range(20) if 20000 + 1000 * k != 24000]  # 24000: ledger bench
+    start = (os.getpid() + skip) % len(blocks)
+    return free_port_base(blocks[start:] + blocks[:start])
 
 
 def _log_tails(directory: Path, lines: int = 25) -> str:
@@ -38,7 +51,7 @@ def fabric_network(tmp_path_factory: pytest.TempPathFactory) -> Iterator["object
     directory = tmp_path_factory.mktemp("fabric") / "net"
     try:
         install.install()
-        info = network.up(directory, port_base=TEST_PORT_BASE)
+        info = network.up(directory, port_base=test_port_base())
     except Exception as exc:  # noqa: BLE001 - every failure must fail the tests loudly
         tails = _log_tails(directory)
         try:

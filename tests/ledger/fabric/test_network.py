@@ -216,6 +216,7 @@ def test_status_cli_reports_processes_and_heights(fabric_network: net.NetworkInf
     assert proc.returncode == 0, proc.stderr
     st = json.loads(proc.stdout)
     assert all(p["running"] for p in st["processes"].values())
+    assert all(p["cpu_s"] > 0 and p["rss_mib"] > 1 for p in st["processes"].values())
     heights = [st["heights"][f"peer{i}"] for i in range(1, 7)]
     assert all(isinstance(h, int) and h > 1 for h in heights), heights
 
@@ -259,10 +260,10 @@ def _alive(pid: int) -> bool:
 
 def test_down_stops_everything_restart_keeps_ledger_and_wipe_removes_state(tmp_path: Path) -> None:
     """A second, lifecycle-only network on its own port block: up, down, up (restart), down --wipe."""
-    from .conftest import TEST_PORT_BASE
+    from .conftest import test_port_base
 
     d = tmp_path / "net2"
-    base = TEST_PORT_BASE + 1000
+    base = test_port_base(skip=1)
     try:
         net.up(d, port_base=base, chaincode_servers=False)
         st = net.status(d)
@@ -287,9 +288,9 @@ def test_down_stops_everything_restart_keeps_ledger_and_wipe_removes_state(tmp_p
 def test_up_refuses_busy_ports_and_changes_nothing(tmp_path: Path) -> None:
     import socket
 
-    from .conftest import TEST_PORT_BASE
+    from .conftest import test_port_base
 
-    base = TEST_PORT_BASE + 2000
+    base = test_port_base(skip=2)
     d = tmp_path / "net3"
     with socket.socket() as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

@@ -144,6 +144,21 @@ class Ports:
         return ports
 
 
+def free_port_base(candidates: Iterable[int]) -> int:
+    """The first port base among ``candidates`` whose whole block is free on 127.0.0.1.
+
+    For test sessions and benchmarks that may run side by side on one machine.
+    (Another program can still take a port between this check and ``up``; ``up``
+    then fails with the port named.)
+    """
+    tried = []
+    for base in candidates:
+        tried.append(base)
+        if not any(_port_open(p) for p in Ports(base).all()):
+            return base
+    raise FabricNetworkError(f"no free port block among bases {tried}")
+
+
 # --------------------------------------------------------------------------
 # network.json
 # --------------------------------------------------------------------------
