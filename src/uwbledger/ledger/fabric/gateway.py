@@ -71,7 +71,7 @@ class Timeouts:
     submit_s: float = 10.0
     commit_status_s: float = 60.0
     #: re-endorsements after a payload mismatch between lagging peers
-    endorse_retries: int = 4
+    endorse_retries: int = 6
     #: first back-off before re-endorsing, doubled each retry (seconds)
     endorse_retry_backoff_s: float = 0.005
 
