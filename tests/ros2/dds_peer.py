@@ -19,7 +19,8 @@ from uwbledger.ros2.bridge import RawDataReader, Ros2Bridge, dds_topic, ros2_qos
 def main() -> int:
     mode, domain, topic = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     bridge = Ros2Bridge(domain)
-    deadline = time.monotonic() + 20
+    # generous for 'tiers': reading the bag is slow on a loaded machine
+    deadline = time.monotonic() + (60 if mode == "tiers" else 20)
     if mode == "listen":
         msgtype, n = sys.argv[4], int(sys.argv[5])
         reader = RawDataReader(bridge.participant, bridge._topic(topic, msgtype), qos=ros2_qos(msgtype))

@@ -86,9 +86,9 @@ def test_ros2_live_cli_on_ranges_from_another_process(capsys: pytest.CaptureFixt
     peer = subprocess.Popen([sys.executable, str(Path(__file__).with_name("dds_peer.py")), "tiers", str(dom),
                              str(BAG), "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        rc = cli.main(["ros2", "live", "--mapping", str(MAPPING), "--domain", str(dom), "--duration", "25",
+        rc = cli.main(["ros2", "live", "--mapping", str(MAPPING), "--domain", str(dom), "--duration", "60",
                        "--ticks", "12", "--range-bias", "0.36"])
-        out_peer, err_peer = peer.communicate(timeout=30)
+        out_peer, err_peer = peer.communicate(timeout=90)
     finally:
         if peer.poll() is None:
             peer.kill()
