@@ -96,10 +96,12 @@ def main(args: argparse.Namespace) -> int:
         from uwbledger.ros2.hooks import tick_hook
 
         bridge = Ros2Bridge(args.ros2)
+        publish_tick = bridge.on_tick(scenario.node_ids)  # creates the writers
+        bridge.wait_for_subscribers(1.0, any_writer=True)  # give DDS discovery a moment before tick 0
         outer = live_cm
         live_cm = contextlib.ExitStack()
         live_cm.enter_context(outer)
-        live_cm.enter_context(tick_hook(bridge.on_tick(scenario.node_ids)))
+        live_cm.enter_context(tick_hook(publish_tick))
     capture = None
     if getattr(args, "mcap", False) or getattr(args, "bag_out", False):  # keep the ranges for the export
         from uwbledger.ros2.hooks import RangeCapture, tick_hook

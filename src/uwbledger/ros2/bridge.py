@@ -152,13 +152,14 @@ class Ros2Bridge:
         """Publish a rosbags message object (from :mod:`uwbledger.ros2.msgs`) on a ROS topic."""
         self.writer(ros_topic, msgtype).write(msgs.to_dds(msg, msgtype))
 
-    def wait_for_subscribers(self, timeout_s: float = 1.0) -> bool:
-        """Wait until every writer has at least one matched reader (DDS discovery), at most ``timeout_s``."""
+    def wait_for_subscribers(self, timeout_s: float = 1.0, *, any_writer: bool = False) -> bool:
+        """Wait until every writer (or, with ``any_writer``, one) has a matched reader, at most ``timeout_s``."""
         import time
 
         deadline = time.monotonic() + timeout_s
+        check = any if any_writer else all
         while time.monotonic() < deadline:
-            if self._writers and all(w.get_matched_subscriptions() for w in self._writers.values()):
+            if self._writers and check(w.get_matched_subscriptions() for w in self._writers.values()):
                 return True
             time.sleep(0.01)
         return False
