@@ -242,7 +242,7 @@ def test_cli_publishes_ranges_to_ros2(capsys: pytest.CaptureFixture[str]) -> Non
         with Ros2Bridge(dom) as sub:
             sub.subscribe_ranges([7, 1, 2], both_orders=True)
             rc = cli.main(["dwm1001", "read", fake.path, "--count", "3", "--timeout", "0.5", "--ros2", str(dom),
-                           "--tag-id", "7", "--anchor-map", "1151:1,0CA8:2"])
+                           "--tag-id", "7", "--anchor-map", "1151:1,0CA8:2", "--ros2-wait", "10"])
             deadline = time.monotonic() + 5
             got = []
             while len(got) < 5 and time.monotonic() < deadline:

@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="also publish each range as sensor_msgs/Range on /uwb/tof/n_<tag>/n_<anchor>/distance "
                         "over DDS (loopback), the topics 'uwbledger replay' and the bridge read")
     r.add_argument("--tag-id", type=int, default=None, help="with --ros2: node id of this module")
+    r.add_argument("--ros2-wait", type=float, default=1.0, metavar="S",
+                   help="with --ros2: wait up to S seconds for subscribers to be discovered first (default 1)")
     r.add_argument("--anchor-map", default=None, metavar="HEX:ID,...",
                    help="with --ros2: anchor 16-bit ids (hex) to node ids, e.g. 1151:1,0CA8:2")
 
@@ -87,7 +89,7 @@ def main(args: argparse.Namespace) -> int:
         bridge = Ros2Bridge(args.ros2)
         for node in amap.values():
             bridge.writer(f"/uwb/tof/n_{args.tag_id}/n_{node}/distance", msgs.RANGE)
-        if not bridge.wait_for_subscribers(1.0):
+        if not bridge.wait_for_subscribers(max(0.0, args.ros2_wait)):
             print("uwbledger dwm1001: no ROS 2 subscriber yet on some range topics; publishing anyway",
                   file=sys.stderr)
         unknown: set[int] = set()
