@@ -15,6 +15,10 @@ allocation and waits for its commit. Figures (milliseconds):
   (one block, one fsync per transaction);
 - ``throughput``: committed transactions per second of busy time (n = tx count).
 
+``record_tick`` and ``allocate_roles`` also carry ``cpu_p50_ms`` / ``cpu_mean_ms``:
+CPU time of this process per call (robust to other load on a shared machine,
+where the wall-clock figures include the time spent waiting for a core).
+
 Baselines measured in the same run on this machine: one ECDSA P-256 sign, one
 verify, and one empty durable SQLite commit (WAL, synchronous=FULL), so the
 ledger figures can be read against the cost of their ingredients. The paper's
@@ -125,6 +129,8 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
     per_tx: list[float] = []
     tick_s: list[float] = []
     alloc_s: list[float] = []
+    tick_cpu: list[float] = []
+    alloc_cpu: list[float] = []
     whole: list[float] = []
     busy = 0.0
     cpu = 0.0
@@ -154,12 +160,16 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
                 raise RuntimeError(f"bench: record tx invalidated ({st.code}) at tick {tick}")
             per_tx.append(time.perf_counter() - ts)
         t1 = time.perf_counter()
+        c1 = time.process_time()
         tick_s.append(t1 - t0)
+        tick_cpu.append(c1 - c0)
         client.allocate_roles(tick)
         t2 = time.perf_counter()
+        c2 = time.process_time()
         alloc_s.append(t2 - t1)
+        alloc_cpu.append(c2 - c1)
         whole.append(t2 - t0)
-        cpu += time.process_time() - c0
+        cpu += c2 - c0
         busy += t2 - t0
         n_tx += len(subs) + 1
         if progress:
@@ -174,10 +184,18 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         alone.append(time.perf_counter() - t)
     n_rec = len(subs)
     note = "committed, visible; fsynced with the allocation" if visible else "durably committed"
+    # CPU time of this process (all threads) per call: on a loaded machine the wall-clock
+    # latency also holds the time the process waited for a core; this does not.
+    def cpu_of(samples: list[float]) -> dict[str, float]:
+        ms = np.asarray(samples, dtype=float) * 1e3
+        return {"cpu_p50_ms": round(float(np.percentile(ms, 50)), 4), "cpu_mean_ms": round(float(ms.mean()), 4)}
+
     return [
-        _row(backend, "record_tick", tick_s, txs_per_tick=n_rec, positions_per_tick=len(pos), commit=note),
+        _row(backend, "record_tick", tick_s, txs_per_tick=n_rec, positions_per_tick=len(pos), commit=note,
+             **cpu_of(tick_cpu)),
         _row(backend, "record_tx", per_tx, commit=note),
-        _row(backend, "allocate_roles", alloc_s, commit="durably committed (fsync covers the tick)"),
+        _row(backend, "allocate_roles", alloc_s, commit="durably committed (fsync covers the tick)",
+             **cpu_of(alloc_cpu)),
         _row(backend, "tick_acknowledged", whole, commit="records + allocation durably committed"),
         _row(backend, "record_tx_alone", alone, commit="durably committed, own block"),
         {"backend": backend, "op": "throughput", "tx_per_s": round(n_tx / busy, 1), "n": n_tx,
@@ -244,6 +262,8 @@ def main(args: argparse.Namespace) -> int:
                   f"{r.get('cpu_ms_per_tx', float('nan')):.3f} ms/tx")
             continue
         line = f"  {r['backend']:9s} {r['op']:22s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  n={r['n']}"
+        if "cpu_p50_ms" in r:
+            line += f"  (CPU p50 {r['cpu_p50_ms']:.3f} ms)"
         if r["backend"] != "baseline":
             line += (f"  = {r['p50_ms'] / base['ecdsa_p256_sign']['p50_ms']:.1f} signs, "
                      f"{PAPER_FABRIC_MEDIAN_MS / r['p50_ms']:.1f}x below the paper's Fabric median (32 ms)")
