@@ -76,3 +76,20 @@ def test_step_records_and_allocates_durably(tmp_path):
         assert len(client.latency.samples["record_tick"]) == 2
     rep = verify_ledger(tmp_path / "l")
     assert rep.ok and rep.valid == 2 + 7 + 13
+
+
+@settings(max_examples=200, deadline=None)
+@given(tick=st.integers(0, 10**12), t_s=st.floats(0, 1e9),
+       pos=st.dictionaries(st.integers(1, 10**6), st.tuples(
+           st.floats(-1e5, 1e5), st.floats(-1e5, 1e5), st.floats(-1e5, 1e5), st.floats(0, 1)), min_size=1, max_size=8),
+       source=st.sampled_from(["uwb", "reference"]))
+def test_encode_positions_equals_canonical_json(tick, t_s, pos, source):
+    from uwbledger.ledger.contracts import canonical_json
+
+    body = json.loads(encode_positions(tick, t_s, source, pos))
+    assert encode_positions(tick, t_s, source, pos) == canonical_json(body)
+    assert [p["node"] for p in body["positions"]] == sorted(pos)
+    for p in body["positions"]:
+        x, y, z, q = pos[p["node"]]
+        assert (p["x_mm"], p["y_mm"], p["z_mm"], p["quality_ppm"]) == (
+            int(round(x * 1000)), int(round(y * 1000)), int(round(z * 1000)), int(round(q * 1e6)))

@@ -331,3 +331,21 @@ def test_allocation_reads_positions_after_each_new_record(ids):
     record_tick(h, 1, 1200, dx=400)
     a1 = json.loads(h.call("Org1/client", "roleallocation", "AllocateRoles", "1"))
     assert a0["inputs_hash"] != a1["inputs_hash"]
+
+
+def test_record_memos_hold_the_functions_they_stand_for(ids):
+    """The seeded memos of stored record bytes equal json.loads / canonical_json of those bytes."""
+    from uwbledger.ledger.contracts import pathtracking as P
+
+    h = setup_ledger(ids)
+    record_tick(h, 1, 1400, dx=3)
+    values = [v for (ns, k), (v, _) in h.state.values.items() if k.startswith("latest/")]
+    assert values
+    for v in values:
+        assert P._T_MS[v] == json.loads(v)["t_ms"]
+        assert P._CANON[v] == canonical_json(json.loads(v)).decode()
+    P._T_MS.clear(), P._CANON.clear()  # misses compute the same
+    assert [P._record_t_ms(v) for v in values] == [json.loads(v)["t_ms"] for v in values]
+    assert [P._canonical_record(v) for v in values] == [canonical_json(json.loads(v)).decode() for v in values]
+    with pytest.raises(ValueError):
+        P._record_t_ms(b"not json")

@@ -119,9 +119,11 @@ def encode_positions(tick: int, t_s: float, source: str,
             raise LedgerInputError(f"node {node}: expected (x, y, z, quality), got {len(p)} values")
         x, y, z = (_finite(f"node {node} {ax}", v, -MAX_ABS_M, MAX_ABS_M) for ax, v in zip("xyz", p[:3]))
         q = _finite(f"node {node} quality", p[3], 0.0, 1.0)
-        items.append({"node": node, "x_mm": int(round(x * 1000)), "y_mm": int(round(y * 1000)),
-                      "z_mm": int(round(z * 1000)), "quality_ppm": int(round(q * 1e6))})
-    return canonical_json({"tick": tick, "t_ms": t_ms, "source": source, "positions": items})
+        # canonical_json of {"node", "quality_ppm", "x_mm", "y_mm", "z_mm"} (sorted keys), formatted
+        # directly: every field is an int (tests/ledger/test_client.py checks the equality)
+        items.append(f'{{"node":{node:d},"quality_ppm":{int(round(q * 1e6)):d},"x_mm":{int(round(x * 1000)):d},'
+                     f'"y_mm":{int(round(y * 1000)):d},"z_mm":{int(round(z * 1000)):d}}}')
+    return f'{{"positions":[{",".join(items)}],"source":"{source}","t_ms":{t_ms:d},"tick":{tick:d}}}'.encode("ascii")
 
 
 def record_positions(contract: Contract, tick: int, t_s: float, source: str,

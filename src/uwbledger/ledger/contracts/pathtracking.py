@@ -96,34 +96,60 @@ def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
     return dict(_decode_nodes(bytes(raw)))
 
 
-@lru_cache(maxsize=4096)
+# Memos of two pure functions of a stored record's bytes, read by every endorsing
+# peer for every node of every tick: json.loads(raw)["t_ms"] and the canonical JSON
+# text canonical_json(json.loads(raw)). RecordPositions seeds both for the bytes it
+# writes (they are canonical JSON of a record with that t_ms: _encode equals
+# canonical_json, tested), so reading them back parses nothing. Bounded; a miss
+# computes the function.
+_MEMO_LIMIT = 8192
+_T_MS: dict[bytes, Any] = {}
+_CANON: dict[bytes, str] = {}
+
+
+def _remember(memo: dict[bytes, Any], raw: bytes, value: Any) -> None:
+    if len(memo) >= _MEMO_LIMIT:
+        memo.clear()
+    memo[raw] = value
+
+
 def _record_t_ms(raw: bytes) -> Any:
-    # Pure function of the stored bytes, memoised (immutable result): every
-    # endorsing peer reads the same latest record of each node.
-    return json.loads(raw)["t_ms"]
+    value = _T_MS.get(raw)
+    if value is None:
+        value = json.loads(raw)["t_ms"]
+        _remember(_T_MS, raw, value)
+    return value
 
 
-@lru_cache(maxsize=4096)
 def _canonical_record(raw: bytes) -> str:
     """``canonical_json(json.loads(raw))`` as text, memoised (pure function of the stored bytes)."""
-    return canonical_json(json.loads(raw)).decode("ascii")
+    text = _CANON.get(raw)
+    if text is None:
+        text = canonical_json(json.loads(raw)).decode("ascii")
+        _remember(_CANON, raw, text)
+    return text
 
 
 def encode_record(rec: dict[str, Any]) -> bytes:
     """``canonical_json(rec)`` for a position record, formatted directly.
 
-    The record layout is fixed (sorted keys; integers; strings escaped by
-    ``json.dumps``), so formatting it directly gives byte-identical output at a
-    fraction of the cost of the generic encoder, on the hot path that every
+    The record layout is fixed (sorted keys; integers; strings escaped as
+    ``json.dumps`` does), so formatting it directly gives byte-identical output
+    at a fraction of the cost of the generic encoder, on the hot path that every
     endorsing peer runs for every node of every tick. ``tests/ledger`` checks
     equality with :func:`canonical_json` on generated records.
     """
-    dumps = json_str
     s, ns = rec["tx_ts"]
-    return (f'{{"msp":{dumps(rec["msp"])},"node":{rec["node"]:d},"quality_ppm":{rec["quality_ppm"]:d},'
-            f'"source":{dumps(rec["source"])},"t_ms":{rec["t_ms"]:d},"tick":{rec["tick"]:d},'
-            f'"tx_id":{dumps(rec["tx_id"])},"tx_ts":[{s:d},{ns:d}],"x_mm":{rec["x_mm"]:d},'
-            f'"y_mm":{rec["y_mm"]:d},"z_mm":{rec["z_mm"]:d}}}').encode("ascii")
+    return _encode(json_str(rec["msp"]), rec["node"], rec["quality_ppm"], json_str(rec["source"]), rec["t_ms"],
+                   rec["tick"], json_str(rec["tx_id"]), s, ns, rec["x_mm"], rec["y_mm"], rec["z_mm"])
+
+
+def _encode(msp_js: str, node: int, q: int, source_js: str, t_ms: int, tick: int, tx_js: str, s: int, ns: int,
+            x: int, y: int, z: int) -> bytes:
+    # keys in sorted order; the *_js arguments are already JSON strings
+    return (f'{{"msp":{msp_js},"node":{node:d},"quality_ppm":{q:d},"source":{source_js},"t_ms":{t_ms:d},'
+            f'"tick":{tick:d},"tx_id":{tx_js},"tx_ts":[{s:d},{ns:d}],"x_mm":{x:d},"y_mm":{y:d},'
+            f'"z_mm":{z:d}}}').encode("ascii")
 
 
 class PathTrackingContract:
@@ -186,33 +212,36 @@ class PathTrackingContract:
         if not nodes:
             raise ContractError(f"{fn}: no nodes are registered (an admin must call SetNodes first)")
         seen: set[int] = set()
-        records: list[tuple[int, dict[str, Any]]] = []
+        records: list[tuple[int, int, int, int, int]] = []
+        lim = MAX_ABS_MM
         for i, p in enumerate(positions):
-            where = f"positions[{i}]"
-            if type(p) is not dict or p.keys() != _POSITION_FIELDS:  # the check's fast path
-                check_keys(fn, where, p, set(_POSITION_FIELDS))
-            node = check_int(fn, f"{where}.node", p["node"], 1, MAX_NODE_ID)
+            # Each check's fast path inline (valid values pass untouched); the named
+            # check functions raise the same errors, in the same order, otherwise.
+            if type(p) is not dict or p.keys() != _POSITION_FIELDS:
+                check_keys(fn, f"positions[{i}]", p, set(_POSITION_FIELDS))
+            node = p["node"]
+            if type(node) is not int or not 1 <= node <= MAX_NODE_ID:
+                node = check_int(fn, f"positions[{i}].node", node, 1, MAX_NODE_ID)
             if node not in nodes:
-                raise ContractError(f"{fn}: {where}: unknown node {node} (registered: {sorted(nodes)})")
+                raise ContractError(f"{fn}: positions[{i}]: unknown node {node} (registered: {sorted(nodes)})")
             if node in seen:
-                raise ContractError(f"{fn}: {where}: node {node} appears twice")
+                raise ContractError(f"{fn}: positions[{i}]: node {node} appears twice")
             seen.add(node)
             if nodes[node] != msp:
                 raise ContractError(
                     f"{fn}: access denied: node {node} is owned by {nodes[node]}, caller is {msp}")
-            rec = {
-                "node": node,
-                "source": source,
-                "tick": tick,
-                "t_ms": t_ms,
-                "x_mm": check_int(fn, f"{where}.x_mm", p["x_mm"], -MAX_ABS_MM, MAX_ABS_MM),
-                "y_mm": check_int(fn, f"{where}.y_mm", p["y_mm"], -MAX_ABS_MM, MAX_ABS_MM),
-                "z_mm": check_int(fn, f"{where}.z_mm", p["z_mm"], -MAX_ABS_MM, MAX_ABS_MM),
-                "quality_ppm": check_int(fn, f"{where}.quality_ppm", p["quality_ppm"], 0, 1_000_000),
-            }
-            records.append((node, rec))
+            x, y, z, q = p["x_mm"], p["y_mm"], p["z_mm"], p["quality_ppm"]
+            if type(x) is not int or not -lim <= x <= lim:
+                x = check_int(fn, f"positions[{i}].x_mm", x, -lim, lim)
+            if type(y) is not int or not -lim <= y <= lim:
+                y = check_int(fn, f"positions[{i}].y_mm", y, -lim, lim)
+            if type(z) is not int or not -lim <= z <= lim:
+                z = check_int(fn, f"positions[{i}].z_mm", z, -lim, lim)
+            if type(q) is not int or not 0 <= q <= 1_000_000:
+                q = check_int(fn, f"positions[{i}].quality_ppm", q, 0, 1_000_000)
+            records.append((node, x, y, z, q))
         # Monotonic time per node and source: check every node before writing anything.
-        for node, _ in records:
+        for node, *_ in records:
             prev = stub.get_state(latest_key(source, node))
             if prev is not None:
                 prev_t = _record_t_ms(bytes(prev))
@@ -221,12 +250,12 @@ class PathTrackingContract:
                         f"{fn}: node {node} ({source}): t_ms = {t_ms} is not later than its latest record "
                         f"t_ms = {prev_t}")
         tx_id = stub.get_tx_id()
-        ts = list(stub.get_tx_timestamp())
-        for node, rec in sorted(records, key=lambda r: r[0]):
-            rec["msp"] = msp
-            rec["tx_id"] = tx_id
-            rec["tx_ts"] = ts
-            value = encode_record(rec)
+        s, ns = stub.get_tx_timestamp()
+        msp_js, source_js, tx_js = json_str(msp), json_str(source), json_str(tx_id)
+        for node, x, y, z, q in sorted(records):
+            value = _encode(msp_js, node, q, source_js, t_ms, tick, tx_js, s, ns, x, y, z)
+            _remember(_T_MS, value, t_ms)
+            _remember(_CANON, value, value.decode("ascii"))
             stub.put_state(pos_key(source, node, t_ms), value)
             stub.put_state(latest_key(source, node), value)
         # == canonical_json({"tick", "t_ms", "source", "nodes": sorted}) (keys in sorted order)
