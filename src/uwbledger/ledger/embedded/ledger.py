@@ -158,7 +158,8 @@ class EmbeddedLedger:
         self._peers: dict[str, Identity] = {}
         #: creator certificates that passed the MSP check -> their validity window
         self._known_certs: dict[tuple[str, bytes], tuple[_dt.datetime, _dt.datetime]] = {}
-        self._creators_ok: set[tuple[str, bytes]] = set()  # chain-checked at commit (validate_tx memo)
+        self._creators_ok: set[tuple[str, bytes]] = set()
+        self._endorser_sets: dict[str, list[B.OrgConfig]] = {}  # config is fixed while open  # chain-checked at commit (validate_tx memo)
         for org in self.config.orgs:
             peer = self.identity(org.peer_label)
             if peer.cert_pem != org.peer_cert_pem:
@@ -234,10 +235,14 @@ class EmbeddedLedger:
         return Creator(msp_id, cert)
 
     def _endorsers(self, creator_msp: str) -> list[B.OrgConfig]:
-        need = self.config.required_endorsements()
-        orgs = list(self.config.orgs)
-        own = [o for o in orgs if o.msp_id == creator_msp]
-        return (own + [o for o in orgs if o.msp_id != creator_msp])[:need]
+        """The creator's own organisation first, then the others in channel order, as many as the policy needs."""
+        hit = self._endorser_sets.get(creator_msp)
+        if hit is None:
+            need = self.config.required_endorsements()
+            orgs = list(self.config.orgs)
+            own = [o for o in orgs if o.msp_id == creator_msp]
+            hit = self._endorser_sets[creator_msp] = (own + [o for o in orgs if o.msp_id != creator_msp])[:need]
+        return hit
 
     def evaluate(self, ident: Identity, chaincode: str, function: str, args: Sequence[bytes]) -> bytes:
         """Query: execute on one peer of the caller's organisation, commit nothing."""
