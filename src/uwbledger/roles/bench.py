@@ -186,8 +186,8 @@ def main(args: argparse.Namespace) -> int:
         json.dump(rows, sys.stdout, indent=1)
         print()
         return 0
-    keys = list(rows[0].keys())
-    print(f"# uwbledger bench roles{' --scaling' if args.scaling else ''} (medians in microseconds)")
+    print(f"# uwbledger bench roles{' --scaling' if args.scaling else ''} "
+          "(median_us: CPU-time medians in microseconds; wall_median_us: wall clock)")
     for r in rows:
-        print("  ".join(f"{k}={r.get(k)}" for k in keys if k in r))
+        print("  ".join(f"{k}={v}" for k, v in r.items()))
     return 0
