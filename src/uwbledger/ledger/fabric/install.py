@@ -8,22 +8,14 @@ variable ``UWBLEDGER_FABRIC_HOME``)::
     bin/fabric-ca-server, bin/fabric-ca-client   (fabric-ca v1.5.21, cgo; if it builds)
     config/           Fabric's sampleconfig (core.yaml, orderer.yaml, configtx.yaml)
     builders/ccaas/   the chaincode-as-a-service external builder (detect/build/release)
-    src/fabric/       the Fabric source tree the binaries were built from
     install.json      what was built, from which commit, with which Go
 
-Where the source comes from, in this order:
-
-1. ``src/fabric`` already under the home (a previous install);
-2. ``go mod download -json github.com/hyperledger/fabric@<release commit>``
-   (Fabric's module path has no ``/v2`` suffix, so ``@v2.5.16`` is refused and
-   the release commit is pinned instead);
-3. ``UWBLEDGER_FABRIC_SRC``: a git repository of hyperledger/fabric (bare or
-   with a work tree; the release tag/commit is exported with ``git archive``)
-   or an already extracted source tree of that release.
-
-Fabric commits its ``vendor/`` directory, so a source tree from git builds with
-``-mod=vendor`` and no further downloads; a module-cache copy (module zips omit
-``vendor/``) builds with ``-mod=mod``.
+The source is Fabric's Go module at the release commit,
+``go mod download -json github.com/hyperledger/fabric@<release commit>``
+(Fabric's module path has no ``/v2`` suffix, so ``@v2.5.16`` is refused and
+the release commit is pinned instead); a module-cache copy omits ``vendor/``
+and builds with ``-mod=mod``. If the Go module proxy refuses the module, the
+install fails loudly and names the refusal.
 
 The command is idempotent: when ``install.json`` matches the pinned release and
 every binary is present it only prints what is cached (well under a second).
@@ -39,7 +31,6 @@ import shutil
 import stat
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from dataclasses import dataclass
@@ -209,60 +200,22 @@ def _from_module_cache(go: str) -> tuple[Path | None, str]:
     return None, reason
 
 
-def _export_from_git(repo: Path, dest: Path) -> None:
-    """Export the release commit of a hyperledger/fabric git repository into ``dest``."""
-    git = shutil.which("git")
-    if git is None:
-        raise InstallError("git is needed to export Fabric's source from UWBLEDGER_FABRIC_SRC")
-    git_args = ["--git-dir", str(repo)] if (repo / "HEAD").is_file() else ["-C", str(repo)]
-    commit = subprocess.run(
-        [git, *git_args, "rev-parse", f"{FABRIC_COMMIT}^{{commit}}"], capture_output=True, text=True,
-    )
-    if commit.returncode != 0 or commit.stdout.strip() != FABRIC_COMMIT:
-        raise InstallError(
-            f"UWBLEDGER_FABRIC_SRC={repo} is a git repository without Fabric's {FABRIC_TAG} "
-            f"release commit {FABRIC_COMMIT}: {commit.stderr.strip()}"
-        )
-    tmp = dest.with_name(dest.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    with tempfile.TemporaryFile() as archive:
-        subprocess.run([git, *git_args, "archive", "--format=tar", FABRIC_COMMIT], stdout=archive, check=True)
-        archive.seek(0)
-        with tarfile.open(fileobj=archive) as tar:
-            tar.extractall(tmp, filter="tar")
-    shutil.rmtree(dest, ignore_errors=True)
-    tmp.rename(dest)
+def _find_source(go: str) -> tuple[Path, str]:
+    """Return (source dir, -mod flag): Fabric's Go module at the pinned release commit.
 
-
-def _find_source(home: Path, go: str) -> tuple[Path, str]:
-    """Return (source dir, -mod flag)."""
-    local = home / "src" / "fabric"
-    if _is_fabric_tree(local):
-        _log(f"source: {local} (from a previous install)")
-        return local, "-mod=vendor" if (local / "vendor" / "modules.txt").is_file() else "-mod=mod"
+    This is the only source the installer uses. Where the Go module proxy does
+    not serve the module (some closed networks refuse it), the install fails
+    loudly; it never falls back to another source.
+    """
     _log(f"source: go mod download {FABRIC_MODULE}@{FABRIC_COMMIT} ({FABRIC_TAG})")
     cached, reason = _from_module_cache(go)
     if cached is not None:
         return cached, "-mod=mod"
-    _log(f"  the Go module proxy did not serve it: {reason.splitlines()[0] if reason else '?'}")
-    env_src = os.environ.get("UWBLEDGER_FABRIC_SRC")
-    if env_src:
-        src = Path(env_src).expanduser()
-        if (src / "HEAD").is_file() or (src / ".git").exists():
-            _log(f"source: git archive {FABRIC_TAG} from UWBLEDGER_FABRIC_SRC={src}")
-            local.parent.mkdir(parents=True, exist_ok=True)
-            _export_from_git(src, local)
-            return local, "-mod=vendor"
-        if _is_fabric_tree(src):
-            _log(f"source: UWBLEDGER_FABRIC_SRC={src} (a source tree)")
-            return src, "-mod=vendor" if (src / "vendor" / "modules.txt").is_file() else "-mod=mod"
-        raise InstallError(f"UWBLEDGER_FABRIC_SRC={src} is neither a Fabric git repository nor a Fabric source tree")
     raise InstallError(
-        f"cannot get Fabric {FABRIC_TAG} source: the Go module proxy refused "
+        f"cannot get Fabric {FABRIC_TAG}: the Go module proxy refused "
         f"{FABRIC_MODULE}@{FABRIC_COMMIT} ({reason.splitlines()[0] if reason else 'no reason given'}). "
-        "Point UWBLEDGER_FABRIC_SRC at a clone of hyperledger/fabric (git repository or "
-        f"extracted {FABRIC_TAG} tree) and run 'uwbledger fabric install' again."
+        "The Fabric backend needs the binaries this builds; on a network whose Go proxy serves "
+        "the module, run 'uwbledger fabric install' again."
     )
 
 
@@ -380,7 +333,7 @@ def _install_locked(home: Path, force: bool) -> Installation:
         return inst
     go = _go()
     inst.home.mkdir(parents=True, exist_ok=True)
-    src, modflag = _find_source(inst.home, go)
+    src, modflag = _find_source(go)
     inst.bin_dir.mkdir(parents=True, exist_ok=True)
     go_version = subprocess.run([go, "version"], capture_output=True, text=True).stdout.strip()
     _log(f"building {', '.join(BINARIES)} with {go_version} ({modflag}); this takes minutes on 2 cores")
