@@ -385,8 +385,13 @@ def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[in
         return 0.0
     cand = p2[[i for i in range(n) if i not in set(aa)]]
     blo, bhi = cand.min(axis=0), cand.max(axis=0)
-    total = 0.0
     kf = k - len(aa)
+    return max(_independent_groups_lb(p2, cand, m, aa, kf, blo, bhi),
+               _coupled_groups_lb(p2, cand, m, aa, kf, blo, bhi))
+
+
+def _independent_groups_lb(p2, cand, m, aa, kf, blo, bhi) -> float:
+    total = 0.0
     for j in range(0, min(len(aa), 3) + 1):
         count = comb(kf, 3 - j)
         if count == 0:
@@ -397,3 +402,59 @@ def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[in
             hi = (base + (3 - j) * bhi) / 3.0
             total += count * _min_trimmed_weber_lb(cand, m, lo, hi)
     return total
+
+
+def _coupled_groups_lb(p2: FloatArray, cand: FloatArray, m: int, aa: tuple[int, ...], kf: int,
+                       blo: FloatArray, bhi: FloatArray, rounds: int = 12, rel_tol: float = 2e-3,
+                       max_cells: int = 4096) -> float:
+    """Second bound: groups coupled through the centroid mu of the free active nodes.
+
+    The triangles of group F (always-active subset F plus 3 - |F| free active nodes) have
+    mean centroid (sum_F p + (3 - |F|) mu) / 3, so by convexity (Jensen) each passive node
+    is at least count_F times its distance to that point away from the group in total.
+    Hence cost >= min_mu sum_F count_F S((sum_F p + (3 - |F|) mu) / 3), minimised over mu
+    in the free nodes' bounding box by the same Lipschitz cell refinement.
+    """
+    groups = []
+    for j in range(0, min(len(aa), 3) + 1):
+        count = comb(kf, 3 - j)
+        if count == 0:
+            continue
+        for F in combinations(aa, j):
+            base = p2[list(F)].sum(axis=0) if F else np.zeros(2)
+            groups.append((count, base, 3 - j))
+    if not groups:
+        return 0.0
+    w = np.asarray([g[0] for g in groups], dtype=float)
+    base = np.asarray([g[1] for g in groups])
+    free_w = np.asarray([g[2] for g in groups], dtype=float)
+    lip = float((w * m * free_w / 3.0).sum())
+
+    def f(mu: FloatArray) -> FloatArray:  # mu: (C, 2) -> (C,)
+        pts = (base[None, :, :] + free_w[None, :, None] * mu[:, None, :]) / 3.0  # (C, G, 2)
+        d = np.sqrt(((pts[:, :, None, :] - cand[None, None, :, :]) ** 2).sum(axis=-1))  # (C, G, N)
+        if m < cand.shape[0]:
+            d = np.partition(d, m - 1, axis=-1)[..., :m]
+        return (d.sum(axis=-1) * w[None, :]).sum(axis=1)
+
+    side = float(max(bhi[0] - blo[0], bhi[1] - blo[1], 1e-9))
+    g = 8
+    xs = blo[0] + (np.arange(g) + 0.5) * side / g
+    ys = blo[1] + (np.arange(g) + 0.5) * side / g
+    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    half = side / g / 2.0
+    lb = 0.0
+    for _ in range(rounds):
+        val = f(centres)
+        ub = float(val.min())
+        cell_lb = val - lip * half * math.sqrt(2.0)
+        lb = max(lb, float(cell_lb.min()))
+        if ub - lb <= rel_tol * ub:
+            break
+        keep = centres[cell_lb <= ub]
+        if 4 * len(keep) > max_cells:
+            break
+        half /= 2.0
+        offs = np.array([[-half, -half], [-half, half], [half, -half], [half, half]])
+        centres = (keep[:, None, :] + offs[None, :, :]).reshape(-1, 2)
+    return max(lb, 0.0)
