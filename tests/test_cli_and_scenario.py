@@ -61,3 +61,17 @@ def test_paper_waypoints_switch_between_inner_and_outer():
         assert any(flags) and not all(flags), (nid, flags)
     area = ConvexHull(np.array([w for nd in robots for w in nd.waypoints] + [[0, 0], [3.4, 0]])).volume
     assert 12 < area < 30  # "about 20 m^2"
+
+
+def test_command_help_shows_the_commands_own_options(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["run", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "--duration" in out and "--ledger" in out
+
+
+def test_unknown_command_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["no-such-command"])
+    assert exc.value.code == 2

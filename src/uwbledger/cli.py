@@ -64,10 +64,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    # First pass: find which command module to load, then let it add its own
-    # arguments and parse again with the full parser.
-    known, _ = parser.parse_known_args(argv)
-    module = _load(known._module)
+    # Find the command module from the leading words, let it add its own
+    # arguments, then parse everything with the full parser (so that
+    # ``uwbledger CMD --help`` shows the command's own options).
+    words = [a for a in argv if not a.startswith("-")]
+    module_name = None
+    if words and words[0] in COMMANDS:
+        module_name = COMMANDS[words[0]][0]
+    elif len(words) > 1 and words[0] == "bench" and words[1] in BENCHES:
+        module_name = BENCHES[words[1]][0]
+    if module_name is None:
+        parser.parse_args(argv)  # prints help or a usage error and exits
+        raise SystemExit(2)  # pragma: no cover - parse_args always exits here
+    module = _load(module_name)
     # Re-build the chosen sub-parser with the module's own arguments.
     parser = build_parser()
     target = _find_subparser(parser, argv)
