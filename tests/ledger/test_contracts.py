@@ -349,3 +349,36 @@ def test_record_memos_hold_the_functions_they_stand_for(ids):
     assert [P._canonical_record(v) for v in values] == [canonical_json(json.loads(v)).decode() for v in values]
     with pytest.raises(ValueError):
         P._record_t_ms(b"not json")
+
+
+def _parse_outcome(fn, raw):
+    try:
+        return "ok", fn("F", "argument", raw)
+    except ContractError as exc:
+        return "err", str(exc)
+
+
+@settings(max_examples=300, deadline=None)
+@given(value=json_value, form=st.sampled_from(["canonical", "spaced", "unsorted", "dupe", "raw"]),
+       junk=st.binary(max_size=40))
+def test_parse_json_fast_path_agrees_with_strict_decoder(value, form, junk):
+    from uwbledger.ledger.contracts._common import _parse_strict, parse_json
+
+    if form == "canonical":
+        try:
+            raw = canonical_json({"v": value})
+        except ContractError:  # NaN/inf: feed the non-canonical text instead
+            raw = json.dumps({"v": value}).encode()
+    elif form == "spaced":
+        raw = json.dumps([value], indent=1).encode()
+    elif form == "unsorted":
+        raw = ('{"z":1,"a":' + json.dumps(value) + "}").encode()
+    elif form == "dupe":
+        raw = ('{"a":' + json.dumps(value) + ',"a":1}').encode()
+    else:
+        raw = b"{" + junk
+    fast, strict = _parse_outcome(parse_json, raw), _parse_outcome(_parse_strict, raw)
+    if fast[0] == "ok" and strict[0] == "ok":
+        assert json.dumps(fast[1]) == json.dumps(strict[1])  # equal, NaN included
+    else:
+        assert fast == strict

@@ -99,8 +99,28 @@ _STRICT = json.JSONDecoder(parse_constant=_reject_constant, parse_float=_finite_
 
 def parse_json(function: str, what: str, raw: bytes) -> Any:
     """Parse one JSON argument strictly (UTF-8, no NaN/Infinity, no duplicate keys)."""
+    raw = bytes(raw)
+    # Fast path for canonical input (what the clients send): the C decoder without
+    # hooks, accepted only if re-encoding gives back exactly the input bytes -- which
+    # rules out repeated keys (they would be lost), NaN/Infinity (canonical_json
+    # refuses them), non-ASCII and any other deviation. Everything else takes the
+    # strict decoder below, with its errors. tests/ledger checks both agree.
+    if raw[:1] in (b"{", b"["):
+        try:
+            obj = _PLAIN.decode(raw.decode("ascii"))
+            if canonical_json(obj) == raw:
+                return obj
+        except (UnicodeDecodeError, ValueError, RecursionError, ContractError):
+            pass
+    return _parse_strict(function, what, raw)
+
+
+_PLAIN = json.JSONDecoder()
+
+
+def _parse_strict(function: str, what: str, raw: bytes) -> Any:
     try:
-        text = bytes(raw).decode("utf-8")
+        text = raw.decode("utf-8")
         if text.startswith("\ufeff"):  # what json.loads says for a str with a BOM
             raise json.JSONDecodeError("Unexpected UTF-8 BOM (decode using utf-8-sig)", text, 0)
         return _STRICT.decode(text)
