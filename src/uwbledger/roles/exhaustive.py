@@ -103,8 +103,9 @@ def exhaustive_costs(p2: FloatArray, table: SetTable, cost: str) -> FloatArray:
     if cost == "tiers-triangles" and table.term_sum is not None:
         # every needed centroid-minus-node vector by one product; its (x, y) rows are
         # reinterpreted as complex numbers so that one np.abs gives all distances
-        dv = table.diff_map @ p2
-        return table.term_sum @ np.abs(dv.view(np.complex128).ravel())
+        # (np.dot rather than @: ~0.7 us less call overhead each, measurable at this size)
+        dv = np.dot(table.diff_map, p2)
+        return np.dot(table.term_sum, np.abs(dv.view(np.complex128).ravel()))
     if cost == "tiers-triangles" and table.tri_flat is not None:
         # all triangle centroids (T, 2) and their distances to every node (T, n)
         cent = table.tri_mix @ p2
