@@ -39,6 +39,10 @@ def test_run_rejects_bad_input_and_writes_nothing(tmp_path, capsys):
     assert "--duration" in capsys.readouterr().err
     assert cli.main(["run", "--duration", "2", "--variants", "magic", "--out", str(out), "--quiet"]) == 2
     assert "magic" in capsys.readouterr().err
+    assert cli.main(["run", "--duration", "2", "--hysteresis", "1.5", "--out", str(out), "--quiet"]) == 2
+    assert "hysteresis" in capsys.readouterr().err
+    assert cli.main(["run", "--duration", "2", "--motion-prior", "-1", "--out", str(out), "--quiet"]) == 2
+    assert "motion_prior" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -88,6 +88,8 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
             raise ValueError(f"unknown variant {v!r}; choose from {list(VARIANTS)}")
     if not (np.isfinite(calibration_s) and calibration_s >= 0):
         raise ValueError(f"calibration_s must be >= 0 seconds, got {calibration_s!r}")
+    if not (np.isfinite(hysteresis) and 0.0 <= hysteresis < 1.0):
+        raise ValueError(f"hysteresis must be a relative margin in [0, 1), got {hysteresis!r}")
     prior = motion_prior_m if motion_prior_m else None
     if prior is not None and not (np.isfinite(prior) and prior > 0):
         raise ValueError(f"motion_prior_m must be a positive number of metres, got {motion_prior_m!r}")
