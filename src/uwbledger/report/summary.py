@@ -106,8 +106,8 @@ def points_outside_hull(points: np.ndarray, hull_pts: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         u = (w[..., 0] * v1[:, 1] - w[..., 1] * v1[:, 0]) / den
         v = (v0[:, 0] * w[..., 1] - v0[:, 1] * w[..., 0]) / den
-    eps = 1e-9
-    inside = good & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
+        eps = 1e-9
+        inside = good & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
     return ~inside.any(axis=1)
 
 
