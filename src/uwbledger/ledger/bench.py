@@ -261,6 +261,10 @@ def main(args: argparse.Namespace) -> int:
                   f"({r['busy_s']} s busy); CPU {r.get('cpu_ms_per_tick', float('nan')):.3f} ms/tick, "
                   f"{r.get('cpu_ms_per_tx', float('nan')):.3f} ms/tx")
             continue
+        if "p50_ms" not in r:  # count rows (e.g. the Fabric backend's re-endorsements)
+            extra = ", ".join(f"{k}={v}" for k, v in r.items() if k not in ("backend", "op"))
+            print(f"  {r['backend']:9s} {r['op']:22s} {extra}")
+            continue
         line = f"  {r['backend']:9s} {r['op']:22s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  n={r['n']}"
         if "cpu_p50_ms" in r:
             line += f"  (CPU p50 {r['cpu_p50_ms']:.3f} ms)"

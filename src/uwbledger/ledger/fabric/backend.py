@@ -14,6 +14,7 @@ import os
 import re
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -100,17 +101,30 @@ class FabricLedgerSession:
     ``"OrgN/client"``; ``identities`` lists the labels; ``close()`` closes the
     connections. The network itself is brought up and down by ``uwbledger
     fabric up/down``, not by the session.
+
+    ``pipelined`` (default): the session's gateways endorse and submit
+    ``submit_async`` calls on a shared thread pool, so a tick's record
+    transactions (``LedgerClient.record_tick`` submits them all, then waits
+    for each status) are endorsed concurrently and share a block; their
+    endorse/submit errors are raised by ``get_status`` (see
+    :meth:`~uwbledger.ledger.fabric.gateway.FabricContract.submit_async`).
+    ``pipelined=False``: every ``submit_async`` returns after Gateway.Submit.
     """
 
     backend = "fabric"
+    #: threads endorsing/submitting concurrently (a tick has 6 record transactions + 1 allocation)
+    PIPELINE_THREADS = 8
 
-    def __init__(self, network_dir: str | os.PathLike[str] | None, scenario: Any = None, *, timeouts: Timeouts = Timeouts()):
+    def __init__(self, network_dir: str | os.PathLike[str] | None, scenario: Any = None, *, timeouts: Timeouts = Timeouts(),
+                 pipelined: bool = True):
         self.info = _load(network_dir)
         self.path = self.info.dir
         self.scenario = scenario
         self.timeouts = timeouts
         self._gateways: dict[str, FabricGateway] = {}
         self._lock = threading.Lock()
+        self._executor = (ThreadPoolExecutor(self.PIPELINE_THREADS, thread_name_prefix="fabric-submit")
+                          if pipelined else None)
 
     @property
     def organisations(self) -> list[str]:
@@ -125,6 +139,7 @@ class FabricLedgerSession:
             gw = self._gateways.get(label)
             if gw is None:
                 gw = connect(None, label, timeouts=self.timeouts, network=self.info)
+                gw.executor = self._executor
                 self._gateways[label] = gw
             return gw
 
@@ -135,6 +150,8 @@ class FabricLedgerSession:
         return channel_height(self.info.dir, int(org[3:]))
 
     def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)  # in-flight submits finish (nothing half-sent is dropped)
         with self._lock:
             for gw in self._gateways.values():
                 gw.close()
@@ -229,7 +246,8 @@ class FabricLedgerSession:
 
 
 def open_fabric_ledger(path: str | os.PathLike[str] | None, scenario: Any = None, *, create: bool = True,
-                       require_fresh: bool = True, timeouts: Timeouts = Timeouts()) -> FabricLedgerSession:
+                       require_fresh: bool = True, timeouts: Timeouts = Timeouts(),
+                       pipelined: bool = True) -> FabricLedgerSession:
     """A session on a running Fabric network, set up for ``scenario``.
 
     ``path`` is the network's state directory, or a run's ledger folder: then
@@ -243,7 +261,7 @@ def open_fabric_ledger(path: str | os.PathLike[str] | None, scenario: Any = None
     import json
 
     network_dir = resolve_network_dir(path)
-    session = FabricLedgerSession(network_dir, scenario, timeouts=timeouts)
+    session = FabricLedgerSession(network_dir, scenario, timeouts=timeouts, pipelined=pipelined)
     try:
         if path is not None and Path(path).resolve() != session.info.dir.resolve():
             Path(path).mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,11 @@ and returns the same latency rows, tagged with the network's orderer batch
 settings. The embedded rows measured in the same run come from
 ``uwbledger.ledger.bench``; ``--backend both`` prints them side by side.
 
+The session is ``pipelined`` (the default): a tick's record transactions are
+endorsed concurrently. ``record_tick_sequential`` / ``allocate_roles_sequential``
+/ ``tick_acknowledged_sequential`` rerun the loop (50 ticks) with
+``pipelined=False`` on the same network as the baseline.
+
 Extra Fabric rows: ``endorse`` / ``submit`` / ``commit_status`` -- the three
 gateway calls of a lone record transaction, so the submit->commit time can
 be read as endorsement (4 of 6 peers execute the chaincode) + ordering
@@ -65,6 +70,26 @@ def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     ]
 
 
+def _sequential_rows(network_dir: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
+    """``record_tick`` / ``allocate_roles`` again with ``pipelined=False`` (each ``submit_async``
+    returns after Gateway.Submit, so a tick's 6 record transactions are endorsed one after
+    another): the baseline of the session's concurrent endorsement, same network, same run."""
+    from uwbledger.ledger.bench import bench_session
+    from uwbledger.ledger.fabric.backend import open_fabric_ledger
+
+    session = open_fabric_ledger(network_dir, scenario, require_fresh=False, pipelined=False)
+    try:
+        rows = bench_session(session, scenario, "fabric", ticks=n, hz=hz, first_tick=first_tick)
+    finally:
+        session.close()
+    out = []
+    for r in rows:
+        if r["op"] in ("record_tick", "allocate_roles", "tick_acknowledged"):
+            out.append({**r, "op": r["op"] + "_sequential",
+                        "note": "pipelined=False: the tick's record transactions endorsed one after another"})
+    return out
+
+
 def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, network_dir: str | os.PathLike[str] | None = None,
                  port_base: int = BENCH_PORT_BASE, **_: Any) -> list[dict[str, Any]]:
     """Latency rows of the Fabric backend for ``scenario`` (default: paper, 6 organisations)."""
@@ -90,6 +115,8 @@ def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, net
             info = session.info
             rows = bench_session(session, scenario, "fabric", ticks=ticks, hz=hz)
             rows += _phase_rows(session, scenario, first_tick=ticks + min(ticks, 100), n=min(ticks, 100), hz=hz)
+            rows += _sequential_rows(network_dir, scenario, first_tick=ticks + 2 * min(ticks, 100),
+                                     n=min(ticks, 50), hz=hz)
             retries = sum(gw.endorse_retries for gw in session._gateways.values())
             rows.append({"backend": "fabric", "op": "re_endorsements_total", "count": retries,
                          "note": "re-endorsements after a payload mismatch between peers at different heights"})

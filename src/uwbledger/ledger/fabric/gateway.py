@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -153,6 +154,8 @@ class FabricGateway:
             self._channel = grpc.secure_channel(endpoint, creds, options=options)
         self._stub = gateway_pb2_grpc.GatewayStub(self._channel)
         self._creator = identity.serialize()
+        #: with an executor, :meth:`FabricContract.submit_async` is pipelined (see there)
+        self.executor: Executor | None = None
         #: re-endorsements done by :meth:`Proposal.endorse_with_retry` on this connection
         self.endorse_retries = 0
 
@@ -228,7 +231,26 @@ class FabricContract:
         return commit.result
 
     def submit_async(self, function: str, *args: str | bytes) -> "Commit":
-        return self.new_proposal(function, *args).endorse_with_retry().submit()
+        """Endorse and submit; the caller waits for the commit with ``get_status``.
+
+        Without an executor on the gateway (the default of a bare
+        :class:`FabricGateway`) this returns after Gateway.Submit, and
+        endorsement/submit errors are raised here. With one
+        (``gateway.executor``, set by the ledger session) the proposal is
+        built and signed here -- so ``transaction_id`` is known at once -- and
+        endorse + submit run on the executor: several ``submit_async`` calls
+        in a row (a tick's record transactions) are endorsed concurrently
+        instead of one after another. The returned :class:`PendingCommit`
+        then raises the :class:`EndorseError` / :class:`SubmitError` from
+        ``get_status`` / ``require_valid`` / ``result``; nothing is lost or
+        hidden, the error only surfaces at the first call that needs it.
+        """
+        proposal = self.new_proposal(function, *args)
+        executor = self.network.gateway.executor
+        if executor is None:
+            return proposal.endorse_with_retry().submit()
+        return PendingCommit(self, proposal.transaction_id,
+                             executor.submit(lambda: proposal.endorse_with_retry().submit()))
 
     # -- low level ------------------------------------------------------------
     def new_proposal(
@@ -421,3 +443,32 @@ class Commit:
                 code=status.code,
             )
         return status
+
+
+class PendingCommit:
+    """A transaction being endorsed and submitted on an executor (``api.SubmittedTransaction``).
+
+    ``get_status`` / ``require_valid`` / ``result`` first wait for endorse +
+    submit to finish (re-raising their :class:`EndorseError` /
+    :class:`SubmitError`), then behave like :class:`Commit`'s.
+    """
+
+    def __init__(self, contract: FabricContract, transaction_id: str, future: "Future[Commit]"):
+        self.contract = contract
+        self.transaction_id = transaction_id
+        self._future = future
+
+    @property
+    def submitted(self) -> Commit:
+        """The :class:`Commit` once Gateway.Submit returned (blocks until then; raises its error)."""
+        return self._future.result()
+
+    @property
+    def result(self) -> bytes:
+        return self.submitted.result
+
+    def get_status(self, timeout_s: float | None = None) -> Status:
+        return self.submitted.get_status(timeout_s)
+
+    def require_valid(self, timeout_s: float | None = None) -> Status:
+        return self.submitted.require_valid(timeout_s)

@@ -68,12 +68,15 @@ DOMAIN = "uwbledger.local"
 ENDORSEMENT_POLICY = "MAJORITY Endorsement"
 ENDORSEMENT_POLICY_REF = "/Channel/Application/Endorsement"
 #: Orderer batching tuned for latency: cut a block after this long (or MaxMessageCount txs).
-DEFAULT_BATCH_TIMEOUT = "10ms"
+DEFAULT_BATCH_TIMEOUT = "2ms"
 DEFAULT_MAX_MESSAGE_COUNT = 10
 DEFAULT_PORT_BASE = 17000
 DEFAULT_DIR_DISPLAY = "~/.local/state/uwbledger/fabric-network"
 CHAINCODE_SERVER_MODULE = "uwbledger.ledger.fabric.chaincode_server"
 STATE_MARKER = ".uwbledger-fabric-network"
+#: Log level of the orderer and peers: nothing per transaction (at "info" every
+#: block and every gateway call is logged, a measurable share of a peer's CPU).
+FABRIC_LOGGING_SPEC = os.environ.get("UWBLEDGER_FABRIC_LOGGING_SPEC", "warning")
 #: How long a process may take to start listening before up() gives up (seconds).
 READY_TIMEOUT_S = 60.0
 
@@ -832,6 +835,10 @@ def _core_yaml(inst: Installation, lay: _Layout, ports: Ports, i: int) -> dict[s
         "aliveTimeInterval": "1s", "aliveExpirationTimeout": "10s", "reconnectInterval": "2s",
         "publishStateInfoInterval": "1s",
     })
+    # Each peer is its organisation's only peer and static leader: it gets every block from
+    # the orderer itself, nobody in its organisation to gossip blocks to.
+    p["deliveryclient"]["blockGossipEnabled"] = False
+    p["deliveryclient"]["reconnectTotalTimeThreshold"] = "3600s"
     p["tls"].update({
         "enabled": True, "clientAuthRequired": False,
         "cert": {"file": str(tls / "server.crt")}, "key": {"file": str(tls / "server.key")},
@@ -1147,7 +1154,7 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
     (lay.orderer_home / "orderer.yaml").write_text(yaml.safe_dump(_orderer_yaml(inst, lay, ports), sort_keys=False))
     specs["orderer"] = {
         "argv": [str(inst.binary("orderer"))], "cwd": str(lay.orderer_home),
-        "env": {"FABRIC_CFG_PATH": str(lay.orderer_home), "FABRIC_LOGGING_SPEC": "info"},
+        "env": {"FABRIC_CFG_PATH": str(lay.orderer_home), "FABRIC_LOGGING_SPEC": FABRIC_LOGGING_SPEC},
         "log": str(lay.logs / "orderer.log"), "ports": [ports.orderer, ports.orderer_admin],
         "marker": str(inst.binary("orderer")),
     }
@@ -1157,7 +1164,7 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
         (home / "core.yaml").write_text(yaml.safe_dump(_core_yaml(inst, lay, ports, i), sort_keys=False))
         specs[f"peer{i}"] = {
             "argv": [str(inst.binary("peer")), "node", "start"], "cwd": str(home),
-            "env": {"FABRIC_CFG_PATH": str(home), "FABRIC_LOGGING_SPEC": "info"},
+            "env": {"FABRIC_CFG_PATH": str(home), "FABRIC_LOGGING_SPEC": FABRIC_LOGGING_SPEC},
             "log": str(lay.logs / f"peer{i}.log"), "ports": [ports.peer(i), ports.peer_operations(i)],
             "marker": str(inst.binary("peer")),
         }
