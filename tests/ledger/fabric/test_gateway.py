@@ -291,3 +291,42 @@ def test_backend_rejects_bad_identity_labels(tmp_path, monkeypatch):
     monkeypatch.setenv("UWBLEDGER_FABRIC_DIR", str(tmp_path / "no-network"))
     with pytest.raises(FabricBackendError, match="network.json"):
         open_fabric_ledger(tmp_path / "run" / "ledger")
+
+
+@pytest.fixture()
+def pipelined(gw):
+    """The module's gateway with an executor, as a :class:`FabricLedgerSession` sets it."""
+    pool = futures.ThreadPoolExecutor(4)
+    gw.executor = pool
+    yield gw
+    gw.executor = None
+    pool.shutdown(wait=True)
+
+
+def test_pipelined_submits_commit_and_keep_their_ids(pipelined):
+    from uwbledger.ledger.fabric.gateway import PendingCommit
+
+    c = pipelined.get_network().get_contract("pathtracking")
+    subs = [c.submit_async("record", str(i)) for i in range(6)]
+    assert all(isinstance(s, PendingCommit) and len(s.transaction_id) == 64 for s in subs)
+    assert len({s.transaction_id for s in subs}) == 6
+    for i, s in enumerate(subs):
+        assert s.get_status().successful
+        assert s.result == f"res:record,{i}".encode()
+        assert pipelined.fake.submitted[s.transaction_id]  # really sent to the (fake) orderer
+
+
+def test_pipelined_errors_surface_at_get_status(pipelined):
+    c = pipelined.get_network().get_contract("pathtracking")
+    rejected = c.submit_async("reject")  # returns at once; the endorsement error is kept
+    with pytest.raises(EndorseError) as ei:
+        rejected.get_status()
+    assert ei.value.transaction_id == rejected.transaction_id
+    with pytest.raises(EndorseError):
+        rejected.result
+    down = c.submit_async("down")
+    with pytest.raises(SubmitError, match="UNAVAILABLE"):
+        down.require_valid()
+    with pytest.raises(CommitError) as ce:
+        c.submit_transaction("policy")  # submit_transaction waits: same errors as without executor
+    assert ce.value.code == "ENDORSEMENT_POLICY_FAILURE"
