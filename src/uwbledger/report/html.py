@@ -150,20 +150,30 @@ def _latency(run: RunData) -> str:
 
 
 def _rmse_over_time(run: RunData, window_s: float = 2.0) -> str:
-    w = max(1, int(round(window_s * run.rate_hz)))
+    T = len(run.t)
+    # a run shorter than the window: the window shrinks to the run (np.convolve "same" returns
+    # max(T, w) samples, which would not match t)
+    w = max(1, min(int(round(window_s * run.rate_hz)), T))
     rob = run.robot_mask
     ymax = 0.0
     series = []
     for c, ch in enumerate(run.chains):
         e2 = np.sum((ch.est[:, rob, :2] - run.truth[:, rob, :2]) ** 2, axis=-1).mean(axis=1)  # (T,)
-        kern = np.ones(w) / w
-        sm = np.sqrt(np.convolve(e2, kern, mode="same"))
+        # moving mean over the samples actually inside the window (edges: fewer samples, not zeros)
+        kern = np.ones(w)
+        cnt = np.convolve(np.ones(T), kern, mode="same")
+        sm = np.sqrt(np.convolve(e2, kern, mode="same") / cnt)
         series.append((ch.name, sm, CHAIN_COLORS[c % len(CHAIN_COLORS)]))
         ymax = max(ymax, float(np.percentile(sm, 99.5)))
-    ax = Axes((float(run.t[0]), float(run.t[-1])), (0.0, max(ymax * 1.1, 0.05)), width=900, height=280,
+    t0, t1 = float(run.t[0]), float(run.t[-1])
+    if t1 <= t0:  # a single tick: give the axis a width of one tick
+        t0, t1 = t0 - 1.0 / run.rate_hz, t0
+    ax = Axes((t0, t1), (0.0, max(ymax * 1.1, 0.05)), width=900, height=280,
               title=f"RMSE over the robots, {window_s:g} s moving window", xlabel="t [s]", ylabel="RMSE [m]")
     for name, sm, col in series:
         ax.polyline(run.t, np.minimum(sm, ymax * 1.1), col, width=1.2)
+        if T < 2:  # a polyline needs two points: mark the single sample
+            ax.marks(run.t, np.minimum(sm, ymax * 1.1), col, r=3.0)
     leg = "".join(f"<span><i class=sw style='background:{col}'></i>{escape(name)}</span>" for name, _, col in series)
     return ax.svg() + f"<p class=legend>{leg}</p>"
 

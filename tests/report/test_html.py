@@ -1,0 +1,50 @@
+"""The HTML report renders for runs of any length, including runs shorter than the RMSE window."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from uwbledger.report.html import render_report
+from uwbledger.report.summary import ChainData, RunData, build_summary
+
+
+def _run(T: int, n: int = 6, rate_hz: float = 5.0, err_m: float = 0.2) -> RunData:
+    rng = np.random.default_rng(T)
+    truth = np.zeros((T, n, 3))
+    truth[:, :, :2] = rng.uniform(0, 5, size=(1, n, 2)) + 0.05 * np.arange(T)[:, None, None]
+    truth[:, 0, :2] = 0.0
+    truth[:, 1, :2] = [5.0, 0.0]
+    ref = np.zeros((T, n), bool)
+    ref[:, :4] = True
+    est = truth.copy()
+    est[:, 2:, 0] += err_m  # every robot err_m off along x
+    ch = ChainData("improved", "test chain", est, np.ones((T, n), bool), ref.copy(), ref.copy(), [0.001] * T)
+    return RunData("short", 1, "none", 4, rate_hz, tuple(range(1, n + 1)),
+                   np.array([False, False] + [True] * (n - 2)), np.arange(1, T + 1) / rate_hz, truth, ref,
+                   [ch], {})
+
+
+@pytest.mark.parametrize("T", [1, 3, 9, 10, 11, 40])
+def test_report_renders_for_short_runs(T):
+    run = _run(T)
+    html = render_report(run, build_summary(run))
+    assert html.startswith("<!DOCTYPE html>") and html.endswith("</html>")
+    assert "RMSE over time" in html
+    assert "nan" not in html.lower().replace("nano", "")
+
+
+@pytest.mark.parametrize("T", [1, 3, 25])
+def test_rmse_over_time_plots_the_true_constant_error(T):
+    # every robot is 0.2 m off at every tick: the moving-window RMSE is 0.2 m everywhere, also at the
+    # edges of the run and when the run is shorter than the window (no zero padding pulling it down)
+    from uwbledger.report.html import _rmse_over_time
+
+    run = _run(T, err_m=0.2)
+    svg = _rmse_over_time(run)
+    # the y axis goes to 1.1 * 0.2 m; every plotted point then sits at the same pixel height
+    ys = [float(y) for y in re.findall(r"[ ,\"M](?:[-\d.]+),([-\d.]+)", svg.split("<polyline", 1)[-1].split("/>")[0])]
+    if T >= 2:
+        assert len(ys) == T and max(ys) - min(ys) < 1e-6
