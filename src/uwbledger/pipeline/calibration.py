@@ -14,7 +14,7 @@ from every range instead of one constant.
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -52,3 +52,66 @@ def calibrate_node_offsets(meas: TickMeasurements, layout: Mapping[int, tuple[fl
         y[row] = float(np.median(pairs[(a, b)])) - float(np.linalg.norm(P[a] - P[b]))
     c, *_ = np.linalg.lstsq(A, y, rcond=None)
     return {nid: float(c[index[nid]]) for nid in ids}
+
+
+#: rounds of all pairs in the default session: the per-pair median of 3 rejects one gross outlier
+DEFAULT_CALIBRATION_ROUNDS = 3
+#: the default session is never shorter than this (s): at small n it gives > 3 rounds
+DEFAULT_CALIBRATION_MIN_S = 2.0
+
+
+def all_pairs_round_s(n: int, f_uwb_max_hz: float) -> float:
+    """Air time (s) of one round of all ``n (n - 1) / 2`` two-way ranges at ``f_uwb_max_hz`` exchanges per second."""
+    if n < 2 or not (np.isfinite(f_uwb_max_hz) and f_uwb_max_hz > 0):
+        raise CalibrationError(f"need n >= 2 and a positive exchange rate, got n={n}, f={f_uwb_max_hz!r}")
+    return n * (n - 1) / 2 / float(f_uwb_max_hz)
+
+
+def default_calibration_s(n: int, f_uwb_max_hz: float, rounds: int = DEFAULT_CALIBRATION_ROUNDS,
+                          min_s: float = DEFAULT_CALIBRATION_MIN_S) -> float:
+    """Default session length (s): ``rounds`` full rounds of all pairs, at least ``min_s``.
+
+    The all-pairs session scales as n^2: 2 s at n = 8 (14 rounds), 18.4 s at
+    n = 50, 298.5 s at n = 200 (f = 200 Hz) -- what a lab would spend with the
+    robots standing at their surveyed start positions.
+    """
+    return max(float(min_s), rounds * all_pairs_round_s(n, f_uwb_max_hz))
+
+
+def check_calibration_s(session_s: float, n: int, f_uwb_max_hz: float) -> None:
+    """Raise :class:`CalibrationError` if a session of ``session_s`` (s) cannot range every pair once."""
+    need = all_pairs_round_s(n, f_uwb_max_hz)
+    if 0 < session_s < need:
+        raise CalibrationError(
+            f"a {session_s:g} s calibration session cannot range all {n * (n - 1) // 2} pairs of {n} nodes at "
+            f"{f_uwb_max_hz:g} Hz (one round takes {need:.2f} s); give --calibration-s >= {need:.2f}, "
+            f"omit it for the default ({default_calibration_s(n, f_uwb_max_hz):.2f} s), or 0 for none")
+
+
+def measure_session(measure: Callable[[int, float, float, Sequence[int]], TickMeasurements],
+                    node_ids: Sequence[int], session_s: float, f_uwb_max_hz: float,
+                    max_exchanges_per_call: int = 4000) -> TickMeasurements:
+    """All-pairs ranging session over ``[-session_s, 0)`` s, measured in chunks of whole rounds.
+
+    ``measure(tick, t0, t1, active_ids)`` is a simulator's (or radio's) tick
+    measurement; each call restarts the round at its first pair, so chunks are
+    whole rounds (and short sessions a single call). Chunking bounds the memory
+    of the simulator's per-exchange position arrays at large n.
+    """
+    ids = tuple(node_ids)
+    n_pairs = len(ids) * (len(ids) - 1) // 2
+    rounds_per_call = max(1, max_exchanges_per_call // max(n_pairs, 1))
+    chunk_s = rounds_per_call * n_pairs / float(f_uwb_max_hz)
+    parts: list[TickMeasurements] = []
+    t0 = -float(session_s)
+    while t0 < 0.0 - 1e-12:
+        t1 = min(0.0, t0 + chunk_s)
+        parts.append(measure(-1, t0, t1, ids))
+        t0 = t1
+    if not parts:
+        raise CalibrationError(f"calibration session must be longer than 0 s, got {session_s!r}")
+    if len(parts) == 1:
+        return parts[0]
+    cat = {f: np.concatenate([getattr(p, f) for p in parts])
+           for f in ("tof_t", "tof_i", "tof_j", "tof_range", "tdoa_t", "tdoa_l", "tdoa_i", "tdoa_j", "tdoa_diff")}
+    return TickMeasurements(tick=-1, t=0.0, active_ids=parts[0].active_ids, passive_ids=parts[0].passive_ids, **cat)
