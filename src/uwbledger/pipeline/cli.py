@@ -30,9 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hysteresis", type=float, default=0.0,
                         help="relative cost hysteresis of the improved chains' allocation, in [0, 1) (default 0: "
                              "measured best for agreement with the reference)")
-    parser.add_argument("--calibration-s", type=float, default=2.0, metavar="S",
+    parser.add_argument("--calibration-s", type=float, default=None, metavar="S",
                         help="static all-pairs ranging session before the run from which the improved chains "
-                             "calibrate per-node range offsets (default 2 s; 0: subtract the radio's constant bias)")
+                             "calibrate per-node range offsets (default: 3 rounds of all n(n-1)/2 pairs, at least "
+                             "2 s: 2 s at n = 8, 18.4 s at n = 50; 0: subtract the radio's constant bias)")
     parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
                         help="improved chains: constant-position prior per tick, metres (default 0.1; 0: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -22,7 +22,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from uwbledger.pipeline.calibration import calibrate_node_offsets
+from uwbledger.pipeline.calibration import (calibrate_node_offsets, check_calibration_s, default_calibration_s,
+                                           measure_session)
 from uwbledger.pipeline.loop import EstimatorConfig, Pipeline, UwbChain, improved_estimator, paper_estimator
 from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
 from uwbledger.report.summary import ChainData, RunData, build_summary, write_positions_csv, write_roles_csv
@@ -50,7 +51,7 @@ def _child_rng(seed: int, *labels: int) -> np.random.Generator:
 def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
                    duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
                    hysteresis: float = 0.0, progress: Callable[[int], None] | None = None,
-                   command: str = "", calibration_s: float = 2.0,
+                   command: str = "", calibration_s: float | None = None,
                    motion_prior_m: float | None = 0.1) -> RunOutcome:
     """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
 
@@ -59,7 +60,10 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     ``calibration_s``: length (s) of the static all-pairs ranging session at the
     start layout before the experiment, from which the improved chains
     calibrate per-node range offsets (0: no session; they subtract the radio's
-    constant bias instead). ``motion_prior_m``: the improved chains' per-tick
+    constant bias instead; None: the default for n nodes,
+    :func:`~uwbledger.pipeline.calibration.default_calibration_s`). Every chain
+    starts from the surveyed start layout as its prior (the layout the
+    calibration session stands at); summary.json states both. ``motion_prior_m``: the improved chains' per-tick
     constant-position prior (m), None or 0 for none.
     """
     if ledger not in LEDGERS:
@@ -86,8 +90,13 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     for v in variants:
         if v not in VARIANTS:
             raise ValueError(f"unknown variant {v!r}; choose from {list(VARIANTS)}")
+    cal_rule = "given"
+    if calibration_s is None:
+        calibration_s = default_calibration_s(scenario.n, scenario.f_uwb_max_hz)
+        cal_rule = "default: 3 rounds of all pairs, at least 2 s"
     if not (np.isfinite(calibration_s) and calibration_s >= 0):
         raise ValueError(f"calibration_s must be >= 0 seconds, got {calibration_s!r}")
+    check_calibration_s(calibration_s, scenario.n, scenario.f_uwb_max_hz)
     if not (np.isfinite(hysteresis) and 0.0 <= hysteresis < 1.0):
         raise ValueError(f"hysteresis must be a relative margin in [0, 1), got {hysteresis!r}")
     prior = motion_prior_m if motion_prior_m else None
@@ -104,15 +113,19 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     mocap = sample_mocap(traj, scenario.mocap_hz, _child_rng(seed, 1), mocap_noise)
     biases = draw_node_biases(scenario.node_ids, _child_rng(seed, 2), radio)
     offsets = None
-    calibration: dict = {}
+    calibration: dict = {"method": "none: the improved chains subtract the radio's constant ToF bias"}
     if calibration_s > 0 and any(v.startswith("improved") for v in variants):
         # static session before t = 0: every node at its start position ranges with every other
         cal_sim = MeasurementSimulator(traj, radio, _child_rng(seed, 4), scenario.f_uwb_max_hz, biases)
-        cal = cal_sim.measure(-1, -calibration_s, 0.0, scenario.node_ids)
+        cal = measure_session(cal_sim.measure, scenario.node_ids, calibration_s, scenario.f_uwb_max_hz)
         layout = {nid: tuple(traj.pos[0, a]) for a, nid in enumerate(scenario.node_ids)}
         offsets = calibrate_node_offsets(cal, layout)
         true_c = {nid: radio.tof_bias_m / 2 + biases[nid] for nid in scenario.node_ids}
-        calibration = {"session_s": calibration_s, "exchanges": int(len(cal.tof_t)),
+        n_pairs = scenario.n * (scenario.n - 1) // 2
+        calibration = {"method": "static all-pairs session at the surveyed start layout, per-node offsets",
+                       "session_s": round(calibration_s, 4), "session_rule": cal_rule, "pairs": n_pairs,
+                       "rounds": round(calibration_s * scenario.f_uwb_max_hz / n_pairs, 2),
+                       "exchanges": int(len(cal.tof_t)),
                        "offsets_m": {str(k): round(v, 5) for k, v in offsets.items()},
                        "true_offsets_m": {str(k): round(v, 5) for k, v in true_c.items()},
                        "max_abs_error_m": round(max(abs(offsets[k] - true_c[k]) for k in offsets), 5)}
@@ -138,6 +151,12 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
         session = open_session(ledger, out_dir / "ledger", scenario)
         link = LedgerLink(session, scenario, cfgs[0], latency)
     chains = [UwbChain(scenario, c, link if i == 0 else None) for i, c in enumerate(cfgs)]
+    # every chain starts from the surveyed start layout (where the robots stand for the calibration
+    # session): tick 0 has all n nodes active, and at large n its few exchanges (f_uwb_max / loop_hz)
+    # cover only a fraction of the n (n - 1) / 2 pairs, so the positions cannot come from them alone
+    for c in chains:
+        c.prev = traj.pos[0].copy()
+        c.prev_ok = np.ones(scenario.n, bool)
     # Fabric: the primary chain's ledger round trip (network waits) overlaps the other chains' work and
     # the reference. Not for the embedded ledger: its many short GIL releases (SQLite) made a worker
     # thread slower than running in line in our measurements.
@@ -210,6 +229,7 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                "ledger_path": "ledger" if ledger == "embedded" else None,
                "ledger_check": ledger_check,
                "calibration": calibration,
+               "initial_prior": "surveyed start layout (scenario start/position), all chains",
                "solver_stats": {c.cfg.name: dict(vars(c.stats)) for c in chains}},
     )
     summary = build_summary(run)
