@@ -101,6 +101,8 @@ def main() -> int:
     ap.add_argument("--tx", type=int, default=100)
     ap.add_argument("--port-base", type=int, default=29000)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--no-chaincode-tls", action="store_true", help="temporary network: plain TCP peer<->chaincode link")
+    ap.add_argument("--batch-timeout", default=net.DEFAULT_BATCH_TIMEOUT, help="temporary network: orderer BatchTimeout")
     args = ap.parse_args()
     if args.tx < 1:
         ap.error("--tx must be >= 1")
@@ -111,7 +113,7 @@ def main() -> int:
         tmp = tempfile.mkdtemp(prefix="uwb-fabric-bench-")
         d = Path(tmp) / "net"
         print(f"bringing up a network in {d} (ports {args.port_base}+)", file=sys.stderr)
-        net.up(d, port_base=args.port_base)
+        net.up(d, port_base=args.port_base, chaincode_tls=not args.no_chaincode_tls, batch_timeout=args.batch_timeout)
     try:
         res = run(d, args.tx)
     finally:

@@ -330,3 +330,19 @@ def test_pipelined_errors_surface_at_get_status(pipelined):
     with pytest.raises(CommitError) as ce:
         c.submit_transaction("policy")  # submit_transaction waits: same errors as without executor
     assert ce.value.code == "ENDORSEMENT_POLICY_FAILURE"
+
+
+def test_submit_batch_submits_after_every_endorsement(pipelined):
+    from uwbledger.ledger.fabric.gateway import submit_batch
+
+    c = pipelined.get_network().get_contract("pathtracking")
+    calls = [(c, "record", [str(i)]) for i in range(5)] + [(c, "reject", [])]
+    subs = submit_batch(calls, pipelined.executor)
+    assert len(subs) == 6
+    for i, s in enumerate(subs[:5]):  # already submitted when submit_batch returns
+        assert pipelined.fake.submitted[s.transaction_id]
+        assert s.get_status().successful and s.result == f"res:record,{i}".encode()
+    assert subs[5].transaction_id not in pipelined.fake.submitted
+    with pytest.raises(EndorseError) as ei:
+        subs[5].get_status()
+    assert ei.value.transaction_id == subs[5].transaction_id

@@ -16,7 +16,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from uwbledger.ledger.fabric.gateway import FabricGateway, Timeouts
 from uwbledger.ledger.fabric.signing import Identity, Signer
@@ -142,6 +142,21 @@ class FabricLedgerSession:
                 gw.executor = self._executor
                 self._gateways[label] = gw
             return gw
+
+    def submit_batch(self, calls: "Sequence[tuple[Any, str, Sequence[str | bytes]]]") -> list[Any]:
+        """Endorse ``[(contract, function, args), ...]`` concurrently, then submit them together
+        so they share one block (see :func:`uwbledger.ledger.fabric.gateway.submit_batch`).
+
+        ``contract`` is one of this session's contracts (``session.gateway("Org2/client")
+        .get_network(CHANNEL).get_contract("pathtracking")``). Returns after every submit, one
+        ``PendingCommit`` per call (``get_status()`` waits for its commit and raises its
+        endorse/submit error, if any). Needs ``pipelined=True``.
+        """
+        from uwbledger.ledger.fabric.gateway import submit_batch
+
+        if self._executor is None:
+            raise FabricBackendError("submit_batch needs a pipelined session (open_fabric_ledger(..., pipelined=True))")
+        return submit_batch(calls, self._executor)
 
     def height(self, org: str = "Org1") -> int:
         """Block height of ``org``'s peer on the channel (via the peer CLI)."""

@@ -12,7 +12,9 @@ settings. The embedded rows measured in the same run come from
 The session is ``pipelined`` (the default): a tick's record transactions are
 endorsed concurrently. ``record_tick_sequential`` / ``allocate_roles_sequential``
 / ``tick_acknowledged_sequential`` rerun the loop (50 ticks) with
-``pipelined=False`` on the same network as the baseline.
+``pipelined=False`` on the same network as the baseline;
+``record_tick_batch`` (50 ticks) uses ``session.submit_batch`` (all endorsed,
+then all submitted together: one block per tick, ``blocks_per_tick_mean``).
 
 Extra Fabric rows: ``endorse`` / ``submit`` / ``commit_status`` -- the three
 gateway calls of a lone record transaction, so the submit->commit time can
@@ -70,6 +72,46 @@ def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     ]
 
 
+def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
+    """A tick's record transactions through :meth:`FabricLedgerSession.submit_batch` (endorsed
+    concurrently, submitted together: one block), then role allocation, like ``bench_session``."""
+    from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION
+    from uwbledger.ledger.bench import _positions, _row
+    from uwbledger.ledger.client import encode_positions
+
+    owner = {nd.id: nd.owner for nd in scenario.nodes}
+    orgs = sorted(set(owner.values()))
+    path = {o: session.gateway(f"{o}/client").get_network(CHANNEL).get_contract(PATH_TRACKING) for o in orgs}
+    roles = session.gateway(f"{scenario.orgs[0].name}/client").get_network(CHANNEL).get_contract(ROLE_ALLOCATION)
+    tick_s, alloc_s, blocks = [], [], []
+    period = 1.0 / hz if hz > 0 else 0.0
+    start = time.perf_counter()
+    for j in range(n):
+        if period:
+            delay = start + j * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        tick = first_tick + j
+        pos = _positions(scenario, tick)
+        calls = [(path[o], "RecordPositions",
+                  [encode_positions(tick, tick / (hz or 5.0), "uwb", {k: v for k, v in pos.items() if owner[k] == o})])
+                 for o in orgs]
+        t0 = time.perf_counter()
+        statuses = [sub.require_valid() for sub in session.submit_batch(calls)]
+        t1 = time.perf_counter()
+        roles.submit_transaction("AllocateRoles", str(tick))
+        t2 = time.perf_counter()
+        tick_s.append(t1 - t0)
+        alloc_s.append(t2 - t1)
+        blocks.append(len({st.block_number for st in statuses}))
+    return [
+        _row("fabric", "record_tick_batch", tick_s, txs_per_tick=len(orgs),
+             blocks_per_tick_mean=round(sum(blocks) / len(blocks), 2),
+             note="session.submit_batch: endorsed concurrently, submitted together"),
+        _row("fabric", "allocate_roles_after_batch", alloc_s),
+    ]
+
+
 def _sequential_rows(network_dir: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
     """``record_tick`` / ``allocate_roles`` again with ``pipelined=False`` (each ``submit_async``
     returns after Gateway.Submit, so a tick's 6 record transactions are endorsed one after
@@ -115,7 +157,8 @@ def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, net
             info = session.info
             rows = bench_session(session, scenario, "fabric", ticks=ticks, hz=hz)
             rows += _phase_rows(session, scenario, first_tick=ticks + min(ticks, 100), n=min(ticks, 100), hz=hz)
-            rows += _sequential_rows(network_dir, scenario, first_tick=ticks + 2 * min(ticks, 100),
+            rows += _batch_rows(session, scenario, first_tick=ticks + 2 * min(ticks, 100), n=min(ticks, 50), hz=hz)
+            rows += _sequential_rows(network_dir, scenario, first_tick=ticks + 2 * min(ticks, 100) + min(ticks, 50),
                                      n=min(ticks, 50), hz=hz)
             retries = sum(gw.endorse_retries for gw in session._gateways.values())
             rows.append({"backend": "fabric", "op": "re_endorsements_total", "count": retries,

@@ -26,6 +26,7 @@ import hashlib
 import os
 import time
 from concurrent.futures import Executor, Future
+from concurrent.futures import wait as wait_futures
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -472,3 +473,27 @@ class PendingCommit:
 
     def require_valid(self, timeout_s: float | None = None) -> Status:
         return self.submitted.require_valid(timeout_s)
+
+
+def submit_batch(calls: Sequence[tuple[FabricContract, str, Sequence[str | bytes]]], executor: Executor) -> list[PendingCommit]:
+    """Endorse ``calls`` (``(contract, function, args)``) concurrently, then submit them together.
+
+    Returns once every endorsed transaction went through Gateway.Submit (like
+    a synchronous ``submit_async``), one :class:`PendingCommit` per call in
+    order. The submits are held back until the last endorsement is in, so
+    the orderer receives them within about a millisecond and cuts them into
+    one block (with ``MaxMessageCount`` >= ``len(calls)``): one block to
+    validate and commit on every peer instead of up to ``len(calls)``. A call
+    whose endorsement or submit failed is not retried; its PendingCommit
+    raises that error from ``get_status``; the others are submitted anyway.
+    """
+    proposals = [contract.new_proposal(function, *args) for contract, function, args in calls]
+    endorsed = [executor.submit(p.endorse_with_retry) for p in proposals]
+    wait_futures(endorsed)  # the barrier: every endorsement done (or failed)
+
+    def submit(i: int) -> Commit:
+        return endorsed[i].result().submit()  # re-raises the endorsement error, if any
+
+    submitted = [executor.submit(submit, i) for i in range(len(calls))]
+    wait_futures(submitted)  # errors stay in the futures, raised by PendingCommit.get_status
+    return [PendingCommit(c, p.transaction_id, f) for (c, _, _), p, f in zip(calls, proposals, submitted)]
