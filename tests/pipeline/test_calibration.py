@@ -48,3 +48,52 @@ def test_missing_pair_is_refused(setup):
         -1, -1.0, 0.0, [1, 2, 3, 4])
     with pytest.raises(CalibrationError, match="lacks ranges"):
         calibrate_node_offsets(m, layout)
+
+
+def test_default_session_scales_with_n():
+    from uwbledger.pipeline.calibration import all_pairs_round_s, default_calibration_s
+
+    assert default_calibration_s(8, 200.0) == 2.0  # 28 pairs: 14 rounds in the 2 s floor
+    assert all_pairs_round_s(50, 200.0) == pytest.approx(6.125)
+    assert default_calibration_s(50, 200.0) == pytest.approx(18.375)
+    assert default_calibration_s(200, 200.0) == pytest.approx(298.5)
+    with pytest.raises(CalibrationError):
+        all_pairs_round_s(1, 200.0)
+
+
+def test_too_short_session_is_a_clear_error():
+    from uwbledger.pipeline.calibration import check_calibration_s
+
+    check_calibration_s(2.0, 8, 200.0)
+    check_calibration_s(0.0, 200, 200.0)  # no session: nothing to check
+    with pytest.raises(CalibrationError, match="cannot range all 1225 pairs of 50 nodes"):
+        check_calibration_s(2.0, 50, 200.0)
+
+
+def test_chunked_session_covers_every_pair_and_recovers_offsets():
+    # swarm-50: 1225 pairs, a 3-round session measured in chunks of whole rounds
+    from uwbledger.pipeline.calibration import default_calibration_s, measure_session
+    from uwbledger.radio import draw_node_biases
+
+    sc = load_scenario("swarm-50")
+    tr = simulate_trajectories(sc, 0.5, 0.02)
+    layout = {nid: tuple(tr.pos[0, a]) for a, nid in enumerate(sc.node_ids)}
+    rp = RadioParams()
+    rng = np.random.default_rng(5)
+    biases = draw_node_biases(sc.node_ids, rng, rp)
+    sim = MeasurementSimulator(tr, rp, rng, sc.f_uwb_max_hz, biases)
+    calls = []
+
+    def measure(tick, t0, t1, ids):
+        calls.append((t0, t1))
+        return sim.measure(tick, t0, t1, ids)
+
+    s = default_calibration_s(sc.n, sc.f_uwb_max_hz)
+    m = measure_session(measure, sc.node_ids, s, sc.f_uwb_max_hz, max_exchanges_per_call=1300)
+    assert len(calls) == 3  # one round (1225 exchanges) per call
+    assert len(m.tof_t) == pytest.approx(3 * 1225, abs=3)
+    pairs = {tuple(sorted((int(i), int(j)))) for i, j in zip(m.tof_i, m.tof_j)}
+    assert len(pairs) == 1225
+    c = calibrate_node_offsets(m, layout)
+    err = max(abs(c[nid] - (rp.tof_bias_m / 2 + biases[nid])) for nid in sc.node_ids)
+    assert err < 0.05  # offsets are ~0.1-0.3 m; 3 samples per pair, 49 pairs per node

@@ -180,13 +180,18 @@ def _rmse_over_time(run: RunData, window_s: float = 2.0) -> str:
 
 def _calibration(s: dict[str, Any]) -> str:
     cal = s.get("calibration") or {}
-    if not cal:
-        return ""
+    prior = s.get("initial_prior")
+    pr = f"<p>Initial prior of every chain: {escape(str(prior))}.</p>" if prior else ""
+    if "offsets_m" not in cal:
+        what = escape(str(cal.get("method", "not recorded")))
+        return (f"<h2>Range-offset calibration</h2><p class=bad>No calibration session: {what}.</p>" + pr)
+    rule = f", {escape(str(cal['session_rule']))}" if cal.get("session_rule") else ""
+    rounds = (f"; {cal['pairs']} pairs, {cal['rounds']:g} rounds" if "pairs" in cal and "rounds" in cal else "")
     rows = "".join(f"<tr><td>Node {k}</td><td>{v:.4f}</td><td>{cal['true_offsets_m'].get(k, float('nan')):.4f}</td>"
                    f"<td>{1000 * (v - cal['true_offsets_m'].get(k, float('nan'))):+.1f}</td></tr>"
                    for k, v in cal["offsets_m"].items())
-    return (f"<h2>Range-offset calibration</h2><p>Static all-pairs session of {cal['session_s']:g} s "
-            f"({cal['exchanges']} two-way ranges) at the start layout, before the run; the improved chains subtract "
+    return (f"<h2>Range-offset calibration</h2>{pr}<p>Static all-pairs session of {cal['session_s']:g} s{rule} "
+            f"({cal['exchanges']} two-way ranges{rounds}) at the start layout, before the run; the improved chains subtract "
             "c_i + c_j from every range. True offsets: half the radio's SS-TWR bias plus the node's simulated "
             "antenna-delay bias (known only to the simulator, shown for validation).</p>"
             "<table><tr><th>node</th><th>calibrated c_i [m]</th><th>true [m]</th><th>error [mm]</th></tr>"
