@@ -19,6 +19,7 @@ planar solves with each node's height z known.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -147,6 +148,27 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     return BatchResult(pos=pos, cov_xy=cov, ok=ok, rms=rms)
 
 
+@lru_cache(maxsize=64)
+def _frame_structure(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-k constants of :func:`active_frame_gn` (built once, read-only): the upper-triangle edge
+    indices (a, b), the parameter column of every (node, coord) (-1 = fixed by the frame) and
+    G = M[a] - M[b] for x and y (positions are linear in the parameters: P[:, c] = M[c] @ th)."""
+    nparam = 1 + 2 * (k - 2)
+    a_all, b_all = np.triu_indices(k, 1)
+    col = -np.ones((k, 2), int)
+    col[1, 0] = 0
+    col[2:] = np.arange(1, nparam).reshape(k - 2, 2)
+    M = np.zeros((2, k, nparam))
+    for a in range(k):
+        for c in range(2):
+            if col[a, c] >= 0:
+                M[c, a, col[a, c]] = 1.0
+    out = (a_all, b_all, col, M[0, a_all] - M[0, b_all], M[1, a_all] - M[1, b_all])
+    for arr in out:
+        arr.flags.writeable = False
+    return out
+
+
 def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: str = "linear",
                     f_scale: float = 0.2, sigma_m: float = 0.15, iters: int = 15,
                     max_rms_sigma: float = 6.0, prior_sigma_m: float | None = None) -> BatchResult:
@@ -159,10 +181,10 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     that standard deviation per coordinate, metres.
     """
     k = R.shape[0]
-    iu = np.triu_indices(k, 1)
-    rr = R[iu]
+    a_all, b_all, col, gx_all, gy_all = _frame_structure(k)
+    rr = R[a_all, b_all]
     m = np.isfinite(rr)
-    a_idx, b_idx, rr = iu[0][m], iu[1][m], rr[m]
+    a_idx, b_idx, rr = a_all[m], b_all[m], rr[m]
     dz2 = (z[a_idx] - z[b_idx]) ** 2
     # parameter vector: x of node 1, then (x, y) of nodes 2..k-1
     nparam = 1 + 2 * (k - 2)
@@ -175,19 +197,9 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
 
     th = np.concatenate([[prior[1, 0]], prior[2:, :2].reshape(-1)])
 
-    # column of parameter for (node, coord); -1 = fixed
-    col = -np.ones((k, 2), int)
-    col[1, 0] = 0
-    col[2:] = np.arange(1, nparam).reshape(k - 2, 2)
-    # positions are linear in th: P[:, c] = M[c] @ th; the Jacobian of the range of
-    # edge e is u_e . (P_a - P_b)' = u_x Gx + u_y Gy with G = M[a] - M[b] (precomputed)
-    M = np.zeros((2, k, nparam))
-    for a in range(k):
-        for c in range(2):
-            if col[a, c] >= 0:
-                M[c, a, col[a, c]] = 1.0
-    Gx = M[0, a_idx] - M[0, b_idx]
-    Gy = M[1, a_idx] - M[1, b_idx]
+    # the Jacobian of the range of edge e is u_e . (P_a - P_b)' = u_x Gx + u_y Gy (see _frame_structure)
+    Gx = gx_all[m]
+    Gy = gy_all[m]
 
     def resid(t: np.ndarray):
         P = unpack(t)
@@ -207,11 +219,14 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     r, J = resid(th)
     lam = 1e-3
     converged = False
+    wpI = wp * np.eye(nparam)
+    diag = np.arange(nparam)
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale)
-        H = (J * w[:, None]).T @ J + wp * np.eye(nparam)
+        H = (J * w[:, None]).T @ J + wpI
         g = J.T @ (w * r) + wp * (th - th0)
-        Hd = H + lam * np.diag(np.diag(H) + 1e-12)
+        Hd = H.copy()  # H + lam * diag(diag(H) + 1e-12), without building the diagonal matrix
+        Hd[diag, diag] += lam * (H[diag, diag] + 1e-12)
         try:
             dth = -np.linalg.solve(Hd, g)
         except np.linalg.LinAlgError:
@@ -227,7 +242,7 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
             converged = True
             break
     w = irls_weights(r, loss, f_scale)
-    H = (J * w[:, None]).T @ J + wp * np.eye(nparam)
+    H = (J * w[:, None]).T @ J + wpI
     P = unpack(th)
     pos = np.concatenate([P, z[:, None]], axis=1)
     cov = np.full((k, 2, 2), np.inf)
@@ -236,7 +251,12 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     ev = np.linalg.eigvalsh(H) if nparam else np.ones(1)
     good = converged and ev[0] > 1e-8 * max(ev[-1], 1e-300) and P[1, 0] > 0
     rms_all = float(np.sqrt(np.mean(r * r))) if len(r) else float("inf")
-    med = float(np.median(np.abs(r))) if len(r) else float("inf")
+    if len(r):
+        srt = np.sort(np.abs(r))
+        h = len(srt) // 2
+        med = float(srt[h]) if len(srt) % 2 else float((srt[h - 1] + srt[h]) / 2.0)  # = np.median
+    else:
+        med = float("inf")
     plausible = med <= max_rms_sigma * sigma_m and (loss != "linear" or rms_all <= max_rms_sigma * sigma_m)
     # every free node needs >= 3 ranges (2 for the axis node) to be determined without flip ambiguity
     deg = np.bincount(np.concatenate([a_idx, b_idx]), minlength=k)
@@ -245,8 +265,8 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
         ok[:] = True
         cov[1] = np.diag([inv[0, 0], 0.0])
         for a in range(2, k):
-            c0, c1 = col[a]
-            cov[a] = inv[np.ix_([c0, c1], [c0, c1])]
+            c0 = 2 * a - 3  # = col[a, 0]; col[a, 1] = c0 + 1
+            cov[a] = inv[c0:c0 + 2, c0:c0 + 2]
             ok[a] = deg[a] >= 3 or k == 3
         ok[1] = deg[1] >= 1
     return BatchResult(pos=pos, cov_xy=cov, ok=ok, rms=np.full(k, rms_all))
