@@ -67,13 +67,15 @@ def _run_available() -> bool:
 def test_swarm_scenario_runs_end_to_end(tmp_path, name):
     assert _run_available(), "uwbledger run (uwbledger.pipeline.cli) is missing"
     out = tmp_path / "run"
-    # --calibration-s 0: the pipeline's static all-pairs calibration session (default 2 s) cannot
-    # range all n (n - 1) / 2 pairs of a swarm in 2 s at 200 exchanges/s (pipeline's to scale)
+    # default options: the calibration session scales with n (3 rounds of all n (n - 1) / 2 pairs)
     proc = subprocess.run([sys.executable, "-m", "uwbledger.cli", "run", name, "--ledger", "none",
-                           "--duration", "2.2", "--calibration-s", "0", "--out", str(out), "--quiet"],
+                           "--duration", "2.2", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
+    n = int(name.split("-")[1])
+    assert summary["calibration"]["pairs"] == n * (n - 1) // 2 and summary["calibration"]["rounds"] >= 3
+    assert summary["rmse_active_m"] < 0.3 and summary["rmse_passive_m"] < 0.3
     assert (out / "roles.csv").exists() and (out / "positions.csv").exists()
     text = json.dumps(summary)
     assert "NaN" not in text and "Infinity" not in text
