@@ -48,3 +48,29 @@ def test_rmse_over_time_plots_the_true_constant_error(T):
     ys = [float(y) for y in re.findall(r"[ ,\"M](?:[-\d.]+),([-\d.]+)", svg.split("<polyline", 1)[-1].split("/>")[0])]
     if T >= 2:
         assert len(ys) == T and max(ys) - min(ys) < 1e-6
+
+
+def test_scaling_section_plots_both_schemes_with_the_run_marked():
+    from uwbledger.report.html import _scaling
+    from uwbledger.roles.scaling import scaling_rows
+
+    run = _run(20, n=50)
+    run.k = 8
+    run.localization_rate_hz = {"active": 200 / 28, "passive": 200 / 28, "all_active": 200 / 1225}
+    html = _scaling(run, build_summary(run))
+    assert html.count("<polyline") == 2  # role allocation and all-active curves
+    assert "this run: n = 50" in html
+    row = scaling_rows([50], 200.0, 25.0)[0]
+    assert f"{row['min_rate_allocated_hz']:.3g} Hz with role allocation" in html
+    assert f"vs {row['all_active_hz']:.3g} Hz with all nodes active" in html
+    assert "allocate() in-process, improved" in html
+    # the curves span n = 4 .. 500 on a log rate axis: 500 nodes all active is ~0.0016 Hz
+    assert ">0.001<" in html and ">10<" in html
+
+
+def test_scaling_section_without_rates_says_so():
+    from uwbledger.report.html import _scaling
+
+    run = _run(3)
+    html = _scaling(run, {"radio": {}})
+    assert "nothing to plot" in html

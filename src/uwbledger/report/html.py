@@ -178,6 +178,79 @@ def _rmse_over_time(run: RunData, window_s: float = 2.0) -> str:
     return ax.svg() + f"<p class=legend>{leg}</p>"
 
 
+def _scaling(run: RunData, s: dict[str, Any], n_min: int = 4, n_max: int = 500) -> str:
+    """Issue 6: localization rate of every node vs n, role allocation vs all nodes ranging, and allocation latency.
+
+    Rates come from the air-time schedule model (:func:`uwbledger.roles.scaling.scaling_rows`,
+    ``f_uwb_max_hz`` exchanges per second, k active nodes); the latency is this run's measured
+    ``allocate()`` time per tick.
+    """
+    from uwbledger.roles.scaling import scaling_rows
+
+    k = int(run.k)
+    n_run = len(run.node_ids)
+    # the exchange rate the run was simulated with: all-active rate x pairs (the radio section may
+    # hold the radio model's default when the scenario sets only rates.f_uwb_max_hz)
+    all_hz = run.localization_rate_hz.get("all_active")
+    f_uwb = (float(all_hz) * n_run * (n_run - 1) / 2 if all_hz else
+             float((s.get("radio") or {}).get("f_uwb_max_hz", 0.0)))
+    if not (f_uwb > 0 and k >= 2):
+        return "<p class=bad>Scalability: the run records no UWB exchange rate; nothing to plot.</p>"
+    # f_loc_min such that floor(f_uwb / f_loc_min) is the run's k (rounding kept on the safe side)
+    f_loc = f_uwb / (k + 0.5)
+    ns = np.unique(np.round(np.geomspace(n_min, n_max, 120)).astype(int))
+    ns = np.unique(np.append(ns, n_run))
+    rows = scaling_rows([int(v) for v in ns], f_uwb, f_loc)
+    alloc = np.array([r["min_rate_allocated_hz"] for r in rows])
+    allact = np.array([r["all_active_hz"] for r in rows])
+    lx = np.log10(ns.astype(float))
+    ylo = 10 ** np.floor(np.log10(allact.min()))
+    yhi = 10 ** np.ceil(np.log10(alloc.max()))
+    ax = Axes((float(lx[0]), float(lx[-1])), (ylo, yhi), width=700, height=340, logy=True,
+              title=f"Localization rate of every node vs n (f_UWB,max = {f_uwb:g} Hz, k = {k})",
+              xlabel="number of nodes n (log axis)", ylabel="rate of the slowest node [Hz]", margin=(25, 20, 45, 60))
+    ax.polyline(lx, alloc, "#2ca02c", width=2.0)
+    ax.polyline(lx, allact, "#d62728", width=2.0, dash="5,3")
+    row = rows[int(np.flatnonzero(ns == n_run)[0])]
+    x_run = float(np.log10(n_run))
+    ax.segment(x_run, ylo, x_run, yhi, color="#888")
+    ax.marks([x_run, x_run], [row["min_rate_allocated_hz"], row["all_active_hz"]], "#000", r=3.5)
+    ax.text(x_run, yhi, f" this run: n = {n_run}", anchor="start", size=10)
+    ticks = [(float(np.log10(v)), str(v)) for v in (4, 8, 10, 20, 50, 100, 200, 500) if n_min <= v <= n_max]
+    svg = ax.svg(xticks=ticks)
+    leg = ("<p class=legend><span><i class=sw style='background:#2ca02c'></i>role allocation (k active, the rest "
+           "listen: min of active and passive rate)</span><span><i class=sw style='background:#d62728'></i>all n "
+           "nodes ranging actively (n (n - 1) / 2 exchanges per round)</span></p>")
+    lat = []
+    for ch in run.chains:
+        if ch.alloc_latency_s:
+            v = np.asarray(ch.alloc_latency_s) * 1e3
+            lat.append(f"<tr><td>allocate() in-process, {escape(ch.name)}</td><td>{len(v)}</td>"
+                       f"<td>{np.median(v):.3g}</td><td>{np.percentile(v, 99):.3g}</td><td>{v.max():.3g}</td></tr>")
+    for label, samples in run.latency_s.items():
+        if samples and "alloc" in label.lower():
+            v = np.asarray(samples) * 1e3
+            lat.append(f"<tr><td>{escape(label)}</td><td>{len(v)}</td><td>{np.median(v):.3g}</td>"
+                       f"<td>{np.percentile(v, 99):.3g}</td><td>{v.max():.3g}</td></tr>")
+    tick_ms = 1000.0 / run.rate_hz
+    lat_html = ("<table><tr><th>allocation latency (measured, this run)</th><th>n</th><th>p50 [ms]</th>"
+                f"<th>p99 [ms]</th><th>max [ms]</th></tr>{''.join(lat)}</table>"
+                f"<p>Loop period {tick_ms:g} ms; one round of the k = {k} active nodes takes "
+                f"{1000 * k * (k - 1) / 2 / f_uwb:.3g} ms of air time.</p>") if lat else \
+        "<p class=bad>No allocation latency samples were collected.</p>"
+    meas = s.get("localization_rate_hz") or {}
+    pub = ""
+    if "published_active" in meas:
+        pub = (f" Measured in this run (fresh fixes per node per second, primary chain): active "
+               f"{meas['published_active']:g} Hz, passive {meas.get('published_passive', float('nan')):g} Hz "
+               f"(bounded by the {run.rate_hz:g} Hz loop).")
+    return (svg + leg +
+            f"<p>At n = {n_run}: every node localizes at {row['min_rate_allocated_hz']:.3g} Hz with role allocation "
+            f"vs {row['all_active_hz']:.3g} Hz with all nodes active ({row['rate_gain']:.3g}x), on the schedule "
+            f"model: {f_uwb:g} two-way exchanges per second, the active nodes range pairwise round after round, "
+            f"passive listeners take one TDoA fix per round.{pub}</p>" + lat_html)
+
+
 def _calibration(s: dict[str, Any]) -> str:
     cal = s.get("calibration") or {}
     prior = s.get("initial_prior")
@@ -225,6 +298,8 @@ def render_report(run: RunData, summary: dict[str, Any], *, planned: dict[int, l
         f"<table><tr><th>call</th><th>n</th><th>p50 [ms]</th><th>p99 [ms]</th></tr>{lat_rows}</table>",
         "<h2>RMSE over time</h2>",
         _rmse_over_time(run),
+        "<h2>Scalability: localization rate vs n (issue 6)</h2>",
+        _scaling(run, s),
         _calibration(s),
         "<h2>summary.json</h2>",
         f"<pre>{escape(json.dumps(s, indent=1)[:20000])}</pre>",
