@@ -215,7 +215,7 @@ def _scaling(run: RunData, s: dict[str, Any], n_min: int = 4, n_max: int = 500) 
     x_run = float(np.log10(n_run))
     ax.segment(x_run, ylo, x_run, yhi, color="#888")
     ax.marks([x_run, x_run], [row["min_rate_allocated_hz"], row["all_active_hz"]], "#000", r=3.5)
-    ax.text(x_run, yhi, f" this run: n = {n_run}", anchor="start", size=10)
+    ax.text(x_run + 0.01, yhi / 2.0, f"this run: n = {n_run}", anchor="start", size=10)
     ticks = [(float(np.log10(v)), str(v)) for v in (4, 8, 10, 20, 50, 100, 200, 500) if n_min <= v <= n_max]
     svg = ax.svg(xticks=ticks)
     leg = ("<p class=legend><span><i class=sw style='background:#2ca02c'></i>role allocation (k active, the rest "
