@@ -124,13 +124,22 @@ class EmbeddedStub:
             raise ContractError(f"invalid state key {key!r}")
 
     def get_state(self, key: str) -> bytes | None:
-        self._check_key(key)
-        got = self._view.get(self._ns, key)
-        self._rw.reads.setdefault((self._ns, key), None if got is None else got[1])
-        return None if got is None else got[0]
+        if type(key) is not str or not 0 < len(key) <= MAX_KEY_LEN or key[0] == "\x00":  # valid: skip the call
+            self._check_key(key)
+        ns = self._ns
+        got = self._view.get(ns, key)
+        if got is None:
+            self._rw.reads.setdefault((ns, key), None)
+            return None
+        self._rw.reads.setdefault((ns, key), got[1])
+        return got[0]
 
     def put_state(self, key: str, value: bytes) -> None:
-        self._check_key(key)
+        if type(key) is not str or not 0 < len(key) <= MAX_KEY_LEN or key[0] == "\x00":
+            self._check_key(key)
+        if type(value) is bytes and 0 < len(value) <= MAX_VALUE_BYTES:  # the checks below, fast path
+            self._rw.writes[(self._ns, key)] = value
+            return
         if not isinstance(value, (bytes, bytearray)) or not value:
             raise ContractError(f"put_state({key!r}): value must be non-empty bytes")
         if len(value) > MAX_VALUE_BYTES:
