@@ -156,3 +156,38 @@ def test_crlb_variant_as_primary_goes_on_the_ledger_config(tmp_path):
     assert s["primary_variant"] == "improved-crlb" and list(s["variants"]) == ["improved-crlb"]
     assert s["ledger_check"]["config_on_ledger"]["cost"] == "tdoa-crlb"
     assert s["ledger_check"]["roles_match_ledger"] is True
+
+
+def test_secondary_chain_in_child_process_gives_identical_results(tmp_path):
+    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.scenario import load_scenario
+
+    sc = load_scenario("paper")
+    inline = run_experiment(sc, tmp_path / "inline", ledger="none", duration_s=6.0, workers=0)
+    child = run_experiment(sc, tmp_path / "child", ledger="none", duration_s=6.0, workers=1)
+    for name in ("roles.csv", "positions.csv"):
+        assert (tmp_path / "inline" / name).read_bytes() == (tmp_path / "child" / name).read_bytes(), name
+    assert inline.summary["solver_stats"] == child.summary["solver_stats"]
+    assert list(child.summary["solver_stats"]) == ["improved", "paper"]
+    assert inline.summary["secondary_chains"] == "in line"
+    assert child.summary["secondary_chains"].startswith("1 in child process")
+    for a, b in zip(inline.run.chains, child.run.chains):
+        assert a.name == b.name and np.array_equal(a.est, b.est) and np.array_equal(a.alloc, b.alloc)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+def test_bad_workers_refused_before_anything_is_written(tmp_path, bad):
+    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.scenario import load_scenario
+
+    with pytest.raises(ValueError, match="workers"):
+        run_experiment(load_scenario("paper"), tmp_path / "out", ledger="none", duration_s=2.0, workers=bad)
+    assert not (tmp_path / "out").exists()
+
+
+def test_failing_chain_worker_raises_with_its_error():
+    from uwbledger.pipeline.run import _ChainWorker
+
+    w = _ChainWorker("not", "the", "right", "arguments")
+    with pytest.raises(RuntimeError, match="(?s)secondary chain worker failed.*TypeError"):
+        w.result()

@@ -144,16 +144,26 @@ def group_reduce(keys: np.ndarray, values: np.ndarray, times: np.ndarray, how: s
     return k[starts], 0.5 * (v[lo] + v[hi])
 
 
+def _positions_of(node_ids: np.ndarray, ids: Sequence[int]) -> np.ndarray:
+    """Position of every id of ``node_ids`` in ``ids`` (-1 where absent), by one table look-up."""
+    q = np.asarray(node_ids, dtype=np.int64)
+    if len(q) == 0:
+        return np.zeros(0, dtype=np.int64)
+    top = max(int(q.max()), max(ids, default=0)) + 1
+    lut = np.full(top, -1, dtype=np.int64)
+    lut[np.asarray(ids, dtype=np.int64)] = np.arange(len(ids))
+    return np.where(q >= 0, lut[np.clip(q, 0, None)], -1)
+
+
 def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: float = 0.0,
                  node_offsets_m: Mapping[int, float] | None = None) -> np.ndarray:
     """(k, k) symmetric matrix of the tick's ranges among ``ids`` (m), NaN where missing.
 
     Subtracts ``c_i + c_j`` with per-node offsets if given, else the constant ``bias_m``.
     """
-    pos = {nid: a for a, nid in enumerate(ids)}
     k = len(ids)
-    a = np.array([pos.get(int(i), -1) for i in meas.tof_i])
-    b = np.array([pos.get(int(j), -1) for j in meas.tof_j])
+    a = _positions_of(meas.tof_i, ids)
+    b = _positions_of(meas.tof_j, ids)
     keep = (a >= 0) & (b >= 0) & np.isfinite(meas.tof_range)
     lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
     key, val = group_reduce(lo * k + hi, meas.tof_range[keep], meas.tof_t[keep], how)

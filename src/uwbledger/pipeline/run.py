@@ -14,6 +14,11 @@ seconds and the ground truth of the tick is the latest mocap sample at ``t``.
 from __future__ import annotations
 
 import json
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -48,11 +53,92 @@ def _child_rng(seed: int, *labels: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *labels]))
 
 
+def _run_chain_alone(scenario: Scenario, traj, radio: RadioParams, cfg: EstimatorConfig, seed: int, label: int,
+                     biases: dict[int, float], ticks: int, dt_tick: float) -> dict:
+    """One secondary UWB chain for all ticks, on its own (no ledger): what the main loop does for it.
+
+    Secondary chains share nothing with the primary chain or the reference
+    (own measurement stream ``_child_rng(seed, 3, label)``, own state), so
+    running them here, e.g. in a worker process, gives the same bytes as in line.
+    Returns the per-tick arrays (ticks, n, ...) and the solver statistics.
+    """
+    n = scenario.n
+    sim = MeasurementSimulator(traj, radio, _child_rng(seed, 3, label), scenario.f_uwb_max_hz, biases)
+    chain = UwbChain(scenario, cfg, None)
+    _start_from_layout(chain, traj, n)
+    index = {nid: a for a, nid in enumerate(scenario.node_ids)}
+    est = np.empty((ticks, n, 3))
+    ok = np.zeros((ticks, n), bool)
+    used = np.zeros((ticks, n), bool)
+    alloc = np.zeros((ticks, n), bool)
+    lat: list[float] = []
+    for s in range(ticks):
+        t0, t1 = s * dt_tick, (s + 1) * dt_tick
+        ct = chain.step(s, t1, sim.measure(s, t0, t1, chain.next_active))
+        est[s] = ct.est
+        ok[s] = ct.ok
+        used[s, [index[i] for i in ct.used_active]] = True
+        alloc[s, [index[i] for i in ct.next_active]] = True
+        lat.append(ct.alloc_latency_s)
+    return {"est": est, "ok": ok, "used": used, "alloc": alloc, "alloc_lat": lat, "stats": dict(vars(chain.stats))}
+
+
+class _ChainWorker:
+    """A secondary chain in a child Python process (``python -c`` calling :func:`_chain_worker_main`).
+
+    A plain subprocess rather than ``multiprocessing``: its "spawn" start re-imports the caller's
+    ``__main__`` (breaking scripts without a main guard), and fork would copy the Fabric client's
+    gRPC threads in an undefined state. Inputs and the result travel as pickles through files in a
+    private temporary folder (our own child, so the pickles are trusted).
+    """
+
+    def __init__(self, *args: object):
+        self._dir = tempfile.TemporaryDirectory(prefix="uwbledger-chain-")
+        d = Path(self._dir.name)
+        self._in, self._out = d / "in.pickle", d / "out.pickle"
+        self._in.write_bytes(pickle.dumps(args, protocol=pickle.HIGHEST_PROTOCOL))
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", "from uwbledger.pipeline.run import _chain_worker_main; _chain_worker_main()",
+             str(self._in), str(self._out)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE)
+
+    def result(self) -> dict:
+        _, err = self._proc.communicate()
+        try:
+            if self._proc.returncode != 0 or not self._out.exists():
+                raise RuntimeError(f"secondary chain worker failed (exit {self._proc.returncode}):\n"
+                                   f"{err.decode(errors='replace')[-4000:]}")
+            return pickle.loads(self._out.read_bytes())
+        finally:
+            self._dir.cleanup()
+
+    def kill(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.communicate()
+        self._dir.cleanup()
+
+
+def _chain_worker_main() -> None:
+    """Entry of a :class:`_ChainWorker` child: argv = input pickle, output pickle."""
+    src, dst = sys.argv[1], sys.argv[2]
+    args = pickle.loads(Path(src).read_bytes())
+    Path(dst).write_bytes(pickle.dumps(_run_chain_alone(*args), protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _start_from_layout(chain: UwbChain, traj, n: int) -> None:
+    # every chain starts from the surveyed start layout (where the robots stand for the calibration
+    # session): tick 0 has all n nodes active, and at large n its few exchanges (f_uwb_max / loop_hz)
+    # cover only a fraction of the n (n - 1) / 2 pairs, so the positions cannot come from them alone
+    chain.prev = traj.pos[0].copy()
+    chain.prev_ok = np.ones(n, bool)
+
+
 def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
                    duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
                    hysteresis: float = 0.0, progress: Callable[[int], None] | None = None,
                    command: str = "", calibration_s: float | None = None,
-                   motion_prior_m: float | None = 0.1) -> RunOutcome:
+                   motion_prior_m: float | None = 0.1, workers: int | None = None) -> RunOutcome:
     """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
 
     ``variants``: UWB chains, the first is primary (on the ledger, in the CSVs
@@ -64,7 +150,10 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     :func:`~uwbledger.pipeline.calibration.default_calibration_s`). Every chain
     starts from the surveyed start layout as its prior (the layout the
     calibration session stands at); summary.json states both. ``motion_prior_m``: the improved chains' per-tick
-    constant-position prior (m), None or 0 for none.
+    constant-position prior (m), None or 0 for none. ``workers``: how many of
+    the secondary chains run in child processes (they are independent of the
+    primary chain, the ledger and the reference, so they run concurrently with
+    byte-identical results); None = 1 if the machine has >= 2 CPUs, 0 = all in line.
     """
     if ledger not in LEDGERS:
         raise ValueError(f"ledger must be one of {LEDGERS}, got {ledger!r}")
@@ -102,6 +191,11 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     prior = motion_prior_m if motion_prior_m else None
     if prior is not None and not (np.isfinite(prior) and prior > 0):
         raise ValueError(f"motion_prior_m must be a positive number of metres, got {motion_prior_m!r}")
+
+    if workers is None:
+        workers = 1 if len(variants) > 1 and (os.cpu_count() or 1) >= 2 else 0
+    if isinstance(workers, bool) or not (isinstance(workers, int) and workers >= 0):
+        raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
@@ -150,13 +244,15 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
 
         session = open_session(ledger, out_dir / "ledger", scenario)
         link = LedgerLink(session, scenario, cfgs[0], latency)
-    chains = [UwbChain(scenario, c, link if i == 0 else None) for i, c in enumerate(cfgs)]
-    # every chain starts from the surveyed start layout (where the robots stand for the calibration
-    # session): tick 0 has all n nodes active, and at large n its few exchanges (f_uwb_max / loop_hz)
-    # cover only a fraction of the n (n - 1) / 2 pairs, so the positions cannot come from them alone
+    # secondary chains (no ledger, independent of everything else) in child processes, the last
+    # ``workers`` of them; the others run in line
+    n_off = min(workers, len(cfgs) - 1)
+    offload: dict[str, _ChainWorker] = {}
+    for i in range(len(cfgs) - n_off, len(cfgs)):
+        offload[cfgs[i].name] = _ChainWorker(scenario, traj, radio, cfgs[i], seed, i, biases, ticks, dt_tick)
+    chains = [UwbChain(scenario, c, link if i == 0 else None) for i, c in enumerate(cfgs) if c.name not in offload]
     for c in chains:
-        c.prev = traj.pos[0].copy()
-        c.prev_ok = np.ones(scenario.n, bool)
+        _start_from_layout(c, traj, scenario.n)
     # Fabric: the primary chain's ledger round trip (network waits) overlaps the other chains' work and
     # the reference. Not for the embedded ledger: its many short GIL releases (SQLite) made a worker
     # thread slower than running in line in our measurements.
@@ -191,6 +287,13 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                 alloc_lat[name].append(ct.alloc_latency_s)
             if progress is not None:
                 progress(1)
+        solver_stats: dict[str, dict] = {c.cfg.name: dict(vars(c.stats)) for c in chains}
+        for name, fut in offload.items():
+            got = fut.result()  # a worker's failure surfaces here
+            est[name], ok[name], used[name], alloc[name] = got["est"], got["ok"], got["used"], got["alloc"]
+            alloc_lat[name] = got["alloc_lat"]
+            solver_stats[name] = got["stats"]
+        solver_stats = {c.name: solver_stats[c.name] for c in cfgs}
         if link is not None:
             link.finish()
             # every tick's roles are on the ledger and equal what the chain used
@@ -205,6 +308,8 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
         else:
             ledger_check = {}
     finally:
+        for w in offload.values():
+            w.kill()  # no-op when its result was collected
         if executor is not None:
             executor.shutdown(wait=True)
         if session is not None:
@@ -230,7 +335,9 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                "ledger_check": ledger_check,
                "calibration": calibration,
                "initial_prior": "surveyed start layout (scenario start/position), all chains",
-               "solver_stats": {c.cfg.name: dict(vars(c.stats)) for c in chains}},
+               "solver_stats": solver_stats,
+               "secondary_chains": (f"{n_off} in child process(es), concurrently with the primary chain"
+                                    if n_off else "in line")},
     )
     summary = build_summary(run)
     write_positions_csv(out_dir / "positions.csv", run)
