@@ -68,8 +68,8 @@ DOMAIN = "uwbledger.local"
 ENDORSEMENT_POLICY = "MAJORITY Endorsement"
 ENDORSEMENT_POLICY_REF = "/Channel/Application/Endorsement"
 #: Orderer batching tuned for latency: cut a block after this long (or MaxMessageCount txs).
-DEFAULT_BATCH_TIMEOUT = "2ms"
-DEFAULT_MAX_MESSAGE_COUNT = 10
+DEFAULT_BATCH_TIMEOUT = "5ms"
+DEFAULT_MAX_MESSAGE_COUNT = 6
 DEFAULT_PORT_BASE = 17000
 DEFAULT_DIR_DISPLAY = "~/.local/state/uwbledger/fabric-network"
 CHAINCODE_SERVER_MODULE = "uwbledger.ledger.fabric.chaincode_server"
