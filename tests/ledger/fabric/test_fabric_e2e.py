@@ -145,6 +145,16 @@ def test_fabric_roles_equal_embedded_roles(session, scenario, tmp_path):
         embedded.close()
 
 
+def _evaluate_when_committed(contract, function: str, *args: str, org: str, attempts: int = 200):
+    """Evaluate on ``org``'s own peer, retrying (50 ms apart) while it has not yet committed the block."""
+    for _ in range(attempts - 1):
+        try:
+            return json.loads(contract.new_proposal(function, *args).evaluate(target_organizations=[org]))
+        except EvaluateError:
+            time.sleep(0.05)
+    return json.loads(contract.new_proposal(function, *args).evaluate(target_organizations=[org]))
+
+
 def test_submit_and_evaluate_both_contracts(session):
     tick, t_ms = _latest(session)
     statuses = []
@@ -158,7 +168,8 @@ def test_submit_and_evaluate_both_contracts(session):
     alloc = session.gateway("Org4/client").get_network().get_contract(ROLE_ALLOCATION)
     result = json.loads(alloc.submit_transaction("AllocateRoles", str(tick)))
     reader = session.gateway("Org6/client").get_network().get_contract(ROLE_ALLOCATION)
-    back = json.loads(reader.new_proposal("GetAssignment", str(tick)).evaluate(target_organizations=["Org6MSP"]))
+    # The commit status came from Org4's peer; Org6's peer delivers the block a moment later.
+    back = _evaluate_when_committed(reader, "GetAssignment", str(tick), org="Org6MSP")
     assert back == result and back["tick"] == tick and len(back["active"]) == 4
     assert sorted(back["active"] + back["passive"]) == [1, 2, 3, 4, 5, 6]
     latest3 = json.loads(reader.network.get_contract(PATH_TRACKING).evaluate_transaction("GetLatest", "3", "uwb"))

@@ -250,6 +250,7 @@ class FabricLedgerSession:
                 "use a fresh network for this scenario")
         if have_nodes != want_nodes:
             path.submit_transaction("SetNodes", canonical_json({"nodes": want_nodes}))
+            self._wait_everywhere(PATH_TRACKING, "GetNodes", lambda v: v.get("nodes") == want_nodes)
         want_cfg = {"k": scenario.k, "always_active": sorted(scenario.always_active), "cost": scenario.cost,
                     "solver": scenario.solver, "hysteresis": float(scenario.hysteresis), "source": "uwb"}
         try:
@@ -258,6 +259,37 @@ class FabricLedgerSession:
             have_cfg = {}
         if any(have_cfg.get(k) != v for k, v in want_cfg.items()) or have_cfg.get("n") != len(want_nodes):
             roles.submit_transaction("SetConfig", canonical_json(want_cfg))
+            self._wait_everywhere(ROLE_ALLOCATION, "GetConfig",
+                                  lambda v: all(v.get(k) == w for k, w in want_cfg.items()))
+
+    def _wait_everywhere(self, chaincode: str, function: str, ok: Any, timeout_s: float = 30.0) -> None:
+        """Evaluate ``function`` on every organisation's own peer until ``ok(json)`` holds on all.
+
+        A commit status only says the *gateway's* peer committed the block; the
+        others deliver it a little later (more so on a loaded machine). Set-up
+        transactions must be visible on every peer before the run starts, or
+        the first endorsements disagree. Raises :class:`FabricBackendError`
+        after ``timeout_s`` seconds.
+        """
+        import json
+
+        from uwbledger.ledger.api import CHANNEL, GatewayError
+
+        deadline = time.monotonic() + timeout_s
+        for org in self.organisations:
+            contract = self.gateway(f"{org}/client").get_network(CHANNEL).get_contract(chaincode)
+            msp = self.info.orgs[org].msp_id
+            while True:
+                try:
+                    if ok(json.loads(contract.new_proposal(function).evaluate(target_organizations=[msp]))):
+                        break
+                except GatewayError:
+                    pass  # not there yet on this peer
+                if time.monotonic() > deadline:
+                    raise FabricBackendError(
+                        f"Fabric network {self.info.dir}: {chaincode}:{function} not up to date on {org}'s peer "
+                        f"after {timeout_s:.0f} s")
+                time.sleep(0.05)
 
 
 def open_fabric_ledger(path: str | os.PathLike[str] | None, scenario: Any = None, *, create: bool = True,
