@@ -231,7 +231,14 @@ class LedgerClient:
                 per_org.setdefault(self.owner[node], {})[node] = p
             for org in sorted(per_org):
                 payloads.append((org, encode_positions(tick, t_s, source, per_org[org])))
-        subs = [self._path[org].submit_async("RecordPositions", body) for org, body in payloads]
+        batch = getattr(self.session, "submit_batch", None)
+        if batch is not None:
+            # Fabric: endorse all of the tick's records concurrently and submit
+            # them together, so they share one block (measured the best tick
+            # latency on the real network, docs/fabric.md).
+            subs = batch([(self._path[org], "RecordPositions", [body]) for org, body in payloads])
+        else:
+            subs = [self._path[org].submit_async("RecordPositions", body) for org, body in payloads]
         if durable or not self._visible_ok:
             statuses = [_check(s.get_status()) for s in subs]
         else:
