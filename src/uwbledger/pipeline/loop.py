@@ -29,7 +29,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from uwbledger.localization import solve_active_frame, tdoa_locate
-from uwbledger.pipeline.fastsolve import active_frame_gn, tdoa_batch
+from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
 from uwbledger.pipeline.ledger_link import quantize_m
 from uwbledger.radio import RadioParams
 from uwbledger.roles import allocate
@@ -222,7 +222,7 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     relative frame (prior = previous estimates, resolving the mirror and
     initialising the solve). Passive nodes: TDoA least squares against the
     active nodes' estimates of this tick, started from their previous estimate.
-    Warm-started vectorised Gauss-Newton (:mod:`uwbledger.pipeline.fastsolve`)
+    Warm-started vectorised Gauss-Newton (:mod:`uwbledger.localization.warmstart`)
     first; where it does not converge plausibly, the localization room's
     ``solve_active_frame`` / ``tdoa_locate``. A node whose solve fails, or
     whose fix jumps more than ``cfg.max_jump_m`` from its previous fresh fix
