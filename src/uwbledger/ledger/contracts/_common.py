@@ -202,3 +202,19 @@ def require_role(stub: ChaincodeStub, function: str, allowed: tuple[str, ...]) -
             f"{function}: access denied for {creator.msp_id}/{cn or '?'}: role {role or 'none'!r}, "
             f"requires {' or '.join(allowed)}")
     return creator.msp_id
+
+
+class ContractBase:
+    """Dispatch ``invoke(stub, function, args)`` to the subclass's ``_fn_<function>`` method.
+
+    Unknown names (and names that are not identifiers) are rejected with a
+    :class:`ContractError` naming the contract and the function.
+    """
+
+    name: str
+
+    def invoke(self, stub: ChaincodeStub, function: str, args: Sequence[bytes]) -> bytes:
+        handler = getattr(self, f"_fn_{function}", None) if function.isidentifier() else None
+        if handler is None:
+            raise ContractError(f"{self.name}: unknown function {function!r}")
+        return handler(stub, function, args)

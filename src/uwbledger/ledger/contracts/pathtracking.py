@@ -39,6 +39,7 @@ from typing import Any, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
+    ContractBase,
     MAX_INT,
     ROLE_ADMIN,
     ROLE_CLIENT,
@@ -152,16 +153,10 @@ def _encode(msp_js: str, node: int, q: int, source_js: str, t_ms: int, tick: int
             f'"z_mm":{z:d}}}').encode("ascii")
 
 
-class PathTrackingContract:
+class PathTrackingContract(ContractBase):
     """Positions of the nodes per tick, and which organisation owns each node."""
 
     name = PATH_TRACKING
-
-    def invoke(self, stub: ChaincodeStub, function: str, args: Sequence[bytes]) -> bytes:
-        handler = getattr(self, f"_fn_{function}", None) if function.isidentifier() else None
-        if handler is None:
-            raise ContractError(f"{self.name}: unknown function {function!r}")
-        return handler(stub, function, args)
 
     # -- registry -------------------------------------------------------
     def _fn_SetNodes(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:

@@ -34,6 +34,7 @@ from typing import Any, Mapping, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
+    ContractBase,
     MAX_INT,
     ROLE_ADMIN,
     ROLE_CLIENT,
@@ -88,16 +89,10 @@ def _decode_latest_all(raw: bytes) -> tuple[tuple[Any, Mapping[str, Any] | None]
                  for e in json.loads(raw)["positions"])
 
 
-class RoleAllocationContract:
+class RoleAllocationContract(ContractBase):
     """Computes and stores the active/passive roles from the positions on the ledger."""
 
     name = ROLE_ALLOCATION
-
-    def invoke(self, stub: ChaincodeStub, function: str, args: Sequence[bytes]) -> bytes:
-        handler = getattr(self, f"_fn_{function}", None) if function.isidentifier() else None
-        if handler is None:
-            raise ContractError(f"{self.name}: unknown function {function!r}")
-        return handler(stub, function, args)
 
     def _nodes(self, stub: ChaincodeStub) -> list[int]:
         raw = stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])
