@@ -48,6 +48,22 @@ from uwbledger.ledger.client import LedgerClient, encode_positions
 PAPER_FABRIC_MEDIAN_MS = 32.0
 
 
+def paced(n: int, hz: float):
+    """Yield 0..n-1, each no earlier than its slot on a fixed ``hz`` schedule (no pacing if hz <= 0).
+
+    Slots are measured from the first one, so a late iteration does not shift
+    the later ones (the ledger sees a steady 5 Hz, as the pipeline would).
+    """
+    period = 1.0 / hz if hz > 0 else 0.0
+    start = time.perf_counter()
+    for i in range(n):
+        if period:
+            delay = start + i * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        yield i
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=["embedded", "fabric", "both"], default="embedded")
     parser.add_argument("--json", action="store_true", help="print a JSON list of rows")
@@ -135,14 +151,8 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
     busy = 0.0
     cpu = 0.0
     n_tx = 0
-    period = 1.0 / hz if hz > 0 else 0.0
-    start = time.perf_counter()
-    for i in range(ticks):
+    for i in paced(ticks, hz):
         tick = first_tick + i
-        if period:
-            delay = start + i * period - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
         pos = _positions(scenario, tick)
         owners.clear()
         for node, p in pos.items():
@@ -270,6 +280,8 @@ def main(args: argparse.Namespace) -> int:
             line += f"  (CPU p50 {r['cpu_p50_ms']:.3f} ms)"
         if r["backend"] != "baseline":
             line += (f"  = {r['p50_ms'] / base['ecdsa_p256_sign']['p50_ms']:.1f} signs, "
-                     f"{PAPER_FABRIC_MEDIAN_MS / r['p50_ms']:.1f}x below the paper's Fabric median (32 ms)")
+                     + (f"{PAPER_FABRIC_MEDIAN_MS / r['p50_ms']:.1f}x below" if r["p50_ms"] <= PAPER_FABRIC_MEDIAN_MS
+                        else f"{r['p50_ms'] / PAPER_FABRIC_MEDIAN_MS:.1f}x above")
+                     + " the paper's Fabric median (32 ms)")
         print(line)
     return 0

@@ -36,20 +36,14 @@ BENCH_PORT_BASE = int(os.environ.get("UWBLEDGER_BENCH_FABRIC_PORT_BASE", "24000"
 
 def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING
-    from uwbledger.ledger.bench import _positions, _row
+    from uwbledger.ledger.bench import _positions, _row, paced
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
     org = sorted(set(owner.values()))[0]
     contract = session.gateway(f"{org}/client").get_network(CHANNEL).get_contract(PATH_TRACKING)
     endorse, submit, commit, retries = [], [], [], 0
-    period = 1.0 / hz if hz > 0 else 0.0
-    start = time.perf_counter()
-    for j in range(n):
-        if period:
-            delay = start + j * period - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+    for j in paced(n, hz):
         tick = first_tick + j
         mine = {k: v for k, v in _positions(scenario, tick).items() if owner[k] == org}
         body = encode_positions(tick, tick / (hz or 5.0), "uwb", mine)
@@ -76,7 +70,7 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     """A tick's record transactions through :meth:`FabricLedgerSession.submit_batch` (endorsed
     concurrently, submitted together: one block), then role allocation, like ``bench_session``."""
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION
-    from uwbledger.ledger.bench import _positions, _row
+    from uwbledger.ledger.bench import _positions, _row, paced
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -84,13 +78,7 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     path = {o: session.gateway(f"{o}/client").get_network(CHANNEL).get_contract(PATH_TRACKING) for o in orgs}
     roles = session.gateway(f"{scenario.orgs[0].name}/client").get_network(CHANNEL).get_contract(ROLE_ALLOCATION)
     tick_s, alloc_s, blocks = [], [], []
-    period = 1.0 / hz if hz > 0 else 0.0
-    start = time.perf_counter()
-    for j in range(n):
-        if period:
-            delay = start + j * period - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+    for j in paced(n, hz):
         tick = first_tick + j
         pos = _positions(scenario, tick)
         calls = [(path[o], "RecordPositions",
