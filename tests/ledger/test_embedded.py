@@ -370,14 +370,18 @@ def test_tampered_proposal_signature_rejected_with_cached_certificate(ledger_cop
 
 
 def test_replay_refused_from_the_tx_index_alone(ledger_copy):
-    """A committed tx id is no longer 'fresh': a replay is refused from the tx index even when the
-    in-memory statuses are gone, and a replay that reaches the committer is DUPLICATE_TXID."""
+    """A replay is refused from the tx index even when the in-memory statuses are gone (and after
+    a reopen, from the index loaded at open), and a replay that reaches the committer is DUPLICATE_TXID."""
     with EmbeddedLedger(ledger_copy) as led:
         parts, result = _endorsed(led)
-        assert parts.tx_id in led._fresh_ids
+        assert hash(parts.tx_id) not in led._tx_hashes
         assert led.submit(parts, result).get_status().successful
-        assert parts.tx_id not in led._fresh_ids
+        assert hash(parts.tx_id) in led._tx_hashes
         led._status.clear()
+        with pytest.raises(SubmitError, match="duplicate transaction id"):
+            led.submit(parts, result)
+    with EmbeddedLedger(ledger_copy) as led:
+        assert hash(parts.tx_id) in led._tx_hashes  # loaded from the tx index at open
         with pytest.raises(SubmitError, match="duplicate transaction id"):
             led.submit(parts, result)
         # Past the orderer's check (as if ordered by someone else): the committer refuses it.

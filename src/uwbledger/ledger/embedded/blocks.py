@@ -9,9 +9,23 @@ Shaped after Fabric, in canonical JSON instead of protobuf:
   "chaincode", "status", "payload", "rwset"}``; every endorser must produce the
   identical bytes.
 - **Envelope**: ``{"type": "tx", "proposal", "signature", "response",
-  "endorsements": [{"msp_id", "peer", "signature"}]}``. Fabric additionally has
-  the client sign the whole envelope; here the endorsements already bind the
-  response to the signed proposal, so that second client signature is omitted.
+  "endorsements": [{"msp_id", "peer", "signature", "batch": {"index", "size",
+  "path"}}]}``. Fabric additionally has the client sign the whole envelope;
+  here the endorsements already bind the response to the signed proposal, so
+  that second client signature is omitted.
+- **Endorsement signature** (batch signing): a peer endorses a batch of
+  transactions (one tick's records, or a single transaction: a batch of one)
+  and signs once, over :func:`batch_message` = canonical JSON of ``{"type":
+  "endorsement-batch", "channel", "size", "root"}``. ``root`` is the root of a
+  binary Merkle tree whose leaves are ``SHA-256(0x00 || response bytes)`` of
+  the transactions it endorsed in that batch, in batch order; inner nodes are
+  ``SHA-256(0x01 || left || right)``, an odd last node is promoted to the next
+  level unchanged (prefixes as in RFC 6962, so a leaf can never pass for an
+  inner node). Each transaction's endorsement carries its leaf ``index``, the
+  batch ``size`` and the sibling hashes ``path`` (base64) from its leaf to the
+  root, so every transaction is verifiable from its own bytes. An endorsement
+  without ``batch`` (written before batch signing) is a signature over the
+  response bytes themselves; both verify.
 - **Block**: header ``{"number", "previous_hash", "data_hash"}`` (its SHA-256 is
   the block hash, chained into the next header); data = the envelopes, each
   prefixed by its 4-byte big-endian length (``data_hash`` = SHA-256 of it);
@@ -168,7 +182,7 @@ class TxParts:
     proposal: dict[str, Any]
     response_bytes: bytes
     response: dict[str, Any]
-    endorsements: list[dict[str, str]]
+    endorsements: list[dict[str, Any]]
     rwset: RWSet
 
     @property
@@ -196,8 +210,11 @@ def parse_envelope(env: bytes) -> TxParts:
     rb = obj["response"].encode()
     proposal = json.loads(pb)
     response = json.loads(rb)
+    ends = obj["endorsements"]
+    if not isinstance(ends, list) or not all(isinstance(e, dict) for e in ends):
+        raise ValueError("endorsements must be a list of objects")
     return TxParts(proposal["tx_id"], pb, unb64(obj["signature"]), proposal, rb, response,
-                   list(obj["endorsements"]), RWSet.from_json(response["rwset"]))
+                   list(ends), RWSet.from_json(response["rwset"]))
 
 
 def check_creator(config: ChannelConfig, msp_id: str, cert_pem: bytes, at: _dt.datetime | None = None) -> str:
@@ -215,12 +232,94 @@ def check_creator(config: ChannelConfig, msp_id: str, cert_pem: bytes, at: _dt.d
     return role
 
 
+# -- batch endorsement (one peer signature over a Merkle root) --------------------
+#
+# Written here rather than taken from a library: the tree is a dozen lines of
+# hashlib, and the Merkle packages on PyPI either lack RFC 6962-style domain
+# separation or fix a different tree shape/encoding than the one the envelope
+# needs to spell out.
+
+def merkle_leaf(response_bytes: bytes) -> bytes:
+    """Leaf hash of one endorsed response (domain-separated from inner nodes)."""
+    return hashlib.sha256(b"\x00" + response_bytes).digest()
+
+
+def _merkle_node(left: bytes, right: bytes) -> bytes:
+    return hashlib.sha256(b"\x01" + left + right).digest()
+
+
+def merkle_tree(leaves: Sequence[bytes]) -> tuple[bytes, list[list[bytes]]]:
+    """(root, audit path of every leaf) of the batch tree; an odd last node is promoted unchanged."""
+    if not leaves:
+        raise ValueError("a Merkle tree needs at least one leaf")
+    paths: list[list[bytes]] = [[] for _ in leaves]
+    pos = list(range(len(leaves)))
+    level = list(leaves)
+    while len(level) > 1:
+        for i, p in enumerate(pos):
+            if p ^ 1 < len(level):
+                paths[i].append(level[p ^ 1])
+            pos[i] = p >> 1
+        level = [_merkle_node(level[j], level[j + 1]) if j + 1 < len(level) else level[j]
+                 for j in range(0, len(level), 2)]
+    return level[0], paths
+
+
+def merkle_root_from_path(leaf: bytes, index: int, size: int, path: Sequence[bytes]) -> bytes | None:
+    """The root that ``leaf`` at ``index`` of a ``size``-leaf tree with sibling ``path`` proves,
+    or None if the path has the wrong length for that position."""
+    h, i, m, k = leaf, index, size, 0
+    while m > 1:
+        if i ^ 1 < m:
+            if k >= len(path):
+                return None
+            h = _merkle_node(path[k], h) if i & 1 else _merkle_node(h, path[k])
+            k += 1
+        i >>= 1
+        m = (m + 1) >> 1
+    return h if k == len(path) else None
+
+
+def batch_message(channel: str, size: int, root: bytes) -> bytes:
+    """The bytes an endorsing peer signs for a batch: channel, number of leaves and Merkle root."""
+    return canonical_json({"type": "endorsement-batch", "channel": channel, "size": size, "root": b64(root)})
+
+
+def endorsement_message(config: ChannelConfig, e: dict[str, Any], response_bytes: bytes) -> bytes | str:
+    """What endorsement ``e`` of a transaction with ``response_bytes`` must be a signature of,
+    or a problem description if its batch proof is malformed."""
+    batch = e.get("batch")
+    if batch is None:
+        return response_bytes  # single-transaction endorsement (format before batch signing)
+    if not isinstance(batch, dict) or set(batch) != {"index", "size", "path"}:
+        return "endorsement batch proof must have exactly index, size and path"
+    index, size, path = batch["index"], batch["size"], batch["path"]
+    if type(index) is not int or type(size) is not int or not 0 <= index < size or not isinstance(path, list):
+        return f"endorsement batch proof has a bad index {index!r} / size {size!r}"
+    try:
+        sibs = [unb64(x) for x in path]
+    except (TypeError, ValueError):
+        return "endorsement batch path is not base64"
+    if any(len(x) != 32 for x in sibs):
+        return "endorsement batch path holds a hash that is not 32 bytes"
+    root = merkle_root_from_path(merkle_leaf(response_bytes), index, size, sibs)
+    if root is None:
+        return f"endorsement batch path has {len(sibs)} hashes, wrong for leaf {index} of {size}"
+    return batch_message(config.channel, size, root)
+
+
 def check_signatures(config: ChannelConfig, parts: TxParts,
-                     creators_ok: set[tuple[str, bytes]] | None = None) -> str | None:
+                     creators_ok: set[tuple[str, bytes]] | None = None,
+                     verified: set[tuple[bytes, bytes, bytes]] | None = None) -> str | None:
     """Cryptographic checks of a transaction; returns a problem description or None.
 
     ``creators_ok`` memoises creator certificates already chain-checked in this
     run (the certificate check is a pure function of the cert and the CA).
+    ``verified`` memoises (certificate, signature, message) triples that
+    verified in this run: a peer's batch signature is shared by the
+    transactions of its batch, and ECDSA verification is a pure function of
+    those three, so it is computed once; each transaction's own Merkle path is
+    still checked against the signed root.
     """
     msp_id, cert_pem = parts.creator
     if creators_ok is None or (msp_id, cert_pem) not in creators_ok:
@@ -236,8 +335,20 @@ def check_signatures(config: ChannelConfig, parts: TxParts,
         org = config.org_by_msp(e.get("msp_id", ""))
         if org is None:
             return f"endorsement by unknown organisation {e.get('msp_id')!r}"
-        if not verify_signature(org.peer_cert_pem, unb64(e["signature"]), parts.response_bytes):
+        msg = endorsement_message(config, e, parts.response_bytes)
+        if isinstance(msg, str):
+            return f"endorsement of {org.msp_id}: {msg}"
+        try:
+            sig = unb64(e["signature"])
+        except (KeyError, TypeError, ValueError):
+            return f"endorsement signature of {org.msp_id} is missing or not base64"
+        memo = (org.peer_cert_pem, sig, msg)
+        if verified is not None and memo in verified:
+            continue
+        if not verify_signature(org.peer_cert_pem, sig, msg):
             return f"endorsement signature of {org.msp_id} does not verify"
+        if verified is not None:
+            verified.add(memo)
     return None
 
 
@@ -295,7 +406,8 @@ class Overlay:
 
 def validate_tx(config: ChannelConfig, parts: TxParts, overlay: Overlay, seen_tx: set[str],
                 committed_tx: Callable[[str], bool], signatures: bool,
-                creators_ok: set[tuple[str, bytes]] | None = None) -> tuple[str, str]:
+                creators_ok: set[tuple[str, bytes]] | None = None,
+                verified: set[tuple[bytes, bytes, bytes]] | None = None) -> tuple[str, str]:
     """Validation code of one ordered transaction (and why), like Fabric's committer."""
     if parts.tx_id in seen_tx or committed_tx(parts.tx_id):
         return DUPLICATE_TXID, f"tx id {parts.tx_id} already ordered"
@@ -303,7 +415,7 @@ def validate_tx(config: ChannelConfig, parts: TxParts, overlay: Overlay, seen_tx
     if bad is not None:
         return bad
     if signatures:
-        why = check_signatures(config, parts, creators_ok)
+        why = check_signatures(config, parts, creators_ok, verified)
         if why is not None:
             return (BAD_PROPOSAL if why.startswith(("creator", "client")) else ENDORSEMENT_POLICY_FAILURE), why
     conflict = mvcc_conflict(overlay, parts.rwset)

@@ -6,12 +6,17 @@ Transaction flow (as in Fabric, with all parties in one process):
    proposal and signs it (ECDSA P-256).
 2. The proposal is checked once for all in-process peers (they share one MSP):
    the creator's organisation is on the channel, its certificate is issued by
-   that organisation's CA, its NodeOU is admin or client, the signature and the
-   tx id are valid and the tx id is new.
+   that organisation's CA and valid now, its NodeOU is admin or client, the
+   signature and the tx id are valid and the tx id is new.
 3. One peer per organisation, as many organisations as the endorsement policy
-   requires (default: a majority), each **executes the chaincode
-   independently** against the committed state and signs its response
-   (result + read-write set). All responses must be byte-identical.
+   requires (default: a majority; the creator's organisation first), each
+   **executes the chaincode independently** against the committed state. All
+   responses (result + read-write set) must be byte-identical. Each peer then
+   signs once per batch (:meth:`EmbeddedLedger.submit_batch`, e.g. one tick's
+   records; a single submit is a batch of one): one ECDSA signature over the
+   Merkle root of the responses it executed and endorsed in that batch, and
+   every transaction carries its own Merkle path (format and argument:
+   :mod:`uwbledger.ledger.embedded.blocks`, docs/ledger.md).
 4. The endorsed transaction is queued at the orderer. A block is cut when the
    batch is full (``max_batch``) or when a client waits for a commit status
    (the batch timeout of a synchronous client), so one block -- one fsync --
@@ -34,6 +39,21 @@ work (Fabric's committer needs it because endorsements come from other
 machines). ``verify_signatures_at_commit=True`` re-verifies everything.
 ``uwbledger ledger verify`` re-verifies every client and endorsement signature
 from the stored bytes.
+
+Proposal signatures at endorsement follow the same argument on the client
+side. A proposal that :meth:`EmbeddedLedger._proposal` built and signed moments
+ago with an :class:`~uwbledger.ledger.identity.Identity` this process holds is
+not verified again if that identity's private key is proven to match the
+public key of its certificate (compared once per Identity object, public
+numbers; only a proven match is cached): an ECDSA signature made with the
+certificate's own key over bytes we just produced verifies by construction,
+so the check could only fail for a key that does not belong to the
+certificate -- which is exactly what the key check rejects, with the same
+"proposal signature does not verify" error. Everything else of the MSP check
+(issuer chain, NodeOU, validity window, channel membership) runs as before,
+and anything handed in from outside (:meth:`EmbeddedLedger.submit` of foreign
+parts) is verified in full at commit. The peers' keys are checked against
+their certificates when the ledger is opened.
 """
 
 from __future__ import annotations
@@ -44,6 +64,7 @@ import json
 import os
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -71,6 +92,7 @@ from uwbledger.ledger.identity import (
     create_ca,
     issue_identity,
     load_identity,
+    public_key_of,
     save_ca,
     save_identity,
     validity_of,
@@ -145,25 +167,33 @@ class EmbeddedLedger:
         self._lock = threading.RLock()
         self._queue: list[tuple[B.TxParts, bytes, bool]] = []  # (tx, envelope, produced here)
         self._queued_ids: set[str] = set()
-        #: tx ids endorse() found in no block (nor queued) and not committed since: only this
-        #: process writes the database (lock file) and every commit removes its ids from here,
-        #: so for these the tx index need not be asked again at submit and at commit
-        self._fresh_ids: set[str] = set()
+        #: In-memory index of the tx index: hash() of every tx id in the txs table (loaded at open,
+        #: extended by every commit; only this process writes the database -- lock file). A miss
+        #: means "not committed" without asking SQLite; a hit (a replay, or a 64-bit hash
+        #: collision) is confirmed by the tx index. About 60 bytes per committed transaction.
+        self._tx_hashes: set[int] = {hash(t) for t in self.store.tx_ids()}
         #: what endorse() produced, by tx id: (proposal, client signature, response, endorsements);
         #: a submitted transaction that differs from it (or was not endorsed here) has all its
         #: signatures verified again at commit
-        self._produced: dict[str, tuple[bytes, bytes, bytes, list[dict[str, str]]]] = {}
+        self._produced: dict[str, tuple[bytes, bytes, bytes, list[dict[str, Any]]]] = {}
         self._status: dict[str, Status] = {}
         self._identities: dict[str, Identity] = {}
         self._peers: dict[str, Identity] = {}
         #: creator certificates that passed the MSP check -> their validity window
         self._known_certs: dict[tuple[str, bytes], tuple[_dt.datetime, _dt.datetime]] = {}
         self._creators_ok: set[tuple[str, bytes]] = set()
-        self._endorser_sets: dict[str, list[B.OrgConfig]] = {}  # config is fixed while open  # chain-checked at commit (validate_tx memo)
+        self._endorser_sets: dict[str, list[B.OrgConfig]] = {}  # config is fixed while open
+        #: Identity objects whose private key was proven to match their certificate, by id()
+        #: (the object is kept so that its id cannot be reused): see _key_matches
+        self._keys_ok: dict[int, Identity] = {}
         for org in self.config.orgs:
             peer = self.identity(org.peer_label)
             if peer.cert_pem != org.peer_cert_pem:
                 raise LedgerError(f"{org.peer_label}: certificate on disk differs from the channel config")
+            if not self._key_matches(peer):
+                # Endorsements produced here are not re-verified at commit (module docstring),
+                # which relies on every peer key matching its certificate: refuse to open.
+                raise LedgerError(f"{org.peer_label}: private key on disk does not match its certificate")
             self._peers[org.msp_id] = peer
 
     # -- identities -------------------------------------------------------
@@ -206,8 +236,26 @@ class EmbeddedLedger:
         pb = canonical_json(prop)
         return pb, ident.sign(pb), prop
 
-    def _check_proposal(self, pb: bytes, sig: bytes, prop: dict[str, Any], err: type[GatewayError]) -> Creator:
-        """The in-process peers' shared MSP check of a signed proposal."""
+    def _key_matches(self, ident: Identity) -> bool:
+        """True if ``ident``'s private key is the key of its certificate (checked once per object)."""
+        if id(ident) in self._keys_ok:
+            return True
+        try:
+            ok = ident.key.public_key().public_numbers() == public_key_of(ident.cert_pem).public_numbers()
+        except (IdentityError, ValueError):
+            ok = False
+        if ok:
+            self._keys_ok[id(ident)] = ident
+        return ok
+
+    def _check_proposal(self, pb: bytes, sig: bytes, prop: dict[str, Any], err: type[GatewayError],
+                        signer: Identity | None = None) -> Creator:
+        """The in-process peers' shared MSP check of a signed proposal.
+
+        ``signer``: the identity whose key :meth:`_proposal` just signed ``pb``
+        with; if its key is proven to match its certificate the signature is
+        not verified again (see the module docstring), otherwise it is.
+        """
         tx_id = prop["tx_id"]
         msp_id, cert = prop["creator"]["msp_id"], prop["creator"]["cert_pem"].encode()
         key = (msp_id, cert)
@@ -225,8 +273,13 @@ class EmbeddedLedger:
         elif not window[0] <= now <= window[1]:
             raise err(f"access denied: creator certificate of {msp_id} is not valid at {now.isoformat()}",
                       transaction_id=tx_id)
-        if not verify_signature(cert, sig, pb):
-            raise err("access denied: proposal signature does not verify", transaction_id=tx_id)
+        if signer is not None and signer.cert_pem == cert and self._key_matches(signer):
+            pass  # signed here, moments ago, by the key of this very certificate
+        elif not verify_signature(cert, sig, pb):
+            why = ("access denied: proposal signature does not verify"
+                   + (f" (the private key of {signer.label} does not match its certificate)"
+                      if signer is not None else ""))
+            raise err(why, transaction_id=tx_id)
         if prop["channel"] != self.config.channel:
             raise err(f"channel {prop['channel']!r} does not exist", transaction_id=tx_id)
         if prop["chaincode"] not in self.contracts:
@@ -249,7 +302,7 @@ class EmbeddedLedger:
         with self._lock:
             self._check_open()
             pb, sig, prop = self._proposal(ident, chaincode, function, args, None)
-            creator = self._check_proposal(pb, sig, prop, EvaluateError)
+            creator = self._check_proposal(pb, sig, prop, EvaluateError, ident)
             try:
                 result, _ = simulate(self.store, self.contracts, chaincode, function, args, creator,
                                      prop["tx_id"], tuple(prop["timestamp"]), self.config.channel)
@@ -257,63 +310,141 @@ class EmbeddedLedger:
                 raise EvaluateError(str(exc), transaction_id=prop["tx_id"]) from None
             return result
 
+    def _is_committed(self, tx_id: str) -> bool:
+        """True if ``tx_id`` is in the tx index (asked only when its hash is in the in-memory index)."""
+        return hash(tx_id) in self._tx_hashes and self.store.tx_code(tx_id) is not None
+
+    def _simulate(self, ident: Identity, chaincode: str, function: str, args: Sequence[bytes],
+                  timestamp: tuple[int, int] | None) -> "_Simulated":
+        """Sign a proposal, check it, and execute it on every endorsing peer (raises EndorseError)."""
+        pb, sig, prop = self._proposal(ident, chaincode, function, args, timestamp)
+        tx_id = prop["tx_id"]
+        creator = self._check_proposal(pb, sig, prop, EndorseError, ident)
+        if tx_id in self._queued_ids or tx_id in self._status or self._is_committed(tx_id):
+            raise EndorseError("duplicate transaction id", transaction_id=tx_id)
+        ts = (int(prop["timestamp"][0]), int(prop["timestamp"][1]))
+        orgs = self._endorsers(creator.msp_id)
+        response = b""
+        rwset: Any = None
+        resp: dict[str, Any] = {}
+        result = b""
+        for org in orgs:
+            if rwset is not None and self.execution == "once":
+                break
+            try:
+                out, rw = simulate(self.store, self.contracts, chaincode, function, args, creator,
+                                   tx_id, ts, self.config.channel)
+            except ContractError as exc:
+                raise EndorseError(str(exc), transaction_id=tx_id,
+                                   details=[f"{org.peer_label}: chaincode response 500"]) from None
+            if rwset is None:
+                result, rwset = out, rw
+                resp = {"proposal_hash": B.sha256_hex(pb), "chaincode": chaincode, "status": 200,
+                        "payload": B.b64(result), "rwset": rw.to_json()}
+                response = canonical_json(resp)
+            elif out != result or rw != rwset:
+                # The response bytes are a pure function of (result, rwset): equal
+                # structures serialise identically, unequal ones must be refused.
+                raise EndorseError("endorsements differ between peers (non-deterministic chaincode)",
+                                   transaction_id=tx_id, details=[org.peer_label])
+        assert rwset is not None
+        return _Simulated(tx_id, pb, sig, prop, response, resp, rwset, result, orgs)
+
+    def _endorse_batch(self, calls: Sequence[tuple[Identity, str, str, Sequence[bytes], tuple[int, int] | None]]
+                       ) -> list[tuple[B.TxParts, bytes] | EndorseError]:
+        """Endorse every call: each endorsing peer executes each transaction it endorses, then signs
+        ONE Merkle root over the responses it endorsed in this batch (see blocks.py, batch signing).
+
+        Returns per call (tx, result) or the EndorseError that refused it (the others go on).
+        """
+        done: list[_Simulated] = []
+        out: list[tuple[B.TxParts, bytes] | EndorseError] = []
+        for ident, chaincode, function, args, timestamp in calls:
+            try:
+                done.append(self._simulate(ident, chaincode, function, args, timestamp))
+                out.append(None)  # type: ignore[arg-type]  # filled below
+            except EndorseError as exc:
+                out.append(exc)
+        by_peer: dict[str, list[int]] = {}  # msp id -> indices in done, in batch order
+        for j, sim in enumerate(done):
+            for org in sim.orgs:
+                by_peer.setdefault(org.msp_id, []).append(j)
+        ends: list[dict[str, dict[str, Any]]] = [{} for _ in done]
+        for msp_id, js in by_peer.items():
+            root, paths = B.merkle_tree([B.merkle_leaf(done[j].response) for j in js])
+            peer = self._peers[msp_id]
+            sig = B.b64(peer.sign(B.batch_message(self.config.channel, len(js), root)))
+            for index, (j, path) in enumerate(zip(js, paths)):
+                ends[j][msp_id] = {"msp_id": msp_id, "peer": peer.label, "signature": sig,
+                                   "batch": {"index": index, "size": len(js), "path": [B.b64(h) for h in path]}}
+        it = iter(range(len(done)))
+        for k, slot in enumerate(out):
+            if slot is None:
+                j = next(it)
+                sim = done[j]
+                parts = B.TxParts(sim.tx_id, sim.pb, sim.sig, sim.prop, sim.response, sim.resp,
+                                  [ends[j][o.msp_id] for o in sim.orgs], sim.rwset)
+                out[k] = (parts, sim.result)
+        return out
+
     def endorse(self, ident: Identity, chaincode: str, function: str, args: Sequence[bytes],
                 timestamp: tuple[int, int] | None = None) -> tuple[B.TxParts, bytes]:
-        """Sign a proposal and collect the endorsements the policy requires; returns (tx, result)."""
+        """Sign a proposal and collect the endorsements the policy requires (a batch of one);
+        returns (tx, result) for :meth:`submit`. Raises EndorseError."""
         with self._lock:
             self._check_open()
-            pb, sig, prop = self._proposal(ident, chaincode, function, args, timestamp)
-            tx_id = prop["tx_id"]
-            creator = self._check_proposal(pb, sig, prop, EndorseError)
-            if tx_id in self._queued_ids or tx_id in self._status or self.store.tx_code(tx_id):
-                raise EndorseError("duplicate transaction id", transaction_id=tx_id)
-            if len(self._fresh_ids) > 100_000:  # endorsed, never submitted: bound the memory
-                self._fresh_ids.clear()
-            self._fresh_ids.add(tx_id)
-            ts = (int(prop["timestamp"][0]), int(prop["timestamp"][1]))
-            prop_hash = B.sha256_hex(pb)
-            responses: list[bytes] = []
-            endorsements: list[dict[str, str]] = []
-            rwset: Any = None
-            resp: dict[str, Any] = {}
-            result = b""
-            for org in self._endorsers(creator.msp_id):
-                if responses and self.execution == "once":
-                    endorsements.append({"msp_id": org.msp_id, "peer": org.peer_label,
-                                         "signature": B.b64(self._peers[org.msp_id].sign(responses[0]))})
-                    continue
-                try:
-                    out, rw = simulate(self.store, self.contracts, chaincode, function, args, creator,
-                                       tx_id, ts, self.config.channel)
-                except ContractError as exc:
-                    raise EndorseError(str(exc), transaction_id=tx_id,
-                                       details=[f"{org.peer_label}: chaincode response 500"]) from None
-                if rwset is None:
-                    result, rwset = out, rw
-                    resp = {"proposal_hash": prop_hash, "chaincode": chaincode, "status": 200,
-                            "payload": B.b64(result), "rwset": rw.to_json()}
-                    responses.append(canonical_json(resp))
-                elif out != result or rw != rwset:
-                    # The response bytes are a pure function of (result, rwset): equal
-                    # structures serialise identically, unequal ones must be refused.
-                    raise EndorseError("endorsements differ between peers (non-deterministic chaincode)",
-                                       transaction_id=tx_id, details=[org.peer_label])
-                endorsements.append({"msp_id": org.msp_id, "peer": org.peer_label,
-                                     "signature": B.b64(self._peers[org.msp_id].sign(responses[0]))})
-            assert rwset is not None
-            parts = B.TxParts(tx_id, pb, sig, prop, responses[0], resp, endorsements, rwset)
+            got = self._endorse_batch([(ident, chaincode, function, args, timestamp)])[0]
+            if isinstance(got, EndorseError):
+                raise got
+            parts, result = got
             if len(self._produced) > 100_000:  # endorsed, never submitted: bound the memory
                 self._produced.clear()
-            self._produced[tx_id] = (pb, sig, responses[0], [dict(e) for e in endorsements])
+            self._produced[parts.tx_id] = (parts.proposal_bytes, parts.signature, parts.response_bytes,
+                                           [dict(e) for e in parts.endorsements])
             return parts, result
+
+    def submit_batch(self, calls: Sequence[tuple[Any, str, Sequence[str | bytes]]]
+                     ) -> list["EmbeddedSubmitted | EmbeddedFailed"]:
+        """Endorse ``[(contract, function, args), ...]`` as one batch and queue them together (one block).
+
+        ``contract`` is one of this ledger's contracts (``ledger.gateway("Org2/client")
+        .get_network().get_contract("pathtracking")``). Every endorsing peer executes every
+        transaction it endorses and signs one Merkle root per batch (see
+        :mod:`uwbledger.ledger.embedded.blocks`). Mirrors the Fabric session's
+        ``submit_batch``: one object per call, in order; a call whose endorsement failed is not
+        submitted and its object raises that error from ``get_status``; the others are submitted.
+        A malformed call (not a contract of this ledger, arguments not str/bytes) raises before
+        anything is endorsed.
+        """
+        prepared = []
+        for n, call in enumerate(calls):
+            try:
+                contract, function, args = call
+            except (TypeError, ValueError):
+                raise GatewayError(f"submit_batch call {n}: expected (contract, function, args), got {call!r}") from None
+            if not isinstance(contract, EmbeddedContract) or contract._ledger is not self:
+                raise GatewayError(f"submit_batch call {n}: {contract!r} is not a contract of this ledger")
+            if not isinstance(function, str):
+                raise GatewayError(f"submit_batch call {n}: function name must be a str, got {function!r}")
+            prepared.append((contract._ident, contract.chaincode_name, function, _as_bytes(args), None))
+        with self._lock:
+            self._check_open()
+            subs: list[EmbeddedSubmitted | EmbeddedFailed] = []
+            for got in self._endorse_batch(prepared):
+                if isinstance(got, EndorseError):
+                    subs.append(EmbeddedFailed(got))
+                    continue
+                parts, result = got
+                self._enqueue(parts, parts.envelope(), True)
+                subs.append(EmbeddedSubmitted(self, parts.tx_id, result))
+            return subs
 
     # -- ordering and commit ----------------------------------------------------
     def submit(self, parts: B.TxParts, result: bytes) -> "EmbeddedSubmitted":
         """Hand an endorsed transaction to the orderer; cut a block if the batch is full."""
         with self._lock:
             self._check_open()
-            if parts.tx_id in self._queued_ids or parts.tx_id in self._status or (
-                    parts.tx_id not in self._fresh_ids and self._committed(parts.tx_id)):
+            if parts.tx_id in self._queued_ids or parts.tx_id in self._status or self._is_committed(parts.tx_id):
                 raise SubmitError("duplicate transaction id: already ordered", transaction_id=parts.tx_id)
             env = parts.envelope()
             mine = self._produced.pop(parts.tx_id, None)
@@ -326,11 +457,15 @@ class EmbeddedLedger:
                     parts = B.parse_envelope(env)
                 except (ValueError, KeyError, TypeError) as exc:
                     raise SubmitError(f"malformed transaction: {exc}", transaction_id=parts.tx_id) from None
-            self._queue.append((parts, env, produced_here))
-            self._queued_ids.add(parts.tx_id)
-            if len(self._queue) >= self.max_batch:
-                self.flush()
+            self._enqueue(parts, env, produced_here)
         return EmbeddedSubmitted(self, parts.tx_id, result)
+
+    def _enqueue(self, parts: B.TxParts, env: bytes, produced_here: bool) -> None:
+        """Queue one transaction at the orderer (lock held); cut a block if the batch is full."""
+        self._queue.append((parts, env, produced_here))
+        self._queued_ids.add(parts.tx_id)
+        if len(self._queue) >= self.max_batch:
+            self.flush()
 
     def flush(self, durable: bool = True) -> int:
         """Cut a block of everything queued, validate and commit it; returns the block number or -1.
@@ -345,14 +480,13 @@ class EmbeddedLedger:
                     self.sync()
                 return -1
             queue, self._queue = self._queue, []
-            fresh = self._fresh_ids
             number = self._height
             overlay = B.Overlay(self.store)
             seen: set[str] = set()
             codes: list[str] = []
             writes: list[tuple[str, str, bytes, int, int, str, int, int]] = []
             for txnum, (parts, _, produced_here) in enumerate(queue):
-                code, _why = B.validate_tx(self.config, parts, overlay, seen, self._committed_at_flush,
+                code, _why = B.validate_tx(self.config, parts, overlay, seen, self._is_committed,
                                            self.verify_signatures_at_commit or not produced_here,
                                            self._creators_ok)
                 seen.add(parts.tx_id)
@@ -373,7 +507,6 @@ class EmbeddedLedger:
             except Exception as exc:
                 for parts, _, _ in queue:
                     self._queued_ids.discard(parts.tx_id)
-                    fresh.discard(parts.tx_id)
                 raise CommitStatusError(f"block {number} could not be written: {exc}") from exc
             self._height = number + 1
             if durable:
@@ -381,9 +514,9 @@ class EmbeddedLedger:
             self._last_hash = B.block_hash(header)
             for (parts, _, _), code in zip(queue, codes):
                 self._queued_ids.discard(parts.tx_id)
-                fresh.discard(parts.tx_id)
                 if code != B.DUPLICATE_TXID:  # a tx id's status is that of its first occurrence
                     self._status[parts.tx_id] = Status(parts.tx_id, code, number)
+                    self._tx_hashes.add(hash(parts.tx_id))
             if len(self._status) > 100_000:
                 self._status.clear()  # still answerable from the tx index
             return number
@@ -414,13 +547,6 @@ class EmbeddedLedger:
             if row is None:
                 raise CommitStatusError(f"transaction {tx_id} is unknown to this ledger", transaction_id=tx_id)
             return Status(tx_id, row[2], row[0])
-
-    def _committed(self, tx_id: str) -> bool:
-        return self.store.tx_code(tx_id) is not None
-
-    def _committed_at_flush(self, tx_id: str) -> bool:
-        # A fresh id (see _fresh_ids) is in no earlier block; any other is looked up.
-        return tx_id not in self._fresh_ids and self.store.tx_code(tx_id) is not None
 
     @property
     def height(self) -> int:
@@ -453,6 +579,21 @@ class EmbeddedLedger:
 
 # -- client side (Gateway API of uwbledger.ledger.api) ---------------------------
 
+@dataclass(frozen=True, slots=True)
+class _Simulated:
+    """One transaction executed by its endorsing peers, not yet signed by them."""
+
+    tx_id: str
+    pb: bytes
+    sig: bytes
+    prop: dict[str, Any]
+    response: bytes
+    resp: dict[str, Any]
+    rwset: Any
+    result: bytes
+    orgs: list[B.OrgConfig]
+
+
 def _as_bytes(args: Sequence[str | bytes]) -> list[bytes]:
     out = []
     for a in args:
@@ -474,6 +615,22 @@ class EmbeddedSubmitted:
     def get_status(self, timeout_s: float | None = None, *, durable: bool = True) -> Status:
         """Block until the transaction's block is committed (and fsynced, unless ``durable=False``)."""
         return self._ledger.status(self.transaction_id, durable)
+
+
+class EmbeddedFailed:
+    """A call of :meth:`EmbeddedLedger.submit_batch` whose endorsement was refused (nothing submitted)."""
+
+    def __init__(self, error: GatewayError) -> None:
+        self.error = error
+        self.transaction_id = error.transaction_id or ""
+
+    @property
+    def result(self) -> bytes:
+        raise self.error
+
+    def get_status(self, timeout_s: float | None = None, *, durable: bool = True) -> Status:
+        """Raise the endorsement error of this call."""
+        raise self.error
 
 
 class EmbeddedContract:

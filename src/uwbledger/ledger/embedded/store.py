@@ -107,6 +107,10 @@ class Store:
         row = self.db.execute("SELECT block, txnum, code FROM txs WHERE tx_id=?", (tx_id,)).fetchone()
         return None if row is None else (int(row[0]), int(row[1]), str(row[2]))
 
+    def tx_ids(self) -> list[str]:
+        """Every tx id in the tx index."""
+        return [str(r[0]) for r in self.db.execute("SELECT tx_id FROM txs")]
+
     def _set_sync(self, durable: bool) -> None:
         mode = "FULL" if durable else "NORMAL"
         if mode != self._sync:

@@ -7,8 +7,11 @@ Re-checks, from the stored bytes only and without trusting any cache:
 3. for each later block: number, previous-block hash chain, data hash, and for
    each transaction the proposal/response consistency, tx id, client
    signature and certificate chain, every endorsement signature against the
-   org's peer certificate, the endorsement policy, and MVCC against the
-   replayed state; the recomputed validation code must equal the stored one;
+   org's peer certificate (for a batch endorsement: the transaction's own
+   Merkle path from its response to the signed root; a batch signature shared
+   by several transactions is verified once, each path is checked), the
+   endorsement policy, and MVCC against the replayed state; the recomputed
+   validation code must equal the stored one;
 4. the replayed world state, key history and tx index must equal the stored
    tables exactly.
 
@@ -79,6 +82,7 @@ def _verify(store: Store, report: VerifyReport) -> VerifyReport:
     prev_hash = B.ZERO_HASH
     expected = 0
     creators_ok: set[tuple[str, bytes]] = set()
+    verified: set[tuple[bytes, bytes, bytes]] = set()  # (peer cert, signature, message) that verified
     for number, header_bytes, data, metadata in store.blocks():
         report.blocks += 1
         if number != expected:
@@ -129,7 +133,7 @@ def _verify(store: Store, report: VerifyReport) -> VerifyReport:
             if env != parts.envelope():
                 return report.fail(number, f"transaction {txnum} bytes are not canonical")
             code, why = B.validate_tx(config, parts, overlay, seen, lambda t: t in txs, signatures=True,
-                                      creators_ok=creators_ok)
+                                      creators_ok=creators_ok, verified=verified)
             if code in (B.BAD_PROPOSAL, B.ENDORSEMENT_POLICY_FAILURE, B.BAD_RESPONSE) and codes[txnum] == B.VALID:
                 return report.fail(number, f"transaction {txnum} ({parts.tx_id[:16]}...): {why}")
             if code != codes[txnum]:
