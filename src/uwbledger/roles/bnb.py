@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from itertools import combinations
 import math
 from math import comb
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -333,13 +334,24 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
     return BnbResult(tuple(act), float(c), True, float(best), expanded, expanded + work[0])
 
 
-def _min_trimmed_weber_lb(pts: FloatArray, m: int, lo: FloatArray, hi: FloatArray,
-                          rounds: int = 12, rel_tol: float = 5e-3, max_cells: int = 4096) -> float:
-    """Proven lower bound on ``min_{c in box} S(c)``, S(c) = sum of the m smallest |p - c| over pts.
+# ----------------------------------------------------------------------------------------------
+# Proven global lower bounds on the tiers-triangles optimum (any n; the benchmark's `gap`)
 
-    Cell refinement: on a square cell with centre b and half-diagonal rho, S(c) >= S(b) - m rho
-    (S is m-Lipschitz); cells whose bound exceeds the best centre value are dropped, the rest
-    split in four. Deterministic (fixed grid, fixed rounds).
+
+def _minimise_over_cells(cell_lb: Callable[[FloatArray, float], FloatArray],
+                         point_value: Callable[[FloatArray], FloatArray],
+                         lo: FloatArray, hi: FloatArray, rounds: int, rel_tol: float, max_cells: int,
+                         n_probe: int = 4) -> float:
+    """Proven lower bound on ``min_{mu in box} Phi(mu)`` by deterministic cell refinement.
+
+    ``cell_lb(centres, half)`` (centres (C, 2), square cells of half-side ``half``) must return,
+    per cell, a number <= Phi(mu) for every mu in that cell; ``point_value(points)`` must return
+    Phi at the points (or upper bounds of it). Start: 8 x 8 square cells covering the box
+    [lo, hi]; each round evaluates the cells' bounds and Phi at the ``n_probe`` cells with the
+    smallest bound; cells whose bound exceeds the smallest Phi value found cannot hold the
+    minimiser and are dropped, the others split in four. The minimiser always lies in a kept
+    cell, so every round's smallest cell bound is a proven bound; the largest of them is
+    returned. Deterministic (fixed grid and number of rounds; no randomness, no clock).
     """
     side = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-9))
     g = 8
@@ -347,36 +359,63 @@ def _min_trimmed_weber_lb(pts: FloatArray, m: int, lo: FloatArray, hi: FloatArra
     ys = lo[1] + (np.arange(g) + 0.5) * side / g
     centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
     half = side / g / 2.0
-    lb = 0.0
+    lb, ub = -math.inf, math.inf
     for _ in range(rounds):
-        d = np.sqrt(((centres[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1))
-        if m < pts.shape[0]:
-            d = np.partition(d, m - 1, axis=1)[:, :m]
-        val = d.sum(axis=1)
-        ub = float(val.min())
-        cell_lb = val - m * half * math.sqrt(2.0)
-        lb = max(lb, float(cell_lb.min()))
-        if ub - lb <= rel_tol * ub:
+        clb = cell_lb(centres, half)
+        lb = max(lb, float(clb.min()))
+        probe = centres[np.argsort(clb, kind="stable")[:n_probe]]
+        ub = min(ub, float(point_value(probe).min()))
+        if ub - lb <= rel_tol * abs(ub):
             break
-        keep = centres[cell_lb <= ub]
+        keep = centres[clb <= ub]
         if 4 * len(keep) > max_cells:
             break
         half /= 2.0
         offs = np.array([[-half, -half], [-half, half], [half, -half], [half, half]])
         centres = (keep[:, None, :] + offs[None, :, :]).reshape(-1, 2)
+    return lb
+
+
+def _min_trimmed_weber_lb(pts: FloatArray, m: int, lo: FloatArray, hi: FloatArray,
+                          rounds: int = 12, rel_tol: float = 5e-3, max_cells: int = 4096) -> float:
+    """Proven lower bound on ``min_{c in box} S(c)``, S(c) = sum of the m smallest |p - c| over pts.
+
+    S is m-Lipschitz, so on a square cell with centre b and half-diagonal rho, S >= S(b) - m rho;
+    minimised by :func:`_minimise_over_cells`.
+    """
+    def f(c: FloatArray) -> FloatArray:
+        d = np.sqrt(((c[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1))
+        if m < pts.shape[0]:
+            d = np.partition(d, m - 1, axis=1)[:, :m]
+        return d.sum(axis=1)
+
+    lb = _minimise_over_cells(lambda c, h: f(c) - m * h * math.sqrt(2.0), f, lo, hi, rounds, rel_tol, max_cells)
     return max(lb, 0.0)
 
 
-def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> float:
-    """A proven lower bound on the tiers-triangles optimum, cheap at any n.
+def _triangle_groups(p2: FloatArray, aa: tuple[int, ...], kf: int) -> list[tuple[int, FloatArray, int]]:
+    """Triangles of an active set grouped by their subset F of always-active nodes (|F| <= 3).
 
-    Each triangle T of A contributes ``S(c_T)``, the sum of distances from its centroid to the
-    passive nodes, which is at least the sum of the m = n - k smallest distances from c_T to
-    the nodes that may be passive (all but ``always_active``). Triangles are grouped by the
-    subset F of always-active nodes they contain: there are C(k - |aa|, 3 - |F|) of them and
-    their centroid lies in ``(sum_F p + (3 - |F|) * box) / 3`` (box: bounding box of the free
-    nodes). The bound is the sum over groups of count x (lower bound of min S over that region,
-    :func:`_min_trimmed_weber_lb`).
+    Returns ``(count, sum of the positions in F, |F|)`` per group; a group has
+    C(kf, 3 - |F|) triangles (kf free active nodes).
+    """
+    groups = []
+    for j in range(0, min(len(aa), 3) + 1):
+        count = comb(kf, 3 - j)
+        if count == 0:
+            continue
+        for F in combinations(aa, j):
+            base = p2[list(F)].sum(axis=0) if F else np.zeros(2)
+            groups.append((count, base, j))
+    return groups
+
+
+def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> float:
+    """A proven lower bound on the tiers-triangles optimum (metres), at any n.
+
+    The largest of three bounds, each a minimum over the possible centroid of the free active
+    nodes or over the possible triangle centroids (see :func:`_independent_groups_lb`,
+    :func:`_coupled_groups_lb`, :func:`spread_lower_bound`); the last is the tight one at large n.
     """
     n = p2.shape[0]
     m = n - k
@@ -387,47 +426,43 @@ def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[in
     blo, bhi = cand.min(axis=0), cand.max(axis=0)
     kf = k - len(aa)
     return max(_independent_groups_lb(p2, cand, m, aa, kf, blo, bhi),
-               _coupled_groups_lb(p2, cand, m, aa, kf, blo, bhi))
+               _coupled_groups_lb(p2, cand, m, aa, kf, blo, bhi),
+               spread_lower_bound(p2, k, aa))
 
 
-def _independent_groups_lb(p2, cand, m, aa, kf, blo, bhi) -> float:
+def _independent_groups_lb(p2: FloatArray, cand: FloatArray, m: int, aa: tuple[int, ...], kf: int,
+                           blo: FloatArray, bhi: FloatArray) -> float:
+    """Each triangle T contributes ``S(c_T)``, the sum of distances from its centroid to the
+    passive nodes, at least the sum of the m = n - k smallest distances from c_T to the nodes
+    that may be passive (all but the always-active ones). A group F has C(kf, 3 - |F|)
+    triangles whose centroid lies in ``(sum_F p + (3 - |F|) box) / 3`` (box: bounding box of the
+    free nodes); the bound is the sum over groups of count x (min of that sum over the region).
+    """
     total = 0.0
-    for j in range(0, min(len(aa), 3) + 1):
-        count = comb(kf, 3 - j)
-        if count == 0:
-            continue
-        for F in combinations(aa, j):
-            base = p2[list(F)].sum(axis=0) if F else np.zeros(2)
-            lo = (base + (3 - j) * blo) / 3.0
-            hi = (base + (3 - j) * bhi) / 3.0
-            total += count * _min_trimmed_weber_lb(cand, m, lo, hi)
+    for count, base, j in _triangle_groups(p2, aa, kf):
+        lo = (base + (3 - j) * blo) / 3.0
+        hi = (base + (3 - j) * bhi) / 3.0
+        total += count * _min_trimmed_weber_lb(cand, m, lo, hi)
     return total
 
 
 def _coupled_groups_lb(p2: FloatArray, cand: FloatArray, m: int, aa: tuple[int, ...], kf: int,
                        blo: FloatArray, bhi: FloatArray, rounds: int = 12, rel_tol: float = 2e-3,
                        max_cells: int = 4096) -> float:
-    """Second bound: groups coupled through the centroid mu of the free active nodes.
+    """Groups coupled through the centroid mu of the free active nodes.
 
     The triangles of group F (always-active subset F plus 3 - |F| free active nodes) have
     mean centroid (sum_F p + (3 - |F|) mu) / 3, so by convexity (Jensen) each passive node
     is at least count_F times its distance to that point away from the group in total.
-    Hence cost >= min_mu sum_F count_F S((sum_F p + (3 - |F|) mu) / 3), minimised over mu
-    in the free nodes' bounding box by the same Lipschitz cell refinement.
+    Hence cost >= min_mu sum_F count_F S((sum_F p + (3 - |F|) mu) / 3), S the trimmed sum of
+    :func:`_min_trimmed_weber_lb`; it is Lipschitz in mu, minimised by cell refinement.
     """
-    groups = []
-    for j in range(0, min(len(aa), 3) + 1):
-        count = comb(kf, 3 - j)
-        if count == 0:
-            continue
-        for F in combinations(aa, j):
-            base = p2[list(F)].sum(axis=0) if F else np.zeros(2)
-            groups.append((count, base, 3 - j))
+    groups = _triangle_groups(p2, aa, kf)
     if not groups:
         return 0.0
     w = np.asarray([g[0] for g in groups], dtype=float)
     base = np.asarray([g[1] for g in groups])
-    free_w = np.asarray([g[2] for g in groups], dtype=float)
+    free_w = np.asarray([3 - g[2] for g in groups], dtype=float)
     lip = float((w * m * free_w / 3.0).sum())
 
     def f(mu: FloatArray) -> FloatArray:  # mu: (C, 2) -> (C,)
@@ -437,24 +472,194 @@ def _coupled_groups_lb(p2: FloatArray, cand: FloatArray, m: int, aa: tuple[int, 
             d = np.partition(d, m - 1, axis=-1)[..., :m]
         return (d.sum(axis=-1) * w[None, :]).sum(axis=1)
 
-    side = float(max(bhi[0] - blo[0], bhi[1] - blo[1], 1e-9))
-    g = 8
-    xs = blo[0] + (np.arange(g) + 0.5) * side / g
-    ys = blo[1] + (np.arange(g) + 0.5) * side / g
-    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
-    half = side / g / 2.0
-    lb = 0.0
-    for _ in range(rounds):
-        val = f(centres)
-        ub = float(val.min())
-        cell_lb = val - lip * half * math.sqrt(2.0)
-        lb = max(lb, float(cell_lb.min()))
-        if ub - lb <= rel_tol * ub:
-            break
-        keep = centres[cell_lb <= ub]
-        if 4 * len(keep) > max_cells:
-            break
-        half /= 2.0
-        offs = np.array([[-half, -half], [-half, half], [half, -half], [half, half]])
-        centres = (keep[:, None, :] + offs[None, :, :]).reshape(-1, 2)
+    lb = _minimise_over_cells(lambda c, h: f(c) - lip * h * math.sqrt(2.0), f, blo, bhi, rounds, rel_tol,
+                              max_cells)
     return max(lb, 0.0)
+
+
+#: s-intervals of the spread bound (the free actives' scatter, 0 .. its largest possible value)
+SPREAD_S_INTERVALS = 64
+#: relative safety margin subtracted from the spread bound for floating-point rounding
+#: (the sums have ~1e4 terms, relative rounding error ~1e-12)
+SPREAD_FP_MARGIN = 1e-9
+
+
+class _SpreadBound:
+    """The spread bound Phi(mu) of :func:`spread_lower_bound`, vectorised over cells of mu.
+
+    Notation: V = the nodes that may be passive (all but ``aa``), F'(c) = sum_{p in V} |c - p|
+    (the Weber function of V, convex); S the active set, its free part X = S - aa with kf nodes,
+    mean mu, y_i = x_i - mu, scatter s^2 = sum_i |y_i|^2. For a triangle T of group F (its
+    always-active subset, |F| = j, jf = 3 - j free nodes), c_T its centroid,
+    m_F = (sum_F p + jf mu) / 3 the group's mean centroid, d_T = c_T - m_F. The cost is
+
+        C(S) = sum_T F'(c_T) - sum_T sum_{q in X} |c_T - q|                      (1)
+
+    (the passive nodes are V minus X). Facts used (each checked by a test):
+
+    (a) sum_{T in F} d_T = 0 and sum_{T in F} d_T d_T^T = Q_F Y with Y = sum_i y_i y_i^T,
+        Q_F = C(kf - 2, jf - 1) / 9 (so sum |d_T|^2 = Q_F s^2); |d_T| <= c_F s with
+        c_F = sqrt(jf (kf - jf) / kf) / 3 (the largest norm of a sum of jf of kf zero-mean vectors).
+    (b) for r = |v| > 0, u = v / r, any d: |v + d| >= r + u.d + d^T (I - u u^T) d / (2 (r + |d|))
+        (|v + d| - r - u.d = b^2 / (|v + d| + r + u.d) with b the part of d normal to u, and the
+        denominator is <= 2 |v + d| <= 2 (r + |d|)). Summed over p in V at m_F and over T, the
+        linear terms cancel by (a): sum_T F'(c_T) >= sum_F count_F F'(m_F) + tr(Y sum_F Q_F M_F) >=
+        ... + s^2 lambda_min(sum_F Q_F M_F), M_F = sum_p (I - u_p u_p^T) / (2 (r_p + c_F s)).
+    (c) for w != 0, any e: |w + e| <= |w| + u.e + |e|^2 / (2 |w|) (squaring), and
+        |w + e| <= |w| + |e|. With w = m_F - mu, e = d_T - y_q, summed over T in F and q in X the
+        linear terms cancel again and sum |e|^2 = (kf Q_F + count_F) s^2, so the subtraction in
+        (1) is at most sum_F count_F kf |w_F| + min(A_F s, B_F s^2) per group, with
+        A_F = sqrt(kf count_F (kf Q_F + count_F)) (Cauchy-Schwarz), B_F = (kf Q_F + count_F) / (2 |w_F|).
+
+    Hence C(S) >= Phi(mu) = base(mu) + min_s [s^2 lambda(mu, s) - sum_F min(A_F s, B_F s^2)],
+    base(mu) = sum_F count_F (F'(m_F) - kf |w_F|), s from 0 to its largest possible value
+    (sqrt of the kf largest |p - mu|^2). On an interval [s0, s1] the bracket is at least
+    s0^2 lambda(mu, s1) - loss(s1) (lambda falls and the loss grows with s).
+
+    Over a square cell of mu (centre b, half-side h, half-diagonal rho), m_F moves by at most
+    delta_F = jf rho / 3 and w_F by j rho / 3: F' >= its value at m_F(b) plus a subgradient step
+    (convexity; the steps of all groups combine into one linear function of mu - b, at least
+    -|G|_1 h), |w_F| within j rho / 3, r_p within delta_F; the direction u_p turns by an angle
+    with sine <= delta_F / r_p, which moves I - u u^T by at most that in norm (Weyl), and nodes
+    with r_p <= delta_F are dropped from M_F (their terms are >= 0).
+    """
+
+    def __init__(self, p2: FloatArray, k: int, aa: tuple[int, ...], n_s: int = SPREAD_S_INTERVALS):
+        n = p2.shape[0]
+        self.V = p2[[i for i in range(n) if i not in set(aa)]]
+        self.kf = kf = k - len(aa)
+        groups = _triangle_groups(p2, aa, kf)
+        self.N = np.asarray([g[0] for g in groups], dtype=float)
+        self.base = np.asarray([g[1] for g in groups], dtype=float).reshape(-1, 2)
+        self.j = np.asarray([g[2] for g in groups], dtype=float)
+        self.jf = 3.0 - self.j
+        if kf >= 2:
+            self.Q = np.asarray([comb(kf - 2, int(jf) - 1) / 9.0 if jf >= 1 else 0.0 for jf in self.jf])
+            self.cg = np.sqrt(self.jf * (kf - self.jf) / kf) / 3.0
+        else:  # one free active node (or none): its scatter is 0
+            self.Q = np.zeros(len(groups))
+            self.cg = np.zeros(len(groups))
+        self.E = kf * self.Q + self.N
+        self.A = np.sqrt(kf * self.N * self.E)
+        self.n_s = n_s
+
+    def __call__(self, b: FloatArray, half: float) -> FloatArray:
+        """Lower bound of Phi over each square cell (centres ``b`` (C, 2), half-side ``half``);
+        ``half = 0`` gives Phi at the points."""
+        nv = self.V.shape[0]
+        per_cell = max(1, len(self.N)) * self.n_s * nv
+        chunk = max(1, 2_000_000 // per_cell)
+        return np.concatenate([self._eval(b[i:i + chunk], half) for i in range(0, len(b), chunk)])
+
+    def _eval(self, b: FloatArray, half: float) -> FloatArray:
+        V, kf, N, j, jf, Q = self.V, self.kf, self.N, self.j, self.jf, self.Q
+        rho = half * math.sqrt(2.0)
+        z = (self.base[None, :, :] + jf[None, :, None] * b[:, None, :]) / 3.0  # m_F at the centre (C, G, 2)
+        D = z[:, :, None, :] - V[None, None, :, :]  # (C, G, nv, 2)
+        r = np.sqrt((D * D).sum(axis=-1))
+        nz = r > 1e-12
+        rs = np.where(nz, r, 1.0)
+        u = np.where(nz[..., None], D / rs[..., None], 0.0)  # a subgradient of |. - p| (0 at p)
+        grad = (u.sum(axis=2) * (N * jf / 3.0)[None, :, None]).sum(axis=1)  # d base / d mu part, (C, 2)
+        w = (self.base[None, :, :] - j[None, :, None] * b[:, None, :]) / 3.0  # w_F = m_F - mu at b
+        wn = np.sqrt((w * w).sum(axis=-1))  # (C, G)
+        eps = j * rho / 3.0
+        delta = jf * rho / 3.0
+        base_lb = ((N * r.sum(axis=-1)).sum(axis=1) - np.abs(grad).sum(axis=1) * half
+                   - (N * kf * (wn + eps[None, :])).sum(axis=1))
+        if kf < 2:
+            return base_lb
+        # largest possible scatter of kf candidate nodes about any mu of the cell
+        dv = np.sqrt(((b[:, None, :] - V[None, :, :]) ** 2).sum(axis=-1)) + rho  # (C, nv)
+        if kf < dv.shape[1]:
+            dv = -np.partition(-dv, kf - 1, axis=1)[:, :kf]
+        smax = np.sqrt((dv * dv).sum(axis=1))
+        s = smax[:, None] * (np.arange(self.n_s + 1) / self.n_s)[None, :]
+        t = self.cg[None, :, None] * s[:, None, 1:]  # (C, G, L): bound on |d_T| in each s-interval
+        valid = r > delta[None, :, None]
+        wgt = np.where(valid[:, :, None, :],
+                       0.5 / (r[:, :, None, :] + delta[None, :, None, None] + t[..., None]), 0.0)  # (C,G,L,nv)
+        ux, uy = u[..., 0], u[..., 1]
+        P = np.stack([1.0 - ux * ux, -ux * uy, 1.0 - uy * uy], axis=-1)  # I - u u^T entries (C,G,nv,3)
+        M = np.einsum("cglp,cgpk->cglk", wgt, P)
+        sin_b = np.where(valid, np.minimum(1.0, delta[None, :, None] / rs), 0.0)
+        corr = np.einsum("cglp,cgp->cgl", wgt, sin_b)
+        Mq = (Q[None, :, None, None] * M).sum(axis=1)  # (C, L, 3)
+        cq = (Q[None, :, None] * corr).sum(axis=1)
+        a, bxy, c = Mq[..., 0], Mq[..., 1], Mq[..., 2]
+        lam = np.maximum(0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + bxy * bxy) - cq, 0.0)  # (C, L)
+        wlo = wn - eps[None, :]
+        B = np.where(wlo > 1e-12, self.E[None, :] / (2.0 * np.maximum(wlo, 1e-12)), np.inf)  # (C, G)
+        return base_lb + _min_spread_term(lam, s, self.A, B)
+
+
+def _min_spread_term(lam: FloatArray, s: FloatArray, A: FloatArray, B: FloatArray) -> FloatArray:
+    """Exact ``min over s in [0, s_L]`` of ``h(s) = lam_i s^2 - sum_g min(A_g s, B_g s^2)`` per row.
+
+    ``s`` (C, L + 1) are the interval ends, ``lam`` (C, L) the curvature valid on interval i,
+    ``A`` (G,), ``B`` (C, G) (inf: that group's loss is linear). Between the breakpoints
+    A_g / B_g, h is one quadratic alpha s^2 - beta s; its minimum over (interval x piece) is at
+    the vertex clipped to that range, or at an end (an interval end or a breakpoint). All those
+    candidates are evaluated with the exact h, so the result is the exact minimum.
+    """
+    C, L = lam.shape
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bp = np.where(np.isfinite(B), A[None, :] / B, 0.0)  # (C, G) s where group g turns linear
+    order = np.argsort(bp, axis=1, kind="stable")
+    bps = np.take_along_axis(bp, order, axis=1)
+    Bs = np.take_along_axis(B, order, axis=1)
+    As = A[order]
+    G = bp.shape[1]
+    lo_p = np.concatenate([np.zeros((C, 1)), bps], axis=1)  # piece p: [lo_p, hi_p], p = 0..G
+    hi_p = np.concatenate([bps, np.full((C, 1), np.inf)], axis=1)
+    # in piece p the groups 0..p-1 (sorted) are linear, the others quadratic
+    lin = np.arange(G)[None, :] < np.arange(G + 1)[:, None]  # (G + 1, G)
+    beta = (np.where(lin[None], As[:, None, :], 0.0)).sum(axis=-1)  # (C, G + 1)
+    quad = (np.where(lin[None], 0.0, np.where(np.isfinite(Bs), Bs, 0.0)[:, None, :])).sum(axis=-1)
+    alpha = lam[:, :, None] - quad[:, None, :]  # (C, L, G + 1)
+    s0, s1 = s[:, :-1, None], s[:, 1:, None]
+    lo = np.maximum(s0, lo_p[:, None, :])
+    hi = np.minimum(s1, hi_p[:, None, :])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vert = np.where(alpha > 0, beta[:, None, :] / (2.0 * alpha), s0)
+    cand_v = np.where(lo <= hi, np.clip(vert, lo, np.minimum(hi, s1)), s0)
+    cand_b = np.clip(bps[:, None, :], s0, s1)
+    cand = np.concatenate([s0, s1, cand_v, cand_b], axis=-1)  # (C, L, ncand), all inside the interval
+
+    fin = np.isfinite(B)[:, None, None, :]
+    Bf = np.where(np.isfinite(B), B, 0.0)[:, None, None, :]
+
+    def h(x: FloatArray) -> FloatArray:
+        quad_loss = np.where(fin, Bf * (x * x)[..., None], np.inf)
+        loss = np.minimum(A[None, None, None, :] * x[..., None], quad_loss).sum(axis=-1)
+        return lam[:, :, None] * x * x - loss
+
+    return h(cand).min(axis=(1, 2))
+
+
+def spread_bound_at(p2: FloatArray, k: int, always_active: tuple[int, ...], mu: FloatArray) -> FloatArray:
+    """Phi(mu) of :class:`_SpreadBound` at the points ``mu`` (P, 2): for every active set whose free
+    (not always-active) nodes have mean mu, its tiers-triangles cost (metres) is >= Phi(mu)."""
+    aa = tuple(sorted(always_active))
+    return _SpreadBound(np.asarray(p2, dtype=float)[:, :2], k, aa)(np.atleast_2d(np.asarray(mu, dtype=float)), 0.0)
+
+
+def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], rounds: int = 16,
+                       rel_tol: float = 2e-4, max_cells: int = 8192) -> float:
+    """Proven lower bound (metres) on the tiers-triangles optimum from the spread of the free actives.
+
+    ``min_mu Phi(mu)`` (see :class:`_SpreadBound`) over the bounding box of the candidate
+    nodes (the mean of the free actives lies in it), by :func:`_minimise_over_cells`; minus a
+    relative margin of :data:`SPREAD_FP_MARGIN` for rounding. Unlike the trimmed-sum bounds it
+    removes from the passive set the active nodes themselves (which lie near the centroids in a
+    good set) instead of the farthest ones, and charges the spread of the active nodes through
+    the curvature of the Weber function; it is tight at large n (swarm layouts: 0.8 % at n = 200).
+    """
+    n = p2.shape[0]
+    aa = tuple(sorted(always_active))
+    if k < 3 or n - k == 0 or k - len(aa) < 1:
+        return 0.0
+    bound = _SpreadBound(p2, k, aa)
+    lo, hi = bound.V.min(axis=0), bound.V.max(axis=0)
+    lb = _minimise_over_cells(bound, lambda c: bound(c, 0.0), lo, hi, rounds, rel_tol, max_cells)
+    return max(lb - SPREAD_FP_MARGIN * abs(lb), 0.0)
