@@ -68,3 +68,76 @@ def test_summary_metrics_on_a_known_run():
     assert s["latency_ms"]["ledger: x"]["p50"] == pytest.approx(25.0)
     assert s["latency_ms"]["allocation_in_process"]["n"] == 4
     assert s["simulated_s"] == pytest.approx(0.8)
+
+
+def _random_run(seed: int, T: int = 37, n: int = 6) -> RunData:
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(-4, 4, (T, n, 3))
+    truth[rng.random((T, n)) < 0.05] = -0.0  # signed zeros and exact values
+    truth[0, 0] = [1e-5, -4e-5, 2.00005]  # values on rounding edges
+    est = np.round(rng.uniform(-4, 4, (T, n, 3)) * 1000) / 1000
+    used = rng.random((T, n)) < 0.5
+    alloc = rng.random((T, n)) < 0.5
+    ref = rng.random((T, n)) < 0.5
+    ch = ChainData("improved", "random", est, np.ones((T, n), bool), used, alloc, [0.001] * T)
+    t = (np.arange(T) + 1) / 5.0
+    return RunData("rand", seed, "none", 3, 5.0, tuple(range(1, n + 1)), np.arange(n) >= 2, t, truth, ref, [ch])
+
+
+def _csv_reference(path, header, rows) -> None:
+    # the row-by-row csv.writer the fast writers replaced: the oracle for byte equality
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        for r in rows:
+            w.writerow(r)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_csv_writers_give_the_bytes_of_csv_writer(tmp_path, seed):
+    from uwbledger.report.summary import (POSITIONS_HEADER, ROLE_NAMES, ROLES_HEADER, write_positions_csv,
+                                          write_roles_csv)
+
+    run = _random_run(seed)
+    ch = run.primary
+    pos_rows, role_rows = [], []
+    for s in range(run.ticks):
+        ts = f"{run.t[s]:.3f}"
+        for i, nid in enumerate(run.node_ids):
+            tr, es = run.truth[s, i], ch.est[s, i]
+            pos_rows.append((s, ts, nid, ROLE_NAMES[int(ch.used[s, i])], f"{tr[0]:.4f}", f"{tr[1]:.4f}",
+                             f"{tr[2]:.4f}", f"{es[0]:.3f}", f"{es[1]:.3f}", f"{es[2]:.3f}"))
+            role_rows.append((s, ts, nid, ROLE_NAMES[int(run.reference_alloc[s, i])], ROLE_NAMES[int(ch.alloc[s, i])]))
+    _csv_reference(tmp_path / "p_ref.csv", POSITIONS_HEADER, pos_rows)
+    _csv_reference(tmp_path / "r_ref.csv", ROLES_HEADER, role_rows)
+    write_positions_csv(tmp_path / "p.csv", run)
+    write_roles_csv(tmp_path / "r.csv", run)
+    assert (tmp_path / "p.csv").read_bytes() == (tmp_path / "p_ref.csv").read_bytes()
+    assert (tmp_path / "r.csv").read_bytes() == (tmp_path / "r_ref.csv").read_bytes()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 40), st.integers(3, 8))
+def test_outside_hull_fraction_equals_per_tick_calls(seed, T, n):
+    # the grouped, batched fraction must equal one points_outside_hull call per tick
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(-3, 3, (T, n, 3))
+    truth[:, 1, 1] = 0.0  # collinear anchors happen (nodes 1, 2 on y = 0)
+    truth[:, 0, :2] = 0.0
+    used = rng.random((T, n)) < 0.5
+    robots = np.arange(n) >= 2
+    frac, per_tick = outside_hull_fraction(truth, used, robots)
+    want = np.zeros(T, int)
+    total = 0
+    for s in range(T):
+        pas = ~used[s] & robots
+        if pas.any():
+            total += int(pas.sum())
+            want[s] = int(points_outside_hull(truth[s, pas, :2], truth[s, used[s], :2]).sum())
+    assert np.array_equal(per_tick, want)
+    if total:
+        assert frac == want.sum() / total
+    else:
+        assert np.isnan(frac)

@@ -20,7 +20,6 @@ with the UWB allocation computed at the same tick.
 
 from __future__ import annotations
 
-import csv
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -83,6 +82,37 @@ def _r(x: float, nd: int = 6) -> float | None:
     return None if x is None or not math.isfinite(x) else round(float(x), nd)
 
 
+def _triangles(k: int) -> np.ndarray:
+    return np.array(list(itertools.combinations(range(k), 3)), dtype=np.int64).reshape(-1, 3)
+
+
+def _outside_batched(pts: np.ndarray, hp: np.ndarray) -> np.ndarray:
+    """Batched core of :func:`points_outside_hull`: pts (B, m, 2), hp (B, k, 2) -> (B, m) outside.
+
+    Batch ``b`` tests the points ``pts[b]`` against the hull of ``hp[b]``; the
+    arithmetic is elementwise, so every batch gives exactly what a call per batch gives.
+    """
+    B, m = pts.shape[:2]
+    k = hp.shape[1]
+    if m == 0:
+        return np.zeros((B, 0), bool)
+    if k < 3:
+        return np.ones((B, m), bool)
+    tri = _triangles(k)
+    a, b, c = hp[:, tri[:, 0]], hp[:, tri[:, 1]], hp[:, tri[:, 2]]  # (B, m_t, 2)
+    v0, v1 = b - a, c - a
+    den = v0[..., 0] * v1[..., 1] - v0[..., 1] * v1[..., 0]  # (B, m_t)
+    good = np.abs(den) > 1e-12
+    w = pts[:, :, None, :] - a[:, None]  # (B, m, m_t, 2)
+    v0, v1, den, good = v0[:, None], v1[:, None], den[:, None], good[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (w[..., 0] * v1[..., 1] - w[..., 1] * v1[..., 0]) / den
+        v = (v0[..., 0] * w[..., 1] - v0[..., 1] * w[..., 0]) / den
+        eps = 1e-9
+        inside = good & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
+    return ~inside.any(axis=-1)
+
+
 def points_outside_hull(points: np.ndarray, hull_pts: np.ndarray) -> np.ndarray:
     """Which of ``points`` (m, 2) lie outside the convex hull of ``hull_pts`` (k, 2).
 
@@ -95,37 +125,41 @@ def points_outside_hull(points: np.ndarray, hull_pts: np.ndarray) -> np.ndarray:
     hp = np.asarray(hull_pts, float)
     if len(pts) == 0:
         return np.zeros(0, bool)
-    if len(hp) < 3:
-        return np.ones(len(pts), bool)
-    tri = np.array(list(itertools.combinations(range(len(hp)), 3)))
-    a, b, c = hp[tri[:, 0]], hp[tri[:, 1]], hp[tri[:, 2]]  # (m_t, 2)
-    v0, v1 = b - a, c - a
-    den = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]  # (m_t,)
-    good = np.abs(den) > 1e-12
-    w = pts[:, None, :] - a[None]  # (m, m_t, 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = (w[..., 0] * v1[:, 1] - w[..., 1] * v1[:, 0]) / den
-        v = (v0[:, 0] * w[..., 1] - v0[:, 1] * w[..., 0]) / den
-        eps = 1e-9
-        inside = good & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
-    return ~inside.any(axis=1)
+    return _outside_batched(pts[None], hp[None])[0]
+
+
+#: ticks per batch of :func:`outside_hull_fraction` (bounds the (B, m, triangles, 2) temporaries)
+_HULL_BATCH = 512
 
 
 def outside_hull_fraction(truth: np.ndarray, used: np.ndarray, robot_mask: np.ndarray) -> tuple[float, np.ndarray]:
     """Fraction of passive node-ticks whose true position is outside the hull of the active nodes' true positions.
 
     Returns the fraction and the per-tick (T,) count of passive nodes outside.
+    Ticks with the same role pattern are tested together (a handful of patterns
+    over a run), one vectorised call per pattern and batch of ticks.
     """
     T = len(truth)
     per_tick = np.zeros(T, int)
-    total = 0
-    for s in range(T):
-        act = used[s]
+    if T == 0:
+        return float("nan"), per_tick
+    used = np.asarray(used, bool)
+    pas_all = ~used & np.asarray(robot_mask, bool)[None, :]
+    npas = pas_all.sum(axis=1)
+    total = int(npas.sum())
+    patterns, which = np.unique(used, axis=0, return_inverse=True)
+    which = np.asarray(which).reshape(-1)
+    xy = np.asarray(truth, float)[:, :, :2]
+    for g, act in enumerate(patterns):
         pas = ~act & robot_mask
         if not pas.any():
             continue
-        total += int(pas.sum())
-        per_tick[s] = int(points_outside_hull(truth[s, pas, :2], truth[s, act, :2]).sum())
+        ticks = np.flatnonzero(which == g)
+        ai, pi = np.flatnonzero(act), np.flatnonzero(pas)
+        for lo in range(0, len(ticks), _HULL_BATCH):
+            tk = ticks[lo:lo + _HULL_BATCH]
+            out = _outside_batched(xy[tk][:, pi], xy[tk][:, ai])
+            per_tick[tk] = out.sum(axis=1)
     return (float(per_tick.sum()) / total if total else float("nan")), per_tick
 
 
@@ -214,8 +248,25 @@ def build_summary(run: RunData) -> dict[str, Any]:
     }
 
 
-def _fmt(v: float) -> str:
-    return f"{v:.4f}"
+def _write_rows(path: Path, header: Sequence[str], template: str, columns: Sequence[list]) -> None:
+    """Write a CSV file of plain fields (numbers, role words: nothing to quote) in one go.
+
+    Every row is ``template % row``; Python's %-formatting of floats is the same
+    correctly rounded conversion as ``format``/f-strings, so the bytes equal what
+    ``csv.writer`` wrote row by row before (tested), at a fraction of the cost.
+    """
+    lines = [",".join(header)]
+    lines.extend(map(template.__mod__, zip(*columns)))
+    with open(path, "w", newline="") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+def _tick_columns(run: RunData) -> tuple[list[int], list[str], list[int]]:
+    """tick, t (3 decimals) and node id of every (tick, node) row, tick-major."""
+    n = len(run.node_ids)
+    ticks = np.repeat(np.arange(run.ticks), n).tolist()
+    ts = [f"{v:.3f}" for v in np.asarray(run.t, float).tolist()]
+    return ticks, [ts[s] for s in ticks], list(run.node_ids) * run.ticks
 
 
 def write_positions_csv(path: Path, run: RunData) -> None:
@@ -224,24 +275,20 @@ def write_positions_csv(path: Path, run: RunData) -> None:
     True positions with 0.1 mm resolution; estimates exactly as published on the ledger (whole mm).
     """
     ch = run.primary
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(POSITIONS_HEADER)
-        for s in range(run.ticks):
-            ts = f"{run.t[s]:.3f}"
-            for i, nid in enumerate(run.node_ids):
-                tr, es = run.truth[s, i], ch.est[s, i]
-                w.writerow((s, ts, nid, ROLE_NAMES[int(ch.used[s, i])], _fmt(tr[0]), _fmt(tr[1]), _fmt(tr[2]),
-                            f"{es[0]:.3f}", f"{es[1]:.3f}", f"{es[2]:.3f}"))
+    n = len(run.node_ids)
+    tick, ts, node = _tick_columns(run)
+    role = [ROLE_NAMES[u] for u in np.asarray(ch.used, bool).reshape(-1).tolist()]
+    tr = np.asarray(run.truth, float).reshape(-1, 3)
+    es = np.asarray(ch.est, float).reshape(-1, 3)
+    assert len(tr) == len(es) == run.ticks * n
+    cols = [tick, ts, node, role] + [tr[:, c].tolist() for c in range(3)] + [es[:, c].tolist() for c in range(3)]
+    _write_rows(path, POSITIONS_HEADER, "%d,%s,%d,%s,%.4f,%.4f,%.4f,%.3f,%.3f,%.3f", cols)
 
 
 def write_roles_csv(path: Path, run: RunData) -> None:
     """``roles.csv``: allocation computed at each tick, reference vs primary UWB chain."""
     ch = run.primary
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(ROLES_HEADER)
-        for s in range(run.ticks):
-            ts = f"{run.t[s]:.3f}"
-            for i, nid in enumerate(run.node_ids):
-                w.writerow((s, ts, nid, ROLE_NAMES[int(run.reference_alloc[s, i])], ROLE_NAMES[int(ch.alloc[s, i])]))
+    tick, ts, node = _tick_columns(run)
+    ref = [ROLE_NAMES[u] for u in np.asarray(run.reference_alloc, bool).reshape(-1).tolist()]
+    uwb = [ROLE_NAMES[u] for u in np.asarray(ch.alloc, bool).reshape(-1).tolist()]
+    _write_rows(path, ROLES_HEADER, "%d,%s,%d,%s,%s", [tick, ts, node, ref, uwb])

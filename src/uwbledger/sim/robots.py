@@ -133,49 +133,79 @@ def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limi
     V = np.zeros((steps, n))
     W = np.zeros((steps, n))
     IDX = np.empty(steps, dtype=np.int64)
-    R = np.empty((steps, n), dtype=bool)
+    R = np.ones((steps, n), dtype=bool)
     # Scalar Python per robot: for a handful of robots this is several times
-    # faster than numpy's per-call overhead on length-n arrays.
+    # faster than numpy's per-call overhead on length-n arrays. The history goes
+    # into flat Python lists (one entry per step and mover) and becomes arrays
+    # once at the end: item assignment into numpy arrays costs more than the
+    # kinematics itself.
     idx = 0
     tol = lim.waypoint_tolerance_m
     vmax, wmax, kh, kd = lim.max_speed_mps, lim.max_turn_rate_rps, lim.heading_gain, lim.distance_gain
     movers = [i for i in range(n) if robots[i]]
+    m = len(movers)
     px = [float(v) for v in p[:, 0]]
     py = [float(v) for v in p[:, 1]]
     ths = [float(v) for v in th]
-    wp_list = [[(float(wps[w, i, 0]), float(wps[w, i, 1])) for i in range(n)] for w in range(n_wp)]
+    # per round: the movers' targets, in mover order
+    wp_x = [[float(wps[w, i, 0]) for i in movers] for w in range(n_wp)]
+    wp_y = [[float(wps[w, i, 1]) for i in movers] for w in range(n_wp)]
     two_pi = 2.0 * math.pi
-    R[:] = True
+    hx: list[float] = []
+    hy: list[float] = []
+    hh: list[float] = []
+    hv = [0.0] * (steps * m)
+    hw = [0.0] * (steps * m)
+    hr = [True] * (steps * m)
+    hidx = [0] * steps
+    hypot, atan2, cos, sin, pi = math.hypot, math.atan2, math.cos, math.sin, math.pi
+    # state of the movers only, in mover order
+    mx = [px[i] for i in movers]
+    my = [py[i] for i in movers]
+    mh = [ths[i] for i in movers]
+    rng_m = range(m)
+    half_dt = 0.5 * dt
+    slot = 0
     for s in range(steps):
-        tgt = wp_list[idx % n_wp]
+        tx, ty = wp_x[idx % n_wp], wp_y[idx % n_wp]
         all_reached = True
-        for i in movers:
-            if math.hypot(tgt[i][0] - px[i], tgt[i][1] - py[i]) > tol:
+        for q in rng_m:
+            if hypot(tx[q] - mx[q], ty[q] - my[q]) > tol:
                 all_reached = False
                 break
         if all_reached:
             idx += 1  # lock-step: everyone arrived, publish the next set of waypoints
-            tgt = wp_list[idx % n_wp]
-        IDX[s] = idx % n_wp
-        for i in movers:
-            x, y, h = px[i], py[i], ths[i]
-            P[s, i, 0] = x
-            P[s, i, 1] = y
-            TH[s, i] = h
-            dx, dy = tgt[i][0] - x, tgt[i][1] - y
-            dist = math.hypot(dx, dy)
+            tx, ty = wp_x[idx % n_wp], wp_y[idx % n_wp]
+        hidx[s] = idx % n_wp
+        hx.extend(mx)
+        hy.extend(my)
+        hh.extend(mh)
+        for q in rng_m:
+            x, y, h = mx[q], my[q], mh[q]
+            dx, dy = tx[q] - x, ty[q] - y
+            dist = hypot(dx, dy)
             if dist <= tol:
+                slot += 1
                 continue  # arrived: wait here for the others
-            R[s, i] = False
-            err = (math.atan2(dy, dx) - h + math.pi) % two_pi - math.pi
+            hr[slot] = False
+            err = (atan2(dy, dx) - h + pi) % two_pi - pi
             w = min(wmax, max(-wmax, kh * err))
-            v = min(vmax, kd * dist) * max(0.0, math.cos(err))
-            V[s, i] = v
-            W[s, i] = w
-            mid = h + 0.5 * w * dt
-            px[i] = x + v * dt * math.cos(mid)
-            py[i] = y + v * dt * math.sin(mid)
-            ths[i] = (h + w * dt + math.pi) % two_pi - math.pi
+            v = min(vmax, kd * dist) * max(0.0, cos(err))
+            hv[slot] = v
+            hw[slot] = w
+            slot += 1
+            mid = h + half_dt * w
+            mx[q] = x + v * dt * cos(mid)
+            my[q] = y + v * dt * sin(mid)
+            mh[q] = (h + w * dt + pi) % two_pi - pi
+    IDX[:] = hidx
+    if m:
+        P[:, movers, 0] = np.array(hx).reshape(steps, m)
+        P[:, movers, 1] = np.array(hy).reshape(steps, m)
+        TH[:, movers] = np.array(hh).reshape(steps, m)
+        V[:, movers] = np.array(hv).reshape(steps, m)
+        W[:, movers] = np.array(hw).reshape(steps, m)
+        R[:, movers] = np.array(hr, dtype=bool).reshape(steps, m)
     for i in range(n):
         if not robots[i]:
             P[:, i] = p[i]
