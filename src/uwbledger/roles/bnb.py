@@ -341,7 +341,7 @@ def branch_and_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], cos
 def _minimise_over_cells(cell_lb: Callable[[FloatArray, float], FloatArray],
                          point_value: Callable[[FloatArray], FloatArray],
                          lo: FloatArray, hi: FloatArray, rounds: int, rel_tol: float, max_cells: int,
-                         n_probe: int = 4) -> float:
+                         n_probe: int = 4, floor: float = 0.0) -> float:
     """Proven lower bound on ``min_{mu in box} Phi(mu)`` by deterministic cell refinement.
 
     ``cell_lb(centres, half)`` (centres (C, 2), square cells of half-side ``half``) must return,
@@ -351,7 +351,8 @@ def _minimise_over_cells(cell_lb: Callable[[FloatArray, float], FloatArray],
     smallest bound; cells whose bound exceeds the smallest Phi value found cannot hold the
     minimiser and are dropped, the others split in four. The minimiser always lies in a kept
     cell, so every round's smallest cell bound is a proven bound; the largest of them is
-    returned. Deterministic (fixed grid and number of rounds; no randomness, no clock).
+    returned. It stops early once Phi <= ``floor`` somewhere (the caller clips its bound at
+    ``floor``: costs are >= 0, so a bound below 0 says nothing). Deterministic (fixed grid and number of rounds; no randomness, no clock).
     """
     side = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-9))
     g = 8
@@ -365,7 +366,7 @@ def _minimise_over_cells(cell_lb: Callable[[FloatArray, float], FloatArray],
         lb = max(lb, float(clb.min()))
         probe = centres[np.argsort(clb, kind="stable")[:n_probe]]
         ub = min(ub, float(point_value(probe).min()))
-        if ub - lb <= rel_tol * abs(ub):
+        if ub - lb <= rel_tol * abs(ub) or ub <= floor:
             break
         keep = centres[clb <= ub]
         if 4 * len(keep) > max_cells:
