@@ -7,13 +7,17 @@ allocation and waits for its commit. Figures (milliseconds):
 
 - ``record_tick``: first submit -> last commit of the tick's record transactions
   (embedded: committed and visible, not yet fsynced -- see ``--durable-records``);
-- ``record_tx``: each record transaction's own submit -> commit;
+- ``record_tx``: each record transaction's own submit -> commit (embedded: the
+  tick is recorded through ``LedgerClient.record_tick``, i.e. one
+  ``submit_batch``, so a transaction's submit is the batch's);
 - ``allocate_roles``: submit -> durable commit of the role allocation (its
   fsync also makes the tick's records durable);
 - ``tick_acknowledged``: first record submit -> allocation durably committed;
 - ``record_tx_alone``: one record transaction submitted and waited for on its own
   (one block, one fsync per transaction);
-- ``throughput``: committed transactions per second of busy time (n = tx count).
+- ``throughput``: committed transactions per second of busy time (n = tx count);
+  embedded: also ``signatures_per_tick`` / ``verifies_per_tick``, the ECDSA
+  operations counted in :mod:`uwbledger.ledger.identity` during the ticks.
 
 ``record_tick`` and ``allocate_roles`` also carry ``cpu_p50_ms`` / ``cpu_mean_ms``:
 CPU time of this process per call (robust to other load on a shared machine,
@@ -131,18 +135,37 @@ def _positions(scenario: Any, tick: int) -> dict[int, tuple[float, float, float,
 
 def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150, hz: float = 5.0,
                   first_tick: int = 0, durable_records: bool = False,
-                  progress: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
+                  progress: Callable[[int], None] | None = None,
+                  through_client: bool | None = None) -> list[dict[str, Any]]:
     """Run the tick loop on an open session (any backend) and return the latency rows.
 
     ``durable_records``: wait for the records' fsync before allocating (two
     fsyncs per tick) instead of the pipeline's flow (records committed and
     visible, the allocation's durable commit acknowledges both: one fsync).
     Backends other than the embedded one always wait for their own commit status.
+
+    ``through_client`` (default: on for the embedded backend): record each tick
+    with :meth:`LedgerClient.record_tick`, exactly as the pipeline does (on the
+    embedded ledger: one ``submit_batch``, batch-endorsed); off: one
+    ``submit_async`` per record transaction, then wait for each (kept for the
+    Fabric room's rows, which measure their batch path separately).
     """
-    visible = getattr(session, "backend", "") == "embedded" and not durable_records
+    from uwbledger.ledger.identity import COUNTS
+
+    embedded = getattr(session, "backend", "") == "embedded"
+    visible = embedded and not durable_records
+    if through_client is None:
+        through_client = embedded
     client = LedgerClient(session, scenario)
-    owners: dict[str, dict[int, tuple]] = {}
     per_tx: list[float] = []
+    if through_client:
+        # Time each transaction's own submit -> commit inside record_tick (instrumentation only:
+        # the calls and their order are exactly the pipeline's).
+        client.session = _TimedSession(session, per_tx)
+        if getattr(session, "submit_batch", None) is None:
+            for org in list(client._path):
+                client._path[org] = _TimedContract(client._path[org], per_tx)  # type: ignore[assignment]
+    owners: dict[str, dict[int, tuple]] = {}
     tick_s: list[float] = []
     alloc_s: list[float] = []
     tick_cpu: list[float] = []
@@ -151,6 +174,8 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
     busy = 0.0
     cpu = 0.0
     n_tx = 0
+    n_rec = 0
+    crypto0 = COUNTS.snapshot()
     for i in paced(ticks, hz):
         tick = first_tick + i
         pos = _positions(scenario, tick)
@@ -160,15 +185,19 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         t_s = tick / (hz or 5.0)
         c0 = time.process_time()
         t0 = time.perf_counter()
-        subs = []
-        for org in sorted(owners):
-            body = encode_positions(tick, t_s, "uwb", owners[org])
-            subs.append((time.perf_counter(), client._path[org].submit_async("RecordPositions", body)))
-        for ts, sub in subs:
-            st = sub.get_status(durable=False) if visible else sub.get_status()
-            if not st.successful:
-                raise RuntimeError(f"bench: record tx invalidated ({st.code}) at tick {tick}")
-            per_tx.append(time.perf_counter() - ts)
+        if through_client:
+            n_rec = len(client.record_tick(tick, t_s, {"uwb": pos}, durable=not visible))
+        else:
+            subs = []
+            for org in sorted(owners):
+                body = encode_positions(tick, t_s, "uwb", owners[org])
+                subs.append((time.perf_counter(), client._path[org].submit_async("RecordPositions", body)))
+            for ts, sub in subs:
+                st = sub.get_status(durable=False) if visible else sub.get_status()
+                if not st.successful:
+                    raise RuntimeError(f"bench: record tx invalidated ({st.code}) at tick {tick}")
+                per_tx.append(time.perf_counter() - ts)
+            n_rec = len(subs)
         t1 = time.perf_counter()
         c1 = time.process_time()
         tick_s.append(t1 - t0)
@@ -181,9 +210,10 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         whole.append(t2 - t0)
         cpu += c2 - c0
         busy += t2 - t0
-        n_tx += len(subs) + 1
+        n_tx += n_rec + 1
         if progress:
             progress(i)
+    signs, verifies = (b - a for a, b in zip(crypto0, COUNTS.snapshot()))
     alone: list[float] = []
     org = sorted(owners)[0]
     for j in range(min(ticks, 100)):
@@ -192,7 +222,6 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         t = time.perf_counter()
         client._path[org].submit_async("RecordPositions", body).get_status()
         alone.append(time.perf_counter() - t)
-    n_rec = len(subs)
     note = "committed, visible; fsynced with the allocation" if visible else "durably committed"
     # CPU time of this process (all threads) per call: on a loaded machine the wall-clock
     # latency also holds the time the process waited for a core; this does not.
@@ -203,7 +232,10 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
     return [
         _row(backend, "record_tick", tick_s, txs_per_tick=n_rec, positions_per_tick=len(pos), commit=note,
              **cpu_of(tick_cpu)),
-        _row(backend, "record_tx", per_tx, commit=note),
+        _row(backend, "record_tx", per_tx, commit=note,
+             **({"submitted": "LedgerClient.record_tick" + (" (session.submit_batch: one batch)"
+                                                            if getattr(session, "submit_batch", None) else "")}
+                if through_client else {"submitted": "one submit_async per transaction"})),
         _row(backend, "allocate_roles", alloc_s, commit="durably committed (fsync covers the tick)",
              **cpu_of(alloc_cpu)),
         _row(backend, "tick_acknowledged", whole, commit="records + allocation durably committed"),
@@ -211,8 +243,61 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         {"backend": backend, "op": "throughput", "tx_per_s": round(n_tx / busy, 1), "n": n_tx,
          "busy_s": round(busy, 3), "ticks": ticks, "hz": hz,
          # CPU time of this process per tick (all threads): robust to other load on the machine
-         "cpu_ms_per_tick": round(cpu / ticks * 1e3, 3), "cpu_ms_per_tx": round(cpu / n_tx * 1e3, 3)},
+         "cpu_ms_per_tick": round(cpu / ticks * 1e3, 3), "cpu_ms_per_tx": round(cpu / n_tx * 1e3, 3),
+         # ECDSA operations this process made through uwbledger.ledger.identity during the ticks
+         # (counted, not derived): the embedded ledger's client, peer and verify work; on Fabric
+         # the peers sign in their own processes and the client signs elsewhere, so not counted
+         **({"signatures_per_tick": round(signs / ticks, 2), "verifies_per_tick": round(verifies / ticks, 2)}
+            if embedded else {})},
     ]
+
+
+class _TimedSubmitted:
+    """A submitted transaction whose submit -> status time is appended to ``out`` (seconds)."""
+
+    def __init__(self, sub: Any, t0: float, out: list[float]) -> None:
+        self._sub, self._t0, self._out = sub, t0, out
+        self.transaction_id = getattr(sub, "transaction_id", "")
+
+    @property
+    def result(self) -> bytes:
+        return self._sub.result
+
+    def get_status(self, *args: Any, **kwargs: Any) -> Any:
+        st = self._sub.get_status(*args, **kwargs)
+        self._out.append(time.perf_counter() - self._t0)
+        return st
+
+
+class _TimedSession:
+    """Forwards to the session; times what its ``submit_batch`` (if it has one) returns."""
+
+    def __init__(self, session: Any, out: list[float]) -> None:
+        self._session, self._out = session, out
+
+    def __getattr__(self, name: str) -> Any:
+        value = getattr(self._session, name)
+        if name == "submit_batch":
+            def submit_batch(calls: Any) -> list[Any]:
+                t0 = time.perf_counter()
+                return [_TimedSubmitted(s, t0, self._out) for s in value(calls)]
+            return submit_batch
+        return value
+
+
+class _TimedContract:
+    """Forwards to a contract; times each ``submit_async``'s transaction to its status."""
+
+    def __init__(self, contract: Any, out: list[float]) -> None:
+        self._contract, self._out = contract, out
+        self.chaincode_name = contract.chaincode_name
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._contract, name)
+
+    def submit_async(self, function: str, *args: Any) -> _TimedSubmitted:
+        t0 = time.perf_counter()
+        return _TimedSubmitted(self._contract.submit_async(function, *args), t0, self._out)
 
 
 def bench_embedded(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, policy: str = "majority",
@@ -269,7 +354,9 @@ def main(args: argparse.Namespace) -> int:
         if r["op"] == "throughput":
             print(f"  {r['backend']:9s} {'throughput':22s} {r['tx_per_s']:9.1f} tx/s over {r['n']} tx "
                   f"({r['busy_s']} s busy); CPU {r.get('cpu_ms_per_tick', float('nan')):.3f} ms/tick, "
-                  f"{r.get('cpu_ms_per_tx', float('nan')):.3f} ms/tx")
+                  f"{r.get('cpu_ms_per_tx', float('nan')):.3f} ms/tx"
+                  + (f"; {r['signatures_per_tick']} ECDSA signs, {r['verifies_per_tick']} verifies per tick"
+                     if "signatures_per_tick" in r else ""))
             continue
         if "p50_ms" not in r:  # count rows (e.g. the Fabric backend's re-endorsements)
             extra = ", ".join(f"{k}={v}" for k, v in r.items() if k not in ("backend", "op"))

@@ -34,6 +34,26 @@ _ECDSA = ec.ECDSA(hashes.SHA256())
 _VALIDITY = _dt.timedelta(days=3650)
 
 
+class CryptoCounts:
+    """How many ECDSA signatures / verifications this process made through this module.
+
+    Read by ``uwbledger bench ledger`` (signatures and verifies per tick); an
+    integer increment per operation, next to a ~40-110 us ECDSA operation.
+    """
+
+    __slots__ = ("signs", "verifies")
+
+    def __init__(self) -> None:
+        self.signs = 0
+        self.verifies = 0
+
+    def snapshot(self) -> tuple[int, int]:
+        return self.signs, self.verifies
+
+
+COUNTS = CryptoCounts()
+
+
 class IdentityError(Exception):
     """An identity is unknown, malformed or not issued by a known organisation CA."""
 
@@ -51,6 +71,7 @@ class Identity:
 
     def sign(self, data: bytes) -> bytes:
         """DER ECDSA-SHA256 signature of ``data``."""
+        COUNTS.signs += 1
         return self.key.sign(data, _ECDSA)
 
     @property
@@ -212,6 +233,7 @@ def verify_issued_by(cert_pem: bytes, ca_pem: bytes, at: _dt.datetime | None = N
 
 def verify_signature(cert_pem: bytes, signature: bytes, data: bytes) -> bool:
     """True if ``signature`` is a valid ECDSA-SHA256 signature of ``data`` by the cert's key."""
+    COUNTS.verifies += 1
     try:
         public_key_of(bytes(cert_pem)).verify(bytes(signature), bytes(data), _ECDSA)
         return True
