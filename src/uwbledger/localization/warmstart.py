@@ -24,6 +24,8 @@ from functools import lru_cache
 import numpy as np
 
 ROBUST = ("linear", "soft_l1", "huber", "cauchy")
+_EYE2 = np.eye(2)[None]
+_EYE2.flags.writeable = False
 
 
 def irls_weights(res: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
@@ -64,36 +66,35 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     A = np.asarray(anchors, float)
     pr = np.asarray(pairs, int)
     D = np.asarray(diffs, float)
-    L = D.shape[0]
+    L, P = D.shape
+    z = np.asarray(z, float)
     mask = np.isfinite(D)
     Dm = np.where(mask, D, 0.0)
-    ai, aj = A[pr[:, 0]], A[pr[:, 1]]  # (P, 3)
-    dzi2 = (z[:, None] - ai[None, :, 2]) ** 2  # (L, P)
-    dzj2 = (z[:, None] - aj[None, :, 2]) ** 2
+    # both ends of every pair in one array (columns 0..P-1: the i ends, P..2P-1: the j ends), so
+    # one set of numpy calls gives both distances: fewer, larger calls (the cost is per call here)
+    ends = A[np.concatenate([pr[:, 0], pr[:, 1]])]  # (2P, 3)
+    e2 = ends[None, :, :2]
+    dz2 = (z[:, None] - ends[None, :, 2]) ** 2  # (L, 2P)
     x = np.array(x0, float).reshape(L, 2)
     lam = np.full(L, 1e-3)
 
     def resid(xx: np.ndarray):
-        vi = xx[:, None, :] - ai[None, :, :2]
-        vj = xx[:, None, :] - aj[None, :, :2]
-        ri = np.sqrt((vi * vi).sum(-1) + dzi2)
-        rj = np.sqrt((vj * vj).sum(-1) + dzj2)
-        r = np.where(mask, rj - ri - Dm, 0.0)
-        J = vj / np.maximum(rj, 1e-9)[..., None] - vi / np.maximum(ri, 1e-9)[..., None]
-        return r, J
-
-    def wcost(r: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return (w * r * r).sum(-1)
+        v = xx[:, None, :] - e2  # (L, 2P, 2)
+        d = np.sqrt((v * v).sum(-1) + dz2)
+        u = v / np.maximum(d, 1e-9)[..., None]
+        r = np.where(mask, d[:, P:] - d[:, :P] - Dm, 0.0)
+        return r, u[:, P:] - u[:, :P]  # J = (x - a_j)/r_j - (x - a_i)/r_i, (L, P, 2)
 
     xp = np.array(x0, float).reshape(L, 2)
     wp = 0.0 if prior_sigma_m is None else (sigma_m / prior_sigma_m) ** 2  # prior weight in TDoA units
+    wpe = wp * _EYE2
 
     def normal(r: np.ndarray, J: np.ndarray, w: np.ndarray, xx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         wJ = J * w[..., None]
         H = np.matmul(wJ.transpose(0, 2, 1), J)
         g = (wJ * r[..., None]).sum(axis=1)
         if wp:
-            H = H + wp * np.eye(2)[None]
+            H = H + wpe
             g = g + wp * (xx - xp)
         return H, g
 
@@ -103,24 +104,33 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
 
     r, J = resid(x)
     converged = np.zeros(L, bool)
-    eye = np.eye(2)[None]
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale) * mask
         H, g = normal(r, J, w, x)
-        Hd = H + (lam * (0.5 * (H[:, 0, 0] + H[:, 1, 1]) + 1e-12))[:, None, None] * eye
-        det = Hd[:, 0, 0] * Hd[:, 1, 1] - Hd[:, 0, 1] * Hd[:, 1, 0]
+        # damped step: (H + lam * mean(diag H) * I) dx = -g, solved in closed form per listener
+        h00, h01, h10, h11 = H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1]
+        c = lam * (0.5 * (h00 + h11) + 1e-12)
+        d00 = h00 + c
+        d11 = h11 + c
+        det = d00 * d11 - h01 * h10
         det = np.where(np.abs(det) > 1e-18, det, np.inf)
+        g0, g1 = g[:, 0], g[:, 1]
         dx = np.empty_like(g)
-        dx[:, 0] = -(Hd[:, 1, 1] * g[:, 0] - Hd[:, 0, 1] * g[:, 1]) / det
-        dx[:, 1] = -(Hd[:, 0, 0] * g[:, 1] - Hd[:, 1, 0] * g[:, 0]) / det
+        dx[:, 0] = -(d11 * g0 - h01 * g1) / det
+        dx[:, 1] = -(d00 * g1 - h10 * g0) / det
         xn = x + dx
         rn, Jn = resid(xn)
         better = wcost(rn, w, xn) <= wcost(r, w, x)
-        x = np.where(better[:, None], xn, x)
-        r = np.where(better[:, None], rn, r)
-        J = np.where(better[:, None, None], Jn, J)
-        lam = np.where(better, lam * 0.3, lam * 10.0)
-        converged = np.abs(dx).max(axis=1) < 1e-4
+        if better.all():
+            x, r, J = xn, rn, Jn
+            lam = lam * 0.3
+        else:
+            x = np.where(better[:, None], xn, x)
+            r = np.where(better[:, None], rn, r)
+            J = np.where(better[:, None, None], Jn, J)
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+        ad = np.abs(dx)
+        converged = np.maximum(ad[:, 0], ad[:, 1]) < 1e-4
         if converged.all():
             break
     w = irls_weights(r, loss, f_scale) * mask
@@ -144,15 +154,20 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         ok &= rms <= max_rms_sigma * sigma_m
     cov = sigma_m ** 2 * inv
     cov[~wellcond] = np.inf
-    pos = np.concatenate([x, np.asarray(z, float)[:, None]], axis=1)
+    pos = np.concatenate([x, z[:, None]], axis=1)
     return BatchResult(pos=pos, cov_xy=cov, ok=ok, rms=rms)
 
 
 @lru_cache(maxsize=64)
-def _frame_structure(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-k constants of :func:`active_frame_gn` (built once, read-only): the upper-triangle edge
-    indices (a, b), the parameter column of every (node, coord) (-1 = fixed by the frame) and
-    G = M[a] - M[b] for x and y (positions are linear in the parameters: P[:, c] = M[c] @ th)."""
+def _frame_structure(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-k constants of :func:`active_frame_gn` (built once, read-only).
+
+    The upper-triangle edge indices (a, b); Gx, Gy = M[a] - M[b] for x and y
+    (positions are linear in the parameters: P[:, c] = M[c] @ th, so the edge
+    vectors P_a - P_b are G @ th with G = [Gx; Gy], exactly: every row of G has
+    at most one +1 and one -1); and ``slots``, the flat index in the (k, 2)
+    position array of every parameter (x of node 1, then x, y of nodes 2..k-1).
+    """
     nparam = 1 + 2 * (k - 2)
     a_all, b_all = np.triu_indices(k, 1)
     col = -np.ones((k, 2), int)
@@ -163,7 +178,9 @@ def _frame_structure(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
         for c in range(2):
             if col[a, c] >= 0:
                 M[c, a, col[a, c]] = 1.0
-    out = (a_all, b_all, col, M[0, a_all] - M[0, b_all], M[1, a_all] - M[1, b_all])
+    gx, gy = M[0, a_all] - M[0, b_all], M[1, a_all] - M[1, b_all]
+    slots = np.array([2] + list(range(4, 2 * k)), dtype=np.int64)
+    out = (a_all, b_all, gx, gy, np.concatenate([gx, gy]), slots)
     for arr in out:
         arr.flags.writeable = False
     return out
@@ -181,34 +198,29 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     that standard deviation per coordinate, metres.
     """
     k = R.shape[0]
-    a_all, b_all, col, gx_all, gy_all = _frame_structure(k)
+    a_all, b_all, gx_all, gy_all, g_all, slots = _frame_structure(k)
     rr = R[a_all, b_all]
     m = np.isfinite(rr)
-    a_idx, b_idx, rr = a_all[m], b_all[m], rr[m]
+    if m.all():  # the usual case: every pair ranged this tick
+        a_idx, b_idx, Gx, Gy, G = a_all, b_all, gx_all, gy_all, g_all
+    else:
+        a_idx, b_idx, rr = a_all[m], b_all[m], rr[m]
+        Gx, Gy = gx_all[m], gy_all[m]
+        G = np.concatenate([Gx, Gy])
+    E = len(rr)
     dz2 = (z[a_idx] - z[b_idx]) ** 2
     # parameter vector: x of node 1, then (x, y) of nodes 2..k-1
     nparam = 1 + 2 * (k - 2)
-
-    def unpack(th: np.ndarray) -> np.ndarray:
-        P = np.zeros((k, 2))
-        P[1, 0] = th[0]
-        P[2:] = th[1:].reshape(k - 2, 2)
-        return P
-
-    th = np.concatenate([[prior[1, 0]], prior[2:, :2].reshape(-1)])
+    th = np.asarray(prior, float)[:, :2].reshape(-1)[slots]
 
     # the Jacobian of the range of edge e is u_e . (P_a - P_b)' = u_x Gx + u_y Gy (see _frame_structure)
-    Gx = gx_all[m]
-    Gy = gy_all[m]
-
     def resid(t: np.ndarray):
-        P = unpack(t)
-        v = P[a_idx] - P[b_idx]
-        d = np.sqrt((v * v).sum(-1) + dz2)
-        r = d - rr
+        v = G @ t  # edge vectors P_a - P_b: x components, then y
+        vx, vy = v[:E], v[E:]
+        d = np.sqrt((vx * vx + vy * vy) + dz2)
         dd = np.maximum(d, 1e-9)
-        J = (v[:, 0] / dd)[:, None] * Gx + (v[:, 1] / dd)[:, None] * Gy
-        return r, J
+        J = (vx / dd)[:, None] * Gx + (vy / dd)[:, None] * Gy
+        return d - rr, J
 
     th0 = th.copy()
     wp = 0.0 if prior_sigma_m is None else (sigma_m / prior_sigma_m) ** 2
@@ -220,13 +232,13 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     lam = 1e-3
     converged = False
     wpI = wp * np.eye(nparam)
-    diag = np.arange(nparam)
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale)
         H = (J * w[:, None]).T @ J + wpI
         g = J.T @ (w * r) + wp * (th - th0)
-        Hd = H.copy()  # H + lam * diag(diag(H) + 1e-12), without building the diagonal matrix
-        Hd[diag, diag] += lam * (H[diag, diag] + 1e-12)
+        Hd = H.copy()  # H + lam * diag(diag(H) + 1e-12), on a strided view of the diagonal
+        dg = Hd.reshape(-1)[::nparam + 1]
+        dg += lam * (dg + 1e-12)
         try:
             dth = -np.linalg.solve(Hd, g)
         except np.linalg.LinAlgError:
@@ -243,13 +255,16 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
             break
     w = irls_weights(r, loss, f_scale)
     H = (J * w[:, None]).T @ J + wpI
-    P = unpack(th)
-    pos = np.concatenate([P, z[:, None]], axis=1)
+    flat = np.zeros(2 * k)
+    flat[slots] = th
+    pos = np.empty((k, 3))
+    pos[:, :2] = flat.reshape(k, 2)
+    pos[:, 2] = z
     cov = np.full((k, 2, 2), np.inf)
     cov[0] = 0.0
     ok = np.zeros(k, bool)
     ev = np.linalg.eigvalsh(H) if nparam else np.ones(1)
-    good = converged and ev[0] > 1e-8 * max(ev[-1], 1e-300) and P[1, 0] > 0
+    good = converged and ev[0] > 1e-8 * max(ev[-1], 1e-300) and pos[1, 0] > 0
     rms_all = float(np.sqrt(np.mean(r * r))) if len(r) else float("inf")
     if len(r):
         srt = np.sort(np.abs(r))
@@ -258,14 +273,14 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     else:
         med = float("inf")
     plausible = med <= max_rms_sigma * sigma_m and (loss != "linear" or rms_all <= max_rms_sigma * sigma_m)
-    # every free node needs >= 3 ranges (2 for the axis node) to be determined without flip ambiguity
-    deg = np.bincount(np.concatenate([a_idx, b_idx]), minlength=k)
     if good and plausible:
+        # every free node needs >= 3 ranges (2 for the axis node) to be determined without flip ambiguity
+        deg = np.bincount(np.concatenate([a_idx, b_idx]), minlength=k)
         inv = np.linalg.inv(H) * sigma_m ** 2
         ok[:] = True
         cov[1] = np.diag([inv[0, 0], 0.0])
         for a in range(2, k):
-            c0 = 2 * a - 3  # = col[a, 0]; col[a, 1] = c0 + 1
+            c0 = 2 * a - 3  # parameter column of node a's x; its y is c0 + 1
             cov[a] = inv[c0:c0 + 2, c0:c0 + 2]
             ok[a] = deg[a] >= 3 or k == 3
         ok[1] = deg[1] >= 1

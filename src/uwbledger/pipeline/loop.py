@@ -128,20 +128,36 @@ def group_reduce(keys: np.ndarray, values: np.ndarray, times: np.ndarray, how: s
 
     Returns (unique keys, reduced values). Vectorised (one lexsort).
     """
-    if len(keys) == 0:
+    n = len(keys)
+    if n == 0:
         return keys[:0], values[:0]
     if how == "last":
         order = np.lexsort((times, keys))
         k = keys[order]
-        last = np.r_[k[1:] != k[:-1], True]
+        last = np.empty(n, bool)
+        np.not_equal(k[1:], k[:-1], out=last[:-1])
+        last[-1] = True
         return k[last], values[order][last]
     order = np.lexsort((values, keys))
     k, v = keys[order], values[order]
-    starts = np.r_[0, np.flatnonzero(k[1:] != k[:-1]) + 1]
-    counts = np.diff(np.r_[starts, len(k)])
+    bounds = np.empty(n + 1, dtype=np.int64)  # group starts, then n
+    brk = np.flatnonzero(k[1:] != k[:-1])
+    g = len(brk) + 1
+    bounds[0] = 0
+    bounds[1:g] = brk + 1
+    bounds[g] = n
+    starts = bounds[:g]
+    counts = bounds[1:g + 1] - starts
     lo = starts + (counts - 1) // 2
     hi = starts + counts // 2
     return k[starts], 0.5 * (v[lo] + v[hi])
+
+
+def _lookup(ids: Sequence[int], top: int) -> np.ndarray:
+    """Table of size ``top``: position of every id in ``ids``, -1 elsewhere."""
+    lut = np.full(top, -1, dtype=np.int64)
+    lut[np.asarray(ids, dtype=np.int64)] = np.arange(len(ids))
+    return lut
 
 
 def _positions_of(node_ids: np.ndarray, ids: Sequence[int]) -> np.ndarray:
@@ -149,9 +165,7 @@ def _positions_of(node_ids: np.ndarray, ids: Sequence[int]) -> np.ndarray:
     q = np.asarray(node_ids, dtype=np.int64)
     if len(q) == 0:
         return np.zeros(0, dtype=np.int64)
-    top = max(int(q.max()), max(ids, default=0)) + 1
-    lut = np.full(top, -1, dtype=np.int64)
-    lut[np.asarray(ids, dtype=np.int64)] = np.arange(len(ids))
+    lut = _lookup(ids, max(int(q.max()), max(ids, default=0)) + 1)
     return np.where(q >= 0, lut[np.clip(q, 0, None)], -1)
 
 
@@ -162,11 +176,22 @@ def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: f
     Subtracts ``c_i + c_j`` with per-node offsets if given, else the constant ``bias_m``.
     """
     k = len(ids)
-    a = _positions_of(meas.tof_i, ids)
-    b = _positions_of(meas.tof_j, ids)
+    ti = np.asarray(meas.tof_i, dtype=np.int64)
+    tj = np.asarray(meas.tof_j, dtype=np.int64)
+    if len(ti) and len(ids) and ti.min() >= 0 and tj.min() >= 0:
+        # one look-up table for both ends (the usual case: valid, non-negative ids)
+        lut = _lookup(ids, max(int(ti.max()), int(tj.max()), max(ids)) + 1)
+        a, b = lut[ti], lut[tj]
+    else:
+        a = _positions_of(ti, ids)
+        b = _positions_of(tj, ids)
     keep = (a >= 0) & (b >= 0) & np.isfinite(meas.tof_range)
-    lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
-    key, val = group_reduce(lo * k + hi, meas.tof_range[keep], meas.tof_t[keep], how)
+    if keep.all():
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        key, val = group_reduce(lo * k + hi, meas.tof_range, meas.tof_t, how)
+    else:
+        lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
+        key, val = group_reduce(lo * k + hi, meas.tof_range[keep], meas.tof_t[keep], how)
     R = np.full((k, k), np.nan)
     if node_offsets_m is not None:
         c = np.array([node_offsets_m.get(int(nid), 0.0) for nid in ids])
@@ -280,16 +305,22 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     if passive and len(act) >= 3 and len(meas.tdoa_l):
         k = len(act)
         anchors = est[ai]
-        apos = np.full(max(ids) + 1, -1)
-        apos[np.array(act)] = np.arange(k)
-        lpos = np.full(max(ids) + 1, -1)
-        lpos[np.array(passive)] = np.arange(len(passive))
+        apos = _lookup(act, max(ids) + 1)
+        lpos = _lookup(passive, max(ids) + 1)
         li, i_, j_ = lpos[meas.tdoa_l], apos[meas.tdoa_i], apos[meas.tdoa_j]
         keep = (li >= 0) & (i_ >= 0) & (j_ >= 0) & np.isfinite(meas.tdoa_diff)
-        key, val = group_reduce((li * k + i_) * k + j_ if keep.all() else ((li * k + i_) * k + j_)[keep],
-                                meas.tdoa_diff[keep], meas.tdoa_t[keep], cfg.aggregate)
+        if keep.all():
+            key, val = group_reduce((li * k + i_) * k + j_, meas.tdoa_diff, meas.tdoa_t, cfg.aggregate)
+        else:
+            key, val = group_reduce(((li * k + i_) * k + j_)[keep], meas.tdoa_diff[keep], meas.tdoa_t[keep],
+                                    cfg.aggregate)
         pk = key % (k * k)
-        upairs, pcol = np.unique(pk, return_inverse=True)
+        # the anchor pairs heard, sorted, and every reduced entry's column (= np.unique(pk,
+        # return_inverse=True), by a presence table: pk < k * k)
+        present = np.zeros(k * k, bool)
+        present[pk] = True
+        upairs = np.flatnonzero(present)
+        pcol = (np.cumsum(present) - 1)[pk]
         D = np.full((len(passive), len(upairs)), np.nan)
         D[key // (k * k), pcol] = val
         pairs = np.stack([upairs // k, upairs % k], axis=1)
