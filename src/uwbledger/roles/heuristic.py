@@ -1,45 +1,65 @@
-"""Heuristic solver: deterministic greedy construction + best-improvement swap local search.
+"""Heuristic solver: deterministic start + best-improvement swap local search.
 
 The result is swap-optimal: no single exchange of a (non-fixed) active node
 with a passive node lowers the cost by more than the tie tolerance. Every
-iteration evaluates the *whole* swap neighbourhood (k_free x (n - k) moves) at
-once with incremental cost formulas, so one iteration is a few vectorised
-numpy operations instead of k (n - k) full cost evaluations:
+iteration considers the *whole* swap neighbourhood (k_free x (n - k) moves)
+with incremental cost formulas, so one iteration is a few vectorised numpy
+operations instead of k (n - k) full cost evaluations:
 
 * ``tiers-triangles``: for a swap (a out, b in) the triangles of A - a are
   re-weighted by the passive change (+a, -b); the new triangles {b, i, j} with
-  i, j in A - a need ``sum_p |p - (b + i + j)/3|`` over the passive nodes,
-  computed for all (b, pair) by one matrix product of squared distances.
+  i, j in A - a need the Weber sum ``F(c) = sum_p |p - c|`` over the passive
+  nodes at their centroids c = (b + i + j)/3. Those sums are the expensive
+  part (n C(k, 2) centroids of n terms), so a scan first bounds every swap from
+  below with tangent planes of the convex F on a lazily evaluated grid
+  (:mod:`._screen`), then evaluates exactly (float64) only the incoming nodes
+  whose bound does not already exclude beating the best swap found so far, in
+  increasing order of their bound. The minimum over the neighbourhood is thus
+  found exactly, and a scan that finds no improving swap is a proof of
+  swap-optimality (the bound is rigorous; the float margin is explained at
+  :data:`BOUND_MARGIN_PER_TERM`). Every scan is a full one.
 * ``centroid-squared``: closed form in ``sum_A p`` and ``sum_A |p|^2``.
 * ``tdoa-crlb``: per-listener sums of u u^T and u updated by one anchor.
+  For these two, iterations first scan a restricted candidate list of incoming
+  nodes, and the full neighbourhood is scanned before stopping, so the final
+  set is verified swap-optimal over all moves.
 
-Iterations first scan a restricted candidate list of incoming nodes and the
-full neighbourhood is scanned before stopping, so the final set is verified
-swap-optimal over all moves.
+Determinism: every decision depends on the input only (work counts, never the
+clock); equal costs go to the first swap in (outgoing, incoming) index order.
 """
 
 from __future__ import annotations
 
 from itertools import combinations
 from math import comb
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ._screen import TangentGrid, weber_sums
 from .costs import batch_cost, crlb_from_sums, unit_vectors
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 TIE_RTOL = 1e-9
-#: full neighbourhood scans (tiers-triangles, many candidates) first screen in float32 and
-#: re-evaluate in float64 every swap whose screened cost is below cost + margin. Margin: a
-#: float32 distance from |c|^2 - 2 c.p + |p|^2 (|c|, |p| <= R after centring) is off by at most
-#: sqrt(8 eps32 (2R)^2) ~ 1.4e-3 R; a swap cost has C(k-1, 2) (n - k + 1) such terms, plus the
-#: float32 summation error (< SCREEN_RTOL relative). So no improving swap is screened out.
-SCREEN_RTOL = 1e-4
-SCREEN_TERM_R = 1.5e-3
 TIE_ATOL = 1e-12
+#: pruning margin of the ``tiers-triangles`` bounds, per distance term of a swap cost and per
+#: metre of the layout's diameter D. A swap cost or its bound is a float64 sum of fewer than
+#: C(k, 3) n terms, each computed from direct coordinate differences of centred positions
+#: (|x| <= D) with an absolute error of a few eps D (eps = 2^-53 ~ 1.1e-16), and the grid
+#: values add at most n such errors each: the total error is below ~1e-12 D per term even at
+#: n = 10^4, so this margin (1e-9 D per term, >= 1000 times larger) cannot screen out a swap
+#: that is better than the threshold; it only costs a few extra exact evaluations near ties.
+BOUND_MARGIN_PER_TERM = 1e-9
+#: scans (and greedy steps) with fewer centroid-to-listener distances than this are evaluated
+#: exactly in one batch: there the grid's fixed overhead costs more than it saves
+GRID_MIN_DISTANCES = 20_000
+#: incoming nodes evaluated exactly first in a pruned scan (then all whose bound is below the best)
+PRUNE_FIRST_CHUNK = 2
+#: up to this many nodes the heuristic runs from two starts (beyond: one, for speed)
+TWO_STARTS_MAX_N = 64
 
 
 def tie_tol(c: float) -> float:
@@ -47,12 +67,148 @@ def tie_tol(c: float) -> float:
     return TIE_RTOL * abs(c) + TIE_ATOL
 
 
-def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive: list[int],
-                cand: list[int], cost: str, cache: dict, dtype: type = np.float64) -> FloatArray:
-    """New cost for every swap (a in free_act) -> (b in cand); shape (len(free_act), len(cand)).
+def _hyp(dx: FloatArray, dy: FloatArray) -> FloatArray:
+    """``sqrt(dx^2 + dy^2)`` elementwise (overwrites ``dx``; callers pass temporaries)."""
+    dx *= dx
+    dy = dy * dy
+    dx += dy
+    return np.sqrt(dx, out=dx)
 
-    ``dtype=np.float32`` (tiers-triangles only) computes the new-triangle distances in single
-    precision, for screening: see :data:`SCREEN_RTOL`.
+
+def _dist(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``|a - b|`` along the last axis (length 2), broadcasting; direct differences."""
+    return _hyp(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1])
+
+
+def _pruned_min(lb: FloatArray, exact: Callable[[IntArray], FloatArray], limit: float,
+                margin: float) -> tuple[float, int, int, FloatArray]:
+    """Exact minimum of a (R, N) matrix known only through lower bounds ``lb`` and ``exact(cols)``.
+
+    ``exact(J)`` returns the exact (R, len(J)) columns J. Columns are evaluated in increasing
+    order of their smallest bound until every remaining bound is >= min(best so far, limit)
+    (less ``margin``, see :data:`BOUND_MARGIN_PER_TERM`): so the returned (value, row, col) is
+    the exact minimum whenever it is below ``limit``; otherwise value >= limit is proven (value is
+    then the best evaluated, or inf). Equal values: the smallest (row, col). Also returns every
+    column's smallest bound (a ranking of the columns).
+    """
+    col = lb.min(axis=0)
+    order = np.argsort(col, kind="stable")
+    vals_all: list[FloatArray] = []
+    cols_all: list[IntArray] = []
+    best = np.inf
+    n = lb.shape[1]
+    ranked = col[order] - margin  # sorted
+    pos = 0
+    chunk = n if margin == np.inf else PRUNE_FIRST_CHUNK  # inf margin: all columns at once
+    while pos < n:
+        # every column whose bound is below min(best so far, limit), at most ``chunk`` of them
+        end = min(pos + chunk, int(np.searchsorted(ranked, min(best, limit), side="left")))
+        if end <= pos:
+            break
+        J = order[pos:end]
+        v = exact(J)
+        vals_all.append(v)
+        cols_all.append(J)
+        best = min(best, float(v.min()))
+        pos = end
+        chunk = n
+    if not vals_all:
+        return np.inf, -1, -1, col
+    vals = np.concatenate(vals_all, axis=1)
+    cols = np.concatenate(cols_all)
+    rows, idx = np.nonzero(vals == vals.min())
+    key = rows * (n + 1) + cols[idx]
+    pick = int(np.argmin(key))
+    return float(vals[rows[pick], idx[pick]]), int(rows[pick]), int(cols[idx[pick]]), col
+
+
+def _tri_tables(p2: FloatArray, active: list[int], free_act: list[int], passive: IntArray,
+                cache: dict) -> tuple:
+    """Per-active-set data of the tiers-triangles swap formula (cached by the active set).
+
+    ``dt`` (t, n): distance of every node to every triangle centroid of A; ``mt`` (r, t) /
+    ``mp`` (r, q): 0/1 masks of the triangles / pairs of A that survive removing free node r;
+    ``base`` (r, 1): cost of the surviving triangles over the passive nodes plus the out-going
+    node; ``pairs`` / ``psum``: pairs of A and their coordinate sums; ``total``: the cost of A
+    itself (float64, direct differences).
+    """
+    key = ("tri", tuple(active), tuple(free_act))
+    per_set = cache.get(key)
+    if per_set is not None:
+        return per_set
+    k = len(active)
+    A = np.asarray(active, dtype=np.intp)
+    Fa = np.asarray(free_act, dtype=np.intp)
+    fa_local = np.searchsorted(A, Fa)  # active is sorted
+    mkey = ("masks", k, tuple(fa_local.tolist()))
+    masks = cache.get(mkey)
+    if masks is None:
+        tri_local = np.asarray(list(combinations(range(k), 3)), dtype=np.intp)
+        pairs_local = np.asarray(list(combinations(range(k), 2)), dtype=np.intp)
+        mt = (~(tri_local[None, :, :] == fa_local[:, None, None]).any(-1)).astype(float)  # (r, t)
+        mp = (~(pairs_local[None, :, :] == fa_local[:, None, None]).any(-1)).astype(float)  # (r, q)
+        masks = cache[mkey] = (tri_local, pairs_local, mt, mp)
+    tri_local, pairs_local, mt, mp = masks
+    px, py = cache["xy"]
+    tri = A[tri_local]
+    dt = _hyp(px[tri].sum(axis=1)[:, None] / 3.0 - px, py[tri].sum(axis=1)[:, None] / 3.0 - py)  # (t, n)
+    G = dt[:, passive].sum(axis=1)  # (t,)
+    base = (mt @ G)[:, None] + (mt * dt[:, Fa].T).sum(axis=1)[:, None]
+    pairs = A[pairs_local]
+    psum = p2[pairs].sum(axis=1)
+    per_set = (dt, mt, mp, base, pairs, psum, float(G.sum()))
+    if len(cache) > 64:
+        for stale in [key_ for key_ in cache if key_[0] == "tri"]:
+            del cache[stale]
+    cache[key] = per_set
+    return per_set
+
+
+def _tri_best_swap(p2: FloatArray, active: list[int], free_act: list[int], passive: list[int],
+                   cand: list[int], cur: float, cache: dict, grid: TangentGrid | None, margin: float
+                   ) -> tuple[float, int, int, FloatArray]:
+    """tiers-triangles: the cheapest swap (a in free_act) -> (b in cand, a subset of passive).
+
+    Returns (new cost, index into free_act, index into cand, per-candidate ranking score).
+    Exact (float64) whenever the cost is below ``cur - tie_tol(cur)``; otherwise the value
+    returned is proven to be at least that (no improving swap into ``cand``). ``p2`` centred.
+    """
+    P = np.asarray(passive, dtype=np.intp)
+    B = np.asarray(cand, dtype=np.intp)
+    Fa = np.asarray(free_act, dtype=np.intp)
+    dt, mt, mp, base, pairs, psum, _ = _tri_tables(p2, active, free_act, P, cache)
+    q = pairs.shape[0]
+    pbx, pby = p2[B, 0], p2[B, 1]
+    # new centroids {b} + pair, as contiguous x / y arrays (|cand|, q): much faster than (..., 2)
+    cx = (pbx[:, None] + psum[None, :, 0]) / 3.0
+    cy = (pby[:, None] + psum[None, :, 1]) / 3.0
+    ax, ay = p2[Fa, 0], p2[Fa, 1]
+    # re-weighted old triangles and - |b - c| (b leaves the passive set): (r, |cand|)
+    common = base - mt @ dt[:, B] - mp @ _hyp(cx - pbx[:, None], cy - pby[:, None]).T
+
+    def exact(J: IntArray) -> FloatArray:
+        # + |a - c| (a joins the passive set) and the Weber sums over P, exactly
+        d = _hyp(cx[J][None, :, :] - ax[:, None, None], cy[J][None, :, :] - ay[:, None, None])  # (r, |J|, q)
+        w = weber_sums(p2, np.stack([cx[J].ravel(), cy[J].ravel()], axis=1), P).reshape(len(J), q)
+        return common[:, J] + np.einsum("rjq,rq->rj", d, mp) + mp @ w.T
+
+    if grid is None:
+        return _pruned_min(common, exact, np.inf, np.inf)  # every column, exactly
+    # lower bounds: sum_{q not a} |a - c_bq| >= |sum_q (a - c_bq)| = n_q |a - (b + mean_q s_q)/3|
+    # (triangle inequality), and tangent planes for the Weber sums (see _screen)
+    nq = mp.sum(axis=1)
+    sbar = (mp @ psum) / nq[:, None]  # (r, 2)
+    add_lb = nq[:, None] * _hyp(ax[:, None] - (pbx[None, :] + sbar[:, 0, None]) / 3.0,
+                                ay[:, None] - (pby[None, :] + sbar[:, 1, None]) / 3.0)
+    lbw = grid.lower_bounds(cx.ravel(), cy.ravel(), np.asarray(active, dtype=np.intp)).reshape(cx.shape)
+    return _pruned_min(common + add_lb + mp @ lbw.T, exact, cur - tie_tol(cur), margin)
+
+
+def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive: list[int],
+                cand: list[int], cost: str, cache: dict) -> FloatArray:
+    """centroid-squared / tdoa-crlb: new cost of every swap (a in free_act) -> (b in cand).
+
+    Shape (len(free_act), len(cand)); closed-form incremental updates.
     """
     n = p2.shape[0]
     k = len(active)
@@ -93,70 +249,6 @@ def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive:
         mask[np.arange(len(Fa)), :, Fa] = True
         mask[:, np.arange(len(B)), B] = False
         return np.where(mask, val, 0.0).sum(axis=-1)
-    if cost == "tiers-triangles":
-        if k < 3:
-            return np.zeros((len(Fa), len(B)))
-        key = ("tri", k, tuple(active), tuple(free_act))
-        per_set = cache.get(key)
-        if per_set is None:  # depends on the active set only: shared by full and restricted scans
-            loc = cache.get(("loc", k))
-            if loc is None:
-                loc = cache[("loc", k)] = (np.asarray(list(combinations(range(k), 3)), dtype=np.intp),
-                                           np.asarray(list(combinations(range(k), 2)), dtype=np.intp))
-            tri_local, pairs_local = loc
-            tri = A[tri_local]  # (t, 3)
-            cent = p2[tri].sum(axis=1) / 3.0
-            dt = np.abs((cent[:, 0] + 1j * cent[:, 1])[:, None] - (p2[:, 0] + 1j * p2[:, 1])[None, :])  # (t, n)
-            G = dt[:, P].sum(axis=1)  # (t,)
-            fa_local = np.searchsorted(A, Fa)  # active is sorted
-            mt = (~(tri_local[None, :, :] == fa_local[:, None, None]).any(-1)).astype(float)  # (r, t)
-            mp = (~(pairs_local[None, :, :] == fa_local[:, None, None]).any(-1)).astype(float)  # (r, q)
-            base = (mt @ G)[:, None] + (mt * dt[:, Fa].T).sum(axis=1)[:, None]
-            pairs = A[pairs_local]
-            psum = p2[pairs].sum(axis=1)
-            per_set = cache[key] = (dt, mt, mp, base, pairs, psum)
-            if len(cache) > 64:
-                cache.clear()
-                cache[key] = per_set
-        dt, mt, mp, base, pairs, psum = per_set
-        term1 = base - mt @ dt[:, B]
-        # centroids of {b} + pair for every b in cand, pair in A: (c, q, 2)
-        c2 = (p2[B][:, None, :] + psum[None, :, :]) / 3.0
-        cflat = c2.reshape(-1, 2)
-        q = pairs.shape[0]
-        # distances from every new centroid to the current passive nodes and to the
-        # out-going nodes, |c|^2 - 2 c.p + |p|^2 by one matrix product (coordinates are
-        # centred by the caller); done in cache-sized blocks of rows, ~3x faster than
-        # materialising the whole (c q, n) matrix
-        cols = np.concatenate([P, Fa])
-        npas = len(P)
-        pm = np.ascontiguousarray(-2.0 * p2[cols].T, dtype=dtype)
-        sqp = (p2[cols] ** 2).sum(axis=1).astype(dtype)
-        cc = (cflat * cflat).sum(axis=1).astype(dtype)
-        cflat = cflat.astype(dtype)
-        b_pos = {x: i for i, x in enumerate(passive)}
-        b_col = np.repeat(np.asarray([b_pos.get(int(b), -1) for b in B]), q)  # column of b itself
-        rows = cflat.shape[0]
-        h_flat = np.empty(rows)  # sum over the passive nodes except b itself
-        add_flat = np.empty((rows, len(Fa)))
-        block = max(1, 65536 // max(len(cols), 1))
-        buf = np.empty((min(block, rows), len(cols)), dtype=dtype)
-        for i in range(0, rows, block):
-            j = min(i + block, rows)
-            b = buf[:j - i]
-            np.matmul(cflat[i:j], pm, out=b)
-            b += cc[i:j, None]
-            b += sqp
-            np.maximum(b, 0.0, out=b)
-            np.sqrt(b, out=b)
-            own = b_col[i:j]
-            self_d = np.where(own >= 0, b[np.arange(j - i), np.maximum(own, 0)], 0.0)
-            h_flat[i:j] = b[:, :npas].sum(axis=1) - self_d
-            add_flat[i:j] = b[:, npas:]
-        H = h_flat.reshape(len(B), q)
-        add_a = add_flat.reshape(len(B), q, len(Fa))  # (c, q, r)
-        term2 = mp @ H.T + np.einsum("cqr,rq->rc", add_a, mp)
-        return term1 + term2
     raise ValueError(f"unknown cost {cost!r}")
 
 
@@ -180,56 +272,43 @@ def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int
     return sorted(chosen)
 
 
-#: up to this many nodes the heuristic runs from two starts (beyond: one, for speed)
-TWO_STARTS_MAX_N = 64
-
-
-def _distance_sums(p2: FloatArray, cent: FloatArray, cols: IntArray, dtype: type = np.float64) -> FloatArray:
-    """``sum_{p in cols} |p - c|`` for every row c of ``cent`` (M, 2), by cache-blocked products."""
-    pm = np.ascontiguousarray(-2.0 * p2[cols].T, dtype=dtype)
-    sqp = (p2[cols] ** 2).sum(axis=1).astype(dtype)
-    cc = (cent * cent).sum(axis=1).astype(dtype)
-    cf = cent.astype(dtype)
-    rows = cent.shape[0]
-    out = np.empty(rows)
-    block = max(1, 65536 // max(len(cols), 1))
-    buf = np.empty((min(block, rows), len(cols)), dtype=dtype)
-    for i in range(0, rows, block):
-        j = min(i + block, rows)
-        b = buf[:j - i]
-        np.matmul(cf[i:j], pm, out=b)
-        b += cc[i:j, None]
-        b += sqp
-        np.maximum(b, 0.0, out=b)
-        np.sqrt(b, out=b)
-        out[i:j] = b.sum(axis=1)
-    return out
-
-
-def _initial_greedy(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
+def _initial_greedy(p2: FloatArray, k: int, always_active: tuple[int, ...], grid: TangentGrid | None,
+                    margin: float) -> list[int]:
     """tiers-triangles start: grow A one node at a time, each time adding the node that gives
-    the cheapest set so far (passive = all others). ``p2`` must be centred."""
+    the cheapest set so far (passive = all others); exact argmin, screened like the swap scans
+    (ties: the smallest index). ``p2`` must be centred."""
     n = p2.shape[0]
     chosen = list(always_active)
     if len(chosen) < 2:  # no triangles yet: farthest-point seeds
         chosen = _initial(p2, min(2, k), always_active)
     while len(chosen) < k:
         A = sorted(chosen)
-        rest = np.asarray([i for i in range(n) if i not in set(A)], dtype=np.intp)
+        in_a = set(A)
+        rest = np.asarray([i for i in range(n) if i not in in_a], dtype=np.intp)
         tris = np.asarray(list(combinations(A, 3)), dtype=np.intp).reshape(-1, 3)
         pairs = np.asarray(list(combinations(A, 2)), dtype=np.intp)
-        total = np.zeros(len(rest))
+        prx, pry = p2[rest, 0], p2[rest, 1]
+        fixed = np.zeros(len(rest))
         if len(tris):
-            cent = p2[tris].sum(axis=1) / 3.0
-            dt = np.sqrt(((cent[:, None, :] - p2[rest][None, :, :]) ** 2).sum(-1))  # (t, |rest|)
-            total += dt.sum() - dt.sum(axis=0)  # old triangles, x leaves the passive set
-        psum = p2[pairs].sum(axis=1)  # (q, 2)
-        c2 = (p2[rest][:, None, :] + psum[None, :, :]) / 3.0  # (|rest|, q, 2)
-        # float32 is enough to choose a start (the local search that follows is exact)
-        w = _distance_sums(p2, c2.reshape(-1, 2), rest, np.float32).reshape(len(rest), len(pairs))
-        own = np.sqrt(((2.0 * p2[rest][:, None, :] - psum[None, :, :]) ** 2).sum(-1)) / 3.0  # |x - c|
-        total += (w - own).sum(axis=1)
-        chosen.append(int(rest[int(np.argmin(total))]))
+            tc = p2[tris].sum(axis=1) / 3.0
+            dt = _hyp(tc[:, 0, None] - prx, tc[:, 1, None] - pry)  # (t, |rest|)
+            fixed += dt.sum() - dt.sum(axis=0)  # old triangles, x leaves the passive set
+        psum = p2[pairs].sum(axis=1)
+        cx = (prx[:, None] + psum[None, :, 0]) / 3.0  # centroids {x} + pair: (|rest|, q)
+        cy = (pry[:, None] + psum[None, :, 1]) / 3.0
+        fixed -= _hyp(cx - prx[:, None], cy - pry[:, None]).sum(axis=1)  # x is not its own listener
+        q = len(pairs)
+
+        def exact(J: IntArray) -> FloatArray:
+            w = weber_sums(p2, np.stack([cx[J].ravel(), cy[J].ravel()], axis=1), rest).reshape(len(J), q)
+            return (fixed[J] + w.sum(axis=1))[None, :]
+
+        if grid is None or len(rest) * len(rest) * q < GRID_MIN_DISTANCES:
+            j = _pruned_min(fixed[None, :], exact, np.inf, np.inf)[2]
+        else:
+            lbw = grid.lower_bounds(cx.ravel(), cy.ravel(), np.asarray(A, dtype=np.intp)).reshape(cx.shape)
+            j = _pruned_min((fixed + lbw.sum(axis=1))[None, :], exact, np.inf, margin)[2]
+        chosen.append(int(rest[j]))
     return sorted(chosen)
 
 
@@ -268,6 +347,13 @@ def _exact(p2: FloatArray, active: list[int], cost: str) -> float:
     return float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
 
 
+def _bound_margin(p2: FloatArray, k: int) -> float:
+    """Absolute pruning margin for tiers-triangles bounds (see :data:`BOUND_MARGIN_PER_TERM`)."""
+    n = p2.shape[0]
+    diam = 2.0 * float(np.sqrt((p2 * p2).sum(axis=1).max()))  # p2 centred
+    return BOUND_MARGIN_PER_TERM * (comb(k, 3) + 1) * n * max(diam, 1e-300)
+
+
 def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
                  start: list[int] | None = None, candidates: int | None = None,
                  max_iter: int = 10_000) -> tuple[tuple[int, ...], float, int]:
@@ -277,26 +363,40 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     (its error, ~1e-15 relative, is far below the tie tolerance); the other costs are
     re-evaluated exactly after every swap (the CRLB's incremental form is ill-conditioned
     near degenerate geometries). The returned cost is always a fresh exact evaluation.
+    ``candidates``: size of the restricted candidate list (centroid-squared, tdoa-crlb only).
     """
     n = p2.shape[0]
-    p2 = p2 - p2.mean(axis=0)  # centred: better conditioned squared-distance products
+    p2 = p2 - p2.mean(axis=0)  # centred: better conditioned sums
     aa = set(always_active)
-    greedy = start is None and cost == "tiers-triangles" and n > TWO_STARTS_MAX_N
+    tri = cost == "tiers-triangles"
+    grid = None
+    margin = 0.0
+    if tri and k >= 3 and (n - k + 1) ** 2 * comb(k, 2) >= GRID_MIN_DISTANCES:
+        grid = TangentGrid(p2)
+        margin = _bound_margin(p2, k)
     if start is not None:
         active = sorted(start)
-    elif greedy:
-        active = _initial_greedy(p2, k, always_active)
+    elif tri and n > TWO_STARTS_MAX_N:
+        active = _initial_greedy(p2, k, always_active, grid, margin)
     else:
         active = _initial(p2, k, always_active)
-    cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
-    if k == n or len(aa) == k:
-        return tuple(active), cur, 0
-    cache: dict = {}
+    if k == n or len(aa) == k or (tri and k < 3):  # nothing to swap / every set costs 0
+        return tuple(active), _exact(p2, active, cost), 0
+    cache: dict = {"xy": (np.ascontiguousarray(p2[:, 0]), np.ascontiguousarray(p2[:, 1]))}
+
+    def exact_cost(act: list[int]) -> float:
+        """Fresh float64 cost of ``act`` (for tiers-triangles from the per-set tables it shares)."""
+        if not tri:
+            return _exact(p2, act, cost)
+        in_act = set(act)
+        return _tri_tables(p2, act, [a for a in act if a not in aa],
+                           np.asarray([p for p in range(n) if p not in in_act], dtype=np.intp), cache)[6]
+
+    cur = exact_cost(active)
     n_cand = candidates if candidates is not None else max(2 * k, 16)
-    it = 0
     cand_list: list[int] = []  # promising incoming nodes, ranked by the last full scan
     full = True
-    screen = start is not None or greedy  # a good start: few survivors of the screen
+    it = 0
     while it < max_iter:
         it += 1
         in_a = set(active)
@@ -305,54 +405,25 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
         cand = passive if full else sorted(b for b in cand_list if b not in in_a)
         if not cand:
             cand, full = passive, True
-        # screening pays near a local optimum (few survivors): not on a cold start's first scan
-        if full and screen and cost == "tiers-triangles" and len(cand) > 2 * n_cand:
-            sc32 = _swap_costs(p2, active, free_act, passive, cand, cost, cache, dtype=np.float32)
-            col_best = sc32.min(axis=0)
-            if n_cand < len(passive):
-                order = np.argsort(col_best, kind="stable")[:n_cand]
-                cand_list = [cand[i] for i in order]
-            radius = float(np.sqrt((p2 * p2).sum(axis=1).max()))
-            margin = (SCREEN_TERM_R * radius * comb(len(active) - 1, 2) * (n - len(active) + 1)
-                      + SCREEN_RTOL * abs(cur))
-            keep = [cand[j] for j in np.flatnonzero(col_best < cur + margin)]
-            if not keep:
-                break  # no swap can improve: swap-optimal
-            cand = keep
+        if tri:
+            best, ia, ib, score = _tri_best_swap(p2, active, free_act, passive, cand, cur, cache, grid, margin)
+        else:
             sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
-            flat = int(np.argmin(sc))
-            best = float(sc.flat[flat])
-            if best < cur - tie_tol(cur):
-                ia, ib = divmod(flat, sc.shape[1])
-                out_node = free_act[ia]
-                active = sorted(set(active) - {out_node} | {cand[ib]})
-                cur = best if cost == "tiers-triangles" else _exact(p2, active, cost)
-                if out_node not in cand_list:
-                    cand_list.append(out_node)
-                full = n_cand >= n - k
-                continue
-            break
-        sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
-        flat = int(np.argmin(sc))
-        best = float(sc.flat[flat])
-        if full:
-            screen = True
+            ia, ib = divmod(int(np.argmin(sc)), sc.shape[1])
+            best, score = float(sc[ia, ib]), sc.min(axis=0)
         if full and n_cand < len(passive):
-            # rank incoming nodes by their best swap; the top ones form the restricted list
-            best_b = sc.min(axis=0)
-            order = np.argsort(best_b, kind="stable")[:n_cand]
-            cand_list = [cand[i] for i in order]
+            # rank incoming nodes by their best swap (its lower bound for tiers-triangles);
+            # the top ones form the restricted list of the next scans
+            cand_list = [cand[i] for i in np.argsort(score, kind="stable")[:n_cand]]
         if best < cur - tie_tol(cur):
-            ia, ib = divmod(flat, sc.shape[1])
             out_node = free_act[ia]
-            active = sorted(set(active) - {out_node} | {cand[ib]})
-            cur = best if cost == "tiers-triangles" else _exact(p2, active, cost)
+            active = sorted(in_a - {out_node} | {cand[ib]})
+            cur = best if tri else exact_cost(active)
             if out_node not in cand_list:
                 cand_list.append(out_node)
             full = n_cand >= n - k
             continue
         if full:
-            break
+            break  # proven over the whole neighbourhood: no swap improves
         full = True  # verify over the whole neighbourhood before stopping
-    cur = float(batch_cost(p2, np.asarray([active], dtype=np.intp), cost)[0])
-    return tuple(active), cur, it
+    return tuple(active), exact_cost(active), it
