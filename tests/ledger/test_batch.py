@@ -215,7 +215,7 @@ def test_committer_refuses_tampered_batch_endorsements(copy, name):
             calls = [(led.identity(f"Org{o}/client"), "pathtracking", "RecordPositions",
                       [encode_positions(tick, tick * 0.2, "uwb", {n: (1.0, 1.0, 0.0, 0.5)})], None)
                      for o, n in ((2, 4), (3, 5), (4, 6))]
-            return [parts for parts, _ in led._endorse_batch(calls)]
+            return [got[0] for got in led._endorse_batch(calls)]
 
         first, second = batch(20), batch(21)
         forged = TAMPERS[name](first[0], second[1])
@@ -312,3 +312,43 @@ def test_ledger_refuses_to_open_with_a_peer_key_that_does_not_match(copy):
     shutil.copy(users / "client" / "key.pem", users / "peer0" / "key.pem")
     with pytest.raises(LedgerError, match="Org3/peer0: private key on disk does not match its certificate"):
         EmbeddedLedger(copy)
+
+
+# -- hand-formatted canonical JSON equals canonical_json -------------------------------------
+
+_text = st.text(max_size=30)  # any unicode, quotes, backslashes, control characters
+
+
+@settings(max_examples=200, deadline=None)
+@given(channel=_text, chaincode=_text, function=_text, args=st.lists(_text, max_size=4), tx_id=_text,
+       nonce=_text, ts=st.tuples(st.integers(0, 2**63), st.integers(-5, 10**9)), msp=_text, cert=_text)
+def test_proposal_bytes_equal_canonical_json(channel, chaincode, function, args, tx_id, nonce, ts, msp, cert):
+    prop = {"channel": channel, "chaincode": chaincode, "function": function, "args": args, "tx_id": tx_id,
+            "nonce": nonce, "timestamp": list(ts), "creator": {"msp_id": msp, "cert_pem": cert}}
+    got = B.proposal_bytes(channel, chaincode, function, args, tx_id, nonce, ts,
+                           B.creator_json(msp, cert.encode("utf-8")))
+    assert got == B.canonical_json(prop)
+
+
+_batch_end = st.fixed_dictionaries({
+    "msp_id": _text, "peer": _text, "signature": _text,
+    "batch": st.fixed_dictionaries({"index": st.integers(-3, 10**6), "size": st.integers(-3, 10**6),
+                                    "path": st.lists(_text, max_size=4)})})
+_other_end = st.dictionaries(_text, st.one_of(_text, st.integers(), st.booleans(), st.none()), max_size=5)
+
+
+@settings(max_examples=200, deadline=None)
+@given(ends=st.lists(st.one_of(_batch_end, _other_end), max_size=5), prop=_text, resp=_text,
+       sig=st.binary(max_size=80))
+def test_envelope_bytes_equal_canonical_json(ends, prop, resp, sig):
+    want = B.canonical_json({"type": "tx", "proposal": prop, "signature": B.b64(sig), "response": resp,
+                             "endorsements": ends})
+    assert B.envelope_bytes(prop.encode("utf-8"), sig, resp.encode("utf-8"), ends) == want
+
+
+def test_batch_path_queues_the_canonical_envelope(copy):
+    with EmbeddedLedger(copy) as led:
+        pt = led.gateway("Org2/client").get_network().get_contract("pathtracking")
+        led.submit_batch([(pt, "RecordPositions", [encode_positions(40, 8.0, "uwb", {4: (1.0, 1.0, 0.0, 0.5)})])])
+        (parts, env, produced), = led._queue
+        assert produced and env == parts.envelope() == B.canonical_json(json.loads(env))

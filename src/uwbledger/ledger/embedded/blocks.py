@@ -40,6 +40,7 @@ import datetime as _dt
 import hashlib
 import json
 from dataclasses import dataclass
+from json.encoder import encode_basestring_ascii as _esc  # the C escaper of json.dumps(ensure_ascii=True)
 from typing import Any, Callable, Iterator, Sequence
 
 from uwbledger.ledger.contracts._common import canonical_json
@@ -196,9 +197,65 @@ class TxParts:
         return c["msp_id"], c["cert_pem"].encode()
 
     def envelope(self) -> bytes:
-        return canonical_json({"type": "tx", "proposal": self.proposal_bytes.decode(),
-                               "signature": b64(self.signature), "response": self.response_bytes.decode(),
-                               "endorsements": self.endorsements})
+        """The canonical JSON bytes of the envelope (equal to ``canonical_json`` of its dict)."""
+        return envelope_bytes(self.proposal_bytes, self.signature, self.response_bytes, self.endorsements)
+
+
+# -- canonical JSON of the hot-path objects, formatted directly ---------------------
+#
+# Equal byte for byte to canonical_json (sorted keys, compact separators, ASCII)
+# -- tests/ledger/test_batch.py checks it on random inputs -- but without the
+# generic encoder's per-dict sorting and type dispatch, which costs more than the
+# strings themselves (about 35 us per envelope and per proposal). Strings go
+# through the same C escaper that json.dumps(ensure_ascii=True) uses; anything
+# not of the exact expected shape falls back to canonical_json.
+
+def _int(v: Any) -> bool:
+    return type(v) is int
+
+
+def endorsement_json(msp_id: str, peer: str, signature: str, index: int, size: int, path: Sequence[str]) -> str:
+    """``canonical_json`` (as str) of a batch endorsement ``{"msp_id", "peer", "signature", "batch"}``."""
+    return (f'{{"batch":{{"index":{index},"path":[{",".join(map(_esc, path))}],"size":{size}}},'
+            f'"msp_id":{_esc(msp_id)},"peer":{_esc(peer)},"signature":{_esc(signature)}}}')
+
+
+def _endorsement_json(e: Any) -> str:
+    if type(e) is dict and len(e) == 4 and "batch" in e:
+        b, msp, peer, sig = e["batch"], e.get("msp_id"), e.get("peer"), e.get("signature")
+        if (type(b) is dict and len(b) == 3 and _int(b.get("index")) and _int(b.get("size"))
+                and type(b.get("path")) is list and all(type(x) is str for x in b["path"])
+                and type(msp) is str and type(peer) is str and type(sig) is str):
+            return endorsement_json(msp, peer, sig, b["index"], b["size"], b["path"])
+    return canonical_json(e).decode("ascii")
+
+
+def envelope_bytes(proposal: bytes, signature: bytes, response: bytes, endorsements: Sequence[Any],
+                   endorsements_json: Sequence[str] | None = None) -> bytes:
+    """``canonical_json({"type": "tx", "proposal", "signature", "response", "endorsements"})``.
+
+    ``endorsements_json``: the endorsements already formatted (:func:`endorsement_json`).
+    """
+    ends = endorsements_json if endorsements_json is not None else list(map(_endorsement_json, endorsements))
+    return (f'{{"endorsements":[{",".join(ends)}],'
+            f'"proposal":{_esc(proposal.decode())},"response":{_esc(response.decode())},'
+            f'"signature":"{b64(signature)}","type":"tx"}}').encode("ascii")
+
+
+def creator_json(msp_id: str, cert_pem: bytes) -> str:
+    """The ``creator`` member of a proposal (cacheable per identity)."""
+    return f'{{"cert_pem":{_esc(cert_pem.decode())},"msp_id":{_esc(msp_id)}}}'
+
+
+def proposal_bytes(channel: str, chaincode: str, function: str, args_b64: Sequence[str], tx_id: str,
+                   nonce_b64: str, timestamp: tuple[int, int], creator: str) -> bytes:
+    """``canonical_json`` of a proposal; ``creator`` is :func:`creator_json` of the submitter."""
+    s, ns = timestamp
+    if not (_int(s) and _int(ns)):
+        raise TypeError("proposal timestamp must be two integers")
+    return (f'{{"args":[{",".join(map(_esc, args_b64))}],"chaincode":{_esc(chaincode)},"channel":{_esc(channel)},'
+            f'"creator":{creator},"function":{_esc(function)},"nonce":{_esc(nonce_b64)},'
+            f'"timestamp":[{s},{ns}],"tx_id":{_esc(tx_id)}}}').encode("ascii")
 
 
 def parse_envelope(env: bytes) -> TxParts:

@@ -186,6 +186,7 @@ class EmbeddedLedger:
         #: Identity objects whose private key was proven to match their certificate, by id()
         #: (the object is kept so that its id cannot be reused): see _key_matches
         self._keys_ok: dict[int, Identity] = {}
+        self._creator_json: dict[int, tuple[Identity, str]] = {}  # by id(): (identity, creator JSON)
         for org in self.config.orgs:
             peer = self.identity(org.peer_label)
             if peer.cert_pem != org.peer_cert_pem:
@@ -233,7 +234,12 @@ class EmbeddedLedger:
             "nonce": B.b64(nonce), "timestamp": list(timestamp),
             "creator": {"msp_id": ident.msp_id, "cert_pem": ident.cert_pem.decode()},
         }
-        pb = canonical_json(prop)
+        creator = self._creator_json.get(id(ident))
+        if creator is None or creator[0] is not ident:
+            creator = self._creator_json[id(ident)] = (ident, B.creator_json(ident.msp_id, ident.cert_pem))
+        # == canonical_json(prop), formatted directly (blocks.proposal_bytes)
+        pb = B.proposal_bytes(self.config.channel, chaincode, function, prop["args"], prop["tx_id"], prop["nonce"],
+                              (int(timestamp[0]), int(timestamp[1])), creator[1])
         return pb, ident.sign(pb), prop
 
     def _key_matches(self, ident: Identity) -> bool:
@@ -351,14 +357,15 @@ class EmbeddedLedger:
         return _Simulated(tx_id, pb, sig, prop, response, resp, rwset, result, orgs)
 
     def _endorse_batch(self, calls: Sequence[tuple[Identity, str, str, Sequence[bytes], tuple[int, int] | None]]
-                       ) -> list[tuple[B.TxParts, bytes] | EndorseError]:
+                       ) -> list[tuple[B.TxParts, bytes, bytes] | EndorseError]:
         """Endorse every call: each endorsing peer executes each transaction it endorses, then signs
         ONE Merkle root over the responses it endorsed in this batch (see blocks.py, batch signing).
 
-        Returns per call (tx, result) or the EndorseError that refused it (the others go on).
+        Returns per call (tx, result, envelope bytes) or the EndorseError that refused it (the
+        others go on).
         """
         done: list[_Simulated] = []
-        out: list[tuple[B.TxParts, bytes] | EndorseError] = []
+        out: list[tuple[B.TxParts, bytes, bytes] | EndorseError] = []
         for ident, chaincode, function, args, timestamp in calls:
             try:
                 done.append(self._simulate(ident, chaincode, function, args, timestamp))
@@ -369,22 +376,27 @@ class EmbeddedLedger:
         for j, sim in enumerate(done):
             for org in sim.orgs:
                 by_peer.setdefault(org.msp_id, []).append(j)
-        ends: list[dict[str, dict[str, Any]]] = [{} for _ in done]
+        ends: list[dict[str, tuple[dict[str, Any], str]]] = [{} for _ in done]
         for msp_id, js in by_peer.items():
             root, paths = B.merkle_tree([B.merkle_leaf(done[j].response) for j in js])
             peer = self._peers[msp_id]
-            sig = B.b64(peer.sign(B.batch_message(self.config.channel, len(js), root)))
+            size = len(js)
+            sig = B.b64(peer.sign(B.batch_message(self.config.channel, size, root)))
             for index, (j, path) in enumerate(zip(js, paths)):
-                ends[j][msp_id] = {"msp_id": msp_id, "peer": peer.label, "signature": sig,
-                                   "batch": {"index": index, "size": len(js), "path": [B.b64(h) for h in path]}}
+                path64 = [B.b64(h) for h in path]
+                ends[j][msp_id] = ({"msp_id": msp_id, "peer": peer.label, "signature": sig,
+                                    "batch": {"index": index, "size": size, "path": path64}},
+                                   B.endorsement_json(msp_id, peer.label, sig, index, size, path64))
         it = iter(range(len(done)))
         for k, slot in enumerate(out):
             if slot is None:
                 j = next(it)
                 sim = done[j]
+                mine = [ends[j][o.msp_id] for o in sim.orgs]
                 parts = B.TxParts(sim.tx_id, sim.pb, sim.sig, sim.prop, sim.response, sim.resp,
-                                  [ends[j][o.msp_id] for o in sim.orgs], sim.rwset)
-                out[k] = (parts, sim.result)
+                                  [e for e, _ in mine], sim.rwset)
+                env = B.envelope_bytes(sim.pb, sim.sig, sim.response, (), [js for _, js in mine])
+                out[k] = (parts, sim.result, env)
         return out
 
     def endorse(self, ident: Identity, chaincode: str, function: str, args: Sequence[bytes],
@@ -396,7 +408,7 @@ class EmbeddedLedger:
             got = self._endorse_batch([(ident, chaincode, function, args, timestamp)])[0]
             if isinstance(got, EndorseError):
                 raise got
-            parts, result = got
+            parts, result, _ = got
             if len(self._produced) > 100_000:  # endorsed, never submitted: bound the memory
                 self._produced.clear()
             self._produced[parts.tx_id] = (parts.proposal_bytes, parts.signature, parts.response_bytes,
@@ -434,8 +446,8 @@ class EmbeddedLedger:
                 if isinstance(got, EndorseError):
                     subs.append(EmbeddedFailed(got))
                     continue
-                parts, result = got
-                self._enqueue(parts, parts.envelope(), True)
+                parts, result, env = got
+                self._enqueue(parts, env, True)
                 subs.append(EmbeddedSubmitted(self, parts.tx_id, result))
             return subs
 
