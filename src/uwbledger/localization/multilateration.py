@@ -22,7 +22,6 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import least_squares
 
 from uwbledger.localization.estimate import (
     Estimate,
@@ -146,6 +145,8 @@ def multilaterate(anchors: ArrayLike, ranges: ArrayLike, x0: ArrayLike | None = 
     if loss == "linear":
         x, success, message = levenberg_marquardt(lambda v: (fun(v), jac(v)), x_init, max_iter=max_nfev)
     else:
+        from scipy.optimize import least_squares  # lazy: ~0.5 s of import, needed only here
+
         res = least_squares(fun, x_init, jac=jac, method="trf", loss=loss, f_scale=f_scale,
                             max_nfev=max_nfev, **_TOL)
         x, success, message = res.x, bool(res.success), str(res.message)
@@ -328,6 +329,8 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
             if loss == "linear":
                 v, ok_, message = levenberg_marquardt(lambda q: (fun(q), jac(q)), v0, max_iter=max_nfev)
             else:
+                from scipy.optimize import least_squares  # lazy: ~0.5 s of import, needed only here
+
                 res = least_squares(fun, v0, jac=jac, method="trf", loss=loss, f_scale=f_scale,
                                     max_nfev=max_nfev, **_TOL)
                 v, ok_, message = res.x, bool(res.success), str(res.message)

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import least_squares
-from scipy.spatial import ConvexHull, QhullError
 
 from uwbledger.localization.estimate import (
     Estimate,
@@ -48,6 +46,8 @@ def inside_hull(points_xy: ArrayLike, p_xy: ArrayLike, tol_m: float = 1e-9) -> b
     p = np.asarray(p_xy, dtype=np.float64)[:2]
     if len(pts) < 3 or geometry_rank(pts) < 2:
         return False
+    from scipy.spatial import ConvexHull, QhullError  # lazy: scipy's import is ~0.5 s
+
     try:
         hull = ConvexHull(pts)
     except QhullError:
@@ -241,6 +241,8 @@ def tdoa_locate(anchors: ArrayLike, pairs: ArrayLike, diffs: ArrayLike, x0: Arra
         if loss == "linear":
             xs, success, message = levenberg_marquardt(lambda v: (fun(v), jac(v)), c, max_iter=max_nfev)
         else:
+            from scipy.optimize import least_squares  # lazy: ~0.5 s of import, needed only here
+
             res = least_squares(fun, c, jac=jac, method="trf", loss=loss, f_scale=f_scale,
                                 max_nfev=max_nfev, **_TOL)
             xs, success, message = res.x, bool(res.success), str(res.message)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from concurrent.futures import Executor
 from typing import Callable, Mapping, Sequence
 
@@ -437,20 +438,27 @@ class LedgerLinkProtocol:  # pragma: no cover - documentation of the seam
         raise NotImplementedError
 
 
+@lru_cache(maxsize=32)
+def _reference_setup(node_ids: tuple[int, ...], always_active: tuple[int, ...], k: int) -> tuple[tuple[int, ...], str]:
+    """The reference's fixed inputs, once per scenario: always-active indices and the solver."""
+    index = {nid: a for a, nid in enumerate(node_ids)}
+    always = tuple(index[a] for a in always_active)
+    # (roles engineer) swarm scenarios: C(n, k) is beyond the exhaustive solver there; "auto"
+    # then gives the proven optimum where branch and bound finishes, else the swap-optimal set.
+    from uwbledger.roles.exhaustive import EXHAUSTIVE_MAX_SETS, n_candidate_sets
+    solver = "exhaustive" if n_candidate_sets(len(node_ids), k, len(always)) <= EXHAUSTIVE_MAX_SETS // 100 \
+        else "auto"
+    return always, solver
+
+
 def reference_allocation(scenario: Scenario, truth: np.ndarray) -> tuple[int, ...]:
     """The reference: the authors' algorithm exactly on ground-truth positions (ids of the active nodes).
 
     Always ``cost="tiers-triangles"``, exhaustive, the scenario's k and
     always-active nodes, no hysteresis -- whatever the UWB chains use.
     """
-    ids = scenario.node_ids
-    index = {nid: a for a, nid in enumerate(ids)}
-    always = tuple(index[a] for a in scenario.always_active)
-    # (roles engineer) swarm scenarios: C(n, k) is beyond the exhaustive solver there; "auto"
-    # then gives the proven optimum where branch and bound finishes, else the swap-optimal set.
-    from uwbledger.roles.exhaustive import EXHAUSTIVE_MAX_SETS, n_candidate_sets
-    solver = "exhaustive" if n_candidate_sets(len(ids), scenario.k, len(always)) <= EXHAUSTIVE_MAX_SETS // 100 \
-        else "auto"
+    ids = tuple(scenario.node_ids)
+    always, solver = _reference_setup(ids, tuple(scenario.always_active), int(scenario.k))
     alloc = allocate(np.asarray(truth)[:, :2], scenario.k, cost="tiers-triangles",
                      always_active=always, solver=solver, previous=None, hysteresis=0.0)
     return tuple(sorted(ids[a] for a in alloc.active))

@@ -14,6 +14,7 @@ and stay constant, like a real deployment's miscalibration.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -63,32 +64,42 @@ class MeasurementSimulator:
         self._index = {nid: i for i, nid in enumerate(self.node_ids)}
         self.node_biases = dict(node_biases) if node_biases is not None else draw_node_biases(self.node_ids, rng, params)
         self._bias = np.array([self.node_biases.get(nid, 0.0) for nid in self.node_ids])
-        self._rounds: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._ids = np.array(self.node_ids)
+        #: per active set (validated once): pair index arrays, slot length, passive ids and indices
+        self._rounds: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, float, tuple[int, ...], np.ndarray]] = {}
 
-    def _round(self, active: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def _round(self, active: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, float, tuple[int, ...], np.ndarray]:
         got = self._rounds.get(active)
         if got is None:
+            unknown = [a for a in active if a not in self._index]
+            if unknown:
+                raise ValueError(f"active node(s) {unknown} are not nodes of the trajectory {self.node_ids}")
             pairs = round_pairs(active)
-            got = (np.array([self._index[i] for i, _ in pairs]), np.array([self._index[j] for _, j in pairs]))
+            slot = Schedule(active, self.f_uwb_max_hz).slot_s  # validates the active set
+            passive = tuple(nid for nid in self.node_ids if nid not in active)
+            got = (np.array([self._index[i] for i, _ in pairs]), np.array([self._index[j] for _, j in pairs]),
+                   slot, passive, np.array([self._index[p] for p in passive], dtype=np.int64))
             self._rounds[active] = got
         return got
 
     def measure(self, tick: int, t0: float, t1: float, active_ids: Sequence[int]) -> TickMeasurements:
         """Measurements of the exchanges starting in ``[t0, t1)`` (s) among ``active_ids``."""
         active = tuple(sorted(int(a) for a in active_ids))
-        unknown = [a for a in active if a not in self._index]
-        if unknown:
-            raise ValueError(f"active node(s) {unknown} are not nodes of the trajectory {self.node_ids}")
-        passive = tuple(nid for nid in self.node_ids if nid not in active)
         # the exchanges of Schedule(active).exchanges(t0, t1), vectorised: rounds back to back from t0,
         # exchange n at t0 + n * slot on pair n mod (pairs per round)
-        pair_i, pair_j = self._round(active)
-        slot = Schedule(active, self.f_uwb_max_hz).slot_s
-        n_ex = 0
+        pair_i, pair_j, slot, passive, li = self._round(active)
+        # n_ex = the first n with t0 + n * slot >= t1 (the schedule's own test, exactly): start from
+        # the quotient and correct it by that test
+        q = (t1 - t0) / slot if t1 > t0 else 0.0
+        if q > 10_000_001:
+            raise ValueError("measurement window too long")
+        n_ex = int(math.ceil(q))
+        while n_ex > 0 and not t0 + (n_ex - 1) * slot < t1:
+            n_ex -= 1
         while t0 + n_ex * slot < t1:
             n_ex += 1
-            if n_ex > 10_000_000:
-                raise ValueError("measurement window too long")
+        if n_ex > 10_000_000:
+            raise ValueError("measurement window too long")
         if n_ex == 0:
             raise ValueError(f"window [{t0}, {t1}) s is shorter than one exchange slot")
         nn = np.arange(n_ex)
@@ -101,9 +112,8 @@ class MeasurementSimulator:
         pi, pj = pos[e_idx, ii], pos[e_idx, jj]
         rng = self.rng
         ranges = simulate_tof(pi, pj, rng, self.params, extra_bias_m=self._bias[ii] + self._bias[jj])
-        ids = np.array(self.node_ids)
+        ids = self._ids
         if passive:
-            li = np.array([self._index[p] for p in passive])
             pl = pos[:, li]  # (E, L, 3)
             diffs = simulate_tdoa(pl, pi[:, None, :], pj[:, None, :], rng, self.params)  # (E, L)
             L = len(passive)
