@@ -40,3 +40,26 @@ def test_scaling_rows_rates():
     assert r50["min_rate_allocated_hz"] == r200["min_rate_allocated_hz"]
     assert r200["all_active_hz"] < r50["all_active_hz"] < r8["all_active_hz"]
     assert r200["rate_gain"] > 100
+
+
+def test_scale_row_without_exact_solver_uses_the_proven_bound(monkeypatch):
+    """n = 50: no exact solver runs, so the gap is to the largest proven lower bound, stated in the row."""
+    from uwbledger.roles import bench
+
+    monkeypatch.setattr(bench, "SCALE_NS", (50,))
+    monkeypatch.setattr(bench, "_time", _once)
+    rows = bench.scale_rows(False, 50)
+    assert {r["impl"] for r in rows} == {"heuristic", "auto", "heuristic-warm"}
+    for r in rows:
+        assert r["gap_to"] == "lower-bound" and r["lower_bound_kind"] in ("independent", "coupled", "spread")
+        assert 0 < r["lower_bound"] <= r["cost"]
+        assert abs(r["gap"] - (r["cost"] - r["lower_bound"]) / r["lower_bound"]) <= 1e-5
+
+
+def _once(fn, runs, budget_s):
+    """Stand-in for bench._time: one call, no timing figures asserted."""
+    from uwbledger.roles import bench
+
+    out = fn()
+    bench._time.last_wall_us = 1.0
+    return 1.0, 1, out

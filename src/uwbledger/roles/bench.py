@@ -15,9 +15,11 @@ Rows (one JSON object each): ``{"n", "k", "impl", "median_us", "cost", "gap", ..
   ``heuristic-warm`` (warm start from the previous tick's set, as in the 5 Hz
   loop, found on positions perturbed by 5 cm). ``gap`` is the
   relative cost gap to the exact optimum (``gap_to = "optimum"``) or, where no
-  exact solver ran, to the proven lower bound of
-  :func:`uwbledger.roles.bnb.triangles_global_lower_bound` (``gap_to =
-  "lower-bound"``; then the true gap is at most this).
+  exact solver ran, to the largest proven lower bound of
+  :func:`uwbledger.roles.bnb.triangles_lower_bounds` (``gap_to =
+  "lower-bound"``; then the true gap is at most this; the row also gives
+  ``lower_bound``, which bound it was (``lower_bound_kind``) and the CPU seconds
+  spent on the bounds (``lower_bound_cpu_s``)).
 * ``--scaling``: localization rate vs n with role allocation vs all nodes
   active (:mod:`uwbledger.roles.scaling`), with the auto allocator's latency.
 
@@ -44,7 +46,7 @@ import numpy as np
 
 from .api import allocate
 from .baseline import baseline_allocate
-from .bnb import triangles_global_lower_bound
+from .bnb import triangles_lower_bounds
 from .exhaustive import n_candidate_sets
 from .swarm import SWARM_ALWAYS_ACTIVE, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions
 
@@ -146,18 +148,25 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[d
                                                      previous=prev), 3 if quick else 50, 2.0 if quick else 5.0)
             results["heuristic-warm"] = (med, nruns, out, _time.last_wall_us)  # type: ignore[attr-defined]
         exact = [out.cost for (_, _, out, _) in results.values() if out.optimal]
+        extra: dict[str, Any] = {}
         if exact:
             ref, ref_kind = min(exact), "optimum"
+        elif cost == "tiers-triangles":
+            c0 = time.process_time()
+            bounds = triangles_lower_bounds(pos, k, aa)
+            kind = max(bounds, key=lambda name: bounds[name])
+            ref, ref_kind = bounds[kind], "lower-bound"
+            extra = dict(lower_bound=round(ref, 3), lower_bound_kind=kind,
+                         lower_bound_cpu_s=round(time.process_time() - c0, 2))
         else:
-            ref, ref_kind = (triangles_global_lower_bound(pos, k, aa), "lower-bound") if cost == "tiers-triangles" \
-                else (None, None)
+            ref, ref_kind = None, None
         for impl, (med, nruns, out, wall) in results.items():
             gap = None if ref is None or ref <= 0 else (out.cost - ref) / ref
             rows.append(dict(n=n, k=k, impl=impl, median_us=round(med, 1), cost=out.cost,
                              gap=None if gap is None else round(gap, 6), gap_to=ref_kind,
                              wall_median_us=round(wall, 1),
                              solver_used=out.solver_used, optimal=out.optimal, runs=nruns,
-                             f_uwb_max_hz=f_uwb, f_loc_min_hz=f_loc, cost_fn=cost))
+                             f_uwb_max_hz=f_uwb, f_loc_min_hz=f_loc, cost_fn=cost, **extra))
     return rows
 
 

@@ -411,24 +411,30 @@ def _triangle_groups(p2: FloatArray, aa: tuple[int, ...], kf: int) -> list[tuple
     return groups
 
 
-def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> float:
-    """A proven lower bound on the tiers-triangles optimum (metres), at any n.
+def triangles_lower_bounds(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> dict[str, float]:
+    """Three proven lower bounds (metres) on the tiers-triangles optimum, by name.
 
-    The largest of three bounds, each a minimum over the possible centroid of the free active
-    nodes or over the possible triangle centroids (see :func:`_independent_groups_lb`,
-    :func:`_coupled_groups_lb`, :func:`spread_lower_bound`); the last is the tight one at large n.
+    ``"independent"`` (:func:`_independent_groups_lb`), ``"coupled"`` (:func:`_coupled_groups_lb`),
+    ``"spread"`` (:func:`spread_lower_bound`, the tight one at large n). All 0 when k < 3 or
+    k = n (every set costs 0).
     """
     n = p2.shape[0]
     m = n - k
     aa = tuple(sorted(always_active))
     if k < 3 or m == 0:
-        return 0.0
+        return {"independent": 0.0, "coupled": 0.0, "spread": 0.0}
     cand = p2[[i for i in range(n) if i not in set(aa)]]
     blo, bhi = cand.min(axis=0), cand.max(axis=0)
     kf = k - len(aa)
-    return max(_independent_groups_lb(p2, cand, m, aa, kf, blo, bhi),
-               _coupled_groups_lb(p2, cand, m, aa, kf, blo, bhi),
-               spread_lower_bound(p2, k, aa))
+    return {"independent": _independent_groups_lb(p2, cand, m, aa, kf, blo, bhi),
+            "coupled": _coupled_groups_lb(p2, cand, m, aa, kf, blo, bhi),
+            "spread": spread_lower_bound(p2, k, aa)}
+
+
+def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> float:
+    """A proven lower bound on the tiers-triangles optimum (metres), at any n: the largest of
+    :func:`triangles_lower_bounds`."""
+    return max(triangles_lower_bounds(p2, k, always_active).values())
 
 
 def _independent_groups_lb(p2: FloatArray, cand: FloatArray, m: int, aa: tuple[int, ...], kf: int,
@@ -519,8 +525,9 @@ class _SpreadBound:
 
     Over a square cell of mu (centre b, half-side h, half-diagonal rho), m_F moves by at most
     delta_F = jf rho / 3 and w_F by j rho / 3: F' >= its value at m_F(b) plus a subgradient step
-    (convexity; the steps of all groups combine into one linear function of mu - b, at least
-    -|G|_1 h), |w_F| within j rho / 3, r_p within delta_F; the direction u_p turns by an angle
+    (convexity; the steps of all groups combine into one linear function of mu - b), and
+    -|w_F(mu)| is concave, so the lower bound of base (linear + concave) is smallest at a corner
+    of the cell; r_p is within delta_F of its value at the centre; the direction u_p turns by an angle
     with sine <= delta_F / r_p, which moves I - u u^T by at most that in norm (Weyl), and nodes
     with r_p <= delta_F are dropped from M_F (their terms are >= 0).
     """
@@ -566,8 +573,12 @@ class _SpreadBound:
         wn = np.sqrt((w * w).sum(axis=-1))  # (C, G)
         eps = j * rho / 3.0
         delta = jf * rho / 3.0
-        base_lb = ((N * r.sum(axis=-1)).sum(axis=1) - np.abs(grad).sum(axis=1) * half
-                   - (N * kf * (wn + eps[None, :])).sum(axis=1))
+        # base over the cell >= (value at b) + grad.(mu - b) - sum_F count_F kf |w_F(mu)|: a linear
+        # plus a concave function of mu, so its minimum over the square cell is at a corner
+        corners = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]]) * half  # (4, 2)
+        wc = w[:, None, :, :] - (j[None, None, :, None] / 3.0) * corners[None, :, None, :]  # (C, 4, G, 2)
+        sub_c = (N * kf * np.sqrt((wc * wc).sum(axis=-1))).sum(axis=-1)  # (C, 4)
+        base_lb = (N * r.sum(axis=-1)).sum(axis=1) + (grad @ corners.T - sub_c).min(axis=1)
         if kf < 2:
             return base_lb
         # largest possible scatter of kf candidate nodes about any mu of the cell
