@@ -235,7 +235,9 @@ class LedgerClient:
         if batch is not None:
             # Fabric: endorse all of the tick's records concurrently and submit
             # them together, so they share one block (measured the best tick
-            # latency on the real network, docs/fabric.md).
+            # latency on the real network, docs/fabric.md). Embedded: one batch
+            # endorsement -- every endorsing peer executes each record and signs
+            # one Merkle root for the batch (docs/ledger.md) -- and one block.
             subs = batch([(self._path[org], "RecordPositions", [body]) for org, body in payloads])
         else:
             subs = [self._path[org].submit_async("RecordPositions", body) for org, body in payloads]
