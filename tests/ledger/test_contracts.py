@@ -333,22 +333,254 @@ def test_allocation_reads_positions_after_each_new_record(ids):
     assert a0["inputs_hash"] != a1["inputs_hash"]
 
 
-def test_record_memos_hold_the_functions_they_stand_for(ids):
-    """The seeded memos of stored record bytes equal json.loads / canonical_json of those bytes."""
+@settings(max_examples=200, deadline=None)
+@given(rec=st.fixed_dictionaries({
+    "msp": st.text(min_size=1, max_size=12), "node": st.integers(1, 10**6),
+    "quality_ppm": st.integers(0, 10**6), "source": st.sampled_from(["uwb", "reference"]),
+    "t_ms": st.integers(0, 10**15 - 1), "tick": st.integers(0, 10**15 - 1), "tx_id": st.text(max_size=70),
+    "tx_ts": st.lists(st.integers(0, 2**40), min_size=2, max_size=2),
+    "x_mm": st.integers(-10**8, 10**8), "y_mm": st.integers(-10**8, 10**8), "z_mm": st.integers(-10**8, 10**8)}),
+    spaced=st.booleans())
+def test_record_t_ms_equals_json(rec, spaced):
+    """The anchored read of a stored record's t_ms equals json.loads(...)["t_ms"], any record."""
+    from uwbledger.ledger.contracts.pathtracking import encode_record, record_t_ms
+
+    raw = json.dumps(rec, indent=1).encode() if spaced else encode_record(rec)
+    assert record_t_ms(raw) == json.loads(raw)["t_ms"] == rec["t_ms"]
+
+
+def test_record_t_ms_of_non_json_raises():
+    from uwbledger.ledger.contracts.pathtracking import record_t_ms
+
+    with pytest.raises(ValueError):
+        record_t_ms(b"not json")
+
+
+def _record_outcome(ids, payload, fast: bool, monkeypatch) -> tuple:
+    """RecordPositions on a fresh ledger with the payload fast path on or off: (result or error, state)."""
     from uwbledger.ledger.contracts import pathtracking as P
 
     h = setup_ledger(ids)
-    record_tick(h, 1, 1400, dx=3)
-    values = [v for (ns, k), (v, _) in h.state.values.items() if k.startswith("latest/")]
-    assert values
-    for v in values:
-        assert P._T_MS[v] == json.loads(v)["t_ms"]
-        assert P._CANON[v] == canonical_json(json.loads(v)).decode()
-    P._T_MS.clear(), P._CANON.clear()  # misses compute the same
-    assert [P._record_t_ms(v) for v in values] == [json.loads(v)["t_ms"] for v in values]
-    assert [P._canonical_record(v) for v in values] == [canonical_json(json.loads(v)).decode() for v in values]
-    with pytest.raises(ValueError):
-        P._record_t_ms(b"not json")
+    with monkeypatch.context() as m:
+        if not fast:
+            m.setattr(P, "_parse_payload", lambda raw: None)
+        try:
+            out = ("ok", h.call("Org1/client", "pathtracking", "RecordPositions", payload))
+        except ContractError as exc:
+            out = ("err", str(exc))
+    return out, h.snapshot()
+
+
+edge_int = st.one_of(st.integers(-3, 3), st.sampled_from([10**6, 10**6 + 1, 10**8, 10**8 + 1, -10**8, -10**8 - 1,
+                                                          10**15 - 1, 10**15, 10**16, -1]),
+                     st.integers(-10**17, 10**17))
+
+
+@st.composite
+def canonical_payload(draw):
+    """Canonical all-integer RecordPositions arguments, mostly valid, often at or past a limit."""
+    def pick(valid, *edges):  # mostly from the valid range
+        return draw(valid if draw(st.integers(0, 9)) else st.one_of(*edges))
+
+    n = draw(st.integers(1, 4))
+    coord = st.integers(-5000, 5000)
+    items = [{"node": pick(st.sampled_from([1, 2, 3]), st.sampled_from([3, 4, 9, 0]), edge_int),
+              "x_mm": pick(coord, edge_int), "y_mm": pick(coord, edge_int), "z_mm": pick(coord, edge_int),
+              "quality_ppm": pick(st.integers(0, 10**6), edge_int)} for _ in range(n)]
+    body = {"tick": pick(st.integers(0, 50), edge_int),
+            "t_ms": pick(st.integers(1001, 3000), st.integers(0, 1000), edge_int),
+            "source": pick(st.just("uwb"), st.sampled_from(["reference", "gps"])), "positions": items}
+    raw = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+    if draw(st.integers(0, 4)) == 0:  # a small textual deviation: leading zero, "-0", space
+        i = draw(st.integers(0, len(raw) - 1))
+        raw = raw[:i] + draw(st.sampled_from([b"0", b"-0", b" ", b"-"])) + raw[i:]
+    return raw
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=canonical_payload())
+def test_record_positions_fast_path_equals_generic_path(ids, payload, monkeypatch):
+    """Same result bytes or same error message, and the same state, with the payload pattern on or off."""
+    assert _record_outcome(ids, payload, True, monkeypatch) == _record_outcome(ids, payload, False, monkeypatch)
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=canonical_payload())
+def test_payload_pattern_accepts_only_canonical_in_range_input(payload):
+    from uwbledger.ledger.contracts import pathtracking as P
+
+    fast = P._parse_payload(payload)
+    if fast is None:
+        return
+    body = json.loads(payload)
+    assert canonical_json(body) == payload
+    tick, t_ms, source, items = fast
+    assert (tick, t_ms, source) == (body["tick"], body["t_ms"], body["source"])
+    assert 0 <= tick <= P.MAX_INT and 0 <= t_ms <= P.MAX_T_MS
+    assert len(items) == len(body["positions"])
+    for (node, q, x, y, z), p in zip(items, body["positions"]):
+        assert (node, int(q), int(x), int(y), int(z)) == (p["node"], p["quality_ppm"], p["x_mm"], p["y_mm"], p["z_mm"])
+        assert (q, x, y, z) == tuple(b"%d" % p[f] for f in ("quality_ppm", "x_mm", "y_mm", "z_mm"))
+        assert 1 <= node <= P.MAX_NODE_ID and 0 <= p["quality_ppm"] <= 10**6
+        assert all(abs(p[f]) <= P.MAX_ABS_MM for f in ("x_mm", "y_mm", "z_mm"))
+
+
+def test_payload_pattern_limits():
+    from uwbledger.ledger.contracts import pathtracking as P
+
+    def item(**kw):
+        p = {"node": 3, "quality_ppm": 1, "x_mm": 0, "y_mm": 0, "z_mm": 0} | kw
+        return canonical_json({"positions": [p], "source": "uwb", "t_ms": 5, "tick": 1})
+    for ok in (dict(node=1), dict(node=10**6), dict(x_mm=10**8), dict(y_mm=-10**8), dict(quality_ppm=10**6),
+               dict(quality_ppm=0)):
+        assert P._parse_payload(item(**ok)) is not None, ok
+    for bad in (dict(node=0), dict(node=10**6 + 1), dict(x_mm=10**8 + 1), dict(z_mm=-10**8 - 1),
+                dict(quality_ppm=10**6 + 1), dict(quality_ppm=-1)):
+        assert P._parse_payload(item(**bad)) is None, bad
+    many = canonical_json({"positions": [{"node": 3, "quality_ppm": 1, "x_mm": 0, "y_mm": 0, "z_mm": 0}] * 257,
+                           "source": "uwb", "t_ms": 5, "tick": 1})
+    assert P._parse_payload(many) is None  # over MAX_POSITIONS_PER_TX: the generic path names the limit
+    assert P._parse_payload(canonical_json(
+        {"positions": [{"node": 3, "quality_ppm": 1, "x_mm": 0, "y_mm": 0, "z_mm": 0}] * 256,
+         "source": "uwb", "t_ms": 5, "tick": 1})) is not None
+
+
+def test_too_many_positions_rejected(ids):
+    h = setup_ledger(ids)
+    payload = canonical_json({"positions": [{"node": 3, "quality_ppm": 1, "x_mm": 0, "y_mm": 0, "z_mm": 0}] * 257,
+                              "source": "uwb", "t_ms": 5000, "tick": 1})
+    with pytest.raises(ContractError, match="257 positions exceed the limit of 256"):
+        h.call("Org1/client", "pathtracking", "RecordPositions", payload)
+
+
+json_text = st.text(max_size=12)
+
+
+@st.composite
+def latest_all_doc(draw):
+    """A GetLatestAll document: stored-layout records (or null), sometimes with unusual strings or spacing."""
+    from uwbledger.ledger.contracts.pathtracking import encode_record
+
+    source = draw(st.sampled_from(["uwb", "reference"]))
+    entries = []
+    for node in sorted(draw(st.sets(st.integers(1, 10**6), max_size=6))):
+        if draw(st.integers(0, 4)) == 0:
+            entries.append({"node": node, "record": None})
+            continue
+        rec = {"msp": draw(st.one_of(st.just("Org1MSP"), json_text)), "node": node,
+               "quality_ppm": draw(st.integers(0, 10**6)), "source": source,
+               "t_ms": draw(st.integers(0, 10**15 - 1)), "tick": draw(st.integers(0, 10**15 - 1)),
+               "tx_id": draw(st.one_of(st.just("ab" * 32), json_text)),
+               "tx_ts": [draw(st.integers(0, 2**40)), draw(st.integers(0, 10**9))],
+               "x_mm": draw(st.integers(-10**8, 10**8)), "y_mm": draw(st.integers(-10**8, 10**8)),
+               "z_mm": draw(st.integers(-10**8, 10**8))}
+        entries.append({"node": node, "record": rec})
+    doc = {"positions": entries, "source": source}
+    if draw(st.booleans()):
+        raw = canonical_json(doc)
+        assert all(e["record"] is None or encode_record(e["record"]) in raw for e in entries)
+    else:
+        raw = json.dumps(doc, indent=draw(st.sampled_from([None, 1]))).encode()
+    return raw, source
+
+
+@settings(max_examples=300, deadline=None)
+@given(doc=latest_all_doc())
+def test_latest_positions_fast_read_equals_json(doc):
+    from uwbledger.ledger.contracts import roleallocation as R
+
+    raw, source = doc
+    fast, slow = R.latest_positions(raw, source), R._latest_positions_json(raw)
+    assert fast == slow
+    entries = json.loads(raw)["positions"]
+    assert fast.ids == [e["node"] for e in entries]
+    assert json.loads(fast.rows_json) == fast.rows
+    assert fast.rows_json == canonical_json(fast.rows)
+
+
+def test_latest_positions_unreadable_document():
+    from uwbledger.ledger.contracts import roleallocation as R
+
+    for raw in (b"nope", b'{"positions":[{"node":1}],"source":"uwb"}', b'{"source":"uwb"}'):
+        with pytest.raises(ContractError, match="GetLatestAll returned an unreadable document"):
+            R.latest_positions(raw, "uwb")
+
+
+@settings(max_examples=200, deadline=None)
+@given(a=st.fixed_dictionaries({
+    "tick": st.integers(0, 10**15 - 1), "active": st.lists(st.integers(1, 10**6), max_size=5),
+    "passive": st.lists(st.integers(1, 10**6), max_size=5),
+    "cost": st.floats(allow_nan=False, allow_infinity=False).map(lambda c: round(c, 9)),
+    "inputs_hash": st.text("0123456789abcdef", min_size=64, max_size=64),
+    "n": st.integers(1, 4096), "k": st.integers(1, 4096), "tx_id": st.text(max_size=70),
+    "tx_ts": st.lists(st.integers(0, 2**40), min_size=2, max_size=2)}),
+    other=st.sampled_from([None, True, 1.5, "x"]), field=st.sampled_from(["tick", "k", "cost", "active"]))
+def test_encode_assignment_equals_canonical_json(a, other, field):
+    from uwbledger.ledger.contracts.roleallocation import encode_assignment
+
+    assert encode_assignment(a) == canonical_json(a)
+    assert encode_assignment(a, ids_are_ints=True) == canonical_json(a)
+    odd = dict(a)
+    odd[field] = [other] if field == "active" else other
+    try:
+        want = canonical_json(odd)
+    except ContractError:
+        return
+    assert encode_assignment(odd) == want
+
+
+@settings(max_examples=200, deadline=None)
+@given(cfg=st.fixed_dictionaries({
+    "n": st.integers(1, 4096), "k": st.integers(1, 4096), "always_active": st.lists(st.integers(1, 10**6), max_size=3),
+    "cost": st.sampled_from(["tiers-triangles", "centroid-squared"]), "solver": st.sampled_from(["exhaustive", "auto"]),
+    "hysteresis": st.floats(0.0, 1e6, allow_nan=False), "source": st.sampled_from(["uwb", "reference"])}),
+    rows=st.lists(st.lists(st.integers(-10**15, 10**15), min_size=5, max_size=5), max_size=6),
+    prev=st.one_of(st.none(), st.lists(st.integers(1, 10**6), max_size=4)))
+def test_inputs_json_equals_canonical_json(cfg, rows, prev):
+    """The allocation's hashed inputs, assembled from the stored config bytes, equal the generic encoding."""
+    from uwbledger.ledger.contracts.roleallocation import inputs_json
+
+    cfg_raw = canonical_json(cfg)  # as SetConfig stores it
+    assert canonical_json(json.loads(cfg_raw)) == cfg_raw  # canonical JSON re-encodes to itself
+    got = inputs_json(cfg_raw, canonical_json(rows), prev)
+    assert got == canonical_json({"config": json.loads(cfg_raw), "positions": rows, "previous_active": prev})
+
+
+def test_allocation_bytes_and_inputs_hash_follow_their_definition(ids):
+    """The stored assignment is canonical JSON and inputs_hash is SHA-256 of the canonical inputs, computed here
+    from the state with the generic encoder."""
+    import hashlib
+
+    h = setup_ledger(ids)
+    prev = None
+    for tick, dx in ((0, 0), (1, 400), (2, -250)):
+        if tick:
+            record_tick(h, tick, 1000 + 200 * tick, dx=dx)
+        raw = h.call("Org2/client", "roleallocation", "AllocateRoles", str(tick))
+        a = json.loads(raw)
+        assert raw == canonical_json(a) == h.state.get("roleallocation", "assign/latest")[0]
+        cfg = json.loads(h.state.get("roleallocation", "config")[0])
+        rows = []
+        for node in sorted(OWNERS):
+            rec = json.loads(h.state.get("pathtracking", f"latest/uwb/{node:010d}")[0])
+            rows.append([node, rec["t_ms"], rec["x_mm"], rec["y_mm"], rec["z_mm"]])
+        want = hashlib.sha256(canonical_json({"config": cfg, "positions": rows,
+                                              "previous_active": prev})).hexdigest()
+        assert a["inputs_hash"] == want
+        assert (a["tx_id"], a["tx_ts"]) == (f"tx{h.n:06d}", [1_700_000_000 + h.n, 0])
+        prev = a["active"]
+
+
+def test_allocation_refuses_unregistered_always_active_node(ids):
+    """A configuration naming a node the registry no longer lists is refused by name (not a KeyError)."""
+    h = setup_ledger(ids)
+    h.state.values[("roleallocation", "config")] = (canonical_json(
+        {"n": 5, "k": 3, "always_active": [1, 77], "cost": "tiers-triangles", "solver": "exhaustive",
+         "hysteresis": 0.0, "source": "uwb"}), (99, 0))
+    before = h.snapshot()
+    with pytest.raises(ContractError, match=r"always-active node\(s\) \[77\] of the configuration are not registered"):
+        h.call("Org1/client", "roleallocation", "AllocateRoles", "0")
+    assert h.snapshot() == before
 
 
 def _parse_outcome(fn, raw):

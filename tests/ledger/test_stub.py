@@ -65,3 +65,66 @@ def test_key_rule(key):
     except ContractError:
         ok = False
     assert ok == valid
+
+
+class _Returns:
+    name = "cc"
+
+    def __init__(self, value):
+        self.value = value
+
+    def invoke(self, stub, function, args):
+        stub.put_state("k", b"v")
+        return self.value
+
+
+class BytesSub(bytes):
+    pass
+
+
+@pytest.mark.parametrize("value", [b"r", bytearray(b"r"), BytesSub(b"r")])
+def test_simulate_returns_plain_bytes(value):
+    from uwbledger.ledger.embedded.stub import simulate
+
+    result, rw = simulate(MemoryState(), {"cc": _Returns(value)}, "cc", "F", [], Creator("Org1MSP", b"x"), "tx",
+                          (1, 2), "ch")
+    assert type(result) is bytes and result == b"r"
+    assert rw.writes == {("cc", "k"): b"v"}
+
+
+@pytest.mark.parametrize("value", ["text", None, 5])
+def test_simulate_refuses_a_result_that_is_not_bytes(value):
+    from uwbledger.ledger.embedded.stub import simulate
+
+    with pytest.raises(ContractError, match="not bytes"):
+        simulate(MemoryState(), {"cc": _Returns(value)}, "cc", "F", [], Creator("Org1MSP", b"x"), "tx", (1, 2), "ch")
+
+
+def test_nested_call_shares_the_rwset_and_sees_committed_state_only():
+    """invoke_chaincode: the callee's reads and writes land in the caller's read-write set, in its own namespace."""
+    state = MemoryState()
+    state.values[("other", "a")] = (b"1", (5, 0))
+
+    class Callee:
+        name = "other"
+
+        def invoke(self, stub, function, args):
+            assert (function, list(args)) == ("Get", [b"a"])
+            stub.put_state("b", b"2")
+            return stub.get_state("a")
+
+    class Caller:
+        name = "cc"
+
+        def invoke(self, stub, function, args):
+            return stub.invoke_chaincode("other", [b"Get", b"a"])
+
+    from uwbledger.ledger.embedded.stub import simulate
+
+    result, rw = simulate(state, {"cc": Caller(), "other": Callee()}, "cc", "F", [], Creator("Org1MSP", b"x"),
+                          "tx", (1, 2), "ch")
+    assert result == b"1"
+    assert rw.reads == {("other", "a"): (5, 0)} and rw.writes == {("other", "b"): b"2"}
+    stub, _ = _stub()
+    with pytest.raises(AttributeError):
+        stub.extra = 1  # slotted: a typo'd attribute cannot silently shadow the view

@@ -42,11 +42,16 @@ def json_str(text: Any) -> str:
     return json.dumps(text)
 
 
+#: The canonical encoder, built once: ``json.dumps(obj, **options)`` builds a new
+#: JSONEncoder on every call, which costs more than encoding a small record.
+#: ``encode`` keeps no state between calls (safe from several threads).
+_CANONICAL = json.JSONEncoder(sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
 def canonical_json(obj: Any) -> bytes:
     """Canonical JSON bytes: sorted keys, compact separators, ASCII, no NaN/inf."""
     try:
-        return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                          allow_nan=False).encode("ascii")
+        return _CANONICAL.encode(obj).encode("ascii")
     except ValueError as exc:  # NaN/inf
         raise ContractError(f"value cannot be stored: {exc}") from exc
 

@@ -35,7 +35,8 @@ from __future__ import annotations
 import json
 import re
 from functools import lru_cache
-from typing import Any, Sequence
+from types import MappingProxyType
+from typing import Any, Mapping, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
@@ -83,52 +84,88 @@ def _source(function: str, raw: Any) -> str:
 
 
 @lru_cache(maxsize=16)
-def _decode_nodes(raw: bytes) -> tuple[tuple[int, str], ...]:
-    # Pure function of the stored bytes, memoised (immutable result): the
-    # registry is read by every transaction and changes rarely.
-    return tuple((int(k), v) for k, v in json.loads(raw)["nodes"].items())
+def _decode_nodes(raw: bytes) -> Mapping[int, str]:
+    # A pure function of the stored bytes (the key is those exact bytes, read through
+    # the stub in the calling transaction, so a changed registry is a different key),
+    # memoised with an immutable result: the registry is read by every transaction of
+    # every endorser and changes only with SetNodes.
+    return MappingProxyType({int(k): v for k, v in json.loads(raw)["nodes"].items()})
+
+
+def _registry(stub: ChaincodeStub) -> Mapping[int, str]:
+    """The node registry ``{node id: owner MSP id}``, read-only (empty if never set)."""
+    raw = stub.get_state(NODES_KEY)
+    if raw is None:
+        return _NO_NODES
+    return _decode_nodes(raw if type(raw) is bytes else bytes(raw))
+
+
+_NO_NODES: Mapping[int, str] = MappingProxyType({})
 
 
 def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
     """The node registry as ``{node id: owner MSP id}`` (empty if never set)."""
-    raw = stub.get_state(NODES_KEY)
-    if raw is None:
-        return {}
-    return dict(_decode_nodes(bytes(raw)))
+    return dict(_registry(stub))
 
 
-# Memos of two pure functions of a stored record's bytes, read by every endorsing
-# peer for every node of every tick: json.loads(raw)["t_ms"] and the canonical JSON
-# text canonical_json(json.loads(raw)). RecordPositions seeds both for the bytes it
-# writes (they are canonical JSON of a record with that t_ms: _encode equals
-# canonical_json, tested), so reading them back parses nothing. Bounded; a miss
-# computes the function.
-_MEMO_LIMIT = 8192
-_T_MS: dict[bytes, Any] = {}
-_CANON: dict[bytes, str] = {}
+# -- the RecordPositions argument, parsed and range-checked in one pass ---------------
+# The json module cannot tell "this is canonical JSON of this shape, every value in
+# range" other than by decoding, re-encoding and comparing, then checking each field:
+# most of a RecordPositions execution. One compiled regular expression of the single
+# layout the clients send (client.encode_positions), whose integer patterns accept
+# exactly the ranges the checks allow, does it in one pass over the bytes. Input that
+# does not match -- any other layout, key order, spacing, type or range -- goes through
+# parse_json and the per-field checks, which raise the errors they always raised.
+# tests/ledger/test_contracts.py checks the two paths agree on generated payloads.
+
+#: 0 .. MAX_INT (= 10**15 - 1), written as json.dumps writes an int (no leading zero)
+_R_TIME = rb"(?:0|[1-9][0-9]{0,14})"
+#: 1 .. MAX_NODE_ID (= 10**6)
+_R_NODE = rb"(?:[1-9][0-9]{0,5}|1000000)"
+#: 0 .. 1_000_000 (quality, parts per million)
+_R_PPM = rb"(?:[0-9]|[1-9][0-9]{1,5}|1000000)"
+#: -MAX_ABS_MM .. MAX_ABS_MM (= 10**8), no "-0"
+_R_MM = rb"(?:0|-?(?:[1-9][0-9]{0,7}|100000000))"
+_R_ITEM = (rb'\{"node":' + _R_NODE + rb',"quality_ppm":' + _R_PPM + rb',"x_mm":' + _R_MM + rb',"y_mm":' + _R_MM
+           + rb',"z_mm":' + _R_MM + rb'\}')
+_PAYLOAD_RE = re.compile(rb'\{"positions":\[(' + _R_ITEM + rb'(?:,' + _R_ITEM + rb'){0,' + b"%d" % (MAX_POSITIONS_PER_TX - 1)
+                         + rb'})\],"source":"(uwb|reference)","t_ms":(' + _R_TIME + rb'),"tick":(' + _R_TIME + rb')\}')
+#: the fields of one item of a matched payload (search anchored by its literal head)
+_ITEM_RE = re.compile(rb'\{"node":([0-9]+),"quality_ppm":([0-9]+),"x_mm":(-?[0-9]+),"y_mm":(-?[0-9]+),'
+                      rb'"z_mm":(-?[0-9]+)\}')
+if (MAX_INT, MAX_T_MS, MAX_NODE_ID, MAX_ABS_MM) != (10**15 - 1, 10**15 - 1, 10**6, 10**8):  # pragma: no cover
+    raise ImportError("pathtracking: the payload patterns encode other limits than the constants; update both")
 
 
-def _remember(memo: dict[bytes, Any], raw: bytes, value: Any) -> None:
-    if len(memo) >= _MEMO_LIMIT:
-        memo.clear()
-    memo[raw] = value
+def _parse_payload(raw: bytes) -> tuple[int, int, str, list[tuple[int, bytes, bytes, bytes, bytes]]] | None:
+    """``(tick, t_ms, source, [(node, quality_ppm, x_mm, y_mm, z_mm), ...])`` of a canonical
+    RecordPositions argument whose every field is an integer within its limits, or None for
+    any other input (valid or not). The node id is an int, the other fields stay the
+    canonical decimal bytes they are stored as."""
+    m = _PAYLOAD_RE.fullmatch(raw)
+    if m is None:
+        return None
+    items, source, t_ms, tick = m.groups()
+    return (int(tick), int(t_ms), source.decode("ascii"),
+            [(int(n), q, x, y, z) for n, q, x, y, z in _ITEM_RE.findall(items)])
 
 
-def _record_t_ms(raw: bytes) -> Any:
-    value = _T_MS.get(raw)
-    if value is None:
-        value = json.loads(raw)["t_ms"]
-        _remember(_T_MS, raw, value)
-    return value
+#: the head of a stored record as RecordPositions writes it, up to its t_ms (msp and
+#: source without escapes, so the first '"t_ms":' is the key, not inside a string).
+_RECORD_T_MS_RE = re.compile(rb'\{"msp":"[^"\\]*","node":[0-9]+,"quality_ppm":[0-9]+,"source":"[a-z]+",'
+                             rb'"t_ms":(0|[1-9][0-9]{0,15}),"tick":')
 
 
-def _canonical_record(raw: bytes) -> str:
-    """``canonical_json(json.loads(raw))`` as text, memoised (pure function of the stored bytes)."""
-    text = _CANON.get(raw)
-    if text is None:
-        text = canonical_json(json.loads(raw)).decode("ascii")
-        _remember(_CANON, raw, text)
-    return text
+def record_t_ms(raw: bytes) -> Any:
+    """``json.loads(raw)["t_ms"]`` of a stored position record.
+
+    Records this contract writes are read with one anchored match of their head;
+    anything else is decoded in full. ``tests/ledger`` checks both agree.
+    """
+    m = _RECORD_T_MS_RE.match(raw)
+    if m is not None:
+        return int(m[1])
+    return json.loads(raw)["t_ms"]
 
 
 def encode_record(rec: dict[str, Any]) -> bytes:
@@ -141,16 +178,20 @@ def encode_record(rec: dict[str, Any]) -> bytes:
     equality with :func:`canonical_json` on generated records.
     """
     s, ns = rec["tx_ts"]
-    return _encode(json_str(rec["msp"]), rec["node"], rec["quality_ppm"], json_str(rec["source"]), rec["t_ms"],
-                   rec["tick"], json_str(rec["tx_id"]), s, ns, rec["x_mm"], rec["y_mm"], rec["z_mm"])
+    ints = (rec["node"], rec["quality_ppm"], rec["t_ms"], rec["tick"], s, ns, rec["x_mm"], rec["y_mm"], rec["z_mm"])
+    if any(type(v) is not int for v in ints):  # %d would print a bool as 1, a float truncated
+        raise TypeError(f"record fields must be plain integers: {ints!r}")
+    node, q, t_ms, tick, s, ns, x, y, z = (b"%d" % v for v in ints)
+    return _RECORD_FMT % (json_str(rec["msp"]).encode("ascii"), node, q, json_str(rec["source"]).encode("ascii"),
+                          t_ms, tick, json_str(rec["tx_id"]).encode("ascii"), s, ns, x, y, z)
 
 
-def _encode(msp_js: str, node: int, q: int, source_js: str, t_ms: int, tick: int, tx_js: str, s: int, ns: int,
-            x: int, y: int, z: int) -> bytes:
-    # keys in sorted order; the *_js arguments are already JSON strings
-    return (f'{{"msp":{msp_js},"node":{node:d},"quality_ppm":{q:d},"source":{source_js},"t_ms":{t_ms:d},'
-            f'"tick":{tick:d},"tx_id":{tx_js},"tx_ts":[{s:d},{ns:d}],"x_mm":{x:d},"y_mm":{y:d},'
-            f'"z_mm":{z:d}}}').encode("ascii")
+#: canonical_json of a record, keys in sorted order; every argument is bytes: a JSON
+#: string (msp, source, tx_id) or the decimal digits json.dumps writes for an int. One
+#: bytes %-format is the cheapest way CPython has to build it.
+_RECORD_FMT = (b'{"msp":%s,"node":%s,"quality_ppm":%s,"source":%s,"t_ms":%s,"tick":%s,"tx_id":%s,'
+               b'"tx_ts":[%s,%s],"x_mm":%s,"y_mm":%s,"z_mm":%s}')
+_SOURCE_JS = {src: json_str(src).encode("ascii") for src in SOURCES}
 
 
 class PathTrackingContract(ContractBase):
@@ -193,73 +234,94 @@ class PathTrackingContract(ContractBase):
     def _fn_RecordPositions(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
         check_args(fn, args, 1)
         msp = require_role(stub, fn, (ROLE_CLIENT,))
-        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]),
-                          {"tick", "t_ms", "source", "positions"})
-        tick = check_int(fn, "tick", body["tick"], 0, MAX_INT)
-        t_ms = check_int(fn, "t_ms", body["t_ms"], 0, MAX_T_MS)
-        source = _source(fn, body["source"])
-        positions = body["positions"]
-        if not isinstance(positions, list) or not positions:
-            raise ContractError(f"{fn}: 'positions' must be a non-empty list")
+        raw = args[0] if type(args[0]) is bytes else bytes(args[0])
+        fast = _parse_payload(raw)
+        if fast is not None:
+            tick, t_ms, source, positions = fast  # in range, see _PAYLOAD_RE
+        else:
+            body = check_keys(fn, "argument", parse_json(fn, "argument", raw),
+                              {"tick", "t_ms", "source", "positions"})
+            tick = check_int(fn, "tick", body["tick"], 0, MAX_INT)
+            t_ms = check_int(fn, "t_ms", body["t_ms"], 0, MAX_T_MS)
+            source = _source(fn, body["source"])
+            positions = body["positions"]
+            if not isinstance(positions, list) or not positions:
+                raise ContractError(f"{fn}: 'positions' must be a non-empty list")
         if len(positions) > MAX_POSITIONS_PER_TX:
             raise ContractError(f"{fn}: {len(positions)} positions exceed the limit of {MAX_POSITIONS_PER_TX}")
-        nodes = read_nodes(stub)
+        nodes = _registry(stub)
         if not nodes:
             raise ContractError(f"{fn}: no nodes are registered (an admin must call SetNodes first)")
         seen: set[int] = set()
-        records: list[tuple[int, int, int, int, int]] = []
+        # (node, quality_ppm, x_mm, y_mm, z_mm): node an int, the rest canonical decimal bytes
+        records: list[tuple[int, bytes, bytes, bytes, bytes]] = []
         lim = MAX_ABS_MM
         for i, p in enumerate(positions):
-            # Each check's fast path inline (valid values pass untouched); the named
-            # check functions raise the same errors, in the same order, otherwise.
-            if type(p) is not dict or p.keys() != _POSITION_FIELDS:
-                check_keys(fn, f"positions[{i}]", p, set(_POSITION_FIELDS))
-            node = p["node"]
-            if type(node) is not int or not 1 <= node <= MAX_NODE_ID:
-                node = check_int(fn, f"positions[{i}].node", node, 1, MAX_NODE_ID)
-            if node not in nodes:
+            # The checks in a fixed order per item (the errors name the first failure);
+            # a fast-parsed item has passed the type and range checks already.
+            if fast is None:
+                if type(p) is not dict or p.keys() != _POSITION_FIELDS:
+                    check_keys(fn, f"positions[{i}]", p, set(_POSITION_FIELDS))
+                node = p["node"]
+                if type(node) is not int or not 1 <= node <= MAX_NODE_ID:
+                    node = check_int(fn, f"positions[{i}].node", node, 1, MAX_NODE_ID)
+            else:
+                node = p[0]
+            owner = nodes.get(node)
+            if owner is None:
                 raise ContractError(f"{fn}: positions[{i}]: unknown node {node} (registered: {sorted(nodes)})")
             if node in seen:
                 raise ContractError(f"{fn}: positions[{i}]: node {node} appears twice")
             seen.add(node)
-            if nodes[node] != msp:
-                raise ContractError(
-                    f"{fn}: access denied: node {node} is owned by {nodes[node]}, caller is {msp}")
-            x, y, z, q = p["x_mm"], p["y_mm"], p["z_mm"], p["quality_ppm"]
-            if type(x) is not int or not -lim <= x <= lim:
-                x = check_int(fn, f"positions[{i}].x_mm", x, -lim, lim)
-            if type(y) is not int or not -lim <= y <= lim:
-                y = check_int(fn, f"positions[{i}].y_mm", y, -lim, lim)
-            if type(z) is not int or not -lim <= z <= lim:
-                z = check_int(fn, f"positions[{i}].z_mm", z, -lim, lim)
-            if type(q) is not int or not 0 <= q <= 1_000_000:
-                q = check_int(fn, f"positions[{i}].quality_ppm", q, 0, 1_000_000)
-            records.append((node, x, y, z, q))
+            if owner != msp:
+                raise ContractError(f"{fn}: access denied: node {node} is owned by {owner}, caller is {msp}")
+            if fast is None:
+                x, y, z, q = p["x_mm"], p["y_mm"], p["z_mm"], p["quality_ppm"]
+                if type(x) is not int or not -lim <= x <= lim:
+                    x = check_int(fn, f"positions[{i}].x_mm", x, -lim, lim)
+                if type(y) is not int or not -lim <= y <= lim:
+                    y = check_int(fn, f"positions[{i}].y_mm", y, -lim, lim)
+                if type(z) is not int or not -lim <= z <= lim:
+                    z = check_int(fn, f"positions[{i}].z_mm", z, -lim, lim)
+                if type(q) is not int or not 0 <= q <= 1_000_000:
+                    q = check_int(fn, f"positions[{i}].quality_ppm", q, 0, 1_000_000)
+                p = (node, b"%d" % q, b"%d" % x, b"%d" % y, b"%d" % z)
+            records.append(p)
         # Monotonic time per node and source: check every node before writing anything.
-        for node, *_ in records:
-            prev = stub.get_state(latest_key(source, node))
+        # Keys as latest_key / pos_key build them (node >= 1, t_ms >= 0: zfill == %0Nd).
+        latest_prefix = "latest/" + source + "/"
+        get_state = stub.get_state
+        latest = []
+        for p in records:
+            key = latest_prefix + str(p[0]).zfill(10)
+            latest.append(key)
+            prev = get_state(key)
             if prev is not None:
-                prev_t = _record_t_ms(bytes(prev))
+                prev_t = record_t_ms(prev if type(prev) is bytes else bytes(prev))
                 if t_ms <= prev_t:
                     raise ContractError(
-                        f"{fn}: node {node} ({source}): t_ms = {t_ms} is not later than its latest record "
+                        f"{fn}: node {p[0]} ({source}): t_ms = {t_ms} is not later than its latest record "
                         f"t_ms = {prev_t}")
-        tx_id = stub.get_tx_id()
         s, ns = stub.get_tx_timestamp()
-        msp_js, source_js, tx_js = json_str(msp), json_str(source), json_str(tx_id)
-        for node, x, y, z, q in sorted(records):
-            value = _encode(msp_js, node, q, source_js, t_ms, tick, tx_js, s, ns, x, y, z)
-            _remember(_T_MS, value, t_ms)
-            _remember(_CANON, value, value.decode("ascii"))
-            stub.put_state(pos_key(source, node, t_ms), value)
-            stub.put_state(latest_key(source, node), value)
+        if type(s) is not int or type(ns) is not int:
+            raise ContractError(f"{fn}: transaction timestamp {(s, ns)!r} is not (seconds, nanos) integers")
+        head = (json_str(msp).encode("ascii"), _SOURCE_JS[source], b"%d" % t_ms, b"%d" % tick,
+                json_str(stub.get_tx_id()).encode("ascii"), b"%d" % s, b"%d" % ns)
+        msp_js, source_js, t_b, tick_b, tx_js, s_b, ns_b = head
+        pos_prefix, t_suffix = "pos/" + source + "/", "/" + str(t_ms).zfill(15)
+        put_state = stub.put_state
+        written = sorted(zip(records, latest))  # node ids are unique: sorted by node
+        for (node, q, x, y, z), key in written:
+            value = _RECORD_FMT % (msp_js, b"%d" % node, q, source_js, t_b, tick_b, tx_js, s_b, ns_b, x, y, z)
+            put_state(pos_prefix + key[-10:] + t_suffix, value)
+            put_state(key, value)
         # == canonical_json({"tick", "t_ms", "source", "nodes": sorted}) (keys in sorted order)
-        return (f'{{"nodes":[{",".join(map(str, sorted(seen)))}],"source":{json_str(source)},'
-                f'"t_ms":{t_ms:d},"tick":{tick:d}}}').encode("ascii")
+        return b'{"nodes":[%s],"source":%s,"t_ms":%s,"tick":%s}' % (
+            ",".join([str(r[0][0]) for r in written]).encode("ascii"), source_js, t_b, tick_b)
 
     def _node_arg(self, stub: ChaincodeStub, fn: str, raw: bytes) -> int:
         node = parse_int_arg(fn, "node", raw, 1, MAX_NODE_ID)
-        if node not in read_nodes(stub):
+        if node not in _registry(stub):
             raise ContractError(f"{fn}: unknown node {node}")
         return node
 
@@ -276,16 +338,19 @@ class PathTrackingContract(ContractBase):
         """``{"source", "positions": [record or null, ...]}`` for every registered node, by node id."""
         check_args(fn, args, 1)
         source = _source(fn, args[0])
-        # Byte-identical to canonical_json({"source": source, "positions": [{"node": id,
-        # "record": json.loads(value) or None}, ...]}) (sorted keys: "positions" <
-        # "source", "node" < "record"), assembled from memoised canonical records;
-        # tests/ledger/test_contracts.py checks the equality.
+        # == canonical_json({"source": source, "positions": [{"node": id, "record":
+        # json.loads(value) or None}, ...]}) (sorted keys: "positions" < "source", "node" <
+        # "record"): the stored records are embedded as they are, since the only writer of
+        # latest/ keys is RecordPositions and what it writes is canonical JSON (_encode ==
+        # canonical_json, and canonical JSON decodes and re-encodes to itself); tests/ledger
+        # checks the equality.
+        get_state = stub.get_state
+        prefix = "latest/" + source + "/"
         parts = []
-        for node in sorted(read_nodes(stub)):
-            value = stub.get_state(latest_key(source, node))
-            rec = "null" if value is None else _canonical_record(bytes(value))
-            parts.append(f'{{"node":{node:d},"record":{rec}}}')
-        return f'{{"positions":[{",".join(parts)}],"source":{json.dumps(source)}}}'.encode("ascii")
+        for node in sorted(_registry(stub)):
+            value = get_state(prefix + str(node).zfill(10))  # == latest_key(source, node)
+            parts.append(b'{"node":%d,"record":%s}' % (node, b"null" if value is None else value))
+        return b'{"positions":[%s],"source":%s}' % (b",".join(parts), _SOURCE_JS[source])
 
     def _fn_GetPath(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
         check_args(fn, args, 4)

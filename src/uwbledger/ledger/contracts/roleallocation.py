@@ -28,9 +28,9 @@ import hashlib
 import importlib
 import json
 import math
-from functools import lru_cache
-from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+import re
+import sys
+from typing import Any, Mapping, NamedTuple, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
@@ -43,6 +43,7 @@ from uwbledger.ledger.contracts._common import (
     check_int,
     check_keys,
     check_number,
+    json_str,
     parse_int_arg,
     parse_json,
     require_role,
@@ -69,6 +70,9 @@ def _name(fn: str, what: str, value: Any) -> str:
 
 def _roles_module():
     """The role allocation engine :mod:`uwbledger.roles` (loud if it is missing)."""
+    roles = sys.modules.get("uwbledger.roles")
+    if roles is not None and _ROLES_NAMES <= roles.__dict__.keys():  # imported before: no import machinery
+        return roles
     try:
         roles = importlib.import_module("uwbledger.roles")
         roles.allocate, roles.COSTS, roles.SOLVERS  # noqa: B018 - the names the contract needs
@@ -77,16 +81,107 @@ def _roles_module():
         raise ContractError(f"role allocation engine uwbledger.roles is not available: {exc}") from None
 
 
-@lru_cache(maxsize=64)
-def _decode_latest_all(raw: bytes) -> tuple[tuple[Any, Mapping[str, Any] | None], ...]:
-    """``[(e["node"], e["record"]) for e in json.loads(raw)["positions"]]``, memoised.
+_ROLES_NAMES = frozenset({"allocate", "COSTS", "SOLVERS"})
+_DECODER = json.JSONDecoder()
 
-    A pure function of the ``GetLatestAll`` bytes with an immutable result
-    (records are read-only mappings): every endorsing peer decodes the same
-    bytes. Its cost was a large share of an allocation.
+
+def _load(raw: bytes) -> Any:
+    """``json.loads`` of a value this contract stored (canonical ASCII JSON), without
+    ``json.loads``'s encoding detection."""
+    return _DECODER.decode(bytes(raw).decode("utf-8"))
+
+
+# -- GetLatestAll, read in one pass --------------------------------------------------
+# GetLatestAll embeds the stored records, which RecordPositions writes in one fixed
+# canonical layout. One compiled pattern of that layout reads every entry (and, by
+# rebuilding the document from what it matched, proves the whole document is exactly
+# that: canonical JSON whose decoding gives these values). Any other document is decoded
+# with json; tests/ledger/test_contracts.py checks both ways agree.
+_R_INT = rb"(?:0|-?[1-9][0-9]{0,15})"  # an int as json.dumps writes it
+_R_STR = rb'"[ !#-\[\]-~]*"'  # a JSON string json.dumps leaves as it is: printable ASCII, no '"' or '\'
+_ENTRY_RE = re.compile(
+    rb'(\{"node":(' + _R_INT + rb'),"record":(?:null|\{"msp":' + _R_STR + rb',"node":' + _R_INT
+    + rb',"quality_ppm":' + _R_INT + rb',"source":' + _R_STR + rb',"t_ms":(' + _R_INT + rb'),"tick":' + _R_INT
+    + rb',"tx_id":' + _R_STR + rb',"tx_ts":\[' + _R_INT + rb',' + _R_INT + rb'\],"x_mm":(' + _R_INT
+    + rb'),"y_mm":(' + _R_INT + rb'),"z_mm":(' + _R_INT + rb')\})\})')
+
+
+class LatestPositions(NamedTuple):
+    """What AllocateRoles uses of a GetLatestAll document (node ids sorted as listed)."""
+
+    ids: list[int]  #: every registered node, in document order
+    missing: list[int]  #: nodes without a record
+    #: canonical JSON of ``[[node, t_ms, x_mm, y_mm, z_mm], ...]`` of the nodes with a record
+    rows_json: bytes
+    #: their ``[[node, t_ms, x_mm, y_mm, z_mm], ...]``
+    rows: list[list[int]]
+    #: every value read is a plain int (always so for the documents GetLatestAll writes)
+    plain: bool
+
+
+def latest_positions(raw: bytes, source: str) -> LatestPositions:
+    """Read a GetLatestAll document: equal to decoding ``json.loads(raw)["positions"]``
+    (``e["node"]``, ``e["record"]["t_ms"]``, ...), which is what it does for any
+    document not in the layout GetLatestAll writes. Raises ContractError if the
+    document lacks the fields."""
+    head, tail = b'{"positions":[', b'],"source":"%s"}' % source.encode("ascii")
+    end = len(raw) - len(tail)
+    if raw.startswith(head) and raw.endswith(tail):
+        found = _ENTRY_RE.findall(raw, len(head), end)
+        if b",".join([f[0] for f in found]) == raw[len(head):end]:  # the matches tile the document
+            missing = [int(f[1]) for f in found if not f[2]]
+            rows_json = b"[%s]" % b",".join([b"[%s,%s,%s,%s,%s]" % f[1:] for f in found if f[2]])
+            rows = _DECODER.decode(rows_json.decode("ascii"))  # one C pass for every integer
+            return LatestPositions([int(f[1]) for f in found] if missing else [r[0] for r in rows],
+                                   missing, rows_json, rows, True)
+    return _latest_positions_json(raw)
+
+
+def _latest_positions_json(raw: bytes) -> LatestPositions:
+    """:func:`latest_positions` of any document, by the json module."""
+    try:
+        entries = json.loads(raw)["positions"]
+        ids = [e["node"] for e in entries]
+        missing = [e["node"] for e in entries if e["record"] is None]
+        rows = [[e["node"], e["record"]["t_ms"], e["record"]["x_mm"], e["record"]["y_mm"], e["record"]["z_mm"]]
+                for e in entries if e["record"] is not None]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ContractError(f"{PATH_TRACKING}:GetLatestAll returned an unreadable document: {exc!r}") from None
+    plain = all([type(v) is int for v in ids]) and all([type(v) is int for r in rows for v in r])
+    return LatestPositions(ids, missing, canonical_json(rows), rows, plain)
+
+
+def inputs_json(cfg_raw: bytes, rows_json: bytes, previous_active: Sequence[int] | None) -> bytes:
+    """``canonical_json({"config": json.loads(cfg_raw), "positions": json.loads(rows_json),
+    "previous_active": previous_active})`` from canonical parts.
+
+    SetConfig, the only writer of the configuration, stores canonical_json, and
+    canonical JSON decodes and re-encodes to itself, so ``cfg_raw`` is the config's
+    canonical text. tests/ledger checks the equality with canonical_json.
     """
-    return tuple((e["node"], MappingProxyType(e["record"]) if isinstance(e["record"], dict) else e["record"])
-                 for e in json.loads(raw)["positions"])
+    prev = b"null" if previous_active is None else canonical_json(previous_active)
+    return b'{"config":%s,"positions":%s,"previous_active":%s}' % (cfg_raw, rows_json, prev)
+
+
+def encode_assignment(a: Mapping[str, Any], *, ids_are_ints: bool = False) -> bytes:
+    """``canonical_json(a)`` of an assignment, formatted directly when the types are
+    the ones AllocateRoles makes (tested equal), by the generic encoder otherwise.
+    ``ids_are_ints``: the caller knows ``active``/``passive`` hold plain ints."""
+    tick, n, k, active, passive, cost, tx_ts = a["tick"], a["n"], a["k"], a["active"], a["passive"], a["cost"], \
+        a["tx_ts"]
+    if type(tick) is int and type(n) is int and type(k) is int and type(cost) is float and math.isfinite(cost) \
+            and type(a["inputs_hash"]) is str and len(tx_ts) == 2 and type(tx_ts[0]) is int \
+            and type(tx_ts[1]) is int and (ids_are_ints or all([type(v) is int for v in (*active, *passive)])):
+        return _ASSIGNMENT_FMT % (",".join(map(str, active)).encode("ascii"), float.__repr__(cost).encode("ascii"),
+                                  json_str(a["inputs_hash"]).encode("ascii"), k, n,
+                                  ",".join(map(str, passive)).encode("ascii"), tick,
+                                  json_str(a["tx_id"]).encode("ascii"), tx_ts[0], tx_ts[1])
+    return canonical_json(dict(a))
+
+
+#: keys in sorted order; json.dumps writes a finite float as float.__repr__ does
+_ASSIGNMENT_FMT = (b'{"active":[%s],"cost":%s,"inputs_hash":%s,"k":%d,"n":%d,"passive":[%s],"tick":%d,'
+                   b'"tx_id":%s,"tx_ts":[%d,%d]}')
 
 
 class RoleAllocationContract(ContractBase):
@@ -162,37 +257,39 @@ class RoleAllocationContract(ContractBase):
         raw_cfg = stub.get_state(CONFIG_KEY)
         if raw_cfg is None:
             raise ContractError(f"{fn}: no configuration has been set (an admin must call SetConfig)")
-        cfg = json.loads(raw_cfg)
+        raw_cfg = bytes(raw_cfg)
+        cfg = _load(raw_cfg)
         prev_raw = stub.get_state(LATEST_KEY)
-        prev = json.loads(prev_raw) if prev_raw is not None else None
+        prev = _load(prev_raw) if prev_raw is not None else None
         if prev is not None and tick <= prev["tick"]:
             raise ContractError(f"{fn}: tick {tick} is not after the latest assignment (tick {prev['tick']})")
-        entries = _decode_latest_all(bytes(stub.invoke_chaincode(
-            PATH_TRACKING, [b"GetLatestAll", cfg["source"].encode()])))
-        ids = [node for node, _ in entries]
+        source = cfg["source"]
+        latest = latest_positions(bytes(stub.invoke_chaincode(
+            PATH_TRACKING, [b"GetLatestAll", source.encode()])), source)
+        ids = latest.ids
         if len(ids) != cfg["n"]:
             raise ContractError(f"{fn}: configuration is for n = {cfg['n']} nodes but {len(ids)} are "
                                 f"registered; an admin must call SetConfig again")
-        missing = [node for node, rec in entries if rec is None]
-        if missing:
-            raise ContractError(f"{fn}: no {cfg['source']} position recorded yet for node(s) {missing}")
-        records = [rec for _, rec in entries]
-        pos_mm = [[r["x_mm"], r["y_mm"], r["z_mm"]] for r in records]  # type: ignore[index]
+        if latest.missing:
+            raise ContractError(f"{fn}: no {source} position recorded yet for node(s) {latest.missing}")
         index = {nid: i for i, nid in enumerate(ids)}
-        always_idx = [index[a] for a in cfg["always_active"]]
+        unknown = [a for a in cfg["always_active"] if a not in index]
+        if unknown:
+            raise ContractError(f"{fn}: always-active node(s) {unknown} of the configuration are not registered; "
+                                f"an admin must call SetConfig again")
+        always_idx = tuple([index[a] for a in cfg["always_active"]])
         previous_idx = None
-        if prev is not None and all(a in index for a in prev["active"]):
-            previous_idx = sorted(index[a] for a in prev["active"])
-        inputs = {
-            "config": cfg,
-            "positions": [[node, r["t_ms"], *p] for node, r, p in zip(ids, records, pos_mm)],  # type: ignore[index]
-            "previous_active": None if prev is None else prev["active"],
-        }
-        inputs_hash = hashlib.sha256(canonical_json(inputs)).hexdigest()
+        prev_active = None if prev is None else prev["active"]
+        if prev_active is not None and all(a in index for a in prev_active):
+            previous_idx = tuple(sorted([index[a] for a in prev_active]))
+        inputs_hash = hashlib.sha256(inputs_json(raw_cfg, latest.rows_json, prev_active)).hexdigest()
 
         import numpy as np  # deferred: only this function needs it
 
-        positions_m = np.asarray(pos_mm, dtype=np.float64) / 1000.0
+        try:  # x, y, z of [node, t_ms, x_mm, y_mm, z_mm] rows, mm -> metres
+            positions_m = np.asarray(latest.rows, dtype=np.float64)[:, 2:] / 1000.0
+        except (ValueError, TypeError, IndexError) as exc:
+            raise ContractError(f"{fn}: recorded positions are not numeric: {exc}") from None
         allocate = _roles_module().allocate
         try:
             alloc = allocate(positions_m, cfg["k"], cost=cfg["cost"], always_active=always_idx,
@@ -206,11 +303,11 @@ class RoleAllocationContract(ContractBase):
             raise ContractError(f"{fn}: role allocation engine returned an invalid result "
                                 f"(active {active_idx}, cost {cost}) for k = {cfg['k']}")
         active = [ids[i] for i in active_idx]
-        passive = [nid for nid in ids if nid not in set(active)]
-        assignment = {
+        active_set = set(active)
+        value = encode_assignment({
             "tick": tick,
             "active": active,
-            "passive": passive,
+            "passive": [nid for nid in ids if nid not in active_set],
             # Rounded so that the stored decimal is short and identical on every peer.
             "cost": round(cost, 9),
             "inputs_hash": inputs_hash,
@@ -218,8 +315,7 @@ class RoleAllocationContract(ContractBase):
             "k": cfg["k"],
             "tx_id": stub.get_tx_id(),
             "tx_ts": list(stub.get_tx_timestamp()),
-        }
-        value = canonical_json(assignment)
+        }, ids_are_ints=latest.plain)
         stub.put_state(assign_key(tick), value)
         stub.put_state(LATEST_KEY, value)
         return value

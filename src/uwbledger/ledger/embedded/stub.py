@@ -105,6 +105,9 @@ def mvcc_conflict(view: StateView, rwset: RWSet) -> str | None:
 class EmbeddedStub:
     """One contract execution's view of the ledger; implements :class:`ChaincodeStub`."""
 
+    __slots__ = ("_view", "_ns", "_rw", "_creator", "_tx_id", "_ts", "_channel", "_contracts", "_depth",
+                 "_get", "_reads", "_writes")
+
     def __init__(self, view: StateView, ns: str, rwset: RWSet, creator: Creator, tx_id: str,
                  timestamp: tuple[int, int], channel: str, contracts: Mapping[str, SmartContract],
                  depth: int = 0) -> None:
@@ -117,6 +120,10 @@ class EmbeddedStub:
         self._channel = channel
         self._contracts = contracts
         self._depth = depth
+        # bound once: get_state/put_state run ~10 times per transaction on every endorser
+        self._get = view.get
+        self._reads = rwset.reads
+        self._writes = rwset.writes
 
     @staticmethod
     def _check_key(key: str) -> None:
@@ -127,24 +134,24 @@ class EmbeddedStub:
         if type(key) is not str or not 0 < len(key) <= MAX_KEY_LEN or key[0] == "\x00":  # valid: skip the call
             self._check_key(key)
         ns = self._ns
-        got = self._view.get(ns, key)
+        got = self._get(ns, key)
         if got is None:
-            self._rw.reads.setdefault((ns, key), None)
+            self._reads.setdefault((ns, key), None)
             return None
-        self._rw.reads.setdefault((ns, key), got[1])
+        self._reads.setdefault((ns, key), got[1])
         return got[0]
 
     def put_state(self, key: str, value: bytes) -> None:
         if type(key) is not str or not 0 < len(key) <= MAX_KEY_LEN or key[0] == "\x00":
             self._check_key(key)
         if type(value) is bytes and 0 < len(value) <= MAX_VALUE_BYTES:  # the checks below, fast path
-            self._rw.writes[(self._ns, key)] = value
+            self._writes[(self._ns, key)] = value
             return
         if not isinstance(value, (bytes, bytearray)) or not value:
             raise ContractError(f"put_state({key!r}): value must be non-empty bytes")
         if len(value) > MAX_VALUE_BYTES:
             raise ContractError(f"put_state({key!r}): value of {len(value)} bytes exceeds {MAX_VALUE_BYTES}")
-        self._rw.writes[(self._ns, key)] = bytes(value)
+        self._writes[(self._ns, key)] = bytes(value)
 
     def get_state_by_range(self, start_key: str, end_key: str) -> Iterator[tuple[str, bytes]]:
         items = list(self._view.range(self._ns, start_key, end_key))
@@ -190,6 +197,8 @@ def simulate(view: StateView, contracts: Mapping[str, SmartContract], chaincode:
     rw = RWSet()
     stub = EmbeddedStub(view, chaincode, rw, creator, tx_id, timestamp, channel, contracts)
     result = contract.invoke(stub, function, list(args))
-    if not isinstance(result, (bytes, bytearray)):
-        raise ContractError(f"{chaincode}:{function} returned {type(result).__name__}, not bytes")
-    return bytes(result), rw
+    if type(result) is not bytes:
+        if not isinstance(result, (bytes, bytearray)):
+            raise ContractError(f"{chaincode}:{function} returned {type(result).__name__}, not bytes")
+        result = bytes(result)
+    return result, rw
