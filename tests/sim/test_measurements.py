@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from uwbledger.radio import RadioParams
 from uwbledger.scenario import load_scenario
@@ -66,3 +67,34 @@ def test_exchanges_follow_the_radio_schedule_exactly(traj):
         ex = list(Schedule(active, 200.0).exchanges(t0, t1))
         assert list(m.tof_t) == [e.t_s for e in ex]
         assert list(zip(m.tof_i.tolist(), m.tof_j.tolist())) == [(e.initiator, e.responder) for e in ex]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-5.0, 3.5), st.floats(0.001, 0.5), st.sampled_from([50.0, 150.0, 200.0, 333.0, 1000.0]),
+       st.sampled_from([(1, 2, 3), (1, 2, 4, 8), tuple(range(1, 9))]))
+def test_exchange_count_equals_the_schedule_for_any_window(traj, t0, width, f_hz, active):
+    # the simulator counts a window's exchanges arithmetically; the schedule's generator is the oracle
+    from uwbledger.radio import Schedule
+
+    t1 = t0 + width
+    ex = list(Schedule(active, f_hz).exchanges(t0, t1))
+    sim = MeasurementSimulator(traj, RadioParams.noise_free(), np.random.default_rng(0), f_hz, node_biases={})
+    if not ex:
+        with pytest.raises(ValueError, match="shorter than one exchange slot"):
+            sim.measure(0, t0, t1, active)
+        return
+    m = sim.measure(0, t0, t1, active)
+    assert list(m.tof_t) == [e.t_s for e in ex]
+
+
+def test_bad_active_sets_rejected_on_every_call_not_only_the_first(traj):
+    sim = MeasurementSimulator(traj, RadioParams(), np.random.default_rng(5), 200.0)
+    for _ in range(2):  # per-active-set caches must not remember a failed validation as valid
+        with pytest.raises(ValueError, match="99"):
+            sim.measure(0, 0, 0.2, [1, 2, 99])
+        with pytest.raises(ValueError):
+            sim.measure(0, 0, 0.2, [3])  # a schedule needs two active nodes
+    with pytest.raises(ValueError, match="shorter than one exchange slot"):
+        sim.measure(0, 0.2, 0.2, [1, 2, 3])
+    with pytest.raises(ValueError, match="too long"):
+        sim.measure(0, 0.0, 1e9, [1, 2, 3])

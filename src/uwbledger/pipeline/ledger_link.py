@@ -117,9 +117,9 @@ class LedgerLink:
         """
         if not np.all(np.isfinite(est)):
             raise LedgerLinkError(f"tick {tick}: refusing to put a non-finite position on the ledger")
-        q = quality_ppm(ok, sigma) / 1e6
-        positions = {int(nid): (float(est[i, 0]), float(est[i, 1]), float(est[i, 2]), float(q[i]))
-                     for i, nid in enumerate(self.node_ids)}
+        q = (quality_ppm(ok, sigma) / 1e6).tolist()
+        e = np.asarray(est, float).tolist()  # Python floats, the same values (one conversion per tick)
+        positions = {int(nid): (e[i][0], e[i][1], e[i][2], q[i]) for i, nid in enumerate(self.node_ids)}
         try:
             t0 = time.perf_counter()
             # records of all owning organisations in one block, committed (visible); the
