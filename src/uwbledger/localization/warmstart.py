@@ -69,7 +69,8 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     L, P = D.shape
     z = np.asarray(z, float)
     mask = np.isfinite(D)
-    Dm = np.where(mask, D, 0.0)
+    full = all(mask.reshape(-1).tolist())  # nothing missing: the masking below is the identity
+    Dm = D if full else np.where(mask, D, 0.0)
     # both ends of every pair in one array (columns 0..P-1: the i ends, P..2P-1: the j ends), so
     # one set of numpy calls gives both distances: fewer, larger calls (the cost is per call here)
     ends = A[np.concatenate([pr[:, 0], pr[:, 1]])]  # (2P, 3)
@@ -82,7 +83,9 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         v = xx[:, None, :] - e2  # (L, 2P, 2)
         d = np.sqrt((v * v).sum(-1) + dz2)
         u = v / np.maximum(d, 1e-9)[..., None]
-        r = np.where(mask, d[:, P:] - d[:, :P] - Dm, 0.0)
+        r = d[:, P:] - d[:, :P] - Dm
+        if not full:
+            r = np.where(mask, r, 0.0)
         return r, u[:, P:] - u[:, :P]  # J = (x - a_j)/r_j - (x - a_i)/r_i, (L, P, 2)
 
     xp = np.array(x0, float).reshape(L, 2)
@@ -105,7 +108,9 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     r, J = resid(x)
     converged = np.zeros(L, bool)
     for _ in range(iters):
-        w = irls_weights(r, loss, f_scale) * mask
+        w = irls_weights(r, loss, f_scale)
+        if not full:
+            w = w * mask
         H, g = normal(r, J, w, x)
         # damped step: (H + lam * mean(diag H) * I) dx = -g, solved in closed form per listener
         h00, h01, h10, h11 = H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1]
@@ -121,7 +126,8 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         xn = x + dx
         rn, Jn = resid(xn)
         better = wcost(rn, w, xn) <= wcost(r, w, x)
-        if better.all():
+        # (bool reductions on a handful of listeners: tolist() + all() is ~8x cheaper than ndarray.all())
+        if all(better.tolist()):
             x, r, J = xn, rn, Jn
             lam = lam * 0.3
         else:
@@ -129,9 +135,8 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
             r = np.where(better[:, None], rn, r)
             J = np.where(better[:, None, None], Jn, J)
             lam = np.where(better, lam * 0.3, lam * 10.0)
-        ad = np.abs(dx)
-        converged = np.maximum(ad[:, 0], ad[:, 1]) < 1e-4
-        if converged.all():
+        converged = np.abs(dx).max(axis=1) < 1e-4
+        if all(converged.tolist()):
             break
     w = irls_weights(r, loss, f_scale) * mask
     H, _ = normal(r, J, w, x)
@@ -144,7 +149,7 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     inv[:, 0, 1] = inv[:, 1, 0] = -H[:, 0, 1] / safe
     cnt = mask.sum(-1)
     rms = np.sqrt((r * r).sum(-1) / np.maximum(cnt, 1))
-    ok = converged & wellcond & (cnt >= 2) & np.all(np.isfinite(x), axis=1)
+    ok = converged & wellcond & (cnt >= 2) & np.isfinite(x).all(axis=1)
     # a residual far above the noise (robust losses: the median one) means a wrong basin or bad data
     srt = np.sort(np.where(mask, np.abs(r), np.inf), axis=1)
     mid = np.maximum(cnt - 1, 0) // 2
@@ -201,7 +206,7 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     a_all, b_all, gx_all, gy_all, g_all, slots = _frame_structure(k)
     rr = R[a_all, b_all]
     m = np.isfinite(rr)
-    if m.all():  # the usual case: every pair ranged this tick
+    if all(m.tolist()):  # the usual case: every pair ranged this tick
         a_idx, b_idx, Gx, Gy, G = a_all, b_all, gx_all, gy_all, g_all
     else:
         a_idx, b_idx, rr = a_all[m], b_all[m], rr[m]
@@ -250,7 +255,7 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
             lam *= 0.3
         else:
             lam *= 10.0
-        if np.abs(dth).max() < 1e-4:
+        if all(abs(v) < 1e-4 for v in dth.tolist()):  # = np.abs(dth).max() < 1e-4, NaN included
             converged = True
             break
     w = irls_weights(r, loss, f_scale)
