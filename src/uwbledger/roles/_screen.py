@@ -45,35 +45,33 @@ IntArray = NDArray[np.intp]
 #: 0.6 gives ~0.9 m on the swarm layouts (2.5 m^2 per node); the bound's error grows as the
 #: square of the spacing, the number of exactly evaluated grid points as its inverse square.
 GRID_SPACING_FACTOR = 0.6
-NEAREST = True
 #: distances per block when evaluating grid points / exact sums (fits in cache)
 _BLOCK = 65536
 
 
-def weber_sums(p2: FloatArray, cent: FloatArray, cols: IntArray) -> FloatArray:
-    """Exact ``sum_{p in cols} |p - c|`` (metres) for every row c of ``cent`` (M, 2), float64.
+def weber_sums(px: FloatArray, py: FloatArray, cx: FloatArray, cy: FloatArray) -> FloatArray:
+    """Exact ``sum_i |(px_i, py_i) - c|`` (metres) for every point c = (cx[j], cy[j]), float64.
 
-    Direct differences (no ``|c|^2 - 2 c.p + |p|^2`` expansion, so no cancellation),
-    evaluated in cache-sized blocks; each row's sum is over ``cols`` in the given order,
-    so it does not depend on which other rows are evaluated with it.
+    ``px``, ``py``: the listeners' coordinates (1-D, contiguous); ``cx``, ``cy``: 1-D. Direct
+    differences (no ``|c|^2 - 2 c.p + |p|^2`` expansion, so no cancellation), evaluated in
+    cache-sized blocks; each point's sum runs over the listeners in the given order, so it does
+    not depend on which other points are evaluated with it.
     """
-    px = np.ascontiguousarray(p2[cols, 0])
-    py = np.ascontiguousarray(p2[cols, 1])
-    m = cent.shape[0]
+    m = cx.shape[0]
     out = np.empty(m)
-    if len(cols) == 0:
+    if len(px) == 0:
         out[:] = 0.0
         return out
-    block = max(1, _BLOCK // len(cols))
+    block = max(1, _BLOCK // len(px))
     for i in range(0, m, block):
         j = min(i + block, m)
-        dx = cent[i:j, 0, None] - px
-        dy = cent[i:j, 1, None] - py
+        dx = cx[i:j, None] - px
+        dy = cy[i:j, None] - py
         dx *= dx
         dy *= dy
         dx += dy
         np.sqrt(dx, out=dx)
-        out[i:j] = dx.sum(axis=1)
+        dx.sum(axis=1, out=out[i:j])
     return out
 
 
@@ -103,11 +101,13 @@ class TangentGrid:
         self.full = np.zeros((3, size))
         self.planes = np.zeros((3, size))
         self.have = np.zeros(size, dtype=bool)
-        self.cell_have = np.zeros(size, dtype=bool)  # all four corners of cell (i, j) evaluated
         ii, jj = np.divmod(np.arange(size), self.ny)
         self.gpx = lo[0] + ii * h
         self.gpy = lo[1] + jj * h
         self.excl: frozenset[int] = frozenset()
+        self.excl_sum = np.zeros((3, size))  # sum of the excluded nodes' own planes
+        self._node_planes: dict[int, FloatArray] = {}
+        self._all = np.arange(size)
         self.evaluated = 0  # grid points evaluated exactly so far (a work count)
 
     def _term_planes(self, nodes: IntArray, g: IntArray) -> FloatArray:
@@ -135,38 +135,40 @@ class TangentGrid:
         out[0] -= out[2] * gy
         return out
 
-    def _ensure(self, idx: IntArray) -> None:
-        miss = idx[~self.have[idx]]
-        if miss.size == 0:
-            return
+    def _ensure(self, miss: IntArray) -> None:
+        """Evaluate F over all nodes (and its tangent plane) exactly at the grid points ``miss``."""
         u = np.unique(miss)
         every = np.arange(self.p2.shape[0])
         block = max(1, (_BLOCK // 4) // len(every))
         for i in range(0, len(u), block):
             g = u[i:i + block]
             self.full[:, g] = self._term_planes(every, g)
-        self.planes[:, u] = self.full[:, u]
-        if self.excl:
-            self.planes[:, u] -= self._term_planes(np.fromiter(sorted(self.excl), dtype=np.intp), u)
+        self.planes[:, u] = self.full[:, u] - self.excl_sum[:, u]
         self.have[u] = True
         self.evaluated += len(u)
 
+    def _node_plane(self, e: int) -> FloatArray:
+        """(3, size): the tangent planes of ``|p_e - x|`` at every grid point (cached per node)."""
+        pl = self._node_planes.get(e)
+        if pl is None:
+            pl = self._node_planes[e] = self._term_planes(np.asarray([e], dtype=np.intp), self._all)
+        return pl
+
     def _set_exclusion(self, exclude: IntArray) -> None:
-        new = frozenset(int(e) for e in exclude)
+        new = frozenset(exclude.tolist())
         if new == self.excl:
             return
-        have = np.flatnonzero(self.have)
-        add = np.fromiter(sorted(new - self.excl), dtype=np.intp)
-        rem = np.fromiter(sorted(self.excl - new), dtype=np.intp)
-        if len(have):
-            if len(add) + len(rem) < len(new):  # a swap or two: update by the changed nodes
-                if len(add):
-                    self.planes[:, have] -= self._term_planes(add, have)
-                if len(rem):
-                    self.planes[:, have] += self._term_planes(rem, have)
-            else:
-                sub = self._term_planes(np.fromiter(sorted(new), dtype=np.intp), have) if new else 0.0
-                self.planes[:, have] = self.full[:, have] - sub
+        add, rem = new - self.excl, self.excl - new
+        if len(add) + len(rem) < len(new):  # a swap or two: update by the changed nodes
+            for e in sorted(add):
+                self.excl_sum += self._node_plane(e)
+            for e in sorted(rem):
+                self.excl_sum -= self._node_plane(e)
+        else:  # from scratch (also bounds the rounding drift of the updates)
+            self.excl_sum[:] = 0.0
+            for e in sorted(new):
+                self.excl_sum += self._node_plane(e)
+        np.subtract(self.full, self.excl_sum, out=self.planes)  # garbage where not ``have``: unread
         self.excl = new
 
     def lower_bounds(self, cx: FloatArray, cy: FloatArray, exclude: IntArray) -> FloatArray:
@@ -178,30 +180,16 @@ class TangentGrid:
         self._set_exclusion(exclude)
         inv_h = 1.0 / self.h
         ny = self.ny
-        if NEAREST:
-            i = np.rint((cx - self.origin[0]) * inv_h).astype(np.intp)
-            j = np.rint((cy - self.origin[1]) * inv_h).astype(np.intp)
-            np.clip(i, 0, self.nx - 1, out=i)
-            np.clip(j, 0, ny - 1, out=j)
-            g = i * ny + j
-            miss = g[~self.have[g]]
-            if miss.size:
-                self._ensure(miss)
-            val = self.planes[0].take(g)
-            val += self.planes[1].take(g) * cx
-            val += self.planes[2].take(g) * cy
-            return val
-        i = np.clip(np.floor((cx - self.origin[0]) * inv_h), 0, self.nx - 2).astype(np.intp)
-        j = np.clip(np.floor((cy - self.origin[1]) * inv_h), 0, self.ny - 2).astype(np.intp)
-        base = i * ny + j
-        cells = base[~self.cell_have[base]]
-        if cells.size:
-            cells = np.unique(cells)
-            self._ensure(np.concatenate([cells, cells + 1, cells + ny, cells + ny + 1]))
-            self.cell_have[cells] = True
-        # the largest of the tangent planes at the cell's four corners
-        corners = base + np.array([0, 1, ny, ny + 1], dtype=np.intp)[:, None]  # (4, M)
-        val = self.planes[0].take(corners)
-        val += self.planes[1].take(corners) * cx
-        val += self.planes[2].take(corners) * cy
-        return val.max(axis=0)
+        # nearest grid point; indices are clipped by ``take`` (centroids lie in the nodes'
+        # bounding box up to rounding, and any grid point would give a valid bound anyway)
+        g = np.rint((cx - self.origin[0]) * inv_h).astype(np.intp)
+        g *= ny
+        g += np.rint((cy - self.origin[1]) * inv_h).astype(np.intp)
+        np.clip(g, 0, self.have.size - 1, out=g)
+        miss = g[~self.have.take(g)]
+        if miss.size:
+            self._ensure(miss)
+        val = self.planes[0].take(g)
+        val += self.planes[1].take(g) * cx
+        val += self.planes[2].take(g) * cy
+        return val

@@ -165,7 +165,7 @@ def _tri_tables(p2: FloatArray, active: list[int], free_act: list[int], passive:
 
 
 def _tri_best_swap(p2: FloatArray, active: list[int], free_act: list[int], passive: list[int],
-                   cand: list[int], cur: float, cache: dict, grid: TangentGrid | None, margin: float
+                   cand: list[int], cur: float, cache: dict, grid: TangentGrid | None, margin: float,
                    ) -> tuple[float, int, int, FloatArray]:
     """tiers-triangles: the cheapest swap (a in free_act) -> (b in cand, a subset of passive).
 
@@ -186,10 +186,14 @@ def _tri_best_swap(p2: FloatArray, active: list[int], free_act: list[int], passi
     # re-weighted old triangles and - |b - c| (b leaves the passive set): (r, |cand|)
     common = base - mt @ dt[:, B] - mp @ _hyp(cx - pbx[:, None], cy - pby[:, None]).T
 
+    px, py = cache["xy"]
+    lx, ly = px[P], py[P]  # the listeners
+
     def exact(J: IntArray) -> FloatArray:
         # + |a - c| (a joins the passive set) and the Weber sums over P, exactly
-        d = _hyp(cx[J][None, :, :] - ax[:, None, None], cy[J][None, :, :] - ay[:, None, None])  # (r, |J|, q)
-        w = weber_sums(p2, np.stack([cx[J].ravel(), cy[J].ravel()], axis=1), P).reshape(len(J), q)
+        jx, jy = cx[J], cy[J]
+        d = _hyp(jx[None, :, :] - ax[:, None, None], jy[None, :, :] - ay[:, None, None])  # (r, |J|, q)
+        w = weber_sums(lx, ly, jx.ravel(), jy.ravel()).reshape(len(J), q)
         return common[:, J] + np.einsum("rjq,rq->rj", d, mp) + mp @ w.T
 
     if grid is None:
@@ -272,44 +276,78 @@ def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int
     return sorted(chosen)
 
 
-def _initial_greedy(p2: FloatArray, k: int, always_active: tuple[int, ...], grid: TangentGrid | None,
-                    margin: float) -> list[int]:
-    """tiers-triangles start: grow A one node at a time, each time adding the node that gives
-    the cheapest set so far (passive = all others); exact argmin, screened like the swap scans
-    (ties: the smallest index). ``p2`` must be centred."""
+def _cluster_point(p2: FloatArray, k: int, always_active: tuple[int, ...], iters: int) -> FloatArray:
+    """Where the free active nodes of a tiers-triangles set want to be, if they all sat at one point y.
+
+    With all k - m free active nodes at y, a triangle with fixed nodes J (|J| <= 2) has its
+    centroid at ``(sum_J p + (3 - |J|) y) / 3``, and the cost (listeners: all nodes, an
+    approximation) is ``sum_J C(k - m, 3 - |J|) F(alpha_J y + beta_J)`` with the Weber function
+    ``F(c) = sum_p |p - c|``: a weighted Weber problem in y over the points ``(p - beta_J)/alpha_J``,
+    minimised by a fixed number of Weiszfeld steps (deterministic). Metres, the frame of ``p2``.
+    """
+    m = len(always_active)
+    kf = k - m
+    fixed = p2[list(always_active)]
+    pts, wts = [], []
+    for j in range(min(2, m) + 1):
+        w = comb(kf, 3 - j)
+        if not w:
+            continue
+        alpha = (3 - j) / 3.0
+        for sub in combinations(range(m), j):
+            beta = fixed[list(sub)].sum(axis=0) / 3.0
+            pts.append((p2 - beta) / alpha)
+            wts.append(np.full(p2.shape[0], w * alpha))
+    q = np.concatenate(pts)
+    wt = np.concatenate(wts)
+    y = (wt @ q) / wt.sum()
+    for _ in range(iters):
+        d = _hyp(q[:, 0] - y[0], q[:, 1] - y[1])
+        np.maximum(d, 1e-12, out=d)  # at a data point: any finite weight keeps the step defined
+        wd = wt / d
+        y = (wd @ q) / wd.sum()
+    return y
+
+
+#: cluster start: the seeds are this many free nodes nearest to the cluster point, and the
+#: Weiszfeld steps that find it
+CLUSTER_SEEDS = 16
+CLUSTER_WEISZFELD_STEPS = 40
+
+
+def _initial_cluster(p2: FloatArray, k: int, always_active: tuple[int, ...], grid: TangentGrid | None
+                     ) -> list[int]:
+    """tiers-triangles start for large n: a tight cluster of free active nodes.
+
+    Swap-optimal sets of this cost are (to within a node or two) the always-active nodes plus
+    the k - m free nodes nearest to some point (the free nodes cluster so that the triangle
+    centroids sit near the listeners' median). Candidates: for each of the
+    :data:`CLUSTER_SEEDS` free nodes nearest to :func:`_cluster_point`, the set made of it and
+    its k - m - 1 nearest free nodes; each is scored by a surrogate of its cost (the grid's
+    tangent-plane value of the Weber sum over all nodes at every triangle centroid, minus the
+    active nodes' own distances), and the best (ties: the first) is the start. The local search
+    that follows is exact. ``p2`` must be centred.
+    """
     n = p2.shape[0]
-    chosen = list(always_active)
-    if len(chosen) < 2:  # no triangles yet: farthest-point seeds
-        chosen = _initial(p2, min(2, k), always_active)
-    while len(chosen) < k:
-        A = sorted(chosen)
-        in_a = set(A)
-        rest = np.asarray([i for i in range(n) if i not in in_a], dtype=np.intp)
-        tris = np.asarray(list(combinations(A, 3)), dtype=np.intp).reshape(-1, 3)
-        pairs = np.asarray(list(combinations(A, 2)), dtype=np.intp)
-        prx, pry = p2[rest, 0], p2[rest, 1]
-        fixed = np.zeros(len(rest))
-        if len(tris):
-            tc = p2[tris].sum(axis=1) / 3.0
-            dt = _hyp(tc[:, 0, None] - prx, tc[:, 1, None] - pry)  # (t, |rest|)
-            fixed += dt.sum() - dt.sum(axis=0)  # old triangles, x leaves the passive set
-        psum = p2[pairs].sum(axis=1)
-        cx = (prx[:, None] + psum[None, :, 0]) / 3.0  # centroids {x} + pair: (|rest|, q)
-        cy = (pry[:, None] + psum[None, :, 1]) / 3.0
-        fixed -= _hyp(cx - prx[:, None], cy - pry[:, None]).sum(axis=1)  # x is not its own listener
-        q = len(pairs)
-
-        def exact(J: IntArray) -> FloatArray:
-            w = weber_sums(p2, np.stack([cx[J].ravel(), cy[J].ravel()], axis=1), rest).reshape(len(J), q)
-            return (fixed[J] + w.sum(axis=1))[None, :]
-
-        if grid is None or len(rest) * len(rest) * q < GRID_MIN_DISTANCES:
-            j = _pruned_min(fixed[None, :], exact, np.inf, np.inf)[2]
-        else:
-            lbw = grid.lower_bounds(cx.ravel(), cy.ravel(), np.asarray(A, dtype=np.intp)).reshape(cx.shape)
-            j = _pruned_min((fixed + lbw.sum(axis=1))[None, :], exact, np.inf, margin)[2]
-        chosen.append(int(rest[j]))
-    return sorted(chosen)
+    aa = list(always_active)
+    kf = k - len(aa)
+    is_free = np.ones(n, dtype=bool)
+    is_free[aa] = False
+    free = np.flatnonzero(is_free)
+    if kf <= 0 or grid is None:
+        return _initial(p2, k, always_active)
+    y = _cluster_point(p2, k, always_active, CLUSTER_WEISZFELD_STEPS)
+    fx, fy = p2[free, 0], p2[free, 1]
+    seeds = np.argsort(_hyp(fx - y[0], fy - y[1]), kind="stable")[:CLUSTER_SEEDS]
+    near = np.argsort(_hyp(fx[seeds, None] - fx, fy[seeds, None] - fy), axis=1, kind="stable")[:, :kf]
+    sets = np.unique(np.sort(np.concatenate(
+        [np.broadcast_to(np.asarray(aa, dtype=np.intp), (len(seeds), len(aa))), free[near]], axis=1), axis=1), axis=0)
+    tri = sets[:, np.asarray(list(combinations(range(k), 3)), dtype=np.intp)]  # (S, t, 3)
+    cx = p2[tri, 0].sum(axis=-1) / 3.0
+    cy = p2[tri, 1].sum(axis=-1) / 3.0
+    lbw = grid.lower_bounds(cx.ravel(), cy.ravel(), np.zeros(0, dtype=np.intp)).reshape(cx.shape)
+    own = _hyp(cx[:, :, None] - p2[sets, 0][:, None, :], cy[:, :, None] - p2[sets, 1][:, None, :]).sum(axis=-1)
+    return sets[int(np.argmin((lbw - own).sum(axis=1)))].tolist()
 
 
 def _initial_outer(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
@@ -377,7 +415,7 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     if start is not None:
         active = sorted(start)
     elif tri and n > TWO_STARTS_MAX_N:
-        active = _initial_greedy(p2, k, always_active, grid, margin)
+        active = _initial_cluster(p2, k, always_active, grid)
     else:
         active = _initial(p2, k, always_active)
     if k == n or len(aa) == k or (tri and k < 3):  # nothing to swap / every set costs 0
@@ -406,22 +444,22 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
         if not cand:
             cand, full = passive, True
         if tri:
-            best, ia, ib, score = _tri_best_swap(p2, active, free_act, passive, cand, cur, cache, grid, margin)
+            # every scan is a full, screened one (cheap enough; pure best improvement)
+            best, ia, ib, _ = _tri_best_swap(p2, active, free_act, passive, cand, cur, cache, grid, margin)
         else:
             sc = _swap_costs(p2, active, free_act, passive, cand, cost, cache)
             ia, ib = divmod(int(np.argmin(sc)), sc.shape[1])
-            best, score = float(sc[ia, ib]), sc.min(axis=0)
-        if full and n_cand < len(passive):
-            # rank incoming nodes by their best swap (its lower bound for tiers-triangles);
-            # the top ones form the restricted list of the next scans
-            cand_list = [cand[i] for i in np.argsort(score, kind="stable")[:n_cand]]
+            best = float(sc[ia, ib])
+            if full and n_cand < len(passive):
+                # rank incoming nodes by their best swap; the top ones form the restricted list
+                cand_list = [cand[i] for i in np.argsort(sc.min(axis=0), kind="stable")[:n_cand]]
         if best < cur - tie_tol(cur):
             out_node = free_act[ia]
             active = sorted(in_a - {out_node} | {cand[ib]})
             cur = best if tri else exact_cost(active)
             if out_node not in cand_list:
                 cand_list.append(out_node)
-            full = n_cand >= n - k
+            full = tri or n_cand >= n - k
             continue
         if full:
             break  # proven over the whole neighbourhood: no swap improves
