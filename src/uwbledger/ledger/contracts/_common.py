@@ -23,6 +23,8 @@ from uwbledger.ledger.api import ChaincodeStub, ContractError
 MAX_ARG_BYTES = 64 * 1024
 #: Largest accepted sum of all argument sizes of one call, bytes.
 MAX_TOTAL_BYTES = 128 * 1024
+if MAX_ARG_BYTES > MAX_TOTAL_BYTES:  # pragma: no cover - check_args' fast path relies on it
+    raise ImportError("MAX_ARG_BYTES must not exceed MAX_TOTAL_BYTES")
 #: Largest integer accepted anywhere (keeps keys fixed-width and JSON exact).
 MAX_INT = 10**15 - 1
 
@@ -69,6 +71,8 @@ def _finite_float(text: str) -> float:
 
 def check_args(function: str, args: Sequence[bytes], expected: int | tuple[int, int]) -> None:
     """Raise unless ``len(args)`` is ``expected`` (or within ``(lo, hi)``) and sizes are bounded."""
+    if expected == 1 and len(args) == 1 and type(args[0]) is bytes and len(args[0]) <= MAX_ARG_BYTES:
+        return  # the common case, all checks below hold (MAX_ARG_BYTES <= MAX_TOTAL_BYTES)
     lo, hi = (expected, expected) if isinstance(expected, int) else expected
     if not (lo <= len(args) <= hi):
         want = str(lo) if lo == hi else f"{lo} to {hi}"

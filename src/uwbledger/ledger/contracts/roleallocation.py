@@ -159,7 +159,12 @@ def inputs_json(cfg_raw: bytes, rows_json: bytes, previous_active: Sequence[int]
     canonical JSON decodes and re-encodes to itself, so ``cfg_raw`` is the config's
     canonical text. tests/ledger checks the equality with canonical_json.
     """
-    prev = b"null" if previous_active is None else canonical_json(previous_active)
+    if previous_active is None:
+        prev = b"null"
+    elif all([type(v) is int for v in previous_active]):
+        prev = b"[%s]" % ",".join(map(str, previous_active)).encode("ascii")
+    else:
+        prev = canonical_json(previous_active)
     return b'{"config":%s,"positions":%s,"previous_active":%s}' % (cfg_raw, rows_json, prev)
 
 
@@ -263,6 +268,7 @@ class RoleAllocationContract(ContractBase):
         prev = _load(prev_raw) if prev_raw is not None else None
         if prev is not None and tick <= prev["tick"]:
             raise ContractError(f"{fn}: tick {tick} is not after the latest assignment (tick {prev['tick']})")
+        prev_active = None if prev is None else prev["active"]
         source = cfg["source"]
         latest = latest_positions(bytes(stub.invoke_chaincode(
             PATH_TRACKING, [b"GetLatestAll", source.encode()])), source)
@@ -279,15 +285,16 @@ class RoleAllocationContract(ContractBase):
                                 f"an admin must call SetConfig again")
         always_idx = tuple([index[a] for a in cfg["always_active"]])
         previous_idx = None
-        prev_active = None if prev is None else prev["active"]
         if prev_active is not None and all(a in index for a in prev_active):
             previous_idx = tuple(sorted([index[a] for a in prev_active]))
         inputs_hash = hashlib.sha256(inputs_json(raw_cfg, latest.rows_json, prev_active)).hexdigest()
 
         import numpy as np  # deferred: only this function needs it
 
+        rows = latest.rows
         try:  # x, y, z of [node, t_ms, x_mm, y_mm, z_mm] rows, mm -> metres
-            positions_m = np.asarray(latest.rows, dtype=np.float64)[:, 2:] / 1000.0
+            positions_m = np.fromiter([v for r in rows for v in r[2:5]], np.float64, 3 * len(rows)
+                                      ).reshape(len(rows), 3) / 1000.0
         except (ValueError, TypeError, IndexError) as exc:
             raise ContractError(f"{fn}: recorded positions are not numeric: {exc}") from None
         allocate = _roles_module().allocate
@@ -304,18 +311,20 @@ class RoleAllocationContract(ContractBase):
                                 f"(active {active_idx}, cost {cost}) for k = {cfg['k']}")
         active = [ids[i] for i in active_idx]
         active_set = set(active)
-        value = encode_assignment({
-            "tick": tick,
-            "active": active,
-            "passive": [nid for nid in ids if nid not in active_set],
-            # Rounded so that the stored decimal is short and identical on every peer.
-            "cost": round(cost, 9),
-            "inputs_hash": inputs_hash,
-            "n": len(ids),
-            "k": cfg["k"],
-            "tx_id": stub.get_tx_id(),
-            "tx_ts": list(stub.get_tx_timestamp()),
-        }, ids_are_ints=latest.plain)
+        passive = [nid for nid in ids if nid not in active_set]
+        cost = round(cost, 9)  # so that the stored decimal is short and identical on every peer
+        tx_id, tx_ts = stub.get_tx_id(), stub.get_tx_timestamp()
+        k = cfg["k"]
+        if latest.plain and type(k) is int and len(tx_ts) == 2 and type(tx_ts[0]) is int and type(tx_ts[1]) is int:
+            # == encode_assignment(...) below for these types (every id an int): formatted at once
+            value = _ASSIGNMENT_FMT % (",".join(map(str, active)).encode("ascii"), float.__repr__(cost).encode("ascii"),
+                                       b'"%s"' % inputs_hash.encode("ascii"), k, len(ids),
+                                       ",".join(map(str, passive)).encode("ascii"), tick,
+                                       json_str(tx_id).encode("ascii"), tx_ts[0], tx_ts[1])
+        else:
+            value = encode_assignment({"tick": tick, "active": active, "passive": passive, "cost": cost,
+                                       "inputs_hash": inputs_hash, "n": len(ids), "k": k, "tx_id": tx_id,
+                                       "tx_ts": list(tx_ts)})
         stub.put_state(assign_key(tick), value)
         stub.put_state(LATEST_KEY, value)
         return value
