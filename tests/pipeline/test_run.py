@@ -191,3 +191,36 @@ def test_failing_chain_worker_raises_with_its_error():
     w = _ChainWorker("not", "the", "right", "arguments")
     with pytest.raises(RuntimeError, match="(?s)secondary chain worker failed.*TypeError"):
         w.result()
+
+
+def test_child_started_before_the_ledger_is_killed_when_the_ledger_fails(tmp_path, monkeypatch):
+    # the secondary chain's child starts before the ledger is opened (its start-up overlaps the
+    # ledger's); if opening the ledger fails, no child may be left running
+    import uwbledger.pipeline.ledger_link as ll
+    import uwbledger.pipeline.run as run_mod
+    from uwbledger.scenario import load_scenario
+
+    started = []
+
+    class Recording(run_mod._ChainWorker):
+        def __init__(self, *a):
+            super().__init__(*a)
+            started.append(self)
+
+    def broken(*a, **k):
+        raise RuntimeError("ledger unavailable (test)")
+
+    monkeypatch.setattr(run_mod, "_ChainWorker", Recording)
+    monkeypatch.setattr(ll, "open_session", broken)
+    with pytest.raises(RuntimeError, match="ledger unavailable"):
+        run_mod.run_experiment(load_scenario("paper"), tmp_path / "o", ledger="embedded", duration_s=2.0, workers=1)
+    assert len(started) == 1 and started[0]._proc.poll() is not None
+
+
+def test_main_waits_for_the_child_only_after_the_last_tick(tmp_path):
+    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.scenario import load_scenario
+
+    out = run_experiment(load_scenario("paper"), tmp_path / "w", ledger="none", duration_s=2.0, workers=1)
+    w = out.summary["secondary_chains_wait_s"]
+    assert isinstance(w, float) and 0.0 <= w <= out.summary["wall_s"]

@@ -236,20 +236,28 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     sims = {c.name: MeasurementSimulator(traj, radio, _child_rng(seed, 3, i), scenario.f_uwb_max_hz, biases)
             for i, c in enumerate(cfgs)}
 
+    # secondary chains (no ledger, independent of everything else) in child processes, the last
+    # ``workers`` of them; the others run in line. Started first, so their start-up (imports) overlaps
+    # the ledger's set-up here.
+    n_off = min(workers, len(cfgs) - 1)
+    offload: dict[str, _ChainWorker] = {}
     session = None
     link = None
     latency: dict[str, list[float]] = {}
-    if ledger != "none":
-        from uwbledger.pipeline.ledger_link import LedgerLink, open_session
+    try:
+        for i in range(len(cfgs) - n_off, len(cfgs)):
+            offload[cfgs[i].name] = _ChainWorker(scenario, traj, radio, cfgs[i], seed, i, biases, ticks, dt_tick)
+        if ledger != "none":
+            from uwbledger.pipeline.ledger_link import LedgerLink, open_session
 
-        session = open_session(ledger, out_dir / "ledger", scenario)
-        link = LedgerLink(session, scenario, cfgs[0], latency)
-    # secondary chains (no ledger, independent of everything else) in child processes, the last
-    # ``workers`` of them; the others run in line
-    n_off = min(workers, len(cfgs) - 1)
-    offload: dict[str, _ChainWorker] = {}
-    for i in range(len(cfgs) - n_off, len(cfgs)):
-        offload[cfgs[i].name] = _ChainWorker(scenario, traj, radio, cfgs[i], seed, i, biases, ticks, dt_tick)
+            session = open_session(ledger, out_dir / "ledger", scenario)
+            link = LedgerLink(session, scenario, cfgs[0], latency)
+    except BaseException:
+        for w in offload.values():
+            w.kill()
+        if session is not None:
+            session.close()
+        raise
     chains = [UwbChain(scenario, c, link if i == 0 else None) for i, c in enumerate(cfgs) if c.name not in offload]
     for c in chains:
         _start_from_layout(c, traj, scenario.n)
@@ -288,11 +296,14 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
             if progress is not None:
                 progress(1)
         solver_stats: dict[str, dict] = {c.cfg.name: dict(vars(c.stats)) for c in chains}
+        wait0 = time.perf_counter()
         for name, fut in offload.items():
             got = fut.result()  # a worker's failure surfaces here
             est[name], ok[name], used[name], alloc[name] = got["est"], got["ok"], got["used"], got["alloc"]
             alloc_lat[name] = got["alloc_lat"]
             solver_stats[name] = got["stats"]
+        # the only time the main process waits for the child processes: after its last tick
+        child_wait_s = time.perf_counter() - wait0
         solver_stats = {c.name: solver_stats[c.name] for c in cfgs}
         if link is not None:
             link.finish()
@@ -337,7 +348,8 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                "initial_prior": "surveyed start layout (scenario start/position), all chains",
                "solver_stats": solver_stats,
                "secondary_chains": (f"{n_off} in child process(es), concurrently with the primary chain"
-                                    if n_off else "in line")},
+                                    if n_off else "in line"),
+               "secondary_chains_wait_s": round(child_wait_s, 3)},
     )
     summary = build_summary(run)
     write_positions_csv(out_dir / "positions.csv", run)
