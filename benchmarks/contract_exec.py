@@ -25,6 +25,9 @@ Method:
   bytes -- if a contract had one -- would miss as on a real peer seeing a new
   tick). Each call's result is checked (status, writes in the read-write set);
   a rejected call aborts the benchmark instead of timing an error path.
+* Two parts of AllocateRoles are also timed alone: GetLatestAll (what the
+  ``invoke_chaincode`` call executes) and ``uwbledger.roles.allocate`` on the
+  same positions with the same options (the allocator, not contract code).
 * Figures are CPU time (``time.process_time_ns``) per call: the median over
   ``--rounds`` batches of ``--batch`` calls. Baselines measured in the same
   run: ``json.dumps`` of one position record (sorted keys) and one ECDSA
@@ -128,6 +131,25 @@ def run(rounds: int, batch: int) -> dict:
                 if len(rw.writes) != 2 or len(json.loads(result)["active"]) != scenario.k:
                     raise SystemExit(f"AllocateRoles wrote {len(rw.writes)} keys: {result!r}")
 
+            def latest_all(i: int) -> None:
+                simulate(store, cc, PATH_TRACKING, "GetLatestAll", [b"uwb"], creator["Org1"], tx_ids[i], ts, CHANNEL)
+
+            # the allocator alone (uwbledger.roles, not a contract), on the committed positions, as AllocateRoles
+            # calls it (exhaustive, always-active frame nodes, previous set given, hysteresis 0)
+            import numpy as np
+
+            from uwbledger.roles import allocate as allocate_fn
+
+            doc, _ = simulate(store, cc, PATH_TRACKING, "GetLatestAll", [b"uwb"], creator["Org1"], "x", ts, CHANNEL)
+            recs = [e["record"] for e in json.loads(doc)["positions"]]
+            pos_m = np.asarray([[r["x_mm"], r["y_mm"], r["z_mm"]] for r in recs], dtype=np.float64) / 1000.0
+            always = tuple(nd.id - 1 for nd in scenario.nodes if nd.id in scenario.always_active)
+            prev_set = tuple(range(scenario.k))
+
+            def allocator(i: int) -> None:
+                allocate_fn(pos_m, scenario.k, cost=scenario.cost, always_active=always, solver=scenario.solver,
+                            previous=prev_set, hysteresis=float(scenario.hysteresis))
+
             rec_one, rec_three = record(one_org), record(three_org)
             # warm-up (imports, set tables, caches of constant things like the creator certificate)
             for i in range(total - 20, total):
@@ -137,6 +159,9 @@ def run(rounds: int, batch: int) -> dict:
             rec1 = _cpu_per_call(rec_one, rounds, batch)
             rec3 = _cpu_per_call(rec_three, rounds, batch)
             alloc = _cpu_per_call(allocate, rounds, batch, prepare=commit_tick)
+            latest_us = _cpu_per_call(latest_all, rounds, batch)
+            allocator(0)
+            allocator_us = _cpu_per_call(allocator, rounds, batch)
 
     # same-run baselines
     sample = {"msp": "Org1MSP", "node": 3, "quality_ppm": 950000, "source": "uwb", "t_ms": 200200,
@@ -161,6 +186,8 @@ def run(rounds: int, batch: int) -> dict:
         "record_positions_1_us": round(rec1, 2),
         "record_positions_3_us": round(rec3, 2),
         "allocate_roles_n8_k4_us": round(alloc, 2),
+        "of_which_get_latest_all_us": round(latest_us, 2),
+        "of_which_roles_allocate_us": round(allocator_us, 2),
         "baseline_json_dumps_record_us": round(dumps_us, 3),
         "baseline_ecdsa_sign_us": round(sign_us, 2),
     }
@@ -190,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {label} {us:8.1f} us  ({out[f'{key}_vs_json_dumps']:5.1f}x json.dumps of a record, "
               f"{out[f'{key}_vs_ecdsa_sign']:4.2f}x one ECDSA sign)  goal <= {goal:.0f} us: "
               f"{'met' if us <= goal else 'NOT met'}")
+    print(f"    of which: GetLatestAll (pathtracking, via invoke_chaincode) {out['of_which_get_latest_all_us']:.1f} us, "
+          f"uwbledger.roles.allocate alone {out['of_which_roles_allocate_us']:.1f} us")
     print(f"  baselines: json.dumps(record) {out['baseline_json_dumps_record_us']:.2f} us, "
           f"ECDSA P-256 sign {out['baseline_ecdsa_sign_us']:.1f} us")
     return 0

@@ -128,8 +128,10 @@ _R_PPM = rb"(?:[0-9]|[1-9][0-9]{1,5}|1000000)"
 _R_MM = rb"(?:0|-?(?:[1-9][0-9]{0,7}|100000000))"
 _R_ITEM = (rb'\{"node":' + _R_NODE + rb',"quality_ppm":' + _R_PPM + rb',"x_mm":' + _R_MM + rb',"y_mm":' + _R_MM
            + rb',"z_mm":' + _R_MM + rb'\}')
-_PAYLOAD_RE = re.compile(rb'\{"positions":\[(' + _R_ITEM + rb'(?:,' + _R_ITEM + rb'){0,' + b"%d" % (MAX_POSITIONS_PER_TX - 1)
-                         + rb'})\],"source":"(uwb|reference)","t_ms":(' + _R_TIME + rb'),"tick":(' + _R_TIME + rb')\}')
+_PAYLOAD_RE = re.compile(rb'\{"positions":\[\{"node":(' + _R_NODE + rb'),"quality_ppm":(' + _R_PPM + rb'),"x_mm":('
+                         + _R_MM + rb'),"y_mm":(' + _R_MM + rb'),"z_mm":(' + _R_MM + rb')\}((?:,' + _R_ITEM + rb'){0,'
+                         + b"%d" % (MAX_POSITIONS_PER_TX - 1) + rb'})\],"source":"(uwb|reference)","t_ms":(' + _R_TIME
+                         + rb'),"tick":(' + _R_TIME + rb')\}')
 #: the fields of one item of a matched payload (search anchored by its literal head)
 _ITEM_RE = re.compile(rb'\{"node":([0-9]+),"quality_ppm":([0-9]+),"x_mm":(-?[0-9]+),"y_mm":(-?[0-9]+),'
                       rb'"z_mm":(-?[0-9]+)\}')
@@ -145,9 +147,11 @@ def _parse_payload(raw: bytes) -> tuple[int, int, str, list[tuple[int, bytes, by
     m = _PAYLOAD_RE.fullmatch(raw)
     if m is None:
         return None
-    items, source, t_ms, tick = m.groups()
-    return (int(tick), int(t_ms), source.decode("ascii"),
-            [(int(n), q, x, y, z) for n, q, x, y, z in _ITEM_RE.findall(items)])
+    n, q, x, y, z, more, source, t_ms, tick = m.groups()  # the first item captured, the others in `more`
+    items = [(int(n), q, x, y, z)]
+    if more:
+        items.extend([(int(n), q, x, y, z) for n, q, x, y, z in _ITEM_RE.findall(more)])
+    return int(tick), int(t_ms), source.decode("ascii"), items
 
 
 #: the head of a stored record as RecordPositions writes it, up to its t_ms (msp and
@@ -341,7 +345,7 @@ class PathTrackingContract(ContractBase):
         # == canonical_json({"source": source, "positions": [{"node": id, "record":
         # json.loads(value) or None}, ...]}) (sorted keys: "positions" < "source", "node" <
         # "record"): the stored records are embedded as they are, since the only writer of
-        # latest/ keys is RecordPositions and what it writes is canonical JSON (_encode ==
+        # latest/ keys is RecordPositions and what it writes is canonical JSON (_RECORD_FMT ==
         # canonical_json, and canonical JSON decodes and re-encodes to itself); tests/ledger
         # checks the equality.
         get_state = stub.get_state
