@@ -99,27 +99,39 @@ def test_cell_bound_below_every_point_of_the_cell(seed, n, half, pt_seed):
     assert np.all(cell[:, None] <= vals + 1e-9 * np.abs(vals))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 10_000))
-def test_min_spread_term_is_the_exact_minimum(seed):
+def test_min_spread_term_is_a_tight_lower_bound(seed):
+    """The s-minimisation is below the minimum of the spread term on a dense grid, and close to it."""
     rng = np.random.default_rng(seed)
-    C, L, G = 3, 5, 4
+    C, L, G, kf = 2, 4, 4, 6
     s = np.sort(rng.uniform(0, 30, (C, L + 1)), axis=1)
     s[:, 0] = 0.0
     lam = np.sort(rng.uniform(0, 10, (C, L)), axis=1)[:, ::-1]
-    A = rng.uniform(1, 60, G)
-    B = rng.uniform(0.05, 5, (C, G))
-    B[:, 0] = np.inf
-    got = _min_spread_term(lam, s, A, B)
+    qkappa = rng.uniform(0, 2, (C, G, L))
+    wlo = rng.uniform(0, 10, (C, G))
+    wlo[:, 0] = 0.0
+    N = np.asarray([20.0, 15.0, 15.0, 6.0])
+    E = rng.uniform(1, 3, G) * N
+    got = _min_spread_term(lam, qkappa, s, wlo, N, E, kf, n_sub=256)
+    A, A2 = np.sqrt(kf * N * E), N * math.sqrt(kf)
     for c in range(C):
-        dense = []
+        dense, slope = [], 0.0
         for i in range(L):
-            x = np.linspace(s[c, i], s[c, i + 1], 4001)
-            quad = np.where(np.isfinite(B[c]), np.where(np.isfinite(B[c]), B[c], 0.0) * (x * x)[:, None], np.inf)
-            dense.append((lam[c, i] * x * x - np.minimum(A * x[:, None], quad).sum(axis=1)).min())
+            x = np.linspace(s[c, i], s[c, i + 1], 2001)[:, None]
+            forms = [A * x, A2 * x + qkappa[c, :, i] * x * x]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                forms += [np.where(wlo[c] > 0, E / (2 * wlo[c]) * x * x, np.inf),
+                          np.where(wlo[c] > 0, N / (2 * wlo[c]) * x * x, np.inf) + qkappa[c, :, i] * x * x]
+            loss = np.minimum.reduce(forms).sum(axis=1)
+            h = lam[c, i] * x[:, 0] ** 2 - loss
+            dense.append(float(h.min()))
+            slope = max(slope, float(np.abs(np.diff(h)).max() / max(x[1, 0] - x[0, 0], 1e-12)))
         dmin = min(dense)
         assert got[c] <= dmin + 1e-9 * abs(dmin)
-        assert got[c] >= dmin - 1e-3 * (1 + abs(dmin))
+        # closeness: the grid bound may lose about the variation of h over one sub-interval (x 2)
+        width = float(np.diff(s[c]).max()) / 256
+        assert got[c] >= dmin - 2 * slope * width - 1e-9
 
 
 def test_global_bounds_below_exhaustive_optimum():
@@ -148,3 +160,16 @@ def test_spread_bound_proves_one_percent_at_n200():
     lb = spread_lower_bound(pos, 8, (0, 1))
     assert lb <= h.cost
     assert (h.cost - lb) / lb <= 0.01
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(5, 12), k=st.integers(3, 6), n_aa=st.integers(0, 4))
+def test_spread_bound_is_finite_and_below_optimum_on_small_degenerate_sets(seed, n, k, n_aa):
+    """Few free actives (kf = 1, 2, 3: groups whose centroids do not move), coincident nodes."""
+    k = min(k, n - 1)
+    n_aa = min(n_aa, k - 1)
+    pos, aa = _instance(seed, n, k, n_aa)
+    with np.errstate(all="raise"):  # no silent inf / NaN on the way
+        sp = spread_lower_bound(pos, k, aa, rounds=6)
+    assert math.isfinite(sp)
+    assert 0 <= sp <= allocate(pos, k, always_active=aa, solver="exhaustive").cost * (1 + 1e-9)

@@ -53,6 +53,9 @@ from .swarm import SWARM_ALWAYS_ACTIVE, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, 
 PAPER_F_UWB_MAX_HZ = 200.0
 PAPER_F_LOC_MIN_HZ = 50.0
 SCALE_NS = (8, 16, 24, 50, 100, 200, 500)
+#: s-intervals of the spread bound in the proof rows (twice the default: ~2x the CPU, a bound
+#: ~0.05 % higher at n = 200)
+BENCH_SPREAD_INTERVALS = 128
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -153,7 +156,7 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[d
             ref, ref_kind = min(exact), "optimum"
         elif cost == "tiers-triangles":
             c0 = time.process_time()
-            bounds = triangles_lower_bounds(pos, k, aa)
+            bounds = triangles_lower_bounds(pos, k, aa, spread_intervals=BENCH_SPREAD_INTERVALS)
             kind = max(bounds, key=lambda name: bounds[name])
             ref, ref_kind = bounds[kind], "lower-bound"
             extra = dict(lower_bound=round(ref, 3), lower_bound_kind=kind,

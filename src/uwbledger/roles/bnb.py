@@ -47,6 +47,12 @@ LEAF_BATCH = 400
 #: (about 3 ms on the reference machine either way; see docs/roles.md)
 WORK_TERMS = 100_000
 
+#: s-intervals of the spread bound (the free actives' scatter, 0 .. its largest possible value)
+SPREAD_S_INTERVALS = 64
+#: relative safety margin subtracted from the spread bound for floating-point rounding
+#: (the sums have ~1e4 terms, relative rounding error ~1e-12)
+SPREAD_FP_MARGIN = 1e-9
+
 
 @dataclass(frozen=True)
 class BnbResult:
@@ -411,7 +417,8 @@ def _triangle_groups(p2: FloatArray, aa: tuple[int, ...], kf: int) -> list[tuple
     return groups
 
 
-def triangles_lower_bounds(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> dict[str, float]:
+def triangles_lower_bounds(p2: FloatArray, k: int, always_active: tuple[int, ...],
+                           spread_intervals: int = SPREAD_S_INTERVALS) -> dict[str, float]:
     """Three proven lower bounds (metres) on the tiers-triangles optimum, by name.
 
     ``"independent"`` (:func:`_independent_groups_lb`), ``"coupled"`` (:func:`_coupled_groups_lb`),
@@ -428,7 +435,7 @@ def triangles_lower_bounds(p2: FloatArray, k: int, always_active: tuple[int, ...
     kf = k - len(aa)
     return {"independent": _independent_groups_lb(p2, cand, m, aa, kf, blo, bhi),
             "coupled": _coupled_groups_lb(p2, cand, m, aa, kf, blo, bhi),
-            "spread": spread_lower_bound(p2, k, aa)}
+            "spread": spread_lower_bound(p2, k, aa, n_s=spread_intervals)}
 
 
 def triangles_global_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> float:
@@ -484,11 +491,6 @@ def _coupled_groups_lb(p2: FloatArray, cand: FloatArray, m: int, aa: tuple[int, 
     return max(lb, 0.0)
 
 
-#: s-intervals of the spread bound (the free actives' scatter, 0 .. its largest possible value)
-SPREAD_S_INTERVALS = 64
-#: relative safety margin subtracted from the spread bound for floating-point rounding
-#: (the sums have ~1e4 terms, relative rounding error ~1e-12)
-SPREAD_FP_MARGIN = 1e-9
 
 
 class _SpreadBound:
@@ -518,10 +520,18 @@ class _SpreadBound:
         (1) is at most sum_F count_F kf |w_F| + min(A_F s, B_F s^2) per group, with
         A_F = sqrt(kf count_F (kf Q_F + count_F)) (Cauchy-Schwarz), B_F = (kf Q_F + count_F) / (2 |w_F|).
 
-    Hence C(S) >= Phi(mu) = base(mu) + min_s [s^2 lambda(mu, s) - sum_F min(A_F s, B_F s^2)],
-    base(mu) = sum_F count_F (F'(m_F) - kf |w_F|), s from 0 to its largest possible value
-    (sqrt of the kf largest |p - mu|^2). On an interval [s0, s1] the bracket is at least
-    s0^2 lambda(mu, s1) - loss(s1) (lambda falls and the loss grows with s).
+    (d) per group, instead: expand only over the passive nodes P = V - X (Jensen and (b) over
+        P): sum_{T in F} sum_{p in P} |c_T - p| >= count_F sum_{p in P} |m_F - p| + tr(Y Q_F M_F^P),
+        with sum_{q in X} |m_F - q| = sum_q |w_F - y_q| <= kf |w_F| + min(sqrt(kf) s, s^2 / (2 |w_F|))
+        (as (c), sum_q y_q = 0), and M_F^P >= M_F - kappa_F I, kappa_F the kf largest weights of
+        M_F (Weyl). So a group may charge A'_F s + Q_F kappa_F s^2 or (B'_F + Q_F kappa_F) s^2,
+        A'_F = count_F sqrt(kf), B'_F = count_F / (2 |w_F|), instead of (c)'s loss.
+
+    Hence C(S) >= Phi(mu) = base(mu) + min_s [s^2 lambda(mu, s) - sum_F loss_F(s)],
+    base(mu) = sum_F count_F (F'(m_F) - kf |w_F|), loss_F the smallest of the four forms of (c)
+    and (d), s from 0 to its largest possible value (sqrt of the kf largest |p - mu|^2). On an
+    interval [s0, s1] the bracket is at least s0^2 lambda(mu, s1) - loss(s1) (lambda falls and
+    the losses grow with s), see :func:`_min_spread_term`; the s grid is the same for every mu.
 
     Over a square cell of mu (centre b, half-side h, half-diagonal rho), m_F moves by at most
     delta_F = jf rho / 3 and w_F by j rho / 3: F' >= its value at m_F(b) plus a subgradient step
@@ -548,7 +558,11 @@ class _SpreadBound:
             self.Q = np.zeros(len(groups))
             self.cg = np.zeros(len(groups))
         self.E = kf * self.Q + self.N
-        self.A = np.sqrt(kf * self.N * self.E)
+        # one s grid for every mu (cells and points alike): s^2 = sum |x_i - mu|^2 <= kf diam^2,
+        # diam the diagonal of the candidates' bounding box (which holds mu and every x_i)
+        ext = self.V.max(axis=0) - self.V.min(axis=0) if len(self.V) else np.zeros(2)
+        smax = math.sqrt(kf) * max(float(np.hypot(ext[0], ext[1])), 1e-9)
+        self.s_grid = smax * np.arange(n_s + 1) / n_s
         self.n_s = n_s
 
     def __call__(self, b: FloatArray, half: float) -> FloatArray:
@@ -581,12 +595,14 @@ class _SpreadBound:
         base_lb = (N * r.sum(axis=-1)).sum(axis=1) + (grad @ corners.T - sub_c).min(axis=1)
         if kf < 2:
             return base_lb
-        # largest possible scatter of kf candidate nodes about any mu of the cell
+        s = np.broadcast_to(self.s_grid[None, :], (len(b), self.n_s + 1))
+        # largest possible scatter of kf candidate nodes about any mu of the cell: intervals
+        # starting beyond it are left out (a cell keeps every interval its points keep)
         dv = np.sqrt(((b[:, None, :] - V[None, :, :]) ** 2).sum(axis=-1)) + rho  # (C, nv)
         if kf < dv.shape[1]:
             dv = -np.partition(-dv, kf - 1, axis=1)[:, :kf]
         smax = np.sqrt((dv * dv).sum(axis=1))
-        s = smax[:, None] * (np.arange(self.n_s + 1) / self.n_s)[None, :]
+        reach = s[:, :-1] <= smax[:, None]  # (C, L); interval 0 (s from 0) always
         t = self.cg[None, :, None] * s[:, None, 1:]  # (C, G, L): bound on |d_T| in each s-interval
         valid = r > delta[None, :, None]
         wgt = np.where(valid[:, :, None, :],
@@ -600,53 +616,56 @@ class _SpreadBound:
         cq = (Q[None, :, None] * corr).sum(axis=1)
         a, bxy, c = Mq[..., 0], Mq[..., 1], Mq[..., 2]
         lam = np.maximum(0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + bxy * bxy) - cq, 0.0)  # (C, L)
-        wlo = wn - eps[None, :]
-        B = np.where(wlo > 1e-12, self.E[None, :] / (2.0 * np.maximum(wlo, 1e-12)), np.inf)  # (C, G)
-        return base_lb + _min_spread_term(lam, s, self.A, B)
+        # passive-only route (d): dropping the kf nodes of X from M_F lowers lambda by at most the
+        # kf largest weights of the group (Weyl, |I - u u^T| = 1)
+        # computed with the largest weight any mu of the cell can give, 1 / (2 (max(r_p - delta, 0) + t)),
+        # so that a cell's bound is never above Phi at a point of the cell (what the pruning of
+        # _minimise_over_cells needs); these weights fall with r_p: take the kf nearest nodes
+        r_near = np.maximum(r - delta[None, :, None], 0.0)
+        if kf < r_near.shape[-1]:
+            r_near = np.partition(r_near, kf - 1, axis=-1)[..., :kf]  # (C, G, kf)
+        den = r_near[:, :, None, :] + t[..., None]
+        kappa = np.where(den > 0, 0.5 / np.where(den > 0, den, 1.0), np.inf).sum(axis=-1)  # (C, G, L)
+        # groups with Q_F = 0 (their triangles' centroids do not depend on the spread) charge nothing
+        qkappa = np.where(Q[None, :, None] > 0, kappa * np.where(Q > 0, Q, 1.0)[None, :, None], 0.0)
+        wlo = np.maximum(wn - eps[None, :], 0.0)  # (C, G): |w_F| over the cell is at least this
+        return base_lb + _min_spread_term(lam, qkappa, s, wlo, self.N, self.E, kf, reach)
 
 
-def _min_spread_term(lam: FloatArray, s: FloatArray, A: FloatArray, B: FloatArray) -> FloatArray:
-    """Exact ``min over s in [0, s_L]`` of ``h(s) = lam_i s^2 - sum_g min(A_g s, B_g s^2)`` per row.
+def _min_spread_term(lam: FloatArray, qkappa: FloatArray, s: FloatArray, wlo: FloatArray, N: FloatArray,
+                     E: FloatArray, kf: int, reach: NDArray[np.bool_] | None = None, n_sub: int = 8) -> FloatArray:
+    """Lower bound on ``min over s in [0, s_L]`` of the spread term, per row (cell).
 
-    ``s`` (C, L + 1) are the interval ends, ``lam`` (C, L) the curvature valid on interval i,
-    ``A`` (G,), ``B`` (C, G) (inf: that group's loss is linear). Between the breakpoints
-    A_g / B_g, h is one quadratic alpha s^2 - beta s; its minimum over (interval x piece) is at
-    the vertex clipped to that range, or at an end (an interval end or a breakpoint). All those
-    candidates are evaluated with the exact h, so the result is the exact minimum.
+    ``h(s) = lam_i s^2 - sum_F loss_F(s)`` on coarse interval i (``s`` (C, L + 1) its ends,
+    ``lam`` (C, L) the curvature valid there), where each group's loss is the smallest of its
+    four proven forms: (c) with Cauchy-Schwarz ``A_F s`` or the quadratic ``B_F s^2``, and (d)
+    ``A'_F s + Q_F kappa_F s^2`` or ``(B'_F + Q_F kappa_F) s^2`` (``qkappa`` (C, G, L) = Q_F kappa_F;
+    B and B' are infinite where |w_F| may be 0, ``wlo`` (C, G) is a lower bound on |w_F|).
+    Every loss form grows with s and the gain lam_i s^2 too, so on a sub-interval [a, b] h is at
+    least lam_i a^2 - sum_F loss_F(b); each coarse interval is split in ``n_sub`` sub-intervals.
+    Intervals with ``reach`` False (C, L) are beyond the largest possible s and left out.
     """
     C, L = lam.shape
-    with np.errstate(invalid="ignore", divide="ignore"):
-        bp = np.where(np.isfinite(B), A[None, :] / B, 0.0)  # (C, G) s where group g turns linear
-    order = np.argsort(bp, axis=1, kind="stable")
-    bps = np.take_along_axis(bp, order, axis=1)
-    Bs = np.take_along_axis(B, order, axis=1)
-    As = A[order]
-    G = bp.shape[1]
-    lo_p = np.concatenate([np.zeros((C, 1)), bps], axis=1)  # piece p: [lo_p, hi_p], p = 0..G
-    hi_p = np.concatenate([bps, np.full((C, 1), np.inf)], axis=1)
-    # in piece p the groups 0..p-1 (sorted) are linear, the others quadratic
-    lin = np.arange(G)[None, :] < np.arange(G + 1)[:, None]  # (G + 1, G)
-    beta = (np.where(lin[None], As[:, None, :], 0.0)).sum(axis=-1)  # (C, G + 1)
-    quad = (np.where(lin[None], 0.0, np.where(np.isfinite(Bs), Bs, 0.0)[:, None, :])).sum(axis=-1)
-    alpha = lam[:, :, None] - quad[:, None, :]  # (C, L, G + 1)
-    s0, s1 = s[:, :-1, None], s[:, 1:, None]
-    lo = np.maximum(s0, lo_p[:, None, :])
-    hi = np.minimum(s1, hi_p[:, None, :])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vert = np.where(alpha > 0, beta[:, None, :] / (2.0 * alpha), s0)
-    cand_v = np.where(lo <= hi, np.clip(vert, lo, np.minimum(hi, s1)), s0)
-    cand_b = np.clip(bps[:, None, :], s0, s1)
-    cand = np.concatenate([s0, s1, cand_v, cand_b], axis=-1)  # (C, L, ncand), all inside the interval
-
-    fin = np.isfinite(B)[:, None, None, :]
-    Bf = np.where(np.isfinite(B), B, 0.0)[:, None, None, :]
-
-    def h(x: FloatArray) -> FloatArray:
-        quad_loss = np.where(fin, Bf * (x * x)[..., None], np.inf)
-        loss = np.minimum(A[None, None, None, :] * x[..., None], quad_loss).sum(axis=-1)
-        return lam[:, :, None] * x * x - loss
-
-    return h(cand).min(axis=(1, 2))
+    A = np.sqrt(kf * N * E)  # (G,)
+    A2 = N * math.sqrt(kf)
+    pos = wlo > 1e-12
+    wsafe = np.where(pos, wlo, 1.0)
+    B = np.where(pos, E[None, :] / (2.0 * wsafe), np.inf)  # (C, G)
+    B2 = np.where(pos, N[None, :] / (2.0 * wsafe), np.inf)
+    frac = np.arange(n_sub + 1) / n_sub
+    sub = s[:, :-1, None] + (s[:, 1:, None] - s[:, :-1, None]) * frac[None, None, :]  # (C, L, n_sub + 1)
+    a, b = sub[..., :-1], sub[..., 1:]  # (C, L, R)
+    bb = b[..., None]  # (C, L, R, 1) against groups
+    with np.errstate(invalid="ignore"):
+        quad = np.where(pos[:, None, None, :], B[:, None, None, :] * bb * bb, np.inf)
+        quad2 = np.where(pos[:, None, None, :], B2[:, None, None, :] * bb * bb, np.inf)
+    qk = np.transpose(qkappa, (0, 2, 1))[:, :, None, :] * bb * bb  # (C, L, R, G)
+    loss = np.minimum(np.minimum(A[None, None, None, :] * bb, quad),
+                      np.minimum(A2[None, None, None, :] * bb + qk, quad2 + qk)).sum(axis=-1)
+    h = (lam[:, :, None] * a * a - loss).min(axis=2)  # (C, L)
+    if reach is not None:
+        h = np.where(reach, h, np.inf)
+    return h.min(axis=1)
 
 
 def spread_bound_at(p2: FloatArray, k: int, always_active: tuple[int, ...], mu: FloatArray) -> FloatArray:
@@ -657,12 +676,13 @@ def spread_bound_at(p2: FloatArray, k: int, always_active: tuple[int, ...], mu: 
 
 
 def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], rounds: int = 16,
-                       rel_tol: float = 2e-4, max_cells: int = 8192) -> float:
+                       rel_tol: float = 2e-4, max_cells: int = 8192, n_s: int = SPREAD_S_INTERVALS) -> float:
     """Proven lower bound (metres) on the tiers-triangles optimum from the spread of the free actives.
 
     ``min_mu Phi(mu)`` (see :class:`_SpreadBound`) over the bounding box of the candidate
     nodes (the mean of the free actives lies in it), by :func:`_minimise_over_cells`; minus a
-    relative margin of :data:`SPREAD_FP_MARGIN` for rounding. Unlike the trimmed-sum bounds it
+    relative margin of :data:`SPREAD_FP_MARGIN` for rounding. ``n_s`` s-intervals (more: a
+    slightly higher bound, proportionally slower). Unlike the trimmed-sum bounds it
     removes from the passive set the active nodes themselves (which lie near the centroids in a
     good set) instead of the farthest ones, and charges the spread of the active nodes through
     the curvature of the Weber function; it is tight at large n (swarm layouts: 0.8 % at n = 200).
@@ -671,7 +691,9 @@ def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], r
     aa = tuple(sorted(always_active))
     if k < 3 or n - k == 0 or k - len(aa) < 1:
         return 0.0
-    bound = _SpreadBound(p2, k, aa)
+    bound = _SpreadBound(p2, k, aa, n_s=n_s)
     lo, hi = bound.V.min(axis=0), bound.V.max(axis=0)
     lb = _minimise_over_cells(bound, lambda c: bound(c, 0.0), lo, hi, rounds, rel_tol, max_cells)
+    if math.isnan(lb):  # a bug, never a bound: say so instead of publishing it
+        raise FloatingPointError(f"spread bound is NaN (n = {n}, k = {k}, always_active = {aa})")
     return max(lb - SPREAD_FP_MARGIN * abs(lb), 0.0)
