@@ -175,3 +175,92 @@ def test_exhaustive_refuses_huge_enumerations():
     pos = np.random.default_rng(0).uniform(0, 10, (60, 2))
     with pytest.raises(ValueError, match="exhaustive"):
         allocate(pos, 10, solver="exhaustive")
+
+
+@st.composite
+def swap_problems(draw):
+    n = draw(st.integers(4, 30))
+    pos = draw(arrays(np.float64, (n, 2), elements=coord))
+    if draw(st.booleans()):  # coincident nodes
+        dup = draw(st.integers(0, n - 1))
+        pos[draw(st.integers(0, n - 1))] = pos[dup]
+    k = draw(st.integers(1, min(n, 10)))
+    aa = tuple(sorted(draw(st.sets(st.integers(0, n - 1), max_size=min(k, 2)))))
+    return pos, k, aa
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(swap_problems(), st.booleans())
+def test_heuristic_admits_no_improving_swap_brute_force(problem, screened):
+    """tiers-triangles, n <= 30: every single swap of the result, evaluated from scratch, is no better.
+
+    ``screened`` forces the large-n code path onto these small instances: the tangent-grid
+    screened scans (normally from ~33 nodes at k = 8) and the cluster start (normally n > 64).
+    """
+    from uwbledger.roles import heuristic as H
+
+    pos, k, aa = problem
+    old = H.GRID_MIN_DISTANCES, H.TWO_STARTS_MAX_N
+    try:
+        if screened:
+            H.GRID_MIN_DISTANCES, H.TWO_STARTS_MAX_N = 0, 3
+        h = allocate(pos, k, always_active=aa, solver="heuristic")
+    finally:
+        H.GRID_MIN_DISTANCES, H.TWO_STARTS_MAX_N = old
+    assert set(aa) <= set(h.active) and len(h.active) == k and np.isfinite(h.cost)
+    assert math.isclose(h.cost, batch_cost(pos, np.asarray([h.active]), "tiers-triangles")[0], rel_tol=1e-12,
+                        abs_tol=1e-12)
+    assert _swap_optimal(pos, h.active, aa, "tiers-triangles")
+
+
+def test_screened_scan_finds_the_exact_best_swap():
+    """The bound-screened neighbourhood scan returns the same best swap as evaluating every swap."""
+    from uwbledger.roles import heuristic as H
+    from uwbledger.roles._screen import TangentGrid
+    from uwbledger.roles.swarm import swarm_positions
+
+    rng = np.random.default_rng(44)
+    improving = 0
+    for trial in range(24):
+        n = int(rng.integers(20, 90))
+        pos = swarm_positions(n, seed=trial) if trial % 2 else rng.uniform(-15, 15, (n, 2))
+        p2 = pos - pos.mean(axis=0)
+        k = int(rng.integers(4, 10))
+        aa = (0, 1)
+        # an active set near a local optimum (few improving swaps) or a random one (many)
+        if trial % 3:
+            active = list(H.heuristic_solve(pos, k, aa, "tiers-triangles")[0])
+            out = int(rng.choice([a for a in active if a not in aa]))
+            active = sorted(set(active) - {out} | {int(rng.choice([p for p in range(n) if p not in active]))})
+        else:
+            active = sorted(set(aa) | set(rng.choice(np.arange(2, n), k - 2, replace=False).tolist()))
+        free = [a for a in active if a not in aa]
+        passive = [p for p in range(n) if p not in active]
+        cache = {"xy": (np.ascontiguousarray(p2[:, 0]), np.ascontiguousarray(p2[:, 1]))}
+        cur = float(batch_cost(p2, np.asarray([active]), "tiers-triangles")[0])
+        full = H._tri_best_swap(p2, active, free, passive, passive, cur, cache, None, 0.0)
+        scr = H._tri_best_swap(p2, active, free, passive, passive, cur, dict(cache), TangentGrid(p2),
+                               H._bound_margin(p2, k))
+        # the swap found, re-evaluated from scratch, has the cost the scan reported
+        new = sorted(set(active) - {free[full[1]]} | {passive[full[2]]})
+        assert math.isclose(full[0], batch_cost(p2, np.asarray([new]), "tiers-triangles")[0], rel_tol=1e-11)
+        if full[0] < cur - H.tie_tol(cur):
+            improving += 1
+            assert (scr[1], scr[2]) == (full[1], full[2]) and math.isclose(scr[0], full[0], rel_tol=1e-12)
+        else:  # no improving swap: the screened scan must not claim one
+            assert not scr[0] < cur - H.tie_tol(cur)
+    assert improving >= 8  # both branches are exercised
+
+
+@pytest.mark.parametrize("n, before", [(50, 10755.433), (100, 31673.691), (200, 91770.161), (500, 367580.916)])
+def test_cold_heuristic_no_worse_than_the_previous_version_on_the_bench_layouts(n, before):
+    """Quality guard of issue 6: the cold heuristic on `bench roles` layouts (swarm, seed = n, k = 8,
+    nodes 0 and 1 always active) is no worse than the greedy-start version it replaced (costs in m
+    as recorded in docs/roles.md before the change)."""
+    from uwbledger.roles.swarm import swarm_positions
+
+    pos = swarm_positions(n, seed=n)
+    h = allocate(pos, 8, always_active=(0, 1), solver="heuristic")
+    assert h.cost <= before + 5e-4  # the recorded values are rounded to 1e-3 m
+    if n <= 100:  # (the from-scratch check of every swap needs ~n^2 k^3 memory)
+        assert _swap_optimal(pos, h.active, (0, 1), "tiers-triangles")

@@ -11,11 +11,13 @@ The bound: ``F`` is convex, so every tangent plane lies below it:
 is Cauchy-Schwarz, ``|p - c| >= u . (p - c)`` with ``u = (p - g)/|p - g|``; a
 node at ``g`` itself contributes the valid subgradient 0). ``F`` and its
 gradient are evaluated exactly (float64, direct differences) at the points of
-a regular grid, lazily: only at the corners of cells that some query point
-falls in, and cached for the whole solve. A query takes the largest of the
-four tangent planes at its cell's corners. The grid is a device for choosing
-``g`` near ``c``; the inequality holds for any ``g``, so cell look-up rounding
-or clipping cannot make a bound invalid, only looser.
+a regular grid, lazily (only at grid points nearest to some query) and cached
+for the whole solve; a query takes the tangent plane at its nearest grid
+point, whose error is second order in the distance (at most half a cell
+diagonal). The grid is only a device for choosing ``g`` near ``c``: the
+inequality holds for any ``g``, so look-up rounding or clipping cannot make a
+bound invalid, only looser. (Measured on the swarm layouts: the largest of the
+four corner planes is tighter, but costs more per query than it saves.)
 
 Excluding a few nodes E (the active set) from the sum is exact arithmetic on
 the grid values: ``F_{P \\ E}(g) = F_P(g) - sum_{e in E} |e - g|`` (same for the
@@ -27,8 +29,9 @@ distance sums with a proof.
 
 Float rounding: every value is a float64 sum of at most ~n terms of magnitude
 <= the layout's diameter D, so its absolute error is below ``n * 4 eps * D``
-(eps = 2^-53), about ``1e-13 D`` at n = 500; callers add a margin many orders
-of magnitude larger (see ``heuristic.BOUND_MARGIN_PER_TERM``).
+(eps = 2^-53), about ``1e-13 D`` at n = 500, and each incremental exclusion
+update adds one node's plane with an error of a few eps D; callers add a
+margin many orders of magnitude larger (see ``heuristic.BOUND_MARGIN_PER_TERM``).
 """
 
 from __future__ import annotations
@@ -90,6 +93,7 @@ class TangentGrid:
         h = GRID_SPACING_FACTOR * max(math.sqrt(float(ext[0] * ext[1]) / n), float(ext.max()) / n)
         if not (h > 0.0 and math.isfinite(h)):
             h = 1.0  # all nodes coincide: any spacing is as good
+        h = max(h, 1e-280)  # keeps 1 / h finite (sub-femtometre layouts get a coarser grid)
         self.h = h
         self.origin = lo
         # at most ~ (1/0.6)^2 n + O(sqrt(n) + n) cells by the choice of h
@@ -180,12 +184,17 @@ class TangentGrid:
         self._set_exclusion(exclude)
         inv_h = 1.0 / self.h
         ny = self.ny
-        # nearest grid point; indices are clipped by ``take`` (centroids lie in the nodes'
-        # bounding box up to rounding, and any grid point would give a valid bound anyway)
-        g = np.rint((cx - self.origin[0]) * inv_h).astype(np.intp)
+        # nearest grid point, clipped to the grid (centroids lie in the nodes' bounding box up to
+        # rounding, and any grid point would give a valid bound anyway)
+        fi = (cx - self.origin[0]) * inv_h
+        np.rint(fi, out=fi)
+        np.clip(fi, 0, self.nx - 1, out=fi)
+        fj = (cy - self.origin[1]) * inv_h
+        np.rint(fj, out=fj)
+        np.clip(fj, 0, ny - 1, out=fj)
+        g = fi.astype(np.intp)
         g *= ny
-        g += np.rint((cy - self.origin[1]) * inv_h).astype(np.intp)
-        np.clip(g, 0, self.have.size - 1, out=g)
+        g += fj.astype(np.intp)
         miss = g[~self.have.take(g)]
         if miss.size:
             self._ensure(miss)

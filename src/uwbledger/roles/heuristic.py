@@ -1,4 +1,9 @@
-"""Heuristic solver: deterministic start + best-improvement swap local search.
+"""Heuristic solver: deterministic start(s) + best-improvement swap local search.
+
+Starts: for n <= :data:`TWO_STARTS_MAX_N`, a spread-out start (farthest-point
+insertion) and the outermost nodes, the cheaper result wins; beyond, one start
+(for ``tiers-triangles`` a cluster start, :func:`_initial_cluster`, from which a
+few swaps reach swap optimality); with ``previous`` (warm start) that set.
 
 The result is swap-optimal: no single exchange of a (non-fixed) active node
 with a passive node lowers the cost by more than the tie tolerance. Every
@@ -17,7 +22,8 @@ operations instead of k (n - k) full cost evaluations:
   increasing order of their bound. The minimum over the neighbourhood is thus
   found exactly, and a scan that finds no improving swap is a proof of
   swap-optimality (the bound is rigorous; the float margin is explained at
-  :data:`BOUND_MARGIN_PER_TERM`). Every scan is a full one.
+  :data:`BOUND_MARGIN_PER_TERM`). Every scan is a full one; small problems
+  (:data:`GRID_MIN_DISTANCES`) are evaluated exactly without bounds.
 * ``centroid-squared``: closed form in ``sum_A p`` and ``sum_A |p|^2``.
 * ``tdoa-crlb``: per-listener sums of u u^T and u updated by one anchor.
   For these two, iterations first scan a restricted candidate list of incoming
@@ -53,8 +59,8 @@ TIE_ATOL = 1e-12
 #: n = 10^4, so this margin (1e-9 D per term, >= 1000 times larger) cannot screen out a swap
 #: that is better than the threshold; it only costs a few extra exact evaluations near ties.
 BOUND_MARGIN_PER_TERM = 1e-9
-#: scans (and greedy steps) with fewer centroid-to-listener distances than this are evaluated
-#: exactly in one batch: there the grid's fixed overhead costs more than it saves
+#: problems whose full scan has fewer centroid-to-listener distances than this are scanned
+#: exactly in one batch, without the grid: there its fixed overhead costs more than it saves
 GRID_MIN_DISTANCES = 20_000
 #: incoming nodes evaluated exactly first in a pruned scan (then all whose bound is below the best)
 PRUNE_FIRST_CHUNK = 2
@@ -73,11 +79,6 @@ def _hyp(dx: FloatArray, dy: FloatArray) -> FloatArray:
     dy = dy * dy
     dx += dy
     return np.sqrt(dx, out=dx)
-
-
-def _dist(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``|a - b|`` along the last axis (length 2), broadcasting; direct differences."""
-    return _hyp(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1])
 
 
 def _pruned_min(lb: FloatArray, exact: Callable[[IntArray], FloatArray], limit: float,
