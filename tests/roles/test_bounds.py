@@ -126,12 +126,13 @@ def test_min_spread_term_is_a_tight_lower_bound(seed):
             loss = np.minimum.reduce(forms).sum(axis=1)
             h = lam[c, i] * x[:, 0] ** 2 - loss
             dense.append(float(h.min()))
-            slope = max(slope, float(np.abs(np.diff(h)).max() / max(x[1, 0] - x[0, 0], 1e-12)))
+            dx = max(float(x[1, 0] - x[0, 0]), 1e-12)
+            slope = max(slope, 2 * lam[c, i] * float(x[-1, 0]) + float(np.abs(np.diff(loss)).max()) / dx)
         dmin = min(dense)
         assert got[c] <= dmin + 1e-9 * abs(dmin)
-        # closeness: the grid bound may lose about the variation of h over one sub-interval (x 2)
+        # closeness: on a sub-interval the grid bound loses at most the gain's plus the loss's variation
         width = float(np.diff(s[c]).max()) / 256
-        assert got[c] >= dmin - 2 * slope * width - 1e-9
+        assert got[c] >= dmin - slope * width - 1e-9
 
 
 def test_global_bounds_below_exhaustive_optimum():
