@@ -224,3 +224,20 @@ def test_main_waits_for_the_child_only_after_the_last_tick(tmp_path):
     out = run_experiment(load_scenario("paper"), tmp_path / "w", ledger="none", duration_s=2.0, workers=1)
     w = out.summary["secondary_chains_wait_s"]
     assert isinstance(w, float) and 0.0 <= w <= out.summary["wall_s"]
+
+
+def test_summary_splits_the_main_threads_cpu_by_stage(tmp_path):
+    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.scenario import load_scenario
+
+    out = run_experiment(load_scenario("paper"), tmp_path / "c", ledger="embedded", duration_s=2.0, workers=1)
+    mc = out.summary["main_process_cpu"]
+    pt = mc["per_tick_ms"]
+    assert set(pt) == {"simulate_measurements", "uwb_chains_in_process", "reference_allocation", "ledger_calls",
+                       "loop_other"}
+    assert all(v >= 0 for v in pt.values()) and mc["setup_s"] > 0
+    assert pt["ledger_calls"] > 0 and pt["uwb_chains_in_process"] > 0
+    # the non-ledger total is every stage but the ledger calls (rounding aside)
+    assert abs(mc["non_ledger_per_tick_ms"] - (sum(pt.values()) - pt["ledger_calls"])) < 1e-3
+    none = run_experiment(load_scenario("paper"), tmp_path / "n", ledger="none", duration_s=2.0, workers=1)
+    assert none.summary["main_process_cpu"]["per_tick_ms"]["ledger_calls"] == 0.0

@@ -5,7 +5,9 @@ process -- in-process only (``--ledger none``, the baseline) and on the
 embedded ledger -- each with the secondary chains in line (``--workers 0``) and
 in a child process (``1``), and prints wall and CPU time (this process, and
 with the reaped child processes), the factor faster than real time,
-milliseconds per tick, the ledger's share, and the ledger call latencies. All
+milliseconds per tick, the ledger's share, the ledger call latencies, and the
+main thread's CPU per tick by stage (measurement simulation, UWB chains,
+reference, ledger calls, the rest of the loop). All
 runs must produce identical roles (checked). The first row is the baseline.
 """
 
@@ -50,6 +52,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     rows = []
     roles = {}
+    stages: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="uwbledger-bench-") as tmp:
         for led in ledgers:
             for w in workers:
@@ -63,6 +66,7 @@ def main(args: argparse.Namespace) -> int:
                 roles[label] = (out / "roles.csv").read_bytes()
                 ledger_ms = sum(v["mean"] for k, v in s["latency_ms"].items() if k.startswith("ledger:") and v["n"])
                 rows.append((label, s["ticks"], s["simulated_s"], wall, cpu, cpu_all, ledger_ms, s["latency_ms"]))
+                stages[label] = s["main_process_cpu"]
     base = rows[0]
     print(f"scenario {sc.name}, {base[1]} ticks ({base[2]:g} s simulated), chains {','.join(variants)}; "
           f"ledger/wN = N secondary chains in child processes")
@@ -75,9 +79,16 @@ def main(args: argparse.Namespace) -> int:
         for k, v in lat.items():
             if k.startswith("ledger:") and v["n"]:
                 print(f"  {led}: {k}: p50 {v['p50']:.3f} ms, p99 {v['p99']:.3f} ms")
+    print("main-thread CPU per tick by stage, ms (child processes excluded):")
+    names = list(next(iter(stages.values()))["per_tick_ms"])
+    print(f"  {'run':14s} " + " ".join(f"{k[:22]:>22s}" for k in names) + f" {'non-ledger total':>17s}")
+    for label, st in stages.items():
+        print(f"  {label:14s} " + " ".join(f"{st['per_tick_ms'][k]:22.3f}" for k in names)
+              + f" {st['non_ledger_per_tick_ms']:17.3f}")
     same = len(set(roles.values())) == 1
     print(f"roles.csv identical across runs: {same}")
     print(json.dumps({"rows": [{"run": r[0], "wall_s": round(r[3], 3), "cpu_s": round(r[4], 3),
-                                "cpu_with_children_s": round(r[5], 3), "x_real_time": round(r[2] / r[3], 2)}
+                                "cpu_with_children_s": round(r[5], 3), "x_real_time": round(r[2] / r[3], 2),
+                                "main_process_cpu": stages[r[0]]}
                                for r in rows]}))
     return 0 if same else 1

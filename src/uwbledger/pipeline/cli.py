@@ -143,6 +143,13 @@ def main(args: argparse.Namespace) -> int:
     robots = [nid for nid in s["nodes"] if int(nid) not in scenario.always_active]
     print(f"{s['ticks']} ticks ({s['simulated_s']:g} s simulated) in {s['wall_s']:.1f} s wall "
           f"({s['simulated_s'] / max(s['wall_s'], 1e-9):.1f}x real time), ledger {s['ledger']}")
+    mc = s.get("main_process_cpu")
+    if mc:
+        pt = mc["per_tick_ms"]
+        print(f"  main-thread CPU per tick: {mc['non_ledger_per_tick_ms']:.2f} ms without the ledger calls "
+              f"(measurements {pt['simulate_measurements']:.2f}, chains {pt['uwb_chains_in_process']:.2f}, "
+              f"reference {pt['reference_allocation']:.2f}, other {pt['loop_other']:.2f}), "
+              f"ledger calls {pt['ledger_calls']:.2f} ms; set-up {mc['setup_s']:.2f} s")
     for name, v in s["variants"].items():
         ov = " ".join(f"{nid}:{100 * v['nodes'][nid]['overlap']:.1f}" for nid in robots)
         print(f"  {name:9s} overlap % per node {ov} | outside hull {100 * v['passive_outside_hull']:.2f} % | "

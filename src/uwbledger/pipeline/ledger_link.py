@@ -84,6 +84,7 @@ class LedgerLink:
         self.client = LedgerClient(session, scenario)
         self._ensure_config()
         self.ticks = 0
+        self.cpu_s = 0.0  #: CPU time of the calling thread in the ledger calls of :meth:`publish`, seconds
 
     def _wanted_config(self) -> dict[str, Any]:
         return {"k": self.scenario.k, "always_active": sorted(self.scenario.always_active),
@@ -120,6 +121,7 @@ class LedgerLink:
         q = (quality_ppm(ok, sigma) / 1e6).tolist()
         e = np.asarray(est, float).tolist()  # Python floats, the same values (one conversion per tick)
         positions = {int(nid): (e[i][0], e[i][1], e[i][2], q[i]) for i, nid in enumerate(self.node_ids)}
+        c0 = time.thread_time()
         try:
             t0 = time.perf_counter()
             # records of all owning organisations in one block, committed (visible); the
@@ -132,6 +134,8 @@ class LedgerLink:
             t3 = time.perf_counter()
         except (GatewayError, ValueError) as exc:
             raise LedgerLinkError(f"tick {tick}: ledger call failed: {exc}") from exc
+        finally:
+            self.cpu_s += time.thread_time() - c0
         if int(a.tick) != tick:
             raise LedgerLinkError(f"tick {tick}: ledger returned the assignment of tick {a.tick}")
         lat = {LABEL_RECORD: t1 - t0, LABEL_ALLOCATE: t2 - t1, LABEL_READ: t3 - t2}

@@ -486,11 +486,14 @@ class Pipeline:
             raise ValueError(f"chain names must be distinct, got {names}")
         self.scenario = scenario
         self.chains = list(chains)
+        self.reference_cpu_s = 0.0  #: CPU time (this thread) spent in the reference allocation, seconds
 
     def step(self, tick: int, t: float, measurements: Mapping[str, TickMeasurements],
              truth: np.ndarray | None = None) -> TickResult:
         """One tick of Algorithm 1 for every chain; ``truth`` (n, 3) m enables the reference allocation."""
         pending = [(c.cfg.name, c.start(tick, t, measurements[c.cfg.name], self.executor)) for c in self.chains]
+        c0 = time.thread_time()
         ref = reference_allocation(self.scenario, truth) if truth is not None else None
+        self.reference_cpu_s += time.thread_time() - c0
         out = {name: finish() for name, finish in pending}
         return TickResult(tick, t, out, ref)

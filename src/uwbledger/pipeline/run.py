@@ -199,6 +199,7 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
 
     out_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
+    cpu_start = time.thread_time()
     dt_tick = 1.0 / scenario.loop_hz
     t_end = ticks * dt_tick
     # kinematics integrated at 50 Hz (5 mm steps at full speed); mocap samples at mocap_hz are
@@ -278,12 +279,22 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     alloc = {c.name: np.zeros((T, n), bool) for c in cfgs}
     alloc_lat: dict[str, list[float]] = {c.name: [] for c in cfgs}
     index = {nid: a for a, nid in enumerate(scenario.node_ids)}
+    # CPU time of this (main) thread by stage: the child processes and the Fabric network are not in it
+    cpu = time.thread_time
+    cpu_setup = cpu() - cpu_start
+    cpu_meas = cpu_step = 0.0
+    cpu_loop0 = cpu()
     try:
         for s in range(T):
             t0, t1 = s * dt_tick, (s + 1) * dt_tick
+            c0 = cpu()
             meas = {c.cfg.name: sims[c.cfg.name].measure(s, t0, t1, c.next_active) for c in chains}
+            c1 = cpu()
             gt = mocap.nearest(t1)
             res = pipe.step(s, t1, meas, gt)
+            c2 = cpu()
+            cpu_meas += c1 - c0
+            cpu_step += c2 - c1
             truth[s] = gt
             assert res.reference_active is not None
             ref[s, [index[i] for i in res.reference_active]] = True
@@ -295,6 +306,7 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                 alloc_lat[name].append(ct.alloc_latency_s)
             if progress is not None:
                 progress(1)
+        cpu_loop = cpu() - cpu_loop0
         solver_stats: dict[str, dict] = {c.cfg.name: dict(vars(c.stats)) for c in chains}
         wait0 = time.perf_counter()
         for name, fut in offload.items():
@@ -326,6 +338,15 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
         if session is not None:
             session.close()
     wall = time.perf_counter() - wall0
+    cpu_ledger = link.cpu_s if link is not None else 0.0
+    per_tick = {"simulate_measurements": cpu_meas, "uwb_chains_in_process": cpu_step - cpu_ledger - pipe.reference_cpu_s,
+                "reference_allocation": pipe.reference_cpu_s, "ledger_calls": cpu_ledger,
+                "loop_other": cpu_loop - cpu_meas - cpu_step}
+    main_cpu = {"what": "CPU time of the main thread (child processes excluded), ms per tick by stage; "
+                        "setup (trajectories, calibration, ledger set-up) in seconds",
+                "setup_s": round(cpu_setup, 3),
+                "per_tick_ms": {k: round(1e3 * v / T, 4) for k, v in per_tick.items()},
+                "non_ledger_per_tick_ms": round(1e3 * (cpu_loop - cpu_ledger) / T, 4)}
 
     rates = localization_rates(n, scenario.k, scenario.f_uwb_max_hz)
     run = RunData(
@@ -349,7 +370,8 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                "solver_stats": solver_stats,
                "secondary_chains": (f"{n_off} in child process(es), concurrently with the primary chain"
                                     if n_off else "in line"),
-               "secondary_chains_wait_s": round(child_wait_s, 3)},
+               "secondary_chains_wait_s": round(child_wait_s, 3),
+               "main_process_cpu": main_cpu},
     )
     summary = build_summary(run)
     write_positions_csv(out_dir / "positions.csv", run)
