@@ -48,6 +48,7 @@ def test_scale_row_without_exact_solver_uses_the_proven_bound(monkeypatch):
 
     monkeypatch.setattr(bench, "SCALE_NS", (50,))
     monkeypatch.setattr(bench, "_time", _once)
+    monkeypatch.setattr(bench, "BENCH_SPREAD_INTERVALS", 16)  # a coarser (still proven) bound: faster
     rows = bench.scale_rows(False, 50)
     assert {r["impl"] for r in rows} == {"heuristic", "auto", "heuristic-warm"}
     for r in rows:

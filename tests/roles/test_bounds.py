@@ -140,7 +140,7 @@ def test_global_bounds_below_exhaustive_optimum():
     for n, k, aa, frac in [(16, 4, (0, 1), 0.7), (20, 5, (), 0.65), (24, 4, (0, 1, 2), 0.95)]:
         pos = swarm_positions(n, seed=n)
         opt = allocate(pos, k, always_active=aa, solver="exhaustive").cost
-        sp = spread_lower_bound(pos, k, aa, rounds=10)
+        sp = spread_lower_bound(pos, k, aa, rounds=8, n_s=32)
         assert frac * opt <= sp <= opt * (1 + 1e-9), (n, k, aa, sp, opt)
     rng = np.random.default_rng(23)
     for i in range(3):
@@ -148,7 +148,7 @@ def test_global_bounds_below_exhaustive_optimum():
         k = int(rng.integers(3, 7))
         pos, aa = _instance(i, n, k, int(rng.integers(0, 3)))
         opt = allocate(pos, k, always_active=aa, solver="exhaustive").cost
-        sp = spread_lower_bound(pos, k, aa, rounds=10)
+        sp = spread_lower_bound(pos, k, aa, rounds=8, n_s=32)
         glb = triangles_global_lower_bound(pos, k, aa)
         assert 0 <= sp <= opt * (1 + 1e-9)
         assert 0 <= glb <= opt * (1 + 1e-9)
