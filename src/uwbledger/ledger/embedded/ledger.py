@@ -377,15 +377,22 @@ class EmbeddedLedger:
             for org in sim.orgs:
                 by_peer.setdefault(org.msp_id, []).append(j)
         ends: list[dict[str, tuple[dict[str, Any], str]]] = [{} for _ in done]
+        leaves = [B.merkle_leaf(sim.response) for sim in done]
+        #: peers that endorsed the same transactions share one tree (same leaves, same paths)
+        trees: dict[tuple[int, ...], tuple[bytes, list[list[str]]]] = {}
         for msp_id, js in by_peer.items():
-            root, paths = B.merkle_tree([B.merkle_leaf(done[j].response) for j in js])
+            key = tuple(js)
+            tree = trees.get(key)
+            if tree is None:
+                root, paths = B.merkle_tree([leaves[j] for j in js])
+                tree = trees[key] = (root, [[B.b64(h) for h in path] for path in paths])
+            root, paths64 = tree
             peer = self._peers[msp_id]
             size = len(js)
             sig = B.b64(peer.sign(B.batch_message(self.config.channel, size, root)))
-            for index, (j, path) in enumerate(zip(js, paths)):
-                path64 = [B.b64(h) for h in path]
+            for index, (j, path64) in enumerate(zip(js, paths64)):
                 ends[j][msp_id] = ({"msp_id": msp_id, "peer": peer.label, "signature": sig,
-                                    "batch": {"index": index, "size": size, "path": path64}},
+                                    "batch": {"index": index, "size": size, "path": list(path64)}},
                                    B.endorsement_json(msp_id, peer.label, sig, index, size, path64))
         it = iter(range(len(done)))
         for k, slot in enumerate(out):
