@@ -614,3 +614,17 @@ def test_parse_json_fast_path_agrees_with_strict_decoder(value, form, junk):
         assert json.dumps(fast[1]) == json.dumps(strict[1])  # equal, NaN included
     else:
         assert fast == strict
+
+
+def test_get_latest_all_orders_nodes_numerically(ids):
+    """Node ids sort as numbers (2 < 10 < 100), not as the registry's JSON keys ("10" < "100" < "2")."""
+    h = Harness(ids)
+    h.call("Org1/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {"100": "Org1MSP", "2": "Org1MSP",
+                                                                           "10": "Org1MSP"}}))
+    h.call("Org1/client", "pathtracking", "RecordPositions", json.dumps({"tick": 0, "t_ms": 5, "source": "uwb", "positions": [
+        {"node": n, "x_mm": n, "y_mm": 0, "z_mm": 0, "quality_ppm": 1} for n in (10, 2)]}))
+    got = h.call("Org2/client", "pathtracking", "GetLatestAll", "uwb", commit=False)
+    assert [e["node"] for e in json.loads(got)["positions"]] == [2, 10, 100]
+    assert [e["record"] and e["record"]["x_mm"] for e in json.loads(got)["positions"]] == [2, 10, None]
+    assert json.loads(h.call("Org2/client", "pathtracking", "GetNodes"))["nodes"] == {"10": "Org1MSP", "100": "Org1MSP",
+                                                                                      "2": "Org1MSP"}

@@ -88,12 +88,12 @@ def _decode_nodes(raw: bytes) -> Mapping[int, str]:
     # A pure function of the stored bytes (the key is those exact bytes, read through
     # the stub in the calling transaction, so a changed registry is a different key),
     # memoised with an immutable result: the registry is read by every transaction of
-    # every endorser and changes only with SetNodes.
-    return MappingProxyType({int(k): v for k, v in json.loads(raw)["nodes"].items()})
+    # every endorser and changes only with SetNodes. Iterates in ascending node id order.
+    return MappingProxyType(dict(sorted((int(k), v) for k, v in json.loads(raw)["nodes"].items())))
 
 
 def _registry(stub: ChaincodeStub) -> Mapping[int, str]:
-    """The node registry ``{node id: owner MSP id}``, read-only (empty if never set)."""
+    """The node registry ``{node id: owner MSP id}``, read-only, in ascending node id order (empty if never set)."""
     raw = stub.get_state(NODES_KEY)
     if raw is None:
         return _NO_NODES
@@ -351,7 +351,7 @@ class PathTrackingContract(ContractBase):
         get_state = stub.get_state
         prefix = "latest/" + source + "/"
         parts = []
-        for node in sorted(_registry(stub)):
+        for node in _registry(stub):  # ascending node id
             value = get_state(prefix + str(node).zfill(10))  # == latest_key(source, node)
             parts.append(b'{"node":%d,"record":%s}' % (node, b"null" if value is None else value))
         return b'{"positions":[%s],"source":%s}' % (b",".join(parts), _SOURCE_JS[source])
