@@ -604,7 +604,7 @@ class _SpreadBound:
         smax = np.sqrt((dv * dv).sum(axis=1))
         reach = s[:, :-1] <= smax[:, None]  # (C, L); interval 0 (s from 0) always
         t = self.cg[None, :, None] * s[:, None, 1:]  # (C, G, L): bound on |d_T| in each s-interval
-        valid = r > delta[None, :, None]
+        valid = r > np.maximum(delta, 1e-12)[None, :, None]  # (nodes at m_F: no curvature term)
         wgt = np.where(valid[:, :, None, :],
                        0.5 / (r[:, :, None, :] + delta[None, :, None, None] + t[..., None]), 0.0)  # (C,G,L,nv)
         ux, uy = u[..., 0], u[..., 1]
