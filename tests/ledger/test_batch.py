@@ -352,3 +352,25 @@ def test_batch_path_queues_the_canonical_envelope(copy):
         led.submit_batch([(pt, "RecordPositions", [encode_positions(40, 8.0, "uwb", {4: (1.0, 1.0, 0.0, 0.5)})])])
         (parts, env, produced), = led._queue
         assert produced and env == parts.envelope() == B.canonical_json(json.loads(env))
+
+
+def test_changing_the_returned_objects_in_place_cannot_skip_verification(copy):
+    """endorse() hands out a copy: a caller editing nested fields in place gets re-verified (the
+    envelope differs) or, if the envelope is unchanged, the ledger commits its own copy."""
+    with EmbeddedLedger(copy) as led:
+        ident = led.identity("Org2/client")
+        body = [encode_positions(50, 10.0, "uwb", {4: (1.0, 1.0, 0.0, 0.5)})]
+        parts, result = led.endorse(ident, "pathtracking", "RecordPositions", body)
+        path = parts.endorsements[1]["batch"]["path"]
+        parts.endorsements[1]["batch"]["index"] = 1  # nested edit: the envelope bytes change
+        parts.endorsements[1]["batch"]["size"] = 2
+        path.append(path[0] if path else B.b64(bytes(32)))
+        assert led.submit(parts, result).get_status().code == "ENDORSEMENT_POLICY_FAILURE"
+        parts, result = led.endorse(ident, "pathtracking", "RecordPositions",
+                                    [encode_positions(51, 10.2, "uwb", {4: (2.0, 2.0, 0.0, 0.5)})])
+        ((ns, key), value), = [(k, v) for k, v in parts.rwset.writes.items() if k[1].startswith("latest/")]
+        parts.rwset.writes[(ns, key)] = value.replace(b'"x_mm":2000', b'"x_mm":9999')  # not in the envelope
+        assert led.submit(parts, result).get_status().successful
+        assert b'"x_mm":2000' in led.store.get(ns, key)[0]  # what the endorsers signed, not the edit
+    rep = verify_ledger(copy)
+    assert rep.ok, rep.summary()

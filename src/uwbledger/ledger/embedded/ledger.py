@@ -29,11 +29,14 @@ Transaction flow (as in Fabric, with all parties in one process):
 
 Signatures are verified again at commit for every transaction that this
 process did not produce: one handed to :meth:`EmbeddedLedger.submit` that was
-not endorsed here, or whose proposal, client signature, response or
-endorsements differ from what :meth:`EmbeddedLedger.endorse` returned (such a
-transaction is committed as its envelope bytes say, re-parsed). A transaction
-endorsed here and submitted unchanged is not re-verified: its client signature
-was verified at endorsement and its endorsements were produced moments earlier
+not endorsed here, or whose envelope bytes (proposal, client signature,
+response, endorsements) differ from what :meth:`EmbeddedLedger.endorse`
+produced (such a transaction is committed as its envelope bytes say,
+re-parsed). A transaction endorsed here and submitted unchanged is committed
+from the ledger's own copy of its parts (the caller receives a deep copy, so
+changing its objects changes nothing) and is not re-verified: its client
+signature was verified at endorsement (or, for a proposal the ledger signed
+itself, see below) and its endorsements were produced moments earlier
 by this process with keys it holds, so re-verifying would only re-check our own
 work (Fabric's committer needs it because endorsements come from other
 machines). ``verify_signatures_at_commit=True`` re-verifies everything.
@@ -58,6 +61,7 @@ their certificates when the ledger is opened.
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
 import fcntl
 import json
@@ -172,10 +176,11 @@ class EmbeddedLedger:
         #: means "not committed" without asking SQLite; a hit (a replay, or a 64-bit hash
         #: collision) is confirmed by the tx index. About 60 bytes per committed transaction.
         self._tx_hashes: set[int] = {hash(t) for t in self.store.tx_ids()}
-        #: what endorse() produced, by tx id: (proposal, client signature, response, endorsements);
-        #: a submitted transaction that differs from it (or was not endorsed here) has all its
-        #: signatures verified again at commit
-        self._produced: dict[str, tuple[bytes, bytes, bytes, list[dict[str, Any]]]] = {}
+        #: what endorse() produced, by tx id: (envelope bytes, a private copy of the parts); a
+        #: submitted transaction whose envelope differs (or that was not endorsed here) is
+        #: committed as its bytes say with all its signatures verified again at commit, one that
+        #: equals it is committed from the private copy (whatever the caller did to its objects)
+        self._produced: dict[str, tuple[bytes, B.TxParts]] = {}
         self._status: dict[str, Status] = {}
         self._identities: dict[str, Identity] = {}
         self._peers: dict[str, Identity] = {}
@@ -415,12 +420,23 @@ class EmbeddedLedger:
             got = self._endorse_batch([(ident, chaincode, function, args, timestamp)])[0]
             if isinstance(got, EndorseError):
                 raise got
-            parts, result, _ = got
+            parts, result, env = got
             if len(self._produced) > 100_000:  # endorsed, never submitted: bound the memory
                 self._produced.clear()
-            self._produced[parts.tx_id] = (parts.proposal_bytes, parts.signature, parts.response_bytes,
-                                           [dict(e) for e in parts.endorsements])
-            return parts, result
+            self._produced[parts.tx_id] = (env, parts)
+            return copy.deepcopy(parts), result  # the caller's objects are not the ones committed
+
+    def _submit_own(self, ident: Identity, chaincode: str, function: str,
+                    args: Sequence[bytes]) -> "EmbeddedSubmitted":
+        """endorse() + submit() of a batch of one whose parts never leave this object."""
+        with self._lock:
+            self._check_open()
+            got = self._endorse_batch([(ident, chaincode, function, args, None)])[0]
+            if isinstance(got, EndorseError):
+                raise got
+            parts, result, env = got
+            self._enqueue(parts, env, True)
+            return EmbeddedSubmitted(self, parts.tx_id, result)
 
     def submit_batch(self, calls: Sequence[tuple[Any, str, Sequence[str | bytes]]]
                      ) -> list["EmbeddedSubmitted | EmbeddedFailed"]:
@@ -467,9 +483,10 @@ class EmbeddedLedger:
                 raise SubmitError("duplicate transaction id: already ordered", transaction_id=parts.tx_id)
             env = parts.envelope()
             mine = self._produced.pop(parts.tx_id, None)
-            produced_here = mine is not None and mine == (parts.proposal_bytes, parts.signature,
-                                                          parts.response_bytes, parts.endorsements)
-            if not produced_here:
+            produced_here = mine is not None and mine[0] == env
+            if produced_here:
+                parts = mine[1]  # our own copy: the caller may have changed its rwset or dicts
+            else:
                 # Not (or no longer) what this process endorsed: commit what the envelope
                 # bytes say, with every signature checked (see flush).
                 try:
@@ -662,8 +679,7 @@ class EmbeddedContract:
         return self._ledger.evaluate(self._ident, self.chaincode_name, function, _as_bytes(args))
 
     def submit_async(self, function: str, *args: str | bytes) -> EmbeddedSubmitted:
-        parts, result = self._ledger.endorse(self._ident, self.chaincode_name, function, _as_bytes(args))
-        return self._ledger.submit(parts, result)
+        return self._ledger._submit_own(self._ident, self.chaincode_name, function, _as_bytes(args))
 
     def submit_transaction(self, function: str, *args: str | bytes) -> bytes:
         sub = self.submit_async(function, *args)
