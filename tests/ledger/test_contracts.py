@@ -628,3 +628,31 @@ def test_get_latest_all_orders_nodes_numerically(ids):
     assert [e["record"] and e["record"]["x_mm"] for e in json.loads(got)["positions"]] == [2, 10, None]
     assert json.loads(h.call("Org2/client", "pathtracking", "GetNodes"))["nodes"] == {"10": "Org1MSP", "100": "Org1MSP",
                                                                                       "2": "Org1MSP"}
+
+
+@pytest.mark.parametrize("active, cost, msg", [
+    ((0, 1, 7), 1.0, "invalid result"),        # index 7 of 5 nodes
+    ((0, 1, 1), 1.0, "invalid result"),        # repeated
+    ((0, 2, 3), 1.0, "invalid result"),        # lacks always-active node 2 (index 1)
+    ((0, 1, 2), float("nan"), "invalid result"),
+    ((-1, 0, 1), 1.0, "invalid result"),
+    (ValueError("boom"), 0.0, "role allocation failed: boom"),
+])
+def test_allocation_engine_result_is_checked(ids, monkeypatch, active, cost, msg):
+    """Whatever the engine returns is checked before anything is written."""
+    from types import SimpleNamespace
+
+    import uwbledger.roles as roles
+
+    h = setup_ledger(ids)
+    before = h.snapshot()
+
+    def fake(*args, **kwargs):
+        if isinstance(active, Exception):
+            raise active
+        return SimpleNamespace(active=active, cost=cost)
+
+    monkeypatch.setattr(roles, "allocate", fake)
+    with pytest.raises(ContractError, match=msg):
+        h.call("Org1/client", "roleallocation", "AllocateRoles", "0")
+    assert h.snapshot() == before

@@ -285,7 +285,7 @@ class RoleAllocationContract(ContractBase):
                                 f"an admin must call SetConfig again")
         always_idx = tuple([index[a] for a in cfg["always_active"]])
         previous_idx = None
-        if prev_active is not None and all(a in index for a in prev_active):
+        if prev_active is not None and all(map(index.__contains__, prev_active)):
             previous_idx = tuple(sorted([index[a] for a in prev_active]))
         inputs_hash = hashlib.sha256(inputs_json(raw_cfg, latest.rows_json, prev_active)).hexdigest()
 
@@ -303,9 +303,9 @@ class RoleAllocationContract(ContractBase):
                              solver=cfg["solver"], previous=previous_idx, hysteresis=cfg["hysteresis"])
         except (ValueError, KeyError, TypeError) as exc:
             raise ContractError(f"{fn}: role allocation failed: {exc}") from None
-        active_idx = sorted(int(i) for i in alloc.active)
+        active_idx = sorted(map(int, alloc.active))
         cost = float(alloc.cost)
-        if len(set(active_idx)) != cfg["k"] or not all(0 <= i < len(ids) for i in active_idx) \
+        if len(set(active_idx)) != cfg["k"] or (active_idx and not 0 <= active_idx[0] <= active_idx[-1] < len(ids)) \
                 or not set(always_idx) <= set(active_idx) or not math.isfinite(cost):
             raise ContractError(f"{fn}: role allocation engine returned an invalid result "
                                 f"(active {active_idx}, cost {cost}) for k = {cfg['k']}")
