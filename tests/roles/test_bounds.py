@@ -174,3 +174,24 @@ def test_spread_bound_is_finite_and_below_optimum_on_small_degenerate_sets(seed,
         sp = spread_lower_bound(pos, k, aa, rounds=6)
     assert math.isfinite(sp)
     assert 0 <= sp <= allocate(pos, k, always_active=aa, solver="exhaustive").cost * (1 + 1e-9)
+
+
+def test_lower_bounds_reject_bad_input_with_a_clear_message():
+    import pytest
+
+    pos = swarm_positions(12, seed=12)
+    bad = pos.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(ValueError, match="node 5"):
+        triangles_global_lower_bound(bad, 4, (0, 1))
+    with pytest.raises(ValueError, match="shape"):
+        spread_lower_bound(pos[:, :1], 4, (0, 1))
+    with pytest.raises(ValueError, match="k = 13"):
+        triangles_global_lower_bound(pos, 13, (0, 1))
+    with pytest.raises(ValueError, match="out of range"):
+        spread_lower_bound(pos, 4, (0, 12))
+    with pytest.raises(ValueError, match="repeated"):
+        spread_lower_bound(pos, 4, (1, 1))
+    # (n, 3) positions: only x, y are used, as by every cost
+    pos3 = np.hstack([pos, np.full((12, 1), 7.0)])
+    assert spread_lower_bound(pos3, 4, (0, 1), rounds=4) == spread_lower_bound(pos, 4, (0, 1), rounds=4)

@@ -417,6 +417,29 @@ def _triangle_groups(p2: FloatArray, aa: tuple[int, ...], kf: int) -> list[tuple
     return groups
 
 
+def _bound_input(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> tuple[FloatArray, tuple[int, ...]]:
+    """Checked (n, 2) float positions and sorted always-active indices for the lower bounds.
+
+    Raises ValueError naming the problem: shape, non-finite position (by node index), k outside
+    [len(always_active), n] or [1, n], always-active index out of range or repeated.
+    """
+    pos = np.asarray(p2, dtype=float)
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3) or pos.shape[0] < 1:
+        raise ValueError(f"positions must be an (n, 2) or (n, 3) array, got shape {pos.shape}")
+    bad = np.flatnonzero(~np.isfinite(pos).all(axis=1))
+    if len(bad):
+        raise ValueError(f"position of node {int(bad[0])} is not finite: {pos[bad[0]].tolist()}")
+    n = pos.shape[0]
+    aa = tuple(sorted(int(i) for i in always_active))
+    if len(set(aa)) != len(aa):
+        raise ValueError(f"always_active has repeated indices: {always_active}")
+    if aa and (aa[0] < 0 or aa[-1] >= n):
+        raise ValueError(f"always_active index out of range 0..{n - 1}: {always_active}")
+    if not (max(1, len(aa)) <= k <= n):
+        raise ValueError(f"k = {k} must satisfy max(1, len(always_active)) <= k <= n = {n}")
+    return pos[:, :2], aa
+
+
 def triangles_lower_bounds(p2: FloatArray, k: int, always_active: tuple[int, ...],
                            spread_intervals: int = SPREAD_S_INTERVALS) -> dict[str, float]:
     """Three proven lower bounds (metres) on the tiers-triangles optimum, by name.
@@ -425,9 +448,9 @@ def triangles_lower_bounds(p2: FloatArray, k: int, always_active: tuple[int, ...
     ``"spread"`` (:func:`spread_lower_bound`, the tight one at large n). All 0 when k < 3 or
     k = n (every set costs 0).
     """
+    p2, aa = _bound_input(p2, k, always_active)
     n = p2.shape[0]
     m = n - k
-    aa = tuple(sorted(always_active))
     if k < 3 or m == 0:
         return {"independent": 0.0, "coupled": 0.0, "spread": 0.0}
     cand = p2[[i for i in range(n) if i not in set(aa)]]
@@ -671,8 +694,10 @@ def _min_spread_term(lam: FloatArray, qkappa: FloatArray, s: FloatArray, wlo: Fl
 def spread_bound_at(p2: FloatArray, k: int, always_active: tuple[int, ...], mu: FloatArray) -> FloatArray:
     """Phi(mu) of :class:`_SpreadBound` at the points ``mu`` (P, 2): for every active set whose free
     (not always-active) nodes have mean mu, its tiers-triangles cost (metres) is >= Phi(mu)."""
-    aa = tuple(sorted(always_active))
-    return _SpreadBound(np.asarray(p2, dtype=float)[:, :2], k, aa)(np.atleast_2d(np.asarray(mu, dtype=float)), 0.0)
+    p2, aa = _bound_input(p2, k, always_active)
+    if k < 3:
+        raise ValueError(f"the spread bound needs k >= 3 (triangles), got k = {k}")
+    return _SpreadBound(p2, k, aa)(np.atleast_2d(np.asarray(mu, dtype=float)), 0.0)
 
 
 def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], rounds: int = 16,
@@ -687,8 +712,8 @@ def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], r
     good set) instead of the farthest ones, and charges the spread of the active nodes through
     the curvature of the Weber function; it is tight at large n (swarm layouts: 0.8 % at n = 200).
     """
+    p2, aa = _bound_input(p2, k, always_active)
     n = p2.shape[0]
-    aa = tuple(sorted(always_active))
     if k < 3 or n - k == 0 or k - len(aa) < 1:
         return 0.0
     bound = _SpreadBound(p2, k, aa, n_s=n_s)
