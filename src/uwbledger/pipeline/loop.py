@@ -170,38 +170,53 @@ def _positions_of(node_ids: np.ndarray, ids: Sequence[int]) -> np.ndarray:
     return np.where(q >= 0, lut[np.clip(q, 0, None)], -1)
 
 
+def _guarded_lookup(ids: Sequence[int], top: int) -> np.ndarray:
+    """:func:`_lookup` shifted by one with a -1 sentinel at both ends (size ``top + 2``):
+    ``table[clip(q + 1, 0, top + 1)]`` is the position of id ``q`` in ``ids``, -1 for any id
+    that is not there (negative or >= ``top`` included), without a bounds check per call."""
+    t = np.full(top + 2, -1, dtype=np.int64)
+    t[np.asarray(ids, dtype=np.int64) + 1] = np.arange(len(ids))
+    return t
+
+
+def _range_matrix(meas: TickMeasurements, ids: Sequence[int], table: np.ndarray, how: str, bias_m: float,
+                  node_offsets_m: Mapping[int, float] | None) -> np.ndarray:
+    """:func:`range_matrix` with a :func:`_guarded_lookup` table of ``ids`` built by the caller."""
+    k = len(ids)
+    R = np.full((k, k), np.nan)
+    E = len(meas.tof_i)
+    if E == 0 or k == 0:
+        return R
+    ends = np.concatenate((np.asarray(meas.tof_i, dtype=np.int64), np.asarray(meas.tof_j, dtype=np.int64)))
+    ab = table[np.clip(ends + 1, 0, len(table) - 1)]
+    a, b = ab[:E], ab[E:]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    rng = np.asarray(meas.tof_range, float)
+    keep = (lo >= 0) & np.isfinite(rng)  # both ends among ids (lo is the smaller), a finite range
+    if all(keep.tolist()):
+        key, val = group_reduce(lo * k + hi, rng, meas.tof_t, how)
+    else:
+        key, val = group_reduce((lo * k + hi)[keep], rng[keep], np.asarray(meas.tof_t)[keep], how)
+    row, col = np.divmod(key, k)
+    if node_offsets_m is not None:
+        c = np.array([node_offsets_m.get(int(nid), 0.0) for nid in ids])
+        r = np.maximum(val - c[row] - c[col], 0.0)
+    else:
+        r = np.maximum(val - bias_m, 0.0)
+    flat = R.reshape(-1)  # a view: key = row * k + col
+    flat[key] = r
+    flat[col * k + row] = r
+    return R
+
+
 def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: float = 0.0,
                  node_offsets_m: Mapping[int, float] | None = None) -> np.ndarray:
     """(k, k) symmetric matrix of the tick's ranges among ``ids`` (m), NaN where missing.
 
     Subtracts ``c_i + c_j`` with per-node offsets if given, else the constant ``bias_m``.
     """
-    k = len(ids)
-    ti = np.asarray(meas.tof_i, dtype=np.int64)
-    tj = np.asarray(meas.tof_j, dtype=np.int64)
-    if len(ti) and len(ids) and ti.min() >= 0 and tj.min() >= 0:
-        # one look-up table for both ends (the usual case: valid, non-negative ids)
-        lut = _lookup(ids, max(int(ti.max()), int(tj.max()), max(ids)) + 1)
-        a, b = lut[ti], lut[tj]
-    else:
-        a = _positions_of(ti, ids)
-        b = _positions_of(tj, ids)
-    keep = (a >= 0) & (b >= 0) & np.isfinite(meas.tof_range)
-    if keep.all():
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
-        key, val = group_reduce(lo * k + hi, meas.tof_range, meas.tof_t, how)
-    else:
-        lo, hi = np.minimum(a, b)[keep], np.maximum(a, b)[keep]
-        key, val = group_reduce(lo * k + hi, meas.tof_range[keep], meas.tof_t[keep], how)
-    R = np.full((k, k), np.nan)
-    if node_offsets_m is not None:
-        c = np.array([node_offsets_m.get(int(nid), 0.0) for nid in ids])
-        r = np.maximum(val - c[key // k] - c[key % k], 0.0)
-    else:
-        r = np.maximum(val - bias_m, 0.0)
-    R[key // k, key % k] = r
-    R[key % k, key // k] = r
-    return R
+    top = max(ids, default=0) + 1
+    return _range_matrix(meas, ids, _guarded_lookup(ids, max(top, 1)), how, bias_m, node_offsets_m)
 
 
 # ---------------------------------------------------------------------------
@@ -239,6 +254,27 @@ class SolveStats:
     gated: int = 0  #: fixes rejected by the plausibility gate (``max_jump_m``)
 
 
+@lru_cache(maxsize=256)
+def _role_tables(ids: tuple[int, ...], active_ids: tuple[int, ...]) -> tuple[dict[int, int], list[int], np.ndarray,
+                                                                           list[int], np.ndarray, np.ndarray,
+                                                                           np.ndarray, np.ndarray]:
+    """Per (nodes, active set), built once: id -> index, active ids and indices (scenario order),
+    passive ids and indices, id -> position tables among the active and the passive nodes, and the
+    active nodes' :func:`_guarded_lookup` table. The arrays are read-only (shared between ticks)."""
+    index = {nid: a for a, nid in enumerate(ids)}
+    active_set = set(active_ids)
+    act = [nid for nid in ids if nid in active_set]
+    passive = [nid for nid in ids if nid not in active_set]
+    ai = np.array([index[a] for a in act], dtype=np.int64)
+    pi = np.array([index[p] for p in passive], dtype=np.int64)
+    top = max(ids) + 1
+    apos, lpos = _lookup(act, top), _lookup(passive, top)
+    gtab = _guarded_lookup(act, top)
+    for arr in (ai, pi, apos, lpos, gtab):
+        arr.flags.writeable = False
+    return index, act, ai, passive, pi, apos, lpos, gtab
+
+
 def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.ndarray, prev: np.ndarray | None,
                   cfg: EstimatorConfig, stats: SolveStats | None = None,
                   prev_ok: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -260,16 +296,13 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     """
     st = stats if stats is not None else SolveStats()
     ids = list(node_ids)
-    index = {nid: a for a, nid in enumerate(ids)}
     n = len(ids)
     est = np.zeros((n, 3)) if prev is None else prev.copy()
     est[:, 2] = heights
     ok = np.zeros(n, bool)
     sig = np.full(n, np.inf)
-    active_set = set(meas.active_ids)
-    act = [nid for nid in ids if nid in active_set]
-    ai = np.array([index[a] for a in act])
-    R = range_matrix(meas, act, cfg.aggregate, cfg.range_bias_m, cfg.node_offsets_m)
+    index, act, ai, passive, pi, apos, lpos, gtab = _role_tables(tuple(ids), tuple(meas.active_ids))
+    R = _range_matrix(meas, act, gtab, cfg.aggregate, cfg.range_bias_m, cfg.node_offsets_m)
     def jumped(rows: np.ndarray, pos: np.ndarray) -> np.ndarray:
         if prev is None or cfg.max_jump_m is None:
             return np.zeros(len(rows), bool)
@@ -281,7 +314,7 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     if prev is not None and len(act) >= 3:
         fr = active_frame_gn(R, prev[ai], heights[ai], loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m,
                              prior_sigma_m=cfg.motion_prior_m)
-        if fr.ok.all() and not jumped(ai, fr.pos).any():
+        if all(fr.ok.tolist()) and not any(jumped(ai, fr.pos).tolist()):
             est[ai] = fr.pos
             ok[ai] = True
             sig[ai] = np.sqrt(np.maximum(fr.cov_xy[:, 0, 0] + fr.cov_xy[:, 1, 1], 0.0))
@@ -302,12 +335,9 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
                 est[a] = e.position
             ok[a] = good
             sig[a] = _sigma_xy(e.covariance) if good else np.inf
-    passive = [nid for nid in ids if nid not in active_set]
     if passive and len(act) >= 3 and len(meas.tdoa_l):
         k = len(act)
         anchors = est[ai]
-        apos = _lookup(act, max(ids) + 1)
-        lpos = _lookup(passive, max(ids) + 1)
         li, i_, j_ = lpos[meas.tdoa_l], apos[meas.tdoa_i], apos[meas.tdoa_j]
         keep = (li >= 0) & (i_ >= 0) & (j_ >= 0) & np.isfinite(meas.tdoa_diff)
         if keep.all():
@@ -325,19 +355,24 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
         D = np.full((len(passive), len(upairs)), np.nan)
         D[key // (k * k), pcol] = val
         pairs = np.stack([upairs // k, upairs % k], axis=1)
-        pi = np.array([index[p] for p in passive])
         if prev is not None:
             res = tdoa_batch(anchors, pairs, D, prev[pi, :2], heights[pi], loss=cfg.tdoa_loss,
                              f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m, prior_sigma_m=cfg.motion_prior_m)
             jump = jumped(pi, res.pos)
             good = res.ok & ~jump
-            est[pi[good]] = res.pos[good]
-            ok[pi[good]] = True
-            sig[pi[good]] = np.sqrt(np.maximum(res.cov_xy[good, 0, 0] + res.cov_xy[good, 1, 1], 0.0))
-            st.passive_fast += int(good.sum())
+            if all(good.tolist()):  # the usual case: every listener's fix taken, no masked copies
+                est[pi] = res.pos
+                ok[pi] = True
+                sig[pi] = np.sqrt(np.maximum(res.cov_xy[:, 0, 0] + res.cov_xy[:, 1, 1], 0.0))
+                st.passive_fast += len(pi)
+            else:
+                est[pi[good]] = res.pos[good]
+                ok[pi[good]] = True
+                sig[pi[good]] = np.sqrt(np.maximum(res.cov_xy[good, 0, 0] + res.cov_xy[good, 1, 1], 0.0))
+                st.passive_fast += int(good.sum())
         else:
             good = np.zeros(len(passive), bool)
-        for q in np.flatnonzero(~good):
+        for q in ([] if all(good.tolist()) else np.flatnonzero(~good)):
             a = pi[q]
             row = np.isfinite(D[q])
             st.passive_fallback += 1
