@@ -294,14 +294,15 @@ class PathTrackingContract(ContractBase):
         # Monotonic time per node and source: check every node before writing anything.
         # Keys as latest_key / pos_key build them (node >= 1, t_ms >= 0: zfill == %0Nd).
         latest_prefix = "latest/" + source + "/"
-        get_state = stub.get_state
+        get_state, head_match = stub.get_state, _RECORD_T_MS_RE.match
         latest = []
         for p in records:
             key = latest_prefix + str(p[0]).zfill(10)
             latest.append(key)
             prev = get_state(key)
             if prev is not None:
-                prev_t = record_t_ms(prev if type(prev) is bytes else bytes(prev))
+                m = head_match(prev) if type(prev) is bytes else None
+                prev_t = int(m[1]) if m is not None else record_t_ms(bytes(prev))  # == record_t_ms(prev)
                 if t_ms <= prev_t:
                     raise ContractError(
                         f"{fn}: node {p[0]} ({source}): t_ms = {t_ms} is not later than its latest record "
@@ -309,19 +310,19 @@ class PathTrackingContract(ContractBase):
         s, ns = stub.get_tx_timestamp()
         if type(s) is not int or type(ns) is not int:
             raise ContractError(f"{fn}: transaction timestamp {(s, ns)!r} is not (seconds, nanos) integers")
-        head = (json_str(msp).encode("ascii"), _SOURCE_JS[source], b"%d" % t_ms, b"%d" % tick,
-                json_str(stub.get_tx_id()).encode("ascii"), b"%d" % s, b"%d" % ns)
-        msp_js, source_js, t_b, tick_b, tx_js, s_b, ns_b = head
+        msp_js, source_js, tx_js = (json_str(msp).encode("ascii"), _SOURCE_JS[source],
+                                    json_str(stub.get_tx_id()).encode("ascii"))
+        t_b, tick_b, s_b, ns_b = b"%d" % t_ms, b"%d" % tick, b"%d" % s, b"%d" % ns
         pos_prefix, t_suffix = "pos/" + source + "/", "/" + str(t_ms).zfill(15)
         put_state = stub.put_state
-        written = sorted(zip(records, latest))  # node ids are unique: sorted by node
+        written = sorted(zip(records, latest)) if len(records) > 1 else list(zip(records, latest))  # by node
         for (node, q, x, y, z), key in written:
             value = _RECORD_FMT % (msp_js, b"%d" % node, q, source_js, t_b, tick_b, tx_js, s_b, ns_b, x, y, z)
             put_state(pos_prefix + key[-10:] + t_suffix, value)
             put_state(key, value)
         # == canonical_json({"tick", "t_ms", "source", "nodes": sorted}) (keys in sorted order)
         return b'{"nodes":[%s],"source":%s,"t_ms":%s,"tick":%s}' % (
-            ",".join([str(r[0][0]) for r in written]).encode("ascii"), source_js, t_b, tick_b)
+            b",".join([b"%d" % r[0][0] for r in written]), source_js, t_b, tick_b)
 
     def _node_arg(self, stub: ChaincodeStub, fn: str, raw: bytes) -> int:
         node = parse_int_arg(fn, "node", raw, 1, MAX_NODE_ID)
