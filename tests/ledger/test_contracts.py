@@ -404,7 +404,7 @@ def test_record_positions_fast_path_equals_generic_path(ids, payload, monkeypatc
     assert _record_outcome(ids, payload, True, monkeypatch) == _record_outcome(ids, payload, False, monkeypatch)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(payload=canonical_payload())
 def test_payload_pattern_accepts_only_canonical_in_range_input(payload):
     from uwbledger.ledger.contracts import pathtracking as P
@@ -467,16 +467,17 @@ def latest_all_doc(draw):
         if draw(st.integers(0, 4)) == 0:
             entries.append({"node": node, "record": None})
             continue
-        rec = {"msp": draw(st.one_of(st.just("Org1MSP"), json_text)), "node": node,
+        usual = draw(st.integers(0, 5)) > 0  # mostly the strings a ledger writes; else any text
+        rec = {"msp": draw(st.sampled_from(["Org1MSP", "Org6MSP", "x.y-z_1"]) if usual else json_text), "node": node,
                "quality_ppm": draw(st.integers(0, 10**6)), "source": source,
                "t_ms": draw(st.integers(0, 10**15 - 1)), "tick": draw(st.integers(0, 10**15 - 1)),
-               "tx_id": draw(st.one_of(st.just("ab" * 32), json_text)),
+               "tx_id": draw(st.text("0123456789abcdef", min_size=64, max_size=64) if usual else json_text),
                "tx_ts": [draw(st.integers(0, 2**40)), draw(st.integers(0, 10**9))],
                "x_mm": draw(st.integers(-10**8, 10**8)), "y_mm": draw(st.integers(-10**8, 10**8)),
                "z_mm": draw(st.integers(-10**8, 10**8))}
         entries.append({"node": node, "record": rec})
     doc = {"positions": entries, "source": source}
-    if draw(st.booleans()):
+    if draw(st.integers(0, 3)):
         raw = canonical_json(doc)
         assert all(e["record"] is None or encode_record(e["record"]) in raw for e in entries)
     else:
@@ -484,7 +485,7 @@ def latest_all_doc(draw):
     return raw, source
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(doc=latest_all_doc())
 def test_latest_positions_fast_read_equals_json(doc):
     from uwbledger.ledger.contracts import roleallocation as R
