@@ -628,8 +628,9 @@ class _SpreadBound:
         reach = s[:, :-1] <= smax[:, None]  # (C, L); interval 0 (s from 0) always
         t = self.cg[None, :, None] * s[:, None, 1:]  # (C, G, L): bound on |d_T| in each s-interval
         valid = r > np.maximum(delta, 1e-12)[None, :, None]  # (nodes at m_F: no curvature term)
+        r_w = np.where(valid, r, 1.0)  # dropped nodes get weight 0 below; keeps the division finite
         wgt = np.where(valid[:, :, None, :],
-                       0.5 / (r[:, :, None, :] + delta[None, :, None, None] + t[..., None]), 0.0)  # (C,G,L,nv)
+                       0.5 / (r_w[:, :, None, :] + delta[None, :, None, None] + t[..., None]), 0.0)  # (C,G,L,nv)
         ux, uy = u[..., 0], u[..., 1]
         P = np.stack([1.0 - ux * ux, -ux * uy, 1.0 - uy * uy], axis=-1)  # I - u u^T entries (C,G,nv,3)
         M = np.einsum("cglp,cgpk->cglk", wgt, P)
