@@ -138,8 +138,13 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         converged = np.abs(dx).max(axis=1) < 1e-4
         if all(converged.tolist()):
             break
-    w = irls_weights(r, loss, f_scale) * mask
-    H, _ = normal(r, J, w, x)
+    w = irls_weights(r, loss, f_scale)
+    if not full:
+        w = w * mask
+    wJ = J * w[..., None]  # the normal matrix at the solution (as in normal(), without the gradient)
+    H = np.matmul(wJ.transpose(0, 2, 1), J)
+    if wp:
+        H = H + wpe
     det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] ** 2
     tr = H[:, 0, 0] + H[:, 1, 1]
     wellcond = det > 1e-8 * np.maximum(tr, 1e-300) ** 2
@@ -147,13 +152,16 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     safe = np.where(wellcond, det, 1.0)
     inv[:, 0, 0], inv[:, 1, 1] = H[:, 1, 1] / safe, H[:, 0, 0] / safe
     inv[:, 0, 1] = inv[:, 1, 0] = -H[:, 0, 1] / safe
-    cnt = mask.sum(-1)
+    cnt = np.full(L, P, dtype=np.intp) if full else mask.sum(-1)
     rms = np.sqrt((r * r).sum(-1) / np.maximum(cnt, 1))
     ok = converged & wellcond & (cnt >= 2) & np.isfinite(x).all(axis=1)
     # a residual far above the noise (robust losses: the median one) means a wrong basin or bad data
-    srt = np.sort(np.where(mask, np.abs(r), np.inf), axis=1)
-    mid = np.maximum(cnt - 1, 0) // 2
-    med = np.where(cnt > 0, srt[np.arange(L), mid], np.inf)
+    if full and P:
+        med = np.sort(np.abs(r), axis=1)[:, (P - 1) // 2]
+    else:
+        srt = np.sort(np.where(mask, np.abs(r), np.inf), axis=1)
+        mid = np.maximum(cnt - 1, 0) // 2
+        med = np.where(cnt > 0, srt[np.arange(L), mid], np.inf)
     ok &= med <= max_rms_sigma * sigma_m
     if loss == "linear":
         ok &= rms <= max_rms_sigma * sigma_m
