@@ -237,9 +237,10 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
 
     th0 = th.copy()
     wp = 0.0 if prior_sigma_m is None else (sigma_m / prior_sigma_m) ** 2
-
-    def wcost(r: np.ndarray, w: np.ndarray, t: np.ndarray) -> float:
-        return float((w * r * r).sum() + wp * ((t - th0) ** 2).sum())
+    # cost = sum(w r^2) + wp |th - th0|^2; the prior part (and th - th0) is kept for the current th,
+    # it does not depend on the weights
+    dcur = th - th0
+    pcur = wp * (dcur ** 2).sum()
 
     r, J = resid(th)
     lam = 1e-3
@@ -248,7 +249,7 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale)
         H = (J * w[:, None]).T @ J + wpI
-        g = J.T @ (w * r) + wp * (th - th0)
+        g = J.T @ (w * r) + wp * dcur
         Hd = H.copy()  # H + lam * diag(diag(H) + 1e-12), on a strided view of the diagonal
         dg = Hd.reshape(-1)[::nparam + 1]
         dg += lam * (dg + 1e-12)
@@ -258,8 +259,10 @@ def active_frame_gn(R: np.ndarray, prior: np.ndarray, z: np.ndarray, *, loss: st
             break
         tn = th + dth
         rn, Jn = resid(tn)
-        if wcost(rn, w, tn) <= wcost(r, w, th):
-            th, r, J = tn, rn, Jn
+        dn = tn - th0
+        pn = wp * (dn ** 2).sum()
+        if float((w * rn * rn).sum() + pn) <= float((w * r * r).sum() + pcur):
+            th, r, J, dcur, pcur = tn, rn, Jn, dn, pn
             lam *= 0.3
         else:
             lam *= 10.0
