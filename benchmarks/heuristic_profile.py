@@ -17,7 +17,10 @@ prints one JSON object with:
   same run, and their ratio;
 * with ``--against-rev``: the cold heuristic of that git revision of
   ``src/uwbledger/roles/heuristic.py`` (loaded from git into a private module), its cost and
-  median, and the speed ratio.
+  median, and the speed ratio;
+* with ``--against-rev`` and ``--quality S``: instead, cold costs of both on S more layouts
+  per n (``swarm_positions(n, seed=n + i)``, i = 1..S): how often each is better, the mean
+  and worst relative cost difference.
 
 Figures depend on the machine and its load; run `uptime` alongside.
 """
@@ -107,8 +110,25 @@ def main() -> int:
     ap.add_argument("--ns", default="50,100,200,500")
     ap.add_argument("--runs", type=int, default=21)
     ap.add_argument("--against-rev", default=None, help="git revision of heuristic.py to compare with")
+    ap.add_argument("--quality", type=int, default=0, help="compare costs on this many seeds per n")
     args = ap.parse_args()
     old = module_at_rev(args.against_rev) if args.against_rev else None
+    if args.quality:
+        if old is None:
+            ap.error("--quality needs --against-rev")
+        for n in (int(x) for x in args.ns.split(",")):
+            rel = []
+            for i in range(1, args.quality + 1):
+                pos = swarm_positions(n, seed=n + i)
+                new_cost = H.heuristic_solve(pos, K, SWARM_ALWAYS_ACTIVE, "tiers-triangles")[1]
+                old_cost = old.heuristic_solve(pos, K, SWARM_ALWAYS_ACTIVE, "tiers-triangles")[1]
+                rel.append((new_cost - old_cost) / old_cost)
+            r = np.asarray(rel)
+            print(json.dumps(dict(n=n, k=K, layouts=len(r), rev=args.against_rev,
+                                  new_better=int((r < -1e-9).sum()), rev_better=int((r > 1e-9).sum()),
+                                  equal=int((abs(r) <= 1e-9).sum()), mean_rel_diff=float(r.mean()),
+                                  worst_rel_diff=float(r.max()), best_rel_diff=float(r.min()))), flush=True)
+        return 0
     rows = []
     for n in (int(x) for x in args.ns.split(",")):
         pos = swarm_positions(n, seed=n)

@@ -311,9 +311,10 @@ def _cluster_point(p2: FloatArray, k: int, always_active: tuple[int, ...], iters
 
 
 #: cluster start: the seeds are this many free nodes nearest to the cluster point, and the
-#: Weiszfeld steps that find it
+#: Weiszfeld steps that find it (on the swarm layouts 12 steps leave it ~1e-4 of the node
+#: spacing from the converged point; 5 steps already gave the same start on 45 layouts)
 CLUSTER_SEEDS = 16
-CLUSTER_WEISZFELD_STEPS = 40
+CLUSTER_WEISZFELD_STEPS = 12
 
 
 def _initial_cluster(p2: FloatArray, k: int, always_active: tuple[int, ...], grid: TangentGrid | None
