@@ -264,3 +264,16 @@ def test_cold_heuristic_no_worse_than_the_previous_version_on_the_bench_layouts(
     assert h.cost <= before + 5e-4  # the recorded values are rounded to 1e-3 m
     if n <= 100:  # (the from-scratch check of every swap needs ~n^2 k^3 memory)
         assert _swap_optimal(pos, h.active, (0, 1), "tiers-triangles")
+
+
+def test_heuristic_without_triangles_returns_the_lexicographically_smallest_set():
+    """tiers-triangles with k < 3 has no triangles (every set costs 0): the heuristic answers
+    like the exhaustive solver and the released code, at any n."""
+    rng = np.random.default_rng(9)
+    for n, k, aa in [(12, 1, ()), (12, 2, (5,)), (12, 2, (3, 9)), (300, 2, (7,))]:
+        pos = rng.uniform(0, 30, (n, 2))
+        h = allocate(pos, k, always_active=aa, solver="heuristic")
+        assert h.cost == 0.0
+        if n <= 12:
+            assert h.active == allocate(pos, k, always_active=aa).active
+        assert h.active == tuple(sorted(set(aa) | set([i for i in range(n) if i not in aa][:k - len(aa)])))

@@ -317,8 +317,7 @@ CLUSTER_SEEDS = 16
 CLUSTER_WEISZFELD_STEPS = 12
 
 
-def _initial_cluster(p2: FloatArray, k: int, always_active: tuple[int, ...], grid: TangentGrid | None
-                     ) -> list[int]:
+def _initial_cluster(p2: FloatArray, k: int, always_active: tuple[int, ...], grid: TangentGrid) -> list[int]:
     """tiers-triangles start for large n: a tight cluster of free active nodes.
 
     Swap-optimal sets of this cost are (to within a node or two) the always-active nodes plus
@@ -336,8 +335,8 @@ def _initial_cluster(p2: FloatArray, k: int, always_active: tuple[int, ...], gri
     is_free = np.ones(n, dtype=bool)
     is_free[aa] = False
     free = np.flatnonzero(is_free)
-    if kf <= 0 or grid is None:
-        return _initial(p2, k, always_active)
+    if kf <= 0:
+        return sorted(aa)
     y = _cluster_point(p2, k, always_active, CLUSTER_WEISZFELD_STEPS)
     fx, fy = p2[free, 0], p2[free, 1]
     seeds = np.argsort(_hyp(fx - y[0], fy - y[1]), kind="stable")[:CLUSTER_SEEDS]
@@ -362,9 +361,10 @@ def _initial_outer(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> li
 
 def heuristic_solve(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: str,
                     warm_start: tuple[int, ...] | None = None) -> tuple[tuple[int, ...], float, int]:
-    """Swap local search from two deterministic starts; the cheaper result (ties: lexicographic).
+    """Swap local search from deterministic starts; the cheapest result (ties: lexicographic).
 
-    With ``warm_start`` (e.g. the previous tick's active set, which must contain the
+    Up to :data:`TWO_STARTS_MAX_N` nodes two starts (:func:`_initial`, :func:`_initial_outer`);
+    beyond, one (tiers-triangles: :func:`_initial_cluster`). With ``warm_start`` (e.g. the previous tick's active set, which must contain the
     always-active nodes) the search runs from that set only: between 5 Hz ticks the
     positions move little, so it converges in one or two neighbourhood scans. The
     result is swap-optimal either way.
@@ -399,7 +399,9 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
                  max_iter: int = 10_000) -> tuple[tuple[int, ...], float, int]:
     """Swap local search to a swap-optimal set. Returns (active, cost, iterations).
 
-    For tiers-triangles the running cost is the accepted swap's incremental float64 value
+    ``p2``: (n, 2) positions in metres (any Cartesian frame; centred here). ``start``: the
+    start set (default: the cluster start for tiers-triangles beyond :data:`TWO_STARTS_MAX_N`
+    nodes, else the spread-out start). For tiers-triangles the running cost is the accepted swap's incremental float64 value
     (its error, ~1e-15 relative, is far below the tie tolerance); the other costs are
     re-evaluated exactly after every swap (the CRLB's incremental form is ill-conditioned
     near degenerate geometries). The returned cost is always a fresh exact evaluation.
@@ -409,18 +411,23 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
     p2 = p2 - p2.mean(axis=0)  # centred: better conditioned sums
     aa = set(always_active)
     tri = cost == "tiers-triangles"
-    grid = None
+    grid = None  # the screening grid of the scans (tiers-triangles, large problems)
     margin = 0.0
     if tri and k >= 3 and (n - k + 1) ** 2 * comb(k, 2) >= GRID_MIN_DISTANCES:
         grid = TangentGrid(p2)
         margin = _bound_margin(p2, k)
+    if tri and k < 3:
+        # no triangles: every set costs 0, so the lexicographically smallest admissible set
+        # (as the exhaustive solver and the released code return)
+        rest = [i for i in range(n) if i not in aa]
+        return tuple(sorted(aa | set(rest[:k - len(aa)]))), 0.0, 0
     if start is not None:
         active = sorted(start)
     elif tri and n > TWO_STARTS_MAX_N:
-        active = _initial_cluster(p2, k, always_active, grid)
+        active = _initial_cluster(p2, k, always_active, grid if grid is not None else TangentGrid(p2))
     else:
         active = _initial(p2, k, always_active)
-    if k == n or len(aa) == k or (tri and k < 3):  # nothing to swap / every set costs 0
+    if k == n or len(aa) == k:  # nothing to swap
         return tuple(active), _exact(p2, active, cost), 0
     cache: dict = {"xy": (np.ascontiguousarray(p2[:, 0]), np.ascontiguousarray(p2[:, 1]))}
 
