@@ -246,7 +246,11 @@ def test_screened_scan_finds_the_exact_best_swap():
         assert math.isclose(full[0], batch_cost(p2, np.asarray([new]), "tiers-triangles")[0], rel_tol=1e-11)
         if full[0] < cur - H.tie_tol(cur):
             improving += 1
-            assert (scr[1], scr[2]) == (full[1], full[2]) and math.isclose(scr[0], full[0], rel_tol=1e-12)
+            assert math.isclose(scr[0], full[0], rel_tol=1e-12)
+            # the same swap, unless two swaps tie to rounding (then either is the minimum)
+            assert (scr[1], scr[2]) == (full[1], full[2]) or math.isclose(
+                batch_cost(p2, np.asarray([sorted(set(active) - {free[scr[1]]} | {passive[scr[2]]})]),
+                           "tiers-triangles")[0], full[0], rel_tol=1e-12)
         else:  # no improving swap: the screened scan must not claim one
             assert not scr[0] < cur - H.tie_tol(cur)
     assert improving >= 8  # both branches are exercised
