@@ -92,26 +92,26 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
     wp = 0.0 if prior_sigma_m is None else (sigma_m / prior_sigma_m) ** 2  # prior weight in TDoA units
     wpe = wp * _EYE2
 
-    def normal(r: np.ndarray, J: np.ndarray, w: np.ndarray, xx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def normal(r: np.ndarray, J: np.ndarray, w: np.ndarray, dxp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         wJ = J * w[..., None]
         H = np.matmul(wJ.transpose(0, 2, 1), J)
         g = (wJ * r[..., None]).sum(axis=1)
         if wp:
             H = H + wpe
-            g = g + wp * (xx - xp)
+            g = g + wp * dxp
         return H, g
 
-    def wcost(r: np.ndarray, w: np.ndarray, xx: np.ndarray) -> np.ndarray:
-        c = (w * r * r).sum(-1)
-        return c + wp * ((xx - xp) ** 2).sum(-1) if wp else c
-
+    # cost = sum(w r^2) + wp |x - xp|^2 per listener; the prior part and x - xp are kept for the
+    # current x (they do not depend on the weights)
     r, J = resid(x)
+    dxp = x - xp
+    pc = wp * (dxp ** 2).sum(-1) if wp else None
     converged = np.zeros(L, bool)
     for _ in range(iters):
         w = irls_weights(r, loss, f_scale)
         if not full:
             w = w * mask
-        H, g = normal(r, J, w, x)
+        H, g = normal(r, J, w, dxp)
         # damped step: (H + lam * mean(diag H) * I) dx = -g, solved in closed form per listener
         h00, h01, h10, h11 = H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1]
         c = lam * (0.5 * (h00 + h11) + 1e-12)
@@ -125,15 +125,26 @@ def tdoa_batch(anchors: np.ndarray, pairs: np.ndarray, diffs: np.ndarray, x0: np
         dx[:, 1] = -(d00 * g1 - h10 * g0) / det
         xn = x + dx
         rn, Jn = resid(xn)
-        better = wcost(rn, w, xn) <= wcost(r, w, x)
+        cn, co = (w * rn * rn).sum(-1), (w * r * r).sum(-1)
+        if wp:
+            dxpn = xn - xp
+            pcn = wp * (dxpn ** 2).sum(-1)
+            better = cn + pcn <= co + pc
+        else:
+            better = cn <= co
         # (bool reductions on a handful of listeners: tolist() + all() is ~8x cheaper than ndarray.all())
         if all(better.tolist()):
             x, r, J = xn, rn, Jn
+            if wp:
+                dxp, pc = dxpn, pcn
             lam = lam * 0.3
         else:
             x = np.where(better[:, None], xn, x)
             r = np.where(better[:, None], rn, r)
             J = np.where(better[:, None, None], Jn, J)
+            if wp:
+                dxp = np.where(better[:, None], dxpn, dxp)
+                pc = np.where(better, pcn, pc)
             lam = np.where(better, lam * 0.3, lam * 10.0)
         converged = np.abs(dx).max(axis=1) < 1e-4
         if all(converged.tolist()):
