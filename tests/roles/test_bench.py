@@ -48,6 +48,7 @@ def test_scale_row_without_exact_solver_uses_the_proven_bound(monkeypatch):
 
     monkeypatch.setattr(bench, "SCALE_NS", (50,))
     monkeypatch.setattr(bench, "_time", _once)
+    monkeypatch.setattr(bench, "ENUM_MAX_SETS", 0)  # as if n = 50 were too large to enumerate
     monkeypatch.setattr(bench, "BENCH_SPREAD_INTERVALS", 16)  # a coarser (still proven) bound: faster
     rows = bench.scale_rows(False, 50)
     assert {r["impl"] for r in rows} == {"heuristic", "auto", "heuristic-warm"}
@@ -55,6 +56,22 @@ def test_scale_row_without_exact_solver_uses_the_proven_bound(monkeypatch):
         assert r["gap_to"] == "lower-bound" and r["lower_bound_kind"] in ("independent", "coupled", "spread")
         assert 0 < r["lower_bound"] <= r["cost"]
         assert abs(r["gap"] - (r["cost"] - r["lower_bound"]) / r["lower_bound"]) <= 1e-5
+
+
+def test_scale_row_proved_by_exact_enumeration(monkeypatch):
+    """n = 30: no allocate() solver is exact there, the enumeration proves the optimum."""
+    from uwbledger.roles import bench
+
+    monkeypatch.setattr(bench, "SCALE_NS", (30,))
+    monkeypatch.setattr(bench, "_time", _once)
+    rows = bench.scale_rows(False, 30)
+    assert {r["impl"] for r in rows} == {"heuristic", "auto", "exact-enumeration"}
+    opt = next(r for r in rows if r["impl"] == "exact-enumeration")
+    assert opt["optimal"] and opt["runs"] == 1 and opt["median_us"] > 0
+    for r in rows:
+        assert r["gap_to"] == "optimum" and "lower_bound" not in r
+        assert r["cost"] >= opt["cost"] * (1 - 1e-12)
+        assert abs(r["gap"] - (r["cost"] - opt["cost"]) / opt["cost"]) <= 1e-5
 
 
 def _once(fn, runs, budget_s):

@@ -195,3 +195,34 @@ def test_lower_bounds_reject_bad_input_with_a_clear_message():
     # (n, 3) positions: only x, y are used, as by every cost
     pos3 = np.hstack([pos, np.full((12, 1), 7.0)])
     assert spread_lower_bound(pos3, 4, (0, 1), rounds=4) == spread_lower_bound(pos, 4, (0, 1), rounds=4)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(3, 11), k=st.integers(1, 11), n_aa=st.integers(0, 4),
+       grid=st.booleans())
+def test_exact_enumeration_equals_exhaustive(seed, n, k, n_aa, grid):
+    """Same set (lexicographic ties) and cost as the exhaustive solver, every k and always-active count."""
+    from uwbledger.roles.bnb import triangles_exact_enumeration
+
+    k = min(k, n)
+    n_aa = min(n_aa, k)
+    rng = np.random.default_rng(seed)
+    pos = np.round(rng.uniform(0, 4, (n, 2))) if grid else rng.uniform(0, 10, (n, 2))  # grid: many ties
+    aa = tuple(range(n_aa))
+    ref = allocate(pos, k, always_active=aa, solver="exhaustive")
+    act, cost = triangles_exact_enumeration(pos, k, aa)
+    assert act == ref.active
+    assert abs(cost - ref.cost) <= 1e-9 * max(1.0, ref.cost)
+
+
+def test_exact_enumeration_on_a_swarm_layout_and_its_limits():
+    import pytest
+    from uwbledger.roles.bnb import triangles_exact_enumeration
+
+    pos = swarm_positions(20, seed=20)
+    ref = allocate(pos, 8, always_active=(0, 1), solver="exhaustive")
+    assert triangles_exact_enumeration(pos, 8, (0, 1)) == (ref.active, pytest.approx(ref.cost, rel=1e-12))
+    with pytest.raises(ValueError, match="max_sets"):
+        triangles_exact_enumeration(pos, 8, (0, 1), max_sets=1000)
+    with pytest.raises(ValueError, match="ENUM_MAX_FREE"):
+        triangles_exact_enumeration(np.random.default_rng(0).uniform(0, 30, (70, 2)), 3, (0, 1))

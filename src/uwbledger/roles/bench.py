@@ -13,11 +13,14 @@ Rows (one JSON object each): ``{"n", "k", "impl", "median_us", "cost", "gap", ..
   nodes 0 and 1 always active. Solvers: exhaustive and branch and bound where
   they are practical, the heuristic and auto everywhere, and for n >= 50
   ``heuristic-warm`` (warm start from the previous tick's set, as in the 5 Hz
-  loop, found on positions perturbed by 5 cm). ``gap`` is the
-  relative cost gap to the exact optimum (``gap_to = "optimum"``) or, where no
-  exact solver ran, to the largest proven lower bound of
-  :func:`uwbledger.roles.bnb.triangles_lower_bounds` (``gap_to =
-  "lower-bound"``; then the true gap is at most this; the row also gives
+  loop, found on positions perturbed by 5 cm). ``gap`` is the relative cost
+  gap to the exact optimum (``gap_to = "optimum"``) where exhaustive or branch
+  and bound ran or, failing those, the exact enumeration of
+  :func:`uwbledger.roles.bnb.triangles_exact_enumeration` is feasible (at most
+  ``ENUM_MAX_SETS`` sets and ``ENUM_MAX_FREE`` free nodes: n = 50 here; run
+  once, its CPU time in a row ``impl = "exact-enumeration"``); otherwise to the
+  largest proven lower bound of :func:`uwbledger.roles.bnb.triangles_lower_bounds`
+  (``gap_to = "lower-bound"``, an upper bound on the true gap; the row also gives
   ``lower_bound``, which bound it was (``lower_bound_kind``) and the CPU seconds
   spent on the bounds (``lower_bound_cpu_s``)).
 * ``--scaling``: localization rate vs n with role allocation vs all nodes
@@ -46,7 +49,7 @@ import numpy as np
 
 from .api import allocate
 from .baseline import baseline_allocate
-from .bnb import triangles_lower_bounds
+from .bnb import ENUM_MAX_FREE, ENUM_MAX_SETS, triangles_exact_enumeration, triangles_lower_bounds
 from .exhaustive import n_candidate_sets
 from .swarm import SWARM_ALWAYS_ACTIVE, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions
 
@@ -152,6 +155,18 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[d
             results["heuristic-warm"] = (med, nruns, out, _time.last_wall_us)  # type: ignore[attr-defined]
         exact = [out.cost for (_, _, out, _) in results.values() if out.optimal]
         extra: dict[str, Any] = {}
+        enum_row = None
+        if not exact and cost == "tiers-triangles" and n - len(aa) <= ENUM_MAX_FREE \
+                and n_candidate_sets(n, k, len(aa)) <= ENUM_MAX_SETS:
+            # proof row: the exact optimum by enumeration (once, seconds to a minute; not a solver)
+            c0, w0 = time.process_time(), time.perf_counter()
+            e_act, e_cost = triangles_exact_enumeration(pos, k, aa)
+            e_cpu, e_wall = time.process_time() - c0, time.perf_counter() - w0
+            exact = [e_cost]
+            enum_row = dict(n=n, k=k, impl="exact-enumeration", median_us=round(e_cpu * 1e6, 1), cost=e_cost,
+                            gap=0.0, gap_to="optimum", wall_median_us=round(e_wall * 1e6, 1),
+                            solver_used=None, optimal=True, runs=1, f_uwb_max_hz=f_uwb, f_loc_min_hz=f_loc,
+                            cost_fn=cost, active=list(e_act))
         if exact:
             ref, ref_kind = min(exact), "optimum"
         elif cost == "tiers-triangles":
@@ -170,6 +185,8 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[d
                              wall_median_us=round(wall, 1),
                              solver_used=out.solver_used, optimal=out.optimal, runs=nruns,
                              f_uwb_max_hz=f_uwb, f_loc_min_hz=f_loc, cost_fn=cost, **extra))
+        if enum_row is not None:
+            rows.append(enum_row)
     return rows
 
 

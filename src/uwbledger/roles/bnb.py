@@ -723,3 +723,121 @@ def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], r
     if math.isnan(lb):  # a bug, never a bound: say so instead of publishing it
         raise FloatingPointError(f"spread bound is NaN (n = {n}, k = {k}, always_active = {aa})")
     return max(lb - SPREAD_FP_MARGIN * abs(lb), 0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Exact tiers-triangles optimum by enumeration over 1- to 4-node terms (a proof tool for the benchmark)
+
+#: the largest number of candidate sets :func:`triangles_exact_enumeration` enumerates
+ENUM_MAX_SETS = 20_000_000
+#: the most free nodes it accepts (its 4-node table has nf^4 entries: 64^4 = 1.7e7, 134 MB)
+ENUM_MAX_FREE = 64
+
+
+def _colex(r: int, m: int) -> NDArray[np.intp]:
+    """All r-subsets of range(m) in colex order (by largest element, then recursively), (C(m, r), r).
+
+    In this order the subsets of range(m') for any m' <= m come first, so one table serves
+    every prefix.
+    """
+    if r == 0:
+        return np.zeros((1, 0), dtype=np.intp)
+    sub = _colex(r - 1, m - 1) if m >= 1 else np.zeros((0, r - 1), dtype=np.intp)
+    parts = [np.hstack([sub[:comb(e, r - 1)], np.full((comb(e, r - 1), 1), e, dtype=np.intp)])
+             for e in range(r - 1, m)]
+    return np.vstack(parts) if parts else np.zeros((0, r), dtype=np.intp)
+
+
+def triangles_exact_enumeration(p2: FloatArray, k: int, always_active: tuple[int, ...],
+                                max_sets: int = ENUM_MAX_SETS) -> tuple[tuple[int, ...], float]:
+    """Exact tiers-triangles optimum (active set, cost in metres) by enumerating every admissible set.
+
+    Not an :func:`allocate` solver (seconds to minutes); the benchmark uses it to prove the
+    optimum where the exhaustive solver's tables would not fit. With X the free active nodes,
+    V the nodes that may be passive, D_T = sum_{p in V - T} |c_T - p| and, for a 4-node set Z,
+    W_Z = sum_{q in Z, q free} |q - centroid(Z - q)|, the cost is exactly
+
+        C(S) = sum_{T subset S, |T| = 3} D_T - sum_{Z subset S, |Z| = 4} W_Z
+
+    (the passive nodes are V - X: each (triangle T, active free q not in T) pair is one 4-node
+    set Z = T + q with q designated). Grouping by the free part J of each subset gives tables
+    H_j[J] (j = 1..4) over free nodes, so a set costs H_0 + sum_j sum_{J subset X} H_j[J]:
+    C(k_f, 1..4) table look-ups instead of C(k, 3) (n - k) distances. Every set is evaluated
+    (in colex-ordered chunks); the best is re-evaluated by :func:`batch_cost` and ties (within
+    :func:`tie_tol` of the minimum, which covers the different summation order) go to the
+    lexicographically smallest set, as in every solver. Raises ValueError when the enumeration
+    is larger than ``max_sets`` or there are more than :data:`ENUM_MAX_FREE` free nodes.
+    """
+    p2, aa = _bound_input(p2, k, always_active)
+    n = p2.shape[0]
+    free = np.asarray([i for i in range(n) if i not in set(aa)], dtype=np.intp)
+    nf, kf = len(free), k - len(aa)
+    total = comb(nf, kf)
+    if total > max_sets:
+        raise ValueError(f"enumeration of C({nf}, {kf}) = {total} sets exceeds max_sets = {max_sets}")
+    if nf > ENUM_MAX_FREE:
+        raise ValueError(f"{nf} free nodes: more than ENUM_MAX_FREE = {ENUM_MAX_FREE} (4-node table too large)")
+    if kf == 0 or k < 3 or n == k:
+        act = tuple(aa) if kf == 0 else tuple(sorted(aa + tuple(int(i) for i in free[:kf])))
+        return act, float(batch_cost(p2, np.asarray([act], dtype=np.intp), "tiers-triangles")[0])
+    P = p2[free]  # free nodes in table order
+    A = p2[list(aa)] if aa else np.zeros((0, 2))
+
+    def dsum(cent: FloatArray, excl: NDArray[np.intp]) -> FloatArray:
+        """sum over free p not in excl (rows of table indices) of |cent - p|, cent (R, 2)."""
+        d = np.sqrt(((cent[:, None, :] - P[None, :, :]) ** 2).sum(axis=-1))  # (R, nf)
+        if excl.shape[1]:
+            np.put_along_axis(d, excl, 0.0, axis=1)
+        return d.sum(axis=1)
+
+    def wsum(pts_free: FloatArray, base_sum: FloatArray, m_total: int) -> FloatArray:
+        """W for 4-node sets: free members pts_free (R, j, 2), the other members' position sum
+        base_sum (2,), m_total = 4: sum over free q of |q - (sum of the other three) / 3|."""
+        tot = pts_free.sum(axis=1) + base_sum  # (R, 2)
+        others = (tot[:, None, :] - pts_free) / 3.0
+        return np.sqrt(((pts_free - others) ** 2).sum(axis=-1)).sum(axis=1)
+
+    H = [0.0, np.zeros(nf), np.zeros((nf,) * 2), np.zeros((nf,) * 3), np.zeros((nf,) * 4)]
+    for j in range(1, min(4, kf) + 1):
+        J = np.asarray(list(combinations(range(nf), j)), dtype=np.intp).reshape(-1, j)
+        val = np.zeros(len(J))
+        for F in combinations(range(len(aa)), 3 - j) if 3 - j >= 0 else ():
+            fsum = A[list(F)].sum(axis=0) if F else np.zeros(2)
+            val += dsum((P[J].sum(axis=1) + fsum) / 3.0, J)
+        if 4 - j <= len(aa):
+            for F in combinations(range(len(aa)), 4 - j):
+                fsum = A[list(F)].sum(axis=0) if F else np.zeros(2)
+                val -= wsum(P[J], fsum, 4)
+        H[j][tuple(J.T)] = val
+    h0 = 0.0
+    for F in combinations(range(len(aa)), 3):
+        c = A[list(F)].sum(axis=0)[None, :] / 3.0
+        h0 += float(dsum(c, np.zeros((1, 0), dtype=np.intp))[0])
+    # colex order: the combinations of range(m) are a prefix, so one array serves every first node
+    rest = kf - 1
+    colex = _colex(rest, nf - 1)
+    pos_sets = [[np.asarray(c, dtype=np.intp) for c in combinations(range(kf), j)] for j in range(5)]
+    best_val = math.inf
+    near: list[tuple[float, tuple[int, ...]]] = []  # sets within the tie tolerance of the best so far
+    chunk = 1 << 17
+    blocks = [(a, lo, min(lo + chunk, comb(nf - a - 1, rest)))
+              for a in range(nf - kf + 1) for lo in range(0, comb(nf - a - 1, rest), chunk)]
+    for a, lo, hi in blocks:
+        X = np.hstack([np.full((hi - lo, 1), a, dtype=np.intp), colex[lo:hi] + a + 1])
+        val = np.full(len(X), h0)
+        for j in range(1, min(4, kf) + 1):
+            Hj = H[j]
+            for pos in pos_sets[j]:
+                val += Hj[tuple(X[:, pos].T)]
+        best_val = min(best_val, float(val.min()))
+        tol = tie_tol(best_val)
+        sel = np.flatnonzero(val <= best_val + tol)
+        near = [e for e in near if e[0] <= best_val + tol]
+        near += [(float(val[i]), tuple(int(free[c]) for c in X[i])) for i in sel]
+    best_rows = near
+    sets = np.asarray([sorted(aa + r[1]) for r in best_rows], dtype=np.intp)
+    costs = batch_cost(p2, sets, "tiers-triangles")
+    cmin = float(costs.min())
+    ties = sorted(tuple(int(v) for v in sets[i]) for i in np.flatnonzero(costs <= cmin + tie_tol(cmin)))
+    act = ties[0]
+    return act, float(batch_cost(p2, np.asarray([act], dtype=np.intp), "tiers-triangles")[0])
