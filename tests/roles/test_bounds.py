@@ -225,4 +225,4 @@ def test_exact_enumeration_on_a_swarm_layout_and_its_limits():
     with pytest.raises(ValueError, match="max_sets"):
         triangles_exact_enumeration(pos, 8, (0, 1), max_sets=1000)
     with pytest.raises(ValueError, match="ENUM_MAX_FREE"):
-        triangles_exact_enumeration(np.random.default_rng(0).uniform(0, 30, (70, 2)), 3, (0, 1))
+        triangles_exact_enumeration(np.random.default_rng(0).uniform(0, 30, (140, 2)), 3, (0, 1))

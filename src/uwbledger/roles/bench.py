@@ -17,8 +17,9 @@ Rows (one JSON object each): ``{"n", "k", "impl", "median_us", "cost", "gap", ..
   gap to the exact optimum (``gap_to = "optimum"``) where exhaustive or branch
   and bound ran or, failing those, the exact enumeration of
   :func:`uwbledger.roles.bnb.triangles_exact_enumeration` is feasible (at most
-  ``ENUM_MAX_SETS`` sets and ``ENUM_MAX_FREE`` free nodes: n = 50 here; run
-  once, its CPU time in a row ``impl = "exact-enumeration"``); otherwise to the
+  ``--enumerate-max-sets`` sets, default ``ENUM_MAX_SETS``, and ``ENUM_MAX_FREE``
+  free nodes: n = 50 by default; run once, its CPU time in a row
+  ``impl = "exact-enumeration"``); otherwise to the
   largest proven lower bound of :func:`uwbledger.roles.bnb.triangles_lower_bounds`
   (``gap_to = "lower-bound"``, an upper bound on the true gap; the row also gives
   ``lower_bound``, which bound it was (``lower_bound_kind``) and the CPU seconds
@@ -67,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scaling", action="store_true",
                         help="print localization rate vs n (role allocation vs all active) and allocation latency")
     parser.add_argument("--max-n", type=int, default=max(SCALE_NS), help="largest n of the scale rows")
+    parser.add_argument("--enumerate-max-sets", type=lambda v: int(float(v)), default=ENUM_MAX_SETS,
+                        help="prove the optimum by exact enumeration where it has at most this many sets "
+                             f"(default {ENUM_MAX_SETS:.0e}: n = 50; 2e9 adds n = 100, ~15 min CPU)")
 
 
 def paper_layout(n: int) -> np.ndarray:
@@ -120,7 +124,8 @@ def paper_rows(quick: bool) -> list[dict[str, Any]]:
     return rows
 
 
-def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[dict[str, Any]]:
+def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles",
+               enumerate_max_sets: int | None = None) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     ns = [n for n in SCALE_NS if n <= (16 if quick else max_n)]
     for n in ns:
@@ -157,10 +162,11 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles") -> list[d
         extra: dict[str, Any] = {}
         enum_row = None
         if not exact and cost == "tiers-triangles" and n - len(aa) <= ENUM_MAX_FREE \
-                and n_candidate_sets(n, k, len(aa)) <= ENUM_MAX_SETS:
+                and n_candidate_sets(n, k, len(aa)) <= (ENUM_MAX_SETS if enumerate_max_sets is None
+                                                        else enumerate_max_sets):
             # proof row: the exact optimum by enumeration (once, seconds to a minute; not a solver)
             c0, w0 = time.process_time(), time.perf_counter()
-            e_act, e_cost = triangles_exact_enumeration(pos, k, aa)
+            e_act, e_cost = triangles_exact_enumeration(pos, k, aa, max_sets=n_candidate_sets(n, k, len(aa)))
             e_cpu, e_wall = time.process_time() - c0, time.perf_counter() - w0
             exact = [e_cost]
             enum_row = dict(n=n, k=k, impl="exact-enumeration", median_us=round(e_cpu * 1e6, 1), cost=e_cost,
@@ -210,7 +216,8 @@ def main(args: argparse.Namespace) -> int:
     if args.scaling:
         rows = scaling_json(args.quick, args.max_n)
     else:
-        rows = paper_rows(args.quick) + scale_rows(args.quick, args.max_n)
+        rows = paper_rows(args.quick) + scale_rows(args.quick, args.max_n,
+                                                   enumerate_max_sets=args.enumerate_max_sets)
     if args.json:
         json.dump(rows, sys.stdout, indent=1)
         print()

@@ -730,8 +730,8 @@ def spread_lower_bound(p2: FloatArray, k: int, always_active: tuple[int, ...], r
 
 #: the largest number of candidate sets :func:`triangles_exact_enumeration` enumerates
 ENUM_MAX_SETS = 20_000_000
-#: the most free nodes it accepts (its 4-node table has nf^4 entries: 64^4 = 1.7e7, 134 MB)
-ENUM_MAX_FREE = 64
+#: the most free nodes it accepts (its tables have C(nf, 4) entries: 3.6e6 for nf = 98, 29 MB)
+ENUM_MAX_FREE = 128
 
 
 def _colex(r: int, m: int) -> NDArray[np.intp]:
@@ -762,8 +762,8 @@ def triangles_exact_enumeration(p2: FloatArray, k: int, always_active: tuple[int
     (the passive nodes are V - X: each (triangle T, active free q not in T) pair is one 4-node
     set Z = T + q with q designated). Grouping by the free part J of each subset gives tables
     H_j[J] (j = 1..4) over free nodes, so a set costs H_0 + sum_j sum_{J subset X} H_j[J]:
-    C(k_f, 1..4) table look-ups instead of C(k, 3) (n - k) distances. Every set is evaluated
-    (in colex-ordered chunks); the best is re-evaluated by :func:`batch_cost` and ties (within
+    C(k_f, 1..4) table look-ups instead of C(k, 3) (n - k) distances (tables packed by the
+    colex rank of J). Every set is evaluated (in chunks); the best is re-evaluated by :func:`batch_cost` and ties (within
     :func:`tie_tol` of the minimum, which covers the different summation order) go to the
     lexicographically smallest set, as in every solver. Raises ValueError when the enumeration
     is larger than ``max_sets`` or there are more than :data:`ENUM_MAX_FREE` free nodes.
@@ -797,43 +797,57 @@ def triangles_exact_enumeration(p2: FloatArray, k: int, always_active: tuple[int
         others = (tot[:, None, :] - pts_free) / 3.0
         return np.sqrt(((pts_free - others) ** 2).sum(axis=-1)).sum(axis=1)
 
-    H = [0.0, np.zeros(nf), np.zeros((nf,) * 2), np.zeros((nf,) * 3), np.zeros((nf,) * 4)]
+    # packed tables: H[j][rank of J] with J a sorted j-subset of the free nodes and its colex rank
+    # sum_i C(J_i, i + 1) (the row of J in _colex(j, nf))
+    H: list[FloatArray] = [np.zeros(1)]
+    blk = 1 << 15
     for j in range(1, min(4, kf) + 1):
-        J = np.asarray(list(combinations(range(nf), j)), dtype=np.intp).reshape(-1, j)
-        val = np.zeros(len(J))
-        for F in combinations(range(len(aa)), 3 - j) if 3 - j >= 0 else ():
-            fsum = A[list(F)].sum(axis=0) if F else np.zeros(2)
-            val += dsum((P[J].sum(axis=1) + fsum) / 3.0, J)
-        if 4 - j <= len(aa):
-            for F in combinations(range(len(aa)), 4 - j):
+        Jall = _colex(j, nf)
+        val = np.zeros(len(Jall))
+        for lo in range(0, len(Jall), blk):
+            J = Jall[lo:lo + blk]
+            for F in combinations(range(len(aa)), 3 - j) if j <= 3 else ():
                 fsum = A[list(F)].sum(axis=0) if F else np.zeros(2)
-                val -= wsum(P[J], fsum, 4)
-        H[j][tuple(J.T)] = val
+                val[lo:lo + blk] += dsum((P[J].sum(axis=1) + fsum) / 3.0, J)
+            if 4 - j <= len(aa):
+                for F in combinations(range(len(aa)), 4 - j):
+                    fsum = A[list(F)].sum(axis=0) if F else np.zeros(2)
+                    val[lo:lo + blk] -= wsum(P[J], fsum, 4)
+        H.append(val)
     h0 = 0.0
     for F in combinations(range(len(aa)), 3):
         c = A[list(F)].sum(axis=0)[None, :] / 3.0
         h0 += float(dsum(c, np.zeros((1, 0), dtype=np.intp))[0])
-    # colex order: the combinations of range(m) are a prefix, so one array serves every first node
-    rest = kf - 1
-    colex = _colex(rest, nf - 1)
+    binom = [np.asarray([comb(x, i + 1) for x in range(nf)], dtype=np.int64) for i in range(4)]
+    # sets = a prefix of kf - rest free nodes (lexicographic) + a suffix of rest nodes above its
+    # last one; the suffixes come from one colex table (those of range(m) are its first C(m, rest) rows)
+    rest = min(kf, 4)
+    suffix = _colex(rest, nf).astype(np.int32)
     pos_sets = [[np.asarray(c, dtype=np.intp) for c in combinations(range(kf), j)] for j in range(5)]
     best_val = math.inf
     near: list[tuple[float, tuple[int, ...]]] = []  # sets within the tie tolerance of the best so far
     chunk = 1 << 17
-    blocks = [(a, lo, min(lo + chunk, comb(nf - a - 1, rest)))
-              for a in range(nf - kf + 1) for lo in range(0, comb(nf - a - 1, rest), chunk)]
-    for a, lo, hi in blocks:
-        X = np.hstack([np.full((hi - lo, 1), a, dtype=np.intp), colex[lo:hi] + a + 1])
-        val = np.full(len(X), h0)
-        for j in range(1, min(4, kf) + 1):
-            Hj = H[j]
-            for pos in pos_sets[j]:
-                val += Hj[tuple(X[:, pos].T)]
-        best_val = min(best_val, float(val.min()))
-        tol = tie_tol(best_val)
-        sel = np.flatnonzero(val <= best_val + tol)
-        near = [e for e in near if e[0] <= best_val + tol]
-        near += [(float(val[i]), tuple(int(free[c]) for c in X[i])) for i in sel]
+    for prefix in combinations(range(nf), kf - rest):
+        last = prefix[-1] if prefix else -1
+        cnt = comb(nf - last - 1, rest)
+        for lo in range(0, cnt, chunk):
+            hi = min(lo + chunk, cnt)
+            X = np.hstack([np.broadcast_to(np.asarray(prefix, dtype=np.intp), (hi - lo, len(prefix))),
+                           suffix[lo:hi].astype(np.intp) + (last + 1)])
+            BX = [binom[i][X] for i in range(min(4, kf))]
+            val = np.full(len(X), h0)
+            for j in range(1, min(4, kf) + 1):
+                Hj = H[j]
+                for pos in pos_sets[j]:
+                    rank = BX[0][:, pos[0]].copy()
+                    for i in range(1, j):
+                        rank += BX[i][:, pos[i]]
+                    val += Hj[rank]
+            best_val = min(best_val, float(val.min()))
+            tol = tie_tol(best_val)
+            sel = np.flatnonzero(val <= best_val + tol)
+            near = [e for e in near if e[0] <= best_val + tol]
+            near += [(float(val[i]), tuple(int(free[c]) for c in X[i])) for i in sel]
     best_rows = near
     sets = np.asarray([sorted(aa + r[1]) for r in best_rows], dtype=np.intp)
     costs = batch_cost(p2, sets, "tiers-triangles")
