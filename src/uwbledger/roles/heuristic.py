@@ -259,7 +259,6 @@ def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive:
 
 def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:
     """Deterministic spread-out start: always-active nodes, then farthest-point insertion."""
-    n = p2.shape[0]
     chosen = list(always_active)
     c = p2.mean(axis=0)
     if not chosen:
@@ -364,10 +363,10 @@ def heuristic_solve(p2: FloatArray, k: int, always_active: tuple[int, ...], cost
     """Swap local search from deterministic starts; the cheapest result (ties: lexicographic).
 
     Up to :data:`TWO_STARTS_MAX_N` nodes two starts (:func:`_initial`, :func:`_initial_outer`);
-    beyond, one (tiers-triangles: :func:`_initial_cluster`). With ``warm_start`` (e.g. the previous tick's active set, which must contain the
-    always-active nodes) the search runs from that set only: between 5 Hz ticks the
-    positions move little, so it converges in one or two neighbourhood scans. The
-    result is swap-optimal either way.
+    beyond, one (tiers-triangles: :func:`_initial_cluster`). With ``warm_start`` (e.g. the
+    previous tick's active set, which must contain the always-active nodes) the search runs
+    from that set only: between 5 Hz ticks the positions move little, so it converges in one
+    or two neighbourhood scans. The result is swap-optimal either way. ``p2``: (n, 2) metres.
     """
     if warm_start is not None:
         return local_search(p2, k, always_active, cost, start=list(warm_start))
@@ -401,8 +400,9 @@ def local_search(p2: FloatArray, k: int, always_active: tuple[int, ...], cost: s
 
     ``p2``: (n, 2) positions in metres (any Cartesian frame; centred here). ``start``: the
     start set (default: the cluster start for tiers-triangles beyond :data:`TWO_STARTS_MAX_N`
-    nodes, else the spread-out start). For tiers-triangles the running cost is the accepted swap's incremental float64 value
-    (its error, ~1e-15 relative, is far below the tie tolerance); the other costs are
+    nodes, else the spread-out start). For tiers-triangles the running cost is the accepted
+    swap's incremental float64 value (its error, ~1e-15 relative, is far below the tie
+    tolerance); the other costs are
     re-evaluated exactly after every swap (the CRLB's incremental form is ill-conditioned
     near degenerate geometries). The returned cost is always a fresh exact evaluation.
     ``candidates``: size of the restricted candidate list (centroid-squared, tdoa-crlb only).
