@@ -228,6 +228,17 @@ def test_bad_position_arrays(pos):
         allocate(pos, 1)
 
 
+@pytest.mark.parametrize("n", [1, 8, 40, 100])
+def test_overflowing_coordinates_are_an_error_without_numpy_warnings(n):
+    import warnings
+
+    pos = np.full((n, 2), 1e200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning from numpy would fail here
+        with pytest.raises(AllocationError, match="too large"):
+            allocate(pos, 1)
+
+
 def test_input_array_is_not_modified():
     pos = np.random.default_rng(0).uniform(0, 5, (9, 3))
     before = pos.copy()

@@ -83,7 +83,15 @@ def validate(positions: ArrayLike, k: int, always_active: Sequence[int], cost: s
     if pos.ndim != 2 or pos.shape[1] not in (2, 3) or pos.shape[0] < 1:
         raise AllocationError(f"positions: expected shape (n, 2) or (n, 3) with n >= 1, got {pos.shape}")
     flat = pos.ravel()
-    if not math.isfinite(np.dot(flat, flat)):  # one reduction; NaN/inf (or overflow) propagate
+    if flat.size <= 64:
+        # Python floats: NaN/inf (and overflow of the squares, to inf) propagate without
+        # numpy's overflow RuntimeWarning; as fast as one np.dot at this size
+        xs = flat.tolist()
+        sq = sum(map(operator.mul, xs, xs))
+    else:
+        with np.errstate(over="ignore"):  # overflow -> inf, reported below as an error
+            sq = float(np.dot(flat, flat))
+    if not math.isfinite(sq):  # one reduction; NaN/inf (or overflow) propagate
         finite = np.isfinite(pos).all(axis=1)
         if not finite.all():
             bad = int(np.flatnonzero(~finite)[0])
