@@ -19,12 +19,15 @@ Method:
   ``AllocateRoles`` (reads the 8 latest positions through
   ``invoke_chaincode("pathtracking", GetLatestAll)``, runs the exhaustive
   allocator, writes the assignment).
-* Every measured call gets a **fresh payload** (new tick, new t_ms, moved
-  positions, new tx id), and for AllocateRoles the committed positions are
-  replaced by fresh ones before each batch (so a decode memo keyed by record
-  bytes -- if a contract had one -- would miss as on a real peer seeing a new
-  tick). Each call's result is checked (status, writes in the read-write set);
-  a rejected call aborts the benchmark instead of timing an error path.
+* Every RecordPositions call gets a **fresh payload** (new tick, new t_ms,
+  moved positions, new tx id). For AllocateRoles a fresh tick of positions is
+  committed before each batch (untimed); within a batch the positions stay the
+  same, as for the endorsers of one transaction. The contracts keep no decode
+  memo of positions (only of the node registry, keyed by its bytes), so this
+  does not flatter them; a memo keyed by the GetLatestAll bytes would hit on
+  all but the first call of a batch. Each call's result is checked (writes in
+  the read-write set, k active nodes); a rejected call aborts the benchmark
+  instead of timing an error path.
 * Two parts of AllocateRoles are also timed alone: GetLatestAll (what the
   ``invoke_chaincode`` call executes) and ``uwbledger.roles.allocate`` on the
   same positions with the same options (the allocator, not contract code).
