@@ -75,3 +75,95 @@ def test_reaches_any_waypoint(wps):
     d = np.hypot(*(tr.pos[:, 2, :2] - first).T)
     assert d.min() <= RobotLimits().waypoint_tolerance_m + 1e-9
     assert np.isfinite(tr.pos).all()
+
+
+def _step_by_step_reference(scenario, duration_s, dt):
+    """The planner and kinematics one step at a time for every robot (the straightforward version
+    the round-by-round integration replaced): the oracle for byte equality."""
+    import math
+
+    lim = RobotLimits.from_scenario(scenario)
+    nodes = scenario.nodes
+    n = len(nodes)
+    n_wp = max((len(nd.waypoints) for nd in nodes if not nd.fixed), default=0)
+    p = np.zeros((n, 3))
+    th = np.zeros(n)
+    wps = np.zeros((max(n_wp, 1), n, 2))
+    for i, nd in enumerate(nodes):
+        if nd.fixed:
+            p[i] = nd.position
+        else:
+            p[i] = (nd.start[0], nd.start[1], nd.height_m)
+            th[i] = nd.start[2]
+            for w in range(max(n_wp, 1)):
+                wps[w, i] = nd.waypoints[w % len(nd.waypoints)] if nd.waypoints else nd.start[:2]
+    n_wp = max(n_wp, 1)
+    movers = [i for i, nd in enumerate(nodes) if not nd.fixed]
+    steps = int(np.floor(duration_s / dt + 1e-9)) + 1
+    P = np.empty((steps, n, 3))
+    TH = np.empty((steps, n))
+    V = np.zeros((steps, n))
+    W = np.zeros((steps, n))
+    IDX = np.empty(steps, dtype=np.int64)
+    R = np.ones((steps, n), dtype=bool)
+    px, py, ph = list(p[:, 0]), list(p[:, 1]), list(th)
+    idx = 0
+    for s in range(steps):
+        if all(math.hypot(wps[idx % n_wp, i, 0] - px[i], wps[idx % n_wp, i, 1] - py[i])
+               <= lim.waypoint_tolerance_m for i in movers):
+            idx += 1
+        IDX[s] = idx % n_wp
+        for i in movers:
+            x, y, h = px[i], py[i], ph[i]
+            P[s, i, 0], P[s, i, 1], TH[s, i] = x, y, h
+            dx, dy = wps[idx % n_wp, i, 0] - x, wps[idx % n_wp, i, 1] - y
+            dist = math.hypot(dx, dy)
+            if dist <= lim.waypoint_tolerance_m:
+                continue
+            R[s, i] = False
+            err = (math.atan2(dy, dx) - h + math.pi) % (2 * math.pi) - math.pi
+            w = min(lim.max_turn_rate_rps, max(-lim.max_turn_rate_rps, lim.heading_gain * err))
+            v = min(lim.max_speed_mps, lim.distance_gain * dist) * max(0.0, math.cos(err))
+            V[s, i], W[s, i] = v, w
+            mid = h + 0.5 * w * dt
+            px[i] = x + v * dt * math.cos(mid)
+            py[i] = y + v * dt * math.sin(mid)
+            ph[i] = (h + w * dt + math.pi) % (2 * math.pi) - math.pi
+    for i in range(n):
+        if nodes[i].fixed:
+            P[:, i] = p[i]
+            TH[:, i] = th[i]
+        else:
+            P[:, i, 2] = p[i, 2]
+    return P, TH, V, W, IDX, R
+
+
+_xy = st.tuples(st.floats(-1, 4), st.floats(-1, 4))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(_xy, st.floats(-3, 3), st.lists(_xy, max_size=3), st.booleans()), max_size=3),
+       st.sampled_from([0.01, 0.05, 0.5, 3.0]), st.sampled_from([(0.02, 0.02), (0.1, 0.02), (6.0, 0.02), (20.0, 0.05)]))
+def test_round_by_round_integration_equals_step_by_step(robots, tol, timing):
+    nodes = [{"id": 1, "owner": "A", "fixed": True, "position": [0, 0, 0]},
+             {"id": 2, "owner": "A", "fixed": True, "position": [3, 0, 0]}]
+    for r, ((x, y), yaw, wps, on_first) in enumerate(robots):
+        wps = [list(w) for w in wps]
+        if wps and on_first:
+            wps[0] = [x, y]  # starts on its first waypoint: the planner advances at step 0
+        nodes.append({"id": 3 + r, "owner": "A", "start": [x, y, yaw], **({"waypoints": wps} if wps else {})})
+    sc = parse_scenario({"orgs": [{"name": "A"}], "nodes": nodes, "roles": {"k": 2, "always_active": [1, 2]},
+                         "robot": {"waypoint_tolerance_m": tol}})
+    duration, dt = timing
+    tr = simulate_trajectories(sc, duration, dt)
+    for got, want in zip((tr.pos, tr.heading, tr.speed, tr.turn_rate, tr.target_index, tr.reached),
+                         _step_by_step_reference(sc, duration, dt)):
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+
+
+def test_round_by_round_equals_step_by_step_on_the_paper_scenario():
+    sc = load_scenario("paper")
+    tr = simulate_trajectories(sc, 120.0, 0.02)
+    for got, want in zip((tr.pos, tr.heading, tr.speed, tr.turn_rate, tr.target_index, tr.reached),
+                         _step_by_step_reference(sc, 120.0, 0.02)):
+        assert got.tobytes() == want.tobytes()

@@ -134,78 +134,84 @@ def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limi
     W = np.zeros((steps, n))
     IDX = np.empty(steps, dtype=np.int64)
     R = np.ones((steps, n), dtype=bool)
-    # Scalar Python per robot: for a handful of robots this is several times
-    # faster than numpy's per-call overhead on length-n arrays. The history goes
-    # into flat Python lists (one entry per step and mover) and becomes arrays
-    # once at the end: item assignment into numpy arrays costs more than the
-    # kinematics itself.
-    idx = 0
+    # Round by round, robot by robot. Within a round every robot drives towards its own waypoint
+    # independently of the others (the lock-step couples them only through the round's end), and a
+    # robot that arrived stays put, so each robot is integrated alone until it arrives, then held
+    # there until the last one arrives. That gives exactly the step-by-step schedule (the planner
+    # checks arrivals once per step, at its start) while the per-step work is done only for robots
+    # that move. Scalar Python: for a handful of robots this beats numpy's per-call overhead on
+    # length-n arrays.
     tol = lim.waypoint_tolerance_m
     vmax, wmax, kh, kd = lim.max_speed_mps, lim.max_turn_rate_rps, lim.heading_gain, lim.distance_gain
     movers = [i for i in range(n) if robots[i]]
-    m = len(movers)
-    px = [float(v) for v in p[:, 0]]
-    py = [float(v) for v in p[:, 1]]
-    ths = [float(v) for v in th]
-    # per round: the movers' targets, in mover order
     wp_x = [[float(wps[w, i, 0]) for i in movers] for w in range(n_wp)]
     wp_y = [[float(wps[w, i, 1]) for i in movers] for w in range(n_wp)]
-    two_pi = 2.0 * math.pi
-    hx: list[float] = []
-    hy: list[float] = []
-    hh: list[float] = []
-    hv = [0.0] * (steps * m)
-    hw = [0.0] * (steps * m)
-    hr = [True] * (steps * m)
-    hidx = [0] * steps
+    mx = [float(p[i, 0]) for i in movers]
+    my = [float(p[i, 1]) for i in movers]
+    mh = [float(th[i]) for i in movers]
     hypot, atan2, cos, sin, pi = math.hypot, math.atan2, math.cos, math.sin, math.pi
-    # state of the movers only, in mover order
-    mx = [px[i] for i in movers]
-    my = [py[i] for i in movers]
-    mh = [ths[i] for i in movers]
-    rng_m = range(m)
+    two_pi = 2.0 * math.pi
     half_dt = 0.5 * dt
-    slot = 0
-    for s in range(steps):
+    idx = 0
+    start = 0  # first step of the current round (its commands head for waypoint idx)
+    first = True  # round 0: the planner's first check is at step 0 itself
+    while start < steps:
         tx, ty = wp_x[idx % n_wp], wp_y[idx % n_wp]
-        all_reached = True
-        for q in rng_m:
-            if hypot(tx[q] - mx[q], ty[q] - my[q]) > tol:
-                all_reached = False
-                break
-        if all_reached:
-            idx += 1  # lock-step: everyone arrived, publish the next set of waypoints
-            tx, ty = wp_x[idx % n_wp], wp_y[idx % n_wp]
-        hidx[s] = idx % n_wp
-        hx.extend(mx)
-        hy.extend(my)
-        hh.extend(mh)
-        for q in rng_m:
+        arrive = []
+        for q, i in enumerate(movers):
             x, y, h = mx[q], my[q], mh[q]
-            dx, dy = tx[q] - x, ty[q] - y
-            dist = hypot(dx, dy)
-            if dist <= tol:
-                slot += 1
-                continue  # arrived: wait here for the others
-            hr[slot] = False
-            err = (atan2(dy, dx) - h + pi) % two_pi - pi
-            w = min(wmax, max(-wmax, kh * err))
-            v = min(vmax, kd * dist) * max(0.0, cos(err))
-            hv[slot] = v
-            hw[slot] = w
-            slot += 1
-            mid = h + half_dt * w
-            mx[q] = x + v * dt * cos(mid)
-            my[q] = y + v * dt * sin(mid)
-            mh[q] = (h + w * dt + pi) % two_pi - pi
-    IDX[:] = hidx
-    if m:
-        P[:, movers, 0] = np.array(hx).reshape(steps, m)
-        P[:, movers, 1] = np.array(hy).reshape(steps, m)
-        TH[:, movers] = np.array(hh).reshape(steps, m)
-        V[:, movers] = np.array(hv).reshape(steps, m)
-        W[:, movers] = np.array(hw).reshape(steps, m)
-        R[:, movers] = np.array(hr, dtype=bool).reshape(steps, m)
+            gx, gy = tx[q], ty[q]
+            xs: list[float] = []
+            ys: list[float] = []
+            hs: list[float] = []
+            vs: list[float] = []
+            ws: list[float] = []
+            s = start
+            while s < steps:
+                dx, dy = gx - x, gy - y
+                dist = hypot(dx, dy)
+                if dist <= tol:
+                    break  # arrived: waits here from step s on
+                xs.append(x)
+                ys.append(y)
+                hs.append(h)
+                err = (atan2(dy, dx) - h + pi) % two_pi - pi
+                w = min(wmax, max(-wmax, kh * err))
+                v = min(vmax, kd * dist) * max(0.0, cos(err))
+                vs.append(v)
+                ws.append(w)
+                mid = h + half_dt * w
+                x = x + v * dt * cos(mid)
+                y = y + v * dt * sin(mid)
+                h = (h + w * dt + pi) % two_pi - pi
+                s += 1
+            if xs:
+                P[start:s, i, 0] = xs
+                P[start:s, i, 1] = ys
+                TH[start:s, i] = hs
+                V[start:s, i] = vs
+                W[start:s, i] = ws
+                R[start:s, i] = False
+            mx[q], my[q], mh[q] = x, y, h
+            arrive.append(s)
+        # the planner advances at the first step (after the round's first) at which all have arrived
+        end = max(arrive, default=start)
+        if not first:
+            end = max(end, start + 1)
+        end = min(end, steps)
+        for q, i in enumerate(movers):  # arrived robots hold their pose (commands 0, reached)
+            a = min(arrive[q], end)
+            if a < end:
+                P[a:end, i, 0] = mx[q]
+                P[a:end, i, 1] = my[q]
+                TH[a:end, i] = mh[q]
+        IDX[start:end] = idx % n_wp
+        if end >= steps:
+            break
+        # step `end`: everyone arrived -> next waypoint, heading there from this very step
+        idx += 1
+        start = end
+        first = False
     for i in range(n):
         if not robots[i]:
             P[:, i] = p[i]
