@@ -55,7 +55,8 @@ def test_summary_fields_present_and_sane(summary):
     lat = s["latency_ms"]
     assert lat["allocation_in_process"]["n"] == s["ticks"]
     ledger_labels = [k for k in lat if k.startswith("ledger:")]
-    assert len(ledger_labels) == 3
+    # record, allocate, read back, and (embedded) the wait for the tick's background fsync
+    assert len(ledger_labels) == 4 and "ledger: durable ack of the tick (fsync wait)" in ledger_labels
     for k in ledger_labels:
         assert lat[k]["n"] == s["ticks"] and 0 < lat[k]["p50"] <= lat[k]["p99"]
     assert set(s["variants"]) == {"improved", "paper"} and s["primary_variant"] == "improved"

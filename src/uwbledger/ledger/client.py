@@ -143,11 +143,19 @@ def _check(status: Status) -> Status:
     return status
 
 
-def allocate_roles(contract: Contract, tick: int) -> Assignment:
-    """Compute and publish the roles for ``tick`` from the latest positions on the ledger."""
+def allocate_roles(contract: Contract, tick: int, *, durable: bool = True) -> Assignment:
+    """Compute and publish the roles for ``tick`` from the latest positions on the ledger.
+
+    ``durable=False`` (embedded backend only) returns once the allocation is
+    committed and visible, before its fsync (see :meth:`LedgerClient.step`).
+    """
     if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
         raise LedgerInputError(f"tick must be a non-negative integer, got {tick!r}")
-    return Assignment.from_json(json.loads(contract.submit_transaction("AllocateRoles", str(tick))))
+    if durable:
+        return Assignment.from_json(json.loads(contract.submit_transaction("AllocateRoles", str(tick))))
+    sub = contract.submit_async("AllocateRoles", str(tick))
+    _check(sub.get_status(durable=False))  # type: ignore[call-arg]
+    return Assignment.from_json(json.loads(sub.result))
 
 
 def get_assignment(contract: Contract, tick: int | None = None) -> Assignment:
@@ -248,9 +256,11 @@ class LedgerClient:
         self.latency.add("record_tick", time.perf_counter() - t0)
         return statuses
 
-    def allocate_roles(self, tick: int) -> Assignment:
+    def allocate_roles(self, tick: int, *, durable: bool = True) -> Assignment:
+        """Allocate and publish the roles for ``tick``; ``durable=False``: committed and visible,
+        not yet fsynced (embedded backend only; other backends always wait for their commit)."""
         t0 = time.perf_counter()
-        out = allocate_roles(self._roles[self.allocator_org], tick)
+        out = allocate_roles(self._roles[self.allocator_org], tick, durable=durable or not self._visible_ok)
         self.latency.add("allocate_roles", time.perf_counter() - t0)
         return out
 

@@ -34,8 +34,11 @@ from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION, Gatewa
 from uwbledger.scenario import Scenario
 
 LABEL_RECORD = "ledger: record positions (submit→commit)"
-LABEL_ALLOCATE = "ledger: allocate roles (submit→durable commit)"
+LABEL_ALLOCATE = "ledger: allocate roles (submit→commit)"
 LABEL_READ = "ledger: read back roles (evaluate)"
+#: embedded ledger: the tick's blocks are fsynced on a helper thread while the loop goes on;
+#: this is the time the next tick's publish (or finish) still waited for that fsync
+LABEL_DURABLE = "ledger: durable ack of the tick (fsync wait)"
 LABELS = (LABEL_RECORD, LABEL_ALLOCATE, LABEL_READ)
 QUALITY_SCALE_M = 0.1
 
@@ -77,7 +80,9 @@ class LedgerLink:
         self.scenario = scenario
         self.cfg = cfg
         self.latency = latency
-        for lab in LABELS:
+        #: embedded: fsync each tick's blocks in the background (EmbeddedLedger.sync_in_background)
+        self._background_sync = callable(getattr(session, "sync_in_background", None))
+        for lab in LABELS + ((LABEL_DURABLE,) if self._background_sync else ()):
             latency.setdefault(lab, [])
         self.source = source
         self.node_ids = scenario.node_ids
@@ -123,15 +128,22 @@ class LedgerLink:
         positions = {int(nid): (e[i][0], e[i][1], e[i][2], q[i]) for i, nid in enumerate(self.node_ids)}
         c0 = time.thread_time()
         try:
+            if self._background_sync:
+                self._ack_previous()
             t0 = time.perf_counter()
-            # records of all owning organisations in one block, committed (visible); the
-            # allocation's durable commit below makes both durable (embedded: one fsync per tick)
+            # records of all owning organisations in one block, then the allocation: both
+            # committed and visible. Embedded: one fsync per tick covers both blocks; it runs on
+            # a helper thread while the loop measures and localizes the next tick, and the next
+            # publish (or finish) waits for it before any further ledger call. Other backends
+            # wait for their own commit in each call.
             self.client.record_tick(int(tick), float(t), {self.source: positions}, durable=False)
             t1 = time.perf_counter()
-            self.client.allocate_roles(int(tick))
+            self.client.allocate_roles(int(tick), durable=not self._background_sync)
             t2 = time.perf_counter()
             a = self.client.get_assignment(int(tick))
             t3 = time.perf_counter()
+            if self._background_sync:
+                self.session.sync_in_background()
         except (GatewayError, ValueError) as exc:
             raise LedgerLinkError(f"tick {tick}: ledger call failed: {exc}") from exc
         finally:
@@ -156,5 +168,17 @@ class LedgerLink:
                 out[int(x["tick"])] = tuple(int(v) for v in x["active"])
         return out
 
+    def _ack_previous(self) -> None:
+        """Wait until the previous tick's blocks are fsynced (embedded background sync); timed."""
+        t0 = time.perf_counter()
+        self.session.sync()  # waits for the background fsync; a no-op once it is done
+        if self.ticks:
+            self.latency[LABEL_DURABLE].append(time.perf_counter() - t0)
+
     def finish(self) -> None:
-        """Nothing is left in flight after :meth:`publish` (every tick ends with a durable commit)."""
+        """Make the last tick durable: after this every published tick is durably committed."""
+        if self._background_sync:
+            try:
+                self._ack_previous()
+            except GatewayError as exc:
+                raise LedgerLinkError(f"ledger: the last tick could not be made durable: {exc}") from exc

@@ -112,6 +112,29 @@ class LedgerError(Exception):
     """The ledger directory cannot be created or opened; the message says why."""
 
 
+class _Guard:
+    """A re-entrant lock that, once acquired, first finishes the ledger's background fsync."""
+
+    __slots__ = ("_rlock", "_ledger")
+
+    def __init__(self, ledger: "EmbeddedLedger") -> None:
+        self._rlock = threading.RLock()
+        self._ledger = ledger
+
+    def __enter__(self) -> "_Guard":
+        self._rlock.acquire()
+        try:
+            if self._ledger._pending_sync is not None:
+                self._ledger._wait_sync()
+        except BaseException:
+            self._rlock.release()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._rlock.release()
+
+
 class EmbeddedLedger:
     """An open embedded ledger (one process holds it, guarded by a lock file)."""
 
@@ -168,7 +191,11 @@ class EmbeddedLedger:
         last = self.store.block(self._height - 1)
         assert last is not None
         self._last_hash = B.block_hash(last[0])
-        self._lock = threading.RLock()
+        #: the ledger's re-entrant lock; entering it first finishes a background fsync
+        #: (sync_in_background), so the database connection is never used by two threads at once
+        self._lock = _Guard(self)
+        self._pending_sync: tuple[Any, int] | None = None  # (future, height it makes durable)
+        self._sync_thread: Any = None
         self._queue: list[tuple[B.TxParts, bytes, bool]] = []  # (tx, envelope, produced here)
         self._queued_ids: set[str] = set()
         #: In-memory index of the tx index: hash() of every tx id in the txs table (loaded at open,
@@ -564,6 +591,41 @@ class EmbeddedLedger:
                 self.store.sync()
                 self._durable_height = self._height
 
+    def sync_in_background(self) -> None:
+        """Start making every committed block durable (one fsync) on a helper thread.
+
+        For a caller that has work to do before its next ledger call (the 5 Hz
+        loop simulates and localizes the next tick meanwhile): SQLite releases
+        the GIL while it writes and fsyncs, so the disk wait overlaps that work.
+        Nothing else touches the database until the fsync is done: every other
+        method of this ledger waits for it first (and raises
+        :class:`CommitStatusError` if it failed), so the next call -- or
+        :meth:`close` -- is the point where the blocks committed so far are
+        acknowledged as durable. A status asked with ``durable=True`` never
+        returns before its block is fsynced, as before.
+        """
+        with self._lock:
+            self._check_open()
+            if self._durable_height >= self._height:
+                return
+            if self._sync_thread is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._sync_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="uwbledger-fsync")
+            self._pending_sync = (self._sync_thread.submit(self.store.sync), self._height)
+
+    def _wait_sync(self) -> None:
+        """Finish the background fsync, if one is running (called on entering the lock)."""
+        pending, self._pending_sync = self._pending_sync, None
+        if pending is None:
+            return
+        future, height = pending
+        try:
+            future.result()
+        except Exception as exc:
+            raise CommitStatusError(f"background fsync of blocks below {height} failed: {exc}") from exc
+        self._durable_height = max(self._durable_height, height)
+
     def status(self, tx_id: str, durable: bool = True) -> Status:
         """Commit status of ``tx_id``; cuts a block if it is still queued.
 
@@ -597,9 +659,12 @@ class EmbeddedLedger:
         if self._closed:
             return
         try:
-            self.flush()
+            self.flush()  # (entering the lock finishes a background fsync first)
         finally:
             self._closed = True
+            if self._sync_thread is not None:
+                self._sync_thread.shutdown(wait=True)
+                self._sync_thread = None
             self.store.close()
             try:
                 fcntl.flock(self._lockfile, fcntl.LOCK_UN)

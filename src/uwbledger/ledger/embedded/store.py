@@ -52,6 +52,13 @@ CREATE TABLE IF NOT EXISTS txs (tx_id TEXT PRIMARY KEY, block INTEGER NOT NULL, 
 """
 
 DB_NAME = "ledger.sqlite"
+#: WAL checkpoints are run by the commit that makes blocks durable, every this many durable
+#: commits (``sync()`` or ``append_block(durable=True)``), so that they happen where the fsync
+#: happens -- on the 5 Hz loop's background fsync thread (EmbeddedLedger.sync_in_background),
+#: not in the middle of a tick's commit. SQLite's automatic checkpoint stays as a backstop at a
+#: much larger WAL (pages of 4 KiB).
+CHECKPOINT_EVERY = 20
+AUTOCHECKPOINT_PAGES = 10_000
 _CACHE_LIMIT = 200_000
 _MISSING = object()
 
@@ -70,8 +77,10 @@ class Store:
             if str(mode).lower() != "wal":
                 raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode})")
             self.db.execute("PRAGMA synchronous=FULL")
+            self.db.execute(f"PRAGMA wal_autocheckpoint={AUTOCHECKPOINT_PAGES}")
             self.db.executescript(_SCHEMA)
         self._sync = "FULL"
+        self._durable_commits = 0
         self._cache: dict[tuple[str, str], object] = {}
 
     def close(self) -> None:
@@ -139,6 +148,20 @@ class Store:
         """
         self._set_sync(True)
         self.db.execute("UPDATE blocks SET number = number WHERE number = (SELECT MAX(number) FROM blocks)")
+        self._after_durable_commit()
+
+    def _after_durable_commit(self) -> None:
+        self._durable_commits += 1
+        if self._durable_commits % CHECKPOINT_EVERY == 0:
+            # copy the WAL's committed pages into the database file (SQLite fsyncs both); PASSIVE
+            # never blocks, and only this connection writes (the ledger's lock file). The commit
+            # before it is already durable: a checkpoint that cannot run now (SQLITE_BUSY from a
+            # reader) loses nothing -- the pages stay in the WAL for the next one -- so it must not
+            # turn a committed block into a reported failure.
+            try:
+                self.db.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            except sqlite3.OperationalError:
+                pass
 
     def append_block(self, number: int, header: bytes, data: bytes, metadata: bytes,
                      writes: Iterable[tuple[str, str, bytes, int, int, str, int, int]],
@@ -171,6 +194,8 @@ class Store:
             db.execute("ROLLBACK")
             self._cache.clear()
             raise
+        if durable:
+            self._after_durable_commit()
         for w in writes:
             self._cache[(w[0], w[1])] = (w[2], (w[3], w[4]))
 
