@@ -1236,10 +1236,16 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
     step("approveformyorg x 6 orgs x 2 chaincodes")
     common = ["--channelID", CHANNEL, "--version", CHAINCODE_VERSION, "--sequence", str(CHAINCODE_SEQUENCE)]
     retry_on = ("no Raft leader", "SERVICE_UNAVAILABLE", "connection refused", "Unavailable")
+    # The peer CLI waits for each approval's commit event (30 s by default). Twelve approvals at once
+    # on a 2-core machine that may also run a second network can take longer than that (seen once in
+    # CI: "timed out waiting for txid on all peers"); a timed-out approval cannot simply be retried
+    # (it may still commit), so wait longer instead.
+    wait = ["--waitForEventTimeout", "120s"]
     with ThreadPoolExecutor(N_ORGS) as pool:
         list(pool.map(lambda job: admin.peer(
-            job[0], "lifecycle", "chaincode", "approveformyorg", *admin.orderer_args, *common,
+            job[0], "lifecycle", "chaincode", "approveformyorg", *admin.orderer_args, *common, *wait,
             "--name", job[1], "--package-id", chaincodes[job[1]]["package_id"], retries=20, retry_on=retry_on,
+            timeout=180.0,
         ), jobs))
     step("commit (endorsed by all 6 peers)")
     peer_args: list[str] = []
@@ -1252,8 +1258,8 @@ def _bring_up(d: Path, inst: Installation, ports: Ports, batch_timeout: str, max
         approvals = json.loads(ready[ready.index("{"):])["approvals"]
         if not all(approvals.get(f"Org{i}MSP") for i in range(1, N_ORGS + 1)):
             raise FabricNetworkError(f"{name}: not approved by every organisation: {approvals}")
-        admin.peer(1, "lifecycle", "chaincode", "commit", *admin.orderer_args, *common, "--name", name,
-                   *peer_args, retries=5, retry_on=retry_on)
+        admin.peer(1, "lifecycle", "chaincode", "commit", *admin.orderer_args, *common, *wait, "--name", name,
+                   *peer_args, retries=5, retry_on=retry_on, timeout=180.0)
 
     # 9. network.json
     info = _write_network_json(d, inst, lay, ports, chaincodes, batch_timeout, max_message_count, crypto)
