@@ -312,3 +312,16 @@ def test_up_and_wipe_refuse_a_foreign_directory(tmp_path: Path) -> None:
     assert (d / "precious.txt").read_text() == "keep me"
     with pytest.raises(net.FabricNetworkError, match="network.json does not exist"):
         net.load_network(d)
+
+
+def test_free_port_base_never_picks_a_block_in_the_ephemeral_port_range(monkeypatch) -> None:
+    """A network's listen ports inside the kernel's ephemeral range can be taken by a TCP self-connect."""
+    from uwbledger.ledger.fabric import network as fn
+
+    monkeypatch.setattr(fn, "ephemeral_port_range", lambda: (32768, 60999))
+    try:
+        assert fn.free_port_base([33000, 32000, 31000]) == 31000
+    except fn.FabricNetworkError:  # 31000's block is in use on this machine right now: still never 32000/33000
+        pass
+    with pytest.raises(fn.FabricNetworkError, match="ephemeral"):
+        fn.free_port_base([33000, 40000])

@@ -155,11 +155,29 @@ def free_port_base(candidates: Iterable[int]) -> int:
     then fails with the port named.)
     """
     tried = []
+    low, high = ephemeral_port_range()
     for base in candidates:
         tried.append(base)
-        if not any(_port_open(p) for p in Ports(base).all()):
+        ports = Ports(base).all()
+        if any(low <= p <= high for p in ports):
+            # The kernel hands these ports out as source ports of outgoing connections: a peer
+            # dialling a not-yet-listening neighbour on such a port can end up connected to itself
+            # (TCP self-connect), which then holds the port (seen in CI: gossip "bad certificate",
+            # approvals never committed). Never place a network there.
+            continue
+        if not any(_port_open(p) for p in ports):
             return base
-    raise FabricNetworkError(f"no free port block among bases {tried}")
+    raise FabricNetworkError(f"no free port block among bases {tried} outside the ephemeral port range "
+                             f"{low}-{high}")
+
+
+def ephemeral_port_range() -> tuple[int, int]:
+    """The kernel's range of ephemeral (automatic source) ports; Linux's default where unreadable."""
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[:2]
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999
 
 
 # --------------------------------------------------------------------------
