@@ -1,8 +1,14 @@
-"""Test helpers: identities and an in-memory contract harness."""
+"""Test helpers: identities, an in-memory contract harness, a writer killed by SIGKILL."""
 
 from __future__ import annotations
 
 import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -72,3 +78,26 @@ def standin_allocate(positions, k, *, cost="tiers-triangles", always_active=(), 
             best = (c, act, pas)
     assert best is not None
     return _Alloc(tuple(best[1]), tuple(best[2]), best[0])
+
+
+def acks_until_sigkill(ledger_path: Path, writer: str, want: int = 40, timeout_s: float = 120.0) -> list[str]:
+    """Run ``writer`` (Python source; argv[1] = the ledger directory; prints the tx ids it saw
+    acknowledged) in a subprocess, collect at least ``want`` ids, SIGKILL it; return the ids."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2] / "src"),
+                                                      os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", writer, str(ledger_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env, text=True)
+    acked: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    try:
+        while len(acked) < want and time.monotonic() < deadline:
+            line = proc.stdout.readline()  # type: ignore[union-attr]
+            if not line:
+                break
+            acked.extend(line.split())
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, err
+    assert len(acked) >= want, f"writer acknowledged only {len(acked)} transactions: {err[-2000:]}"
+    return acked

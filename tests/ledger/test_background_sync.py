@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import textwrap
 import threading
 import time
@@ -18,6 +14,8 @@ from uwbledger.ledger.client import encode_positions
 from uwbledger.ledger.embedded import EmbeddedLedger, create_ledger
 from uwbledger.ledger.embedded.verify import verify_ledger
 from uwbledger.scenario import load_scenario
+
+from ._harness import acks_until_sigkill
 
 
 @pytest.fixture()
@@ -115,23 +113,7 @@ WRITER = textwrap.dedent("""
 def test_acknowledged_commits_survive_sigkill_with_background_fsync(tmp_path: Path):
     path = tmp_path / "l"
     create_ledger(path, load_scenario("paper"))
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2] / "src"),
-                                                      os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env, text=True)
-    acked: list[str] = []
-    deadline = time.monotonic() + 120
-    try:
-        while len(acked) < 40 and time.monotonic() < deadline:
-            line = proc.stdout.readline()  # type: ignore[union-attr]
-            if not line:
-                break
-            acked.extend(line.split())
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        _, err = proc.communicate(timeout=30)
-    assert proc.returncode == -signal.SIGKILL, err
-    assert len(acked) >= 40, f"writer acknowledged only {len(acked)} transactions: {err[-2000:]}"
+    acked = acks_until_sigkill(path, WRITER)
     with EmbeddedLedger(path) as led:
         for tx in acked:
             assert led.status(tx).successful, tx
