@@ -1,0 +1,11 @@
+"""uwbledger.evaluation -- frame-free errors of a relative localization against a reference.
+
+* :func:`relative_errors` -- per tick, the best rigid 2-D fit (rotation +
+  translation, no scale) of the estimated team onto the reference, the mirror
+  decided once per run; per-node and per-role "relative RMSE".
+* :func:`rigid_fit_2d` -- the fit of one tick (closed-form 2-D Kabsch/Umeyama).
+"""
+
+from uwbledger.evaluation.relative import RelativeErrors, align_per_tick, relative_errors, rigid_fit_2d
+
+__all__ = ["RelativeErrors", "align_per_tick", "relative_errors", "rigid_fit_2d"]
