@@ -30,7 +30,7 @@ def test_history_layouts_answer_alike(tmp_path, layout):
         con = sqlite3.connect(db)
         con.executescript(_OLD_HISTORY)
         con.close()
-    store = Store(db)
+    store = Store(db, create=True)
     try:
         _fill(store)
         assert [(h.tx_id, h.value) for h in store.history("cc", "a")] == [("tx1", b"a1"), ("tx2", b"a2"),

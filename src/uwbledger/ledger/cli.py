@@ -21,7 +21,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any, Callable
 
+from uwbledger.errors import UwbledgerError, describe_os_error
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, GatewayError
 
 
@@ -65,9 +67,9 @@ def _init(args: argparse.Namespace) -> int:
     try:
         scenario = load_scenario(args.scenario)
         create_ledger(args.dir, scenario, policy=args.policy)
-    except (LedgerError, ScenarioError, ValueError) as exc:
+    except (UwbledgerError, ValueError) as exc:
         return _err(str(exc))
-    with EmbeddedLedger(args.dir) as led:
+    with EmbeddedLedger(args.dir, readonly=True) as led:
         print(f"created embedded ledger {args.dir} for scenario {scenario.name!r}: channel {led.config.channel}, "
               f"{len(led.config.orgs)} organisations, policy {led.config.policy} "
               f"({led.config.required_endorsements()} endorsements), height {led.height}")
@@ -84,75 +86,90 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _readonly(path: Path):
+    """The ledger's database opened read-only (SQLite ``mode=ro``): nothing in it can change."""
     from uwbledger.ledger.embedded.store import DB_NAME, Store
 
     db = path / DB_NAME
-    if not db.exists():
-        raise FileNotFoundError(f"{path}: no embedded ledger here")
+    if not db.is_file():
+        raise LedgerCliError(f"{path}: no embedded ledger here")
     return Store(db, readonly=True)
 
 
-def _show(args: argparse.Namespace) -> int:
-    from uwbledger.ledger.embedded import blocks as B
+class LedgerCliError(UwbledgerError):
+    """A ledger command cannot run; the message says why."""
+
+
+def _read_command(path: Path, body: Callable[[Any], int]) -> int:
+    """Run ``body(store)`` on the read-only database at ``path``; every failure is one line."""
+    import sqlite3
 
     try:
-        store = _readonly(args.dir)
-    except FileNotFoundError as exc:
+        store = _readonly(path)
+    except UwbledgerError as exc:
         return _err(str(exc))
     try:
-        height = store.height()
-        _, data, _ = store.block(0)  # type: ignore[misc]
-        cfg = B.ChannelConfig.from_json(json.loads(B.unpack_data(data)[0]))
-        print(f"ledger {args.dir}: channel {cfg.channel}, scenario {cfg.scenario!r}, height {height}")
-        print(f"endorsement policy {cfg.policy} ({cfg.required_endorsements()} of {len(cfg.orgs)} organisations); "
-              f"chaincodes {', '.join(cfg.chaincodes)}")
-        print("organisations: " + ", ".join(f"{o.name} ({o.msp_id})" for o in cfg.orgs))
-        for number in range(max(0, height - args.blocks), height):
-            header, data, meta = store.block(number)  # type: ignore[misc]
-            h = json.loads(header)
-            codes = json.loads(meta)["validation"]
-            envs = B.unpack_data(data)
-            fns = []
-            for env in envs:
-                obj = json.loads(env)
-                if obj["type"] == "tx":
-                    p = json.loads(obj["proposal"])
-                    fns.append(f"{p['chaincode']}:{p['function']}")
-                else:
-                    fns.append("config")
-            print(f"  block {number}: hash {B.block_hash(header)[:16]} prev {h['previous_hash'][:16]} "
-                  f"{len(envs)} tx {sorted(set(codes))} {sorted(set(fns))}")
-        for ns, key, label in ((ROLE_ALLOCATION, "config", "role config"),
-                               (PATH_TRACKING, "nodes", "node owners"),
-                               (ROLE_ALLOCATION, "assign/latest", "latest assignment")):
-            got = store.get(ns, key)
-            print(f"{label}: {got[0].decode() if got else '(none)'}")
+        return body(store)
+    except (sqlite3.Error, ValueError, KeyError, TypeError, IndexError) as exc:
+        return _err(f"{path}: not a readable uwbledger ledger ({type(exc).__name__}: {exc})")
     finally:
         store.close()
+
+
+def _show(args: argparse.Namespace) -> int:
+    return _read_command(args.dir, lambda store: _show_store(args, store))
+
+
+def _show_store(args: argparse.Namespace, store: Any) -> int:
+    from uwbledger.ledger.embedded import blocks as B
+
+    height = store.height()
+    _, data, _ = store.block(0)
+    cfg = B.ChannelConfig.from_json(json.loads(B.unpack_data(data)[0]))
+    print(f"ledger {args.dir}: channel {cfg.channel}, scenario {cfg.scenario!r}, height {height}")
+    print(f"endorsement policy {cfg.policy} ({cfg.required_endorsements()} of {len(cfg.orgs)} organisations); "
+          f"chaincodes {', '.join(cfg.chaincodes)}")
+    print("organisations: " + ", ".join(f"{o.name} ({o.msp_id})" for o in cfg.orgs))
+    for number in range(max(0, height - args.blocks), height):
+        header, data, meta = store.block(number)
+        h = json.loads(header)
+        codes = json.loads(meta)["validation"]
+        envs = B.unpack_data(data)
+        fns = []
+        for env in envs:
+            obj = json.loads(env)
+            if obj["type"] == "tx":
+                p = json.loads(obj["proposal"])
+                fns.append(f"{p['chaincode']}:{p['function']}")
+            else:
+                fns.append("config")
+        print(f"  block {number}: hash {B.block_hash(header)[:16]} prev {h['previous_hash'][:16]} "
+              f"{len(envs)} tx {sorted(set(codes))} {sorted(set(fns))}")
+    for ns, key, label in ((ROLE_ALLOCATION, "config", "role config"),
+                           (PATH_TRACKING, "nodes", "node owners"),
+                           (ROLE_ALLOCATION, "assign/latest", "latest assignment")):
+        got = store.get(ns, key)
+        print(f"{label}: {got[0].decode() if got else '(none)'}")
     return 0
 
 
 def _history(args: argparse.Namespace) -> int:
-    try:
-        store = _readonly(args.dir)
-    except FileNotFoundError as exc:
-        return _err(str(exc))
-    try:
-        if ":" in args.key and args.key.split(":", 1)[0] in (PATH_TRACKING, ROLE_ALLOCATION):
-            targets = [tuple(args.key.split(":", 1))]
-        else:
-            targets = [(PATH_TRACKING, args.key), (ROLE_ALLOCATION, args.key)]
-        found = 0
-        for ns, key in targets:
-            rows = store.db.execute("SELECT block, txnum, tx_id, ts_s, ts_ns, value FROM history "
-                                    "WHERE ns=? AND key=? ORDER BY block, txnum", (ns, key)).fetchall()
-            for b, t, tx, s, n, v in rows:
-                found += 1
-                print(f"{ns}:{key} block {b} tx {t} {tx[:16]} ts {s}.{n:09d} {bytes(v).decode()}")
-        if not found:
-            return _err(f"key {args.key!r} has no history")
-    finally:
-        store.close()
+    return _read_command(args.dir, lambda store: _history_store(args, store))
+
+
+def _history_store(args: argparse.Namespace, store: Any) -> int:
+    if ":" in args.key and args.key.split(":", 1)[0] in (PATH_TRACKING, ROLE_ALLOCATION):
+        targets = [tuple(args.key.split(":", 1))]
+    else:
+        targets = [(PATH_TRACKING, args.key), (ROLE_ALLOCATION, args.key)]
+    found = 0
+    for ns, key in targets:
+        rows = store.db.execute("SELECT block, txnum, tx_id, ts_s, ts_ns, value FROM history "
+                                "WHERE ns=? AND key=? ORDER BY block, txnum", (ns, key)).fetchall()
+        for b, t, tx, s, n, v in rows:
+            found += 1
+            print(f"{ns}:{key} block {b} tx {t} {tx[:16]} ts {s}.{n:09d} {bytes(v).decode('utf-8', 'replace')}")
+    if not found:
+        return _err(f"key {args.key!r} has no history")
     return 0
 
 
@@ -161,7 +178,7 @@ def _invoke(args: argparse.Namespace) -> int:
     from uwbledger.ledger.identity import IdentityError
 
     try:
-        with EmbeddedLedger(args.dir) as led:
+        with EmbeddedLedger(args.dir, readonly=args.evaluate) as led:
             contract = led.gateway(args.identity).get_network().get_contract(args.chaincode)
             if args.evaluate:
                 result = contract.evaluate_transaction(args.function, *args.args)
@@ -174,5 +191,9 @@ def _invoke(args: argparse.Namespace) -> int:
                 result = sub.result
     except (GatewayError, LedgerError, IdentityError) as exc:
         return _err(f"rejected: {exc}")
+    except UwbledgerError as exc:
+        return _err(str(exc))
+    except OSError as exc:
+        return _err(describe_os_error(exc))
     print(result.decode("utf-8", "replace"))
     return 0

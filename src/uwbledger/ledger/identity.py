@@ -12,7 +12,10 @@ Files (under ``<ledger dir>/crypto``)::
     <Org>/users/<user>/cert.pem, <Org>/users/<user>/key.pem
 
 Private keys are stored unencrypted (mode 0600): this is a development /
-single-host ledger, like Fabric's ``cryptogen`` output.
+single-host ledger, like Fabric's ``cryptogen`` output. Organisation and user
+names must be safe identifiers (:data:`uwbledger.errors.SAFE_NAME_PATTERN`);
+every file is created new (never written through an existing file or link) and
+must resolve inside the crypto folder.
 """
 
 from __future__ import annotations
@@ -25,10 +28,13 @@ from functools import lru_cache
 from pathlib import Path
 
 from cryptography import x509
-from cryptography.exceptions import InvalidSignature
+from cryptography.exceptions import InvalidSignature, UnsupportedAlgorithm
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
+
+from uwbledger.errors import UwbledgerError, is_safe_name
+from uwbledger.files import OutputError, confined, write_exclusive
 
 _ECDSA = ec.ECDSA(hashes.SHA256())
 _VALIDITY = _dt.timedelta(days=3650)
@@ -54,7 +60,7 @@ class CryptoCounts:
 COUNTS = CryptoCounts()
 
 
-class IdentityError(Exception):
+class IdentityError(UwbledgerError):
     """An identity is unknown, malformed or not issued by a known organisation CA."""
 
 
@@ -95,8 +101,16 @@ def _name(org: str, ou: str | None, cn: str) -> x509.Name:
     return x509.Name(attrs)
 
 
+def _check_name(what: str, value: str) -> None:
+    if not is_safe_name(value):
+        raise IdentityError(f"{what} {value!r} is not a safe identifier (letters, digits, '.', '_', '-'; "
+                            f"starting with a letter or digit; at most 64 characters)")
+
+
 def create_ca(org: str, msp_id: str, *, now: _dt.datetime | None = None) -> OrgCA:
     """A new self-signed ECDSA P-256 root CA for organisation ``org``."""
+    _check_name("organisation name", org)
+    _check_name("MSP id", msp_id)
     now = now or _dt.datetime.now(_dt.timezone.utc)
     key = ec.generate_private_key(ec.SECP256R1())
     subject = _name(org, None, f"ca.{org.lower()}")
@@ -121,6 +135,7 @@ def issue_identity(ca: OrgCA, user: str, role: str, *, now: _dt.datetime | None 
     """Issue a new identity ``<org>/<user>`` with NodeOU ``role`` signed by ``ca``."""
     if role not in ("admin", "client", "peer"):
         raise IdentityError(f"role must be admin, client or peer, got {role!r}")
+    _check_name("user name", user)
     now = now or _dt.datetime.now(_dt.timezone.utc)
     key = ec.generate_private_key(ec.SECP256R1())
     ca_cert = x509.load_pem_x509_certificate(ca.cert_pem)
@@ -146,22 +161,27 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
                              serialization.NoEncryption())
 
 
-def _write(path: Path, data: bytes, private: bool = False) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
+def _write(root: Path, parts: tuple[str, ...], data: bytes, private: bool = False) -> None:
+    try:
+        write_exclusive(confined(root, *parts), data, 0o600 if private else 0o644)
+    except OutputError as exc:
+        raise IdentityError(str(exc)) from None
 
 
 def save_ca(root: Path, ca: OrgCA) -> None:
-    _write(root / ca.name / "ca" / "cert.pem", ca.cert_pem)
-    _write(root / ca.name / "ca" / "key.pem", _key_pem(ca.key), private=True)
+    """Write ``<org>/ca/cert.pem`` and ``key.pem`` (0600) as new files under ``root``."""
+    _check_name("organisation name", ca.name)
+    _write(root, (ca.name, "ca", "cert.pem"), ca.cert_pem)
+    _write(root, (ca.name, "ca", "key.pem"), _key_pem(ca.key), private=True)
 
 
 def save_identity(root: Path, ident: Identity) -> None:
+    """Write ``<org>/users/<user>/cert.pem`` and ``key.pem`` (0600) as new files under ``root``."""
     org, user = ident.label.split("/", 1)
-    _write(root / org / "users" / user / "cert.pem", ident.cert_pem)
-    _write(root / org / "users" / user / "key.pem", _key_pem(ident.key), private=True)
+    _check_name("organisation name", org)
+    _check_name("user name", user)
+    _write(root, (org, "users", user, "cert.pem"), ident.cert_pem)
+    _write(root, (org, "users", user, "key.pem"), _key_pem(ident.key), private=True)
 
 
 def load_identity(root: Path, label: str, msp_id: str) -> Identity:
@@ -169,15 +189,27 @@ def load_identity(root: Path, label: str, msp_id: str) -> Identity:
     if label.count("/") != 1:
         raise IdentityError(f"identity label must look like 'Org1/client', got {label!r}")
     org, user = label.split("/")
+    if not (is_safe_name(org) and is_safe_name(user)):
+        raise IdentityError(f"no identity {label!r}: organisation and user must be safe identifiers")
     folder = root / org / "users" / user
     try:
         cert_pem = (folder / "cert.pem").read_bytes()
-        key = serialization.load_pem_private_key((folder / "key.pem").read_bytes(), password=None)
+        key_pem = (folder / "key.pem").read_bytes()
     except FileNotFoundError:
         raise IdentityError(f"no identity {label!r} in the ledger's crypto folder") from None
+    except OSError as exc:
+        raise IdentityError(f"identity {label!r} cannot be read: {exc.strerror or exc}") from None
+    try:
+        key = serialization.load_pem_private_key(key_pem, password=None)
+    except (ValueError, TypeError, UnsupportedAlgorithm):
+        raise IdentityError(f"identity {label!r}: {folder / 'key.pem'} is not a readable unencrypted "
+                            f"PEM private key") from None
     if not isinstance(key, ec.EllipticCurvePrivateKey):
         raise IdentityError(f"{label}: key is not an EC key")
-    role = cert_role(cert_pem)
+    try:
+        role = cert_role(cert_pem)
+    except ValueError:
+        raise IdentityError(f"identity {label!r}: {folder / 'cert.pem'} is not a readable PEM certificate") from None
     return Identity(label, org, msp_id, role, cert_pem, key)
 
 

@@ -66,12 +66,14 @@ import datetime as _dt
 import fcntl
 import json
 import os
+import sqlite3
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+from uwbledger.errors import SAFE_NAME_PATTERN, UwbledgerError, describe_os_error, is_safe_name
 from uwbledger.ledger.api import (
     CHANNEL,
     PATH_TRACKING,
@@ -89,7 +91,7 @@ from uwbledger.ledger.api import (
 from uwbledger.ledger.contracts import all_contracts, canonical_json
 from uwbledger.ledger.embedded import blocks as B
 from uwbledger.ledger.embedded.stub import simulate
-from uwbledger.ledger.embedded.store import DB_NAME, Store
+from uwbledger.ledger.embedded.store import DB_NAME, NotALedgerError, Store, StoreError, sqlite_reason
 from uwbledger.ledger.identity import (
     Identity,
     IdentityError,
@@ -108,7 +110,7 @@ LOCK_NAME = "LOCK"
 USERS = (("admin", "admin"), ("client", "client"), ("peer0", "peer"))
 
 
-class LedgerError(Exception):
+class LedgerError(UwbledgerError):
     """The ledger directory cannot be created or opened; the message says why."""
 
 
@@ -141,8 +143,12 @@ class EmbeddedLedger:
     backend = "embedded"
 
     def __init__(self, path: str | os.PathLike[str], *, verify_signatures_at_commit: bool = False,
-                 max_batch: int | None = None, execution: str = "each") -> None:
+                 max_batch: int | None = None, execution: str = "each", readonly: bool = False) -> None:
         """Open the ledger at ``path``.
+
+        ``readonly``: open the database with SQLite's ``mode=ro`` and take no lock: only
+        evaluations (queries) are possible and the files are never changed, even beside a
+        live writer (``uwbledger ledger invoke --evaluate``).
 
         ``execution``: ``"each"`` (default) -- every endorsing peer executes the
         chaincode itself, as in Fabric; ``"once"`` -- one execution whose
@@ -159,24 +165,42 @@ class EmbeddedLedger:
         db = self.path / DB_NAME
         if not db.exists():
             raise LedgerError(f"{self.path}: no embedded ledger here (run 'uwbledger ledger init {self.path}')")
-        self._lockfile = open(self.path / LOCK_NAME, "a+")
-        try:
-            fcntl.flock(self._lockfile, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self._lockfile.close()
-            raise LedgerError(f"{self.path}: the ledger is open in another process") from None
+        self.readonly = readonly
+        self._lockfile: Any = None
+        if not readonly:
+            try:
+                self._lockfile = open(self.path / LOCK_NAME, "a+")
+            except OSError as exc:
+                raise LedgerError(f"cannot open the ledger for writing: {describe_os_error(exc)}") from None
+            try:
+                fcntl.flock(self._lockfile, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                self._lockfile.close()
+                raise LedgerError(f"{self.path}: the ledger is open in another process") from None
         try:
             self._open(db, verify_signatures_at_commit, max_batch)
-        except BaseException:
+        except BaseException as exc:
             if hasattr(self, "store"):
                 self.store.close()
-            fcntl.flock(self._lockfile, fcntl.LOCK_UN)
-            self._lockfile.close()
+            self._unlock()
+            if isinstance(exc, (NotALedgerError, StoreError)):
+                raise LedgerError(str(exc)) from None
+            if isinstance(exc, (KeyError, ValueError, TypeError, IndexError)) and not isinstance(exc, UwbledgerError):
+                raise LedgerError(f"{db}: not a uwbledger ledger (unreadable genesis block: "
+                                  f"{type(exc).__name__})") from None
             raise
         self._closed = False
 
+    def _unlock(self) -> None:
+        if self._lockfile is not None:
+            try:
+                fcntl.flock(self._lockfile, fcntl.LOCK_UN)
+            finally:
+                self._lockfile.close()
+                self._lockfile = None
+
     def _open(self, db: Path, verify_signatures_at_commit: bool, max_batch: int | None) -> None:
-        self.store = Store(db)
+        self.store = Store(db, readonly=self.readonly)
         genesis = self.store.block(0)
         if genesis is None:
             raise LedgerError(f"{db}: the database has no genesis block")
@@ -186,7 +210,8 @@ class EmbeddedLedger:
         self.verify_signatures_at_commit = verify_signatures_at_commit
         self.contracts = all_contracts()
         self._height = self.store.height()
-        self.store.sync()  # blocks a crashed process committed without fsync become durable now
+        if not self.readonly:
+            self.store.sync()  # blocks a crashed process committed without fsync become durable now
         self._durable_height = self._height
         last = self.store.block(self._height - 1)
         assert last is not None
@@ -525,6 +550,9 @@ class EmbeddedLedger:
 
     def _enqueue(self, parts: B.TxParts, env: bytes, produced_here: bool) -> None:
         """Queue one transaction at the orderer (lock held); cut a block if the batch is full."""
+        if self.readonly:
+            raise SubmitError(f"ledger {self.path} is open read-only: only evaluations are possible",
+                              transaction_id=parts.tx_id)
         self._queue.append((parts, env, produced_here))
         self._queued_ids.add(parts.tx_id)
         if len(self._queue) >= self.max_batch:
@@ -666,10 +694,7 @@ class EmbeddedLedger:
                 self._sync_thread.shutdown(wait=True)
                 self._sync_thread = None
             self.store.close()
-            try:
-                fcntl.flock(self._lockfile, fcntl.LOCK_UN)
-            finally:
-                self._lockfile.close()
+            self._unlock()
 
     def __enter__(self) -> "EmbeddedLedger":
         return self
@@ -797,8 +822,48 @@ def create_ledger(path: str | os.PathLike[str], scenario: Any, *, policy: str = 
     root = Path(path)
     if (root / DB_NAME).exists():
         raise LedgerError(f"{root}: a ledger already exists here")
+    if root.exists() and not root.is_dir():
+        raise LedgerError(f"{root}: is a file, not a folder")
+    for name in (CRYPTO_DIR, DB_NAME + "-wal", DB_NAME + "-journal"):
+        if os.path.lexists(root / name):
+            raise LedgerError(f"{root / name} already exists; refusing to create a ledger over it")
+    for spec in scenario.orgs:
+        for what, value in (("organisation name", spec.name), ("MSP id", spec.msp_id)):
+            if not is_safe_name(value):
+                raise LedgerError(f"{what} {value!r} is not a safe identifier (pattern {SAFE_NAME_PATTERN})")
     B.required_endorsements(policy, len(scenario.orgs))  # validates the policy
-    root.mkdir(parents=True, exist_ok=True)
+    created_root = not root.exists()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LedgerError(f"cannot create the ledger folder: {describe_os_error(exc)}") from None
+    try:
+        _create(root, scenario, policy, max_batch, channel)
+    except BaseException as exc:
+        # a failed start leaves nothing behind: what this call created goes again
+        _remove_created(root, created_root)
+        if isinstance(exc, OSError) and not isinstance(exc, UwbledgerError):
+            raise LedgerError(f"cannot create the ledger: {describe_os_error(exc)}") from None
+        if isinstance(exc, sqlite3.Error):
+            raise LedgerError(f"cannot create the ledger: {sqlite_reason(exc)}") from None
+        raise
+
+
+def _remove_created(root: Path, created_root: bool) -> None:
+    import shutil
+
+    if created_root:
+        shutil.rmtree(root, ignore_errors=True)
+        return
+    shutil.rmtree(root / CRYPTO_DIR, ignore_errors=True)
+    for name in (DB_NAME, DB_NAME + "-wal", DB_NAME + "-shm", LOCK_NAME):
+        try:
+            os.unlink(root / name)
+        except OSError:
+            pass
+
+
+def _create(root: Path, scenario: Any, policy: str, max_batch: int, channel: str) -> None:
     crypto = root / CRYPTO_DIR
     orgs = []
     for spec in scenario.orgs:
@@ -816,7 +881,7 @@ def create_ledger(path: str | os.PathLike[str], scenario: Any, *, policy: str = 
                              getattr(scenario, "name", ""))
     data = B.pack_data([canonical_json(config.to_json())])
     header = B.make_header(0, B.ZERO_HASH, data)
-    store = Store(root / DB_NAME)
+    store = Store(root / DB_NAME, create=True)
     try:
         store.append_block(0, header, data, B.make_metadata([B.VALID]), [], [])
     finally:

@@ -33,6 +33,7 @@ import sqlite3
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.ledger.api import HistoryEntry
 
 Version = tuple[int, int]
@@ -63,25 +64,78 @@ _CACHE_LIMIT = 200_000
 _MISSING = object()
 
 
-class Store:
-    """One SQLite database; a read-through cache of point reads keeps simulation fast."""
+_TABLES = frozenset({"blocks", "state", "history", "txs"})
 
-    def __init__(self, path: Path, *, readonly: bool = False) -> None:
+
+class StoreError(UwbledgerError, RuntimeError):
+    """A write to the ledger's database failed; the message names the reason (e.g. a full disk)."""
+
+
+class NotALedgerError(UwbledgerError):
+    """The file is not an embedded uwbledger ledger (not SQLite, or without its tables)."""
+
+
+def sqlite_reason(exc: BaseException) -> str:
+    """One line for a SQLite error, naming a full disk or a read-only file in words."""
+    text = str(exc)
+    code = getattr(exc, "sqlite_errorcode", None)
+    if code == sqlite3.SQLITE_FULL or "database or disk is full" in text:
+        return "no space left on device (the disk is full)"
+    if code == sqlite3.SQLITE_READONLY or "readonly database" in text:
+        return "the ledger file is read-only"
+    if "file is not a database" in text or code == sqlite3.SQLITE_NOTADB:
+        return "not an SQLite database"
+    return text
+
+
+class Store:
+    """One SQLite database; a read-through cache of point reads keeps simulation fast.
+
+    ``readonly``: opened with SQLite's ``mode=ro`` (nothing in the file can change).
+    ``create``: make the ledger's tables where missing (a new ledger); otherwise a
+    database without the ledger's tables raises :class:`NotALedgerError` and is left as it was.
+    """
+
+    def __init__(self, path: Path, *, readonly: bool = False, create: bool = False) -> None:
         self.path = Path(path)
-        if readonly:
-            uri = f"file:{self.path}?mode=ro"
-            self.db = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
-        else:
-            self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-            mode = self.db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            if str(mode).lower() != "wal":
-                raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode})")
-            self.db.execute("PRAGMA synchronous=FULL")
-            self.db.execute(f"PRAGMA wal_autocheckpoint={AUTOCHECKPOINT_PAGES}")
-            self.db.executescript(_SCHEMA)
+        try:
+            if readonly:
+                uri = self.path.resolve().as_uri() + "?mode=ro"
+                self.db = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
+            else:
+                self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            try:
+                self._check_tables(create)
+                if not readonly:
+                    self._set_up(create)
+            except BaseException:
+                self.db.close()
+                raise
+        except sqlite3.DatabaseError as exc:
+            reason = sqlite_reason(exc)
+            if reason == "not an SQLite database":
+                raise NotALedgerError(f"{self.path}: not a uwbledger ledger (not an SQLite database)") from None
+            raise NotALedgerError(f"{self.path}: cannot open the ledger: {reason}") from None
         self._sync = "FULL"
         self._durable_commits = 0
         self._cache: dict[tuple[str, str], object] = {}
+
+    def _check_tables(self, create: bool) -> None:
+        if create:  # the caller makes a new ledger here: missing tables are created
+            return
+        names = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if not _TABLES <= names:
+            raise NotALedgerError(f"{self.path}: not a uwbledger ledger (an SQLite file without the ledger's "
+                                  f"tables {sorted(_TABLES)}); nothing was changed")
+
+    def _set_up(self, create: bool) -> None:
+        mode = self.db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        if str(mode).lower() != "wal":
+            raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode})")
+        self.db.execute("PRAGMA synchronous=FULL")
+        self.db.execute(f"PRAGMA wal_autocheckpoint={AUTOCHECKPOINT_PAGES}")
+        if create:
+            self.db.executescript(_SCHEMA)
 
     def close(self) -> None:
         self.db.close()
@@ -146,8 +200,11 @@ class Store:
         no-op rewrite of the last block row (SQLite still appends its page to
         the WAL and fsyncs it), so no bookkeeping data is added to the ledger.
         """
-        self._set_sync(True)
-        self.db.execute("UPDATE blocks SET number = number WHERE number = (SELECT MAX(number) FROM blocks)")
+        try:
+            self._set_sync(True)
+            self.db.execute("UPDATE blocks SET number = number WHERE number = (SELECT MAX(number) FROM blocks)")
+        except sqlite3.OperationalError as exc:
+            raise StoreError(sqlite_reason(exc)) from exc
         self._after_durable_commit()
 
     def _after_durable_commit(self) -> None:
@@ -190,9 +247,15 @@ class Store:
             db.executemany("INSERT INTO txs(tx_id, block, txnum, code) VALUES (?,?,?,?)",
                            [(tx, number, num, code) for tx, num, code in txs])
             db.execute("COMMIT")
-        except BaseException:
-            db.execute("ROLLBACK")
+        except BaseException as exc:
+            if db.in_transaction:  # SQLite already rolled back after e.g. SQLITE_FULL at COMMIT
+                try:
+                    db.execute("ROLLBACK")
+                except sqlite3.Error:
+                    pass
             self._cache.clear()
+            if isinstance(exc, sqlite3.OperationalError):  # disk full, read-only, I/O error
+                raise StoreError(sqlite_reason(exc)) from exc
             raise
         if durable:
             self._after_durable_commit()

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from uwbledger.ledger.embedded import blocks as B
 from uwbledger.ledger.embedded.stub import MemoryState
-from uwbledger.ledger.embedded.store import DB_NAME, Store
+from uwbledger.ledger.embedded.store import DB_NAME, NotALedgerError, Store
 from uwbledger.ledger.identity import IdentityError, verify_issued_by
 
 
@@ -61,14 +61,25 @@ def verify_ledger(path: str | Path) -> VerifyReport:
     db = Path(path) / DB_NAME
     if not db.exists():
         return report.fail(None, f"{db} does not exist")
-    store = Store(db, readonly=True)
     try:
+        store = Store(db, readonly=True)
+    except NotALedgerError as exc:
+        return report.fail(None, str(exc))
+    try:
+        # One read transaction around every read: in WAL mode it sees one snapshot of blocks,
+        # state, history and tx index, so blocks a live writer commits meanwhile are neither
+        # half-seen nor mistaken for a state that differs from the replay.
+        store.db.execute("BEGIN")
         return _verify(store, report)
     except Exception as exc:  # a malformed row must fail verification, never crash it
         return report.fail(report.first_bad_block if report.first_bad_block is not None else report.blocks,
                            f"unreadable data: {type(exc).__name__}: {exc}")
     finally:
-        store.close()
+        try:
+            if store.db.in_transaction:
+                store.db.execute("COMMIT")
+        finally:
+            store.close()
 
 
 def _verify(store: Store, report: VerifyReport) -> VerifyReport:
