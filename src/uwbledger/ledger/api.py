@@ -22,6 +22,7 @@ from typing import Iterator, Protocol, Sequence, runtime_checkable
 # Chaincode (contract) names, identical on both ledgers.
 PATH_TRACKING = "pathtracking"
 ROLE_ALLOCATION = "roleallocation"
+TRUST = "trust"
 CHANNEL = "uwbchannel"
 
 

@@ -24,6 +24,7 @@ from uwbledger.ledger.api import (
     CHANNEL,
     PATH_TRACKING,
     ROLE_ALLOCATION,
+    TRUST,
     CommitError,
     Contract,
     LatencyLog,
@@ -36,6 +37,8 @@ SOURCES = ("uwb", "reference")
 #: Same bounds as the contract: 100 km, 1e15 ms.
 MAX_ABS_M = 1e5
 MAX_T_S = 1e12
+#: the trust contract's range limit (1 km)
+MAX_RANGE_M = 1e3
 
 
 class LedgerInputError(ValueError):
@@ -126,6 +129,17 @@ def encode_positions(tick: int, t_s: float, source: str,
     return f'{{"positions":[{",".join(items)}],"source":"{source}","t_ms":{t_ms:d},"tick":{tick:d}}}'.encode("ascii")
 
 
+def encode_ranges(tick: int, t_s: float, ranges: Iterable[tuple[int, int, float]]) -> bytes:
+    """The ranges argument of ``trust:RecordTick``: ``(from, to, range)`` (metres, raw) -> integer mm."""
+    t_ms = int(round(_finite("t_s", t_s, 0.0, MAX_T_S) * 1000.0))
+    rows = []
+    for a, b, r in ranges:
+        if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, int) or not isinstance(b, int):
+            raise LedgerInputError(f"range ends must be node ids, got {a!r}, {b!r}")
+        rows.append([a, b, int(round(_finite(f"range {a}->{b}", r, 0.0, MAX_RANGE_M) * 1000.0))])
+    return canonical_json({"ranges": sorted(rows), "t_ms": t_ms, "tick": int(tick)})
+
+
 def record_positions(contract: Contract, tick: int, t_s: float, source: str,
                      positions: Mapping[int, Sequence[float]], *, wait: bool = True
                      ) -> Status | SubmittedTransaction:
@@ -208,10 +222,12 @@ class LedgerClient:
         self.owner: dict[int, str] = {nd.id: nd.owner for nd in scenario.nodes}
         self._path: dict[str, Contract] = {}
         self._roles: dict[str, Contract] = {}
+        self._trust: dict[str, Contract] = {}
         for org in sorted(set(self.owner.values()) | {allocator_org or scenario.orgs[0].name}):
             net = session.gateway(f"{org}/client").get_network(CHANNEL)
             self._path[org] = net.get_contract(PATH_TRACKING)
             self._roles[org] = net.get_contract(ROLE_ALLOCATION)
+            self._trust[org] = net.get_contract(TRUST)
         self.allocator_org = allocator_org or scenario.orgs[0].name
         self.latency = LatencyLog()
         #: the backend can report "committed, not yet fsynced" (embedded only)
@@ -219,7 +235,8 @@ class LedgerClient:
 
     def record_tick(self, tick: int, t_s: float,
                     by_source: Mapping[str, Mapping[int, Sequence[float]]], *,
-                    durable: bool = True) -> list[Status]:
+                    durable: bool = True,
+                    ranges: Sequence[tuple[int, int, float]] | None = None) -> list[Status]:
         """Record ``{source: {node: (x, y, z, quality)}}`` for one tick; wait until all are committed.
 
         One transaction per (owning organisation, source), all in flight at
@@ -228,9 +245,12 @@ class LedgerClient:
         transaction was invalidated. ``durable=False`` (embedded backend only)
         returns once the block is committed and visible but before its fsync;
         the next durable commit (e.g. :meth:`allocate_roles`) acknowledges it.
+        ``ranges`` (``(from, to, metres)``, the raw ranges each node measured this
+        tick): the ``uwb`` positions go with their owner's ranges to ``trust:RecordTick``
+        (evidence for the consistency check) instead of ``pathtracking:RecordPositions``.
         """
         t0 = time.perf_counter()
-        payloads: list[tuple[str, bytes]] = []
+        calls: list[tuple[Contract, str, list[bytes]]] = []
         for source in sorted(by_source):
             per_org: dict[str, dict[int, Sequence[float]]] = {}
             for node, p in by_source[source].items():
@@ -238,7 +258,12 @@ class LedgerClient:
                     raise LedgerInputError(f"node {node} is not a node of the scenario")
                 per_org.setdefault(self.owner[node], {})[node] = p
             for org in sorted(per_org):
-                payloads.append((org, encode_positions(tick, t_s, source, per_org[org])))
+                body = encode_positions(tick, t_s, source, per_org[org])
+                if ranges is not None and source == "uwb":
+                    mine = [r for r in ranges if self.owner.get(r[0]) == org]
+                    calls.append((self._trust[org], "RecordTick", [body, encode_ranges(tick, t_s, mine)]))
+                else:
+                    calls.append((self._path[org], "RecordPositions", [body]))
         batch = getattr(self.session, "submit_batch", None)
         if batch is not None:
             # Fabric: endorse all of the tick's records concurrently and submit
@@ -246,9 +271,9 @@ class LedgerClient:
             # latency on the real network, docs/fabric.md). Embedded: one batch
             # endorsement -- every endorsing peer executes each record and signs
             # one Merkle root for the batch (docs/ledger.md) -- and one block.
-            subs = batch([(self._path[org], "RecordPositions", [body]) for org, body in payloads])
+            subs = batch(calls)
         else:
-            subs = [self._path[org].submit_async("RecordPositions", body) for org, body in payloads]
+            subs = [c.submit_async(fn, *args) for c, fn, args in calls]
         if durable or not self._visible_ok:
             statuses = [_check(s.get_status()) for s in subs]
         else:

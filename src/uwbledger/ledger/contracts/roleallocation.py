@@ -17,7 +17,9 @@ set) with :func:`uwbledger.roles.allocate`; node ids map to array indices by
 sorted node id. Positions are converted mm -> metres in the relative UWB frame.
 
 Functions: ``SetConfig(json)`` (admin), ``GetConfig()``, ``AllocateRoles(tick)``
-(any member: admin or client), ``GetAssignment([tick])`` (latest without an
+(any member: admin or client; with ``"trust": true`` in the configuration it first runs
+``trust:Assess(tick)`` and never makes a suspect node active, always-active nodes excepted),
+``GetAssignment([tick])`` (latest without an
 argument), ``GetAssignmentHistory()``, ``GetAssignments(t0, t1)`` (tick range,
 inclusive).
 """
@@ -32,7 +34,7 @@ import re
 import sys
 from typing import Any, Mapping, NamedTuple, Sequence
 
-from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, ChaincodeStub, ContractError
+from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, TRUST, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
     ContractBase,
     MAX_INT,
@@ -151,9 +153,11 @@ def _latest_positions_json(raw: bytes) -> LatestPositions:
     return LatestPositions(ids, missing, canonical_json(rows), rows, plain)
 
 
-def inputs_json(cfg_raw: bytes, rows_json: bytes, previous_active: Sequence[int] | None) -> bytes:
+def inputs_json(cfg_raw: bytes, rows_json: bytes, previous_active: Sequence[int] | None,
+                suspects: Sequence[int] | None = None) -> bytes:
     """``canonical_json({"config": json.loads(cfg_raw), "positions": json.loads(rows_json),
-    "previous_active": previous_active})`` from canonical parts.
+    "previous_active": previous_active})`` from canonical parts (with ``"suspects": sorted
+    ids`` as well when trust is on, i.e. ``suspects`` is not None).
 
     SetConfig, the only writer of the configuration, stores canonical_json, and
     canonical JSON decodes and re-encodes to itself, so ``cfg_raw`` is the config's
@@ -165,7 +169,16 @@ def inputs_json(cfg_raw: bytes, rows_json: bytes, previous_active: Sequence[int]
         prev = b"[%s]" % ",".join(map(str, previous_active)).encode("ascii")
     else:
         prev = canonical_json(previous_active)
+    if suspects is not None:  # "suspects" sorts after "previous_active"
+        return b'{"config":%s,"positions":%s,"previous_active":%s,"suspects":%s}' % (
+            cfg_raw, rows_json, prev, canonical_json(sorted(suspects)))
     return b'{"config":%s,"positions":%s,"previous_active":%s}' % (cfg_raw, rows_json, prev)
+
+
+def _suspects(stub: ChaincodeStub, tick: int, eligible: set[int]) -> list[int]:
+    """Suspect node ids after ``trust:Assess(tick)`` (the check of the tick's evidence), within ``eligible``."""
+    doc = json.loads(stub.invoke_chaincode(TRUST, [b"Assess", str(tick).encode("ascii")]))
+    return sorted(n for n in doc["suspects"] if n in eligible)
 
 
 def encode_assignment(a: Mapping[str, Any], *, ids_are_ints: bool = False) -> bytes:
@@ -203,7 +216,7 @@ class RoleAllocationContract(ContractBase):
         check_args(fn, args, 1)
         require_role(stub, fn, (ROLE_ADMIN,))
         body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]),
-                          {"k", "always_active", "cost"}, {"solver", "hysteresis", "source", "n"})
+                          {"k", "always_active", "cost"}, {"solver", "hysteresis", "source", "n", "trust"})
         nodes = self._nodes(stub)
         if not nodes:
             raise ContractError(f"{fn}: no nodes are registered in {PATH_TRACKING} (SetNodes first)")
@@ -243,6 +256,10 @@ class RoleAllocationContract(ContractBase):
             "hysteresis": check_number(fn, "hysteresis", body.get("hysteresis", 0.0), 0.0, 1e6),
             "source": source,
         }
+        if body.get("trust", False) is not False:  # stored only when on: configurations without it keep their bytes
+            if body["trust"] is not True:
+                raise ContractError(f"{fn}: trust must be true or false, got {body['trust']!r}")
+            config["trust"] = True
         value = canonical_json(config)
         stub.put_state(CONFIG_KEY, value)
         return value
@@ -287,7 +304,10 @@ class RoleAllocationContract(ContractBase):
         previous_idx = None
         if prev_active is not None and all(map(index.__contains__, prev_active)):
             previous_idx = tuple(sorted([index[a] for a in prev_active]))
-        inputs_hash = hashlib.sha256(inputs_json(raw_cfg, latest.rows_json, prev_active)).hexdigest()
+        # trust: the consistency check of this tick's evidence runs now (trust:Assess); its suspects
+        # are never made active (always-active nodes excepted: they are the frame)
+        suspects = _suspects(stub, tick, set(index) - set(cfg["always_active"])) if cfg.get("trust") else None
+        inputs_hash = hashlib.sha256(inputs_json(raw_cfg, latest.rows_json, prev_active, suspects)).hexdigest()
 
         import numpy as np  # deferred: only this function needs it
 
@@ -298,12 +318,23 @@ class RoleAllocationContract(ContractBase):
         except (ValueError, TypeError, IndexError) as exc:
             raise ContractError(f"{fn}: recorded positions are not numeric: {exc}") from None
         allocate = _roles_module().allocate
+        keep = list(range(len(ids))) if not suspects else [i for i, nid in enumerate(ids) if nid not in suspects]
+        if len(keep) < cfg["k"]:
+            raise ContractError(f"{fn}: only {len(keep)} nodes are not suspect ({sorted(suspects or ())} are), "
+                                f"fewer than k = {cfg['k']}")
+        always_sub = always_idx
+        if len(keep) < len(ids):  # allocate among the others, indices mapped back below
+            sub = {i: s for s, i in enumerate(keep)}
+            positions_m = positions_m[keep]
+            always_sub = tuple(sub[i] for i in always_idx)
+            previous_idx = tuple(sub[i] for i in previous_idx) if previous_idx and set(previous_idx) <= sub.keys() \
+                else None
         try:
-            alloc = allocate(positions_m, cfg["k"], cost=cfg["cost"], always_active=always_idx,
+            alloc = allocate(positions_m, cfg["k"], cost=cfg["cost"], always_active=always_sub,
                              solver=cfg["solver"], previous=previous_idx, hysteresis=cfg["hysteresis"])
         except (ValueError, KeyError, TypeError) as exc:
             raise ContractError(f"{fn}: role allocation failed: {exc}") from None
-        active_idx = sorted(map(int, alloc.active))
+        active_idx = sorted([keep[int(a)] if 0 <= int(a) < len(keep) else -1 for a in alloc.active])
         cost = float(alloc.cost)
         if len(set(active_idx)) != cfg["k"] or (active_idx and not 0 <= active_idx[0] <= active_idx[-1] < len(ids)) \
                 or not set(always_idx) <= set(active_idx) or not math.isfinite(cost):

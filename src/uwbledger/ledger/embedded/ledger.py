@@ -78,6 +78,7 @@ from uwbledger.ledger.api import (
     CHANNEL,
     PATH_TRACKING,
     ROLE_ALLOCATION,
+    TRUST,
     CommitError,
     CommitStatusError,
     ContractError,
@@ -877,7 +878,7 @@ def _create(root: Path, scenario: Any, policy: str, max_batch: int, channel: str
                 peer = ident
         assert peer is not None
         orgs.append(B.OrgConfig(spec.name, spec.msp_id, ca.cert_pem, peer.label, peer.cert_pem))
-    config = B.ChannelConfig(channel, tuple(orgs), policy, (PATH_TRACKING, ROLE_ALLOCATION), max_batch,
+    config = B.ChannelConfig(channel, tuple(orgs), policy, (PATH_TRACKING, ROLE_ALLOCATION, TRUST), max_batch,
                              getattr(scenario, "name", ""))
     data = B.pack_data([canonical_json(config.to_json())])
     header = B.make_header(0, B.ZERO_HASH, data)

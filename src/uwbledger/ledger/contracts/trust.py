@@ -1,0 +1,416 @@
+"""Chaincode ``trust``: UWB range evidence and a consistency check of what the organisations record.
+
+Each organisation records, in one transaction per tick, its nodes' positions
+(forwarded unchanged to ``pathtracking:RecordPositions``, so the position
+records and their rules are that contract's) and the UWB ranges its own nodes
+measured in that tick (``RecordTick``). The check (``Assess``, run inside
+``roleallocation:AllocateRoles`` when its configuration enables trust, or by
+any member) tests each node's recorded position against the ranges that
+*other* organisations' nodes measured to it, and each recorded range against
+the reverse measurement, over a short window of ticks. A node contradicting at
+least two other organisations in one tick is *flagged* (the evidence is kept);
+after ``flags_to_suspect`` consecutive flagged ticks it is *suspect*, which
+role allocation honours by never making it active. It is cleared by
+``clean_to_clear`` consecutive ticks in which at least two other organisations
+tested it and none contradicted it, or by ``ApproveClear`` from the admins of a
+majority of the node-owning organisations. docs/trust.md gives the threat
+model and the reasons for the thresholds.
+
+State (keys plain ASCII, fixed-width numbers, values canonical JSON):
+
+- ``config`` -> the check's parameters (``SetConfig``; defaults :data:`DEFAULTS`).
+- ``rng/<tick:15>/<msp>`` -> ``{"msp", "ranges": [[from, to, range_mm], ...], "t_ms", "tick"}``:
+  the raw (not bias-corrected) range each listed ``from`` node (owned by ``msp``)
+  measured to ``to`` during the tick, integer millimetres. Written once.
+- ``ev/<tick:15>`` -> ``{"pairs": [[lo, hi, e_lo, e_hi], ...], "tick"}``: per node pair
+  (``lo < hi``) the residual ``range - bias - |p_lo - p_hi|`` (mm) of the range
+  recorded by ``lo``'s owner (``e_lo``) and by ``hi``'s owner (``e_hi``), ``null``
+  if that side recorded none; positions are the tick's ``pathtracking`` records.
+- ``status`` -> ``{"nodes": {"<id>": [consecutive flags, consecutive clean ticks, suspect since tick or -1]}}``
+  (nodes with all-zero state omitted).
+- ``suspects`` -> ``{"suspects": {"<id>": since tick}}``; its key history is the suspect history.
+- ``flag/<node:10>/<tick:15>`` -> the evidence of one flag (which organisations, pairs, ticks, residual sums).
+- ``approve/<node:10>`` -> admin approvals of clearing the node's current suspicion.
+- ``log`` -> the latest suspect/clear event; its key history is the log.
+
+Determinism: every endorser must compute identical bytes. All arithmetic is on
+Python integers (millimetres, tick numbers): distances are ``math.isqrt`` of an
+exact integer sum of squares (the floor of the true distance), window means are
+compared as ``|sum| > tol * count`` without division, and every iteration runs
+over sorted keys. Nothing depends on floating point, hash order, a clock or I/O.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import lru_cache
+from types import MappingProxyType
+from typing import Any, Mapping, Sequence
+
+from uwbledger.ledger.api import PATH_TRACKING, TRUST, ChaincodeStub, ContractError
+from uwbledger.ledger.contracts._common import (
+    ContractBase,
+    MAX_INT,
+    ROLE_ADMIN,
+    ROLE_CLIENT,
+    canonical_json,
+    check_args,
+    check_int,
+    check_keys,
+    parse_int_arg,
+    parse_json,
+    require_role,
+)
+from uwbledger.ledger.contracts.pathtracking import MAX_NODE_ID
+
+CONFIG_KEY = "config"
+STATUS_KEY = "status"
+SUSPECTS_KEY = "suspects"
+LOG_KEY = "log"
+#: Largest accepted range, mm (1 km: UWB reaches ~100 m; more is a unit error).
+MAX_RANGE_MM = 10**6
+MAX_RANGES_PER_TX = 2048
+MAX_FLAG_RANGE = 10000
+
+#: Parameters of the check (integers; mm and ticks). Reasons in docs/trust.md:
+#: ``bias_mm`` the radio's constant SS-TWR bias (RadioParams().tof_bias_m = 0.377 m);
+#: ``pos_tol_mm`` / ``rev_tol_mm`` the largest window-mean residual of an honest pair
+#: (per-pair bias sigma ~0.08 m plus noise: 0.30 m is > 3.5 sigma); ``window`` ticks
+#: of evidence (1 s at 5 Hz), of which ``min_ticks`` must hold the pair; a node is
+#: suspect after ``flags_to_suspect`` consecutive flagged ticks and is cleared after
+#: ``clean_to_clear`` consecutive consistent ones (60 s at 5 Hz).
+DEFAULTS: Mapping[str, int] = {"bias_mm": 377, "pos_tol_mm": 300, "rev_tol_mm": 150, "window": 5,
+                               "min_ticks": 3, "flags_to_suspect": 3, "clean_to_clear": 300}
+_LIMITS: Mapping[str, tuple[int, int]] = {"bias_mm": (-10**5, 10**5), "pos_tol_mm": (1, 10**6),
+                                          "rev_tol_mm": (1, 10**6), "window": (1, 100), "min_ticks": (1, 100),
+                                          "flags_to_suspect": (1, 10**6), "clean_to_clear": (1, 10**9)}
+
+
+def rng_key(tick: int, msp: str) -> str:
+    return f"rng/{tick:015d}/{msp}"
+
+
+def ev_key(tick: int) -> str:
+    return f"ev/{tick:015d}"
+
+
+def flag_key(node: int, tick: int) -> str:
+    return f"flag/{node:010d}/{tick:015d}"
+
+
+def approve_key(node: int) -> str:
+    return f"approve/{node:010d}"
+
+
+@lru_cache(maxsize=16)
+def _owners(raw: bytes) -> Mapping[int, str]:
+    # a pure function of the GetNodes bytes (memoised like pathtracking's registry), read-only
+    return MappingProxyType({int(k): v for k, v in sorted(json.loads(raw)["nodes"].items(),
+                                                          key=lambda kv: int(kv[0]))})
+
+
+def _registry(stub: ChaincodeStub) -> Mapping[int, str]:
+    return _owners(bytes(stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])))
+
+
+def _config(stub: ChaincodeStub) -> dict[str, int]:
+    raw = stub.get_state(CONFIG_KEY)
+    return dict(DEFAULTS) if raw is None else json.loads(raw)
+
+
+def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str]) -> tuple[int, int, list[list[int]]]:
+    """``(tick, t_ms, sorted [[from, to, mm], ...])`` of a RecordTick ranges argument, checked."""
+    body = check_keys(fn, "ranges argument", parse_json(fn, "ranges argument", raw), {"tick", "t_ms", "ranges"})
+    tick = check_int(fn, "ranges.tick", body["tick"], 0, MAX_INT)
+    t_ms = check_int(fn, "ranges.t_ms", body["t_ms"], 0, MAX_INT)
+    rows = body["ranges"]
+    if not isinstance(rows, list):
+        raise ContractError(f"{fn}: 'ranges' must be a list of [from, to, range_mm]")
+    if len(rows) > MAX_RANGES_PER_TX:
+        raise ContractError(f"{fn}: {len(rows)} ranges exceed the limit of {MAX_RANGES_PER_TX}")
+    out, seen = [], set()
+    for n, r in enumerate(rows):
+        if not isinstance(r, list) or len(r) != 3:
+            raise ContractError(f"{fn}: ranges[{n}] must be [from, to, range_mm], got {r!r}")
+        a = check_int(fn, f"ranges[{n}] from", r[0], 1, MAX_NODE_ID)
+        b = check_int(fn, f"ranges[{n}] to", r[1], 1, MAX_NODE_ID)
+        mm = check_int(fn, f"ranges[{n}] range_mm", r[2], 0, MAX_RANGE_MM)
+        if a not in owned:
+            raise ContractError(f"{fn}: ranges[{n}]: node {a} is not one of the nodes whose positions this "
+                                f"transaction records ({sorted(owned)})")
+        if b not in owners:
+            raise ContractError(f"{fn}: ranges[{n}]: unknown node {b}")
+        if a == b:
+            raise ContractError(f"{fn}: ranges[{n}]: a range from node {a} to itself")
+        if (a, b) in seen:
+            raise ContractError(f"{fn}: ranges[{n}]: range {a} -> {b} appears twice")
+        seen.add((a, b))
+        out.append([a, b, mm])
+    out.sort()
+    return tick, t_ms, out
+
+
+def _positions_at(stub: ChaincodeStub, tick: int) -> dict[int, tuple[int, int, int]]:
+    """``{node: (x_mm, y_mm, z_mm)}`` of the nodes whose latest uwb record is of ``tick``."""
+    doc = json.loads(stub.invoke_chaincode(PATH_TRACKING, [b"GetLatestAll", b"uwb"]))
+    out = {}
+    for e in doc["positions"]:
+        r = e["record"]
+        if r is not None and r["tick"] == tick:
+            out[int(e["node"])] = (r["x_mm"], r["y_mm"], r["z_mm"])
+    return out
+
+
+def tick_residuals(ranges: Sequence[Sequence[int]], positions: Mapping[int, tuple[int, int, int]],
+                   bias_mm: int) -> list[list[Any]]:
+    """``[[lo, hi, e_lo, e_hi], ...]`` sorted: residual (mm) of each directed range against the positions.
+
+    ``ranges``: ``[from, to, range_mm]`` (all organisations of the tick); pairs
+    without both positions are left out. Integer-exact: ``isqrt`` of the integer
+    squared distance.
+    """
+    pairs: dict[tuple[int, int], list[Any]] = {}
+    for a, b, mm in ranges:
+        pa, pb = positions.get(a), positions.get(b)
+        if pa is None or pb is None:
+            continue
+        d = math.isqrt((pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2)
+        lo, hi = (a, b) if a < b else (b, a)
+        row = pairs.setdefault((lo, hi), [lo, hi, None, None])
+        row[2 if a == lo else 3] = mm - bias_mm - d
+    return [pairs[k] for k in sorted(pairs)]
+
+
+def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], cfg: Mapping[str, int]
+          ) -> dict[int, dict[str, Any]]:
+    """Per node of the window's last tick: which other organisations tested it and which contradict it.
+
+    ``window``: the ``ev`` pair rows of consecutive ticks, oldest first. For a node
+    ``i`` and a peer ``j`` of another organisation ``o``, over the ticks holding the pair:
+    ``o``'s range to ``i`` against the recorded positions (sum of ``e_j``) and ``i``'s
+    range against ``o``'s reverse measurement (sum of ``e_i - e_j``). ``o`` contradicts
+    ``i`` if either window mean exceeds its tolerance on at least ``min_ticks`` ticks
+    of evidence; ``o`` tested ``i`` if the pair has that much evidence at all.
+    Returns ``{node: {"tested": [msp], "contra": [msp], "pairs": [evidence]}}``.
+    """
+    acc: dict[tuple[int, int], list[Any]] = {}  # (i, j) -> [pos_sum, pos_n, rev_sum, rev_n, ticks]
+    for t, rows in enumerate(window):
+        for lo, hi, e_lo, e_hi in rows:
+            for i, j, e_i, e_j in ((lo, hi, e_lo, e_hi), (hi, lo, e_hi, e_lo)):
+                a = acc.setdefault((i, j), [0, 0, 0, 0, []])
+                if e_j is not None:
+                    a[0] += e_j
+                    a[1] += 1
+                if e_i is not None and e_j is not None:
+                    a[2] += e_i - e_j
+                    a[3] += 1
+                a[4].append(t)
+    current = {i for lo, hi, _, _ in (window[-1] if window else ()) for i in (lo, hi)}
+    need, ptol, rtol = cfg["min_ticks"], cfg["pos_tol_mm"], cfg["rev_tol_mm"]
+    out: dict[int, dict[str, Any]] = {}
+    for (i, j) in sorted(acc):
+        oi, oj = owners.get(i), owners.get(j)
+        if i not in current or oi is None or oj is None or oi == oj:
+            continue
+        ps, pn, rs, rn, ticks = acc[(i, j)]
+        if max(pn, rn) < need:
+            continue
+        bad = (pn >= need and abs(ps) > ptol * pn) or (rn >= need and abs(rs) > rtol * rn)
+        node = out.setdefault(i, {"tested": set(), "contra": set(), "pairs": []})
+        node["tested"].add(oj)
+        if bad:
+            node["contra"].add(oj)
+            node["pairs"].append({"peer": j, "org": oj, "ticks": len(ticks), "pos_sum_mm": ps, "pos_n": pn,
+                                  "rev_sum_mm": rs, "rev_n": rn})
+    for v in out.values():
+        v["tested"], v["contra"] = sorted(v["tested"]), sorted(v["contra"])
+    return out
+
+
+class TrustContract(ContractBase):
+    """Range evidence per organisation and tick, the consistency check, and the suspects."""
+
+    name = TRUST
+
+    # -- configuration ----------------------------------------------------
+    def _fn_SetConfig(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 1)
+        require_role(stub, fn, (ROLE_ADMIN,))
+        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]), set(), set(DEFAULTS))
+        cfg = _config(stub)
+        for key in sorted(body):
+            lo, hi = _LIMITS[key]
+            cfg[key] = check_int(fn, key, body[key], lo, hi)
+        if cfg["min_ticks"] > cfg["window"]:
+            raise ContractError(f"{fn}: min_ticks = {cfg['min_ticks']} exceeds window = {cfg['window']}")
+        value = canonical_json(cfg)
+        stub.put_state(CONFIG_KEY, value)
+        return value
+
+    def _fn_GetConfig(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 0)
+        return canonical_json(_config(stub))
+
+    # -- evidence -----------------------------------------------------------
+    def _fn_RecordTick(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """``RecordTick(positions, ranges)``: ``positions`` is a RecordPositions argument
+        (source ``uwb``), ``ranges`` ``{"tick", "t_ms", "ranges": [[from, to, range_mm], ...]}``
+        of the same tick, every ``from`` among the positions' nodes (so owned by the caller)."""
+        check_args(fn, args, 2)
+        msp = require_role(stub, fn, (ROLE_CLIENT,))
+        rec = json.loads(stub.invoke_chaincode(PATH_TRACKING, [b"RecordPositions", bytes(args[0])]))
+        if rec["source"] != "uwb":
+            raise ContractError(f"{fn}: positions must be of source 'uwb', got {rec['source']!r}")
+        tick, t_ms, ranges = _parse_ranges(fn, bytes(args[1]), set(rec["nodes"]), _registry(stub))
+        if (tick, t_ms) != (rec["tick"], rec["t_ms"]):
+            raise ContractError(f"{fn}: ranges are of tick {tick} (t_ms {t_ms}) but the positions of tick "
+                                f"{rec['tick']} (t_ms {rec['t_ms']})")
+        if stub.get_state(ev_key(tick)) is not None:  # else an early Assess could leave these ranges unchecked
+            raise ContractError(f"{fn}: tick {tick} has already been assessed; its evidence is closed")
+        if ranges:
+            key = rng_key(tick, msp)
+            if stub.get_state(key) is not None:
+                raise ContractError(f"{fn}: {msp} has already recorded ranges for tick {tick}")
+            stub.put_state(key, canonical_json({"msp": msp, "ranges": ranges, "t_ms": t_ms, "tick": tick}))
+        return canonical_json({"nodes": rec["nodes"], "ranges": len(ranges), "t_ms": t_ms, "tick": tick})
+
+    def _fn_GetRanges(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 1)
+        tick = parse_int_arg(fn, "tick", args[0], 0, MAX_INT)
+        prefix = f"rng/{tick:015d}/"
+        recs = [json.loads(v) for _, v in stub.get_state_by_range(prefix, prefix[:-1] + "0")]
+        return canonical_json({"records": recs, "tick": tick})
+
+    # -- the check ------------------------------------------------------------
+    def _fn_Assess(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """``Assess(tick)``: run the check on the tick's evidence (once; later calls only read)
+        and return ``{"suspects": [ids]}``."""
+        check_args(fn, args, 1)
+        require_role(stub, fn, (ROLE_ADMIN, ROLE_CLIENT))
+        tick = parse_int_arg(fn, "tick", args[0], 0, MAX_INT)
+        # (a transaction does not read its own writes: the suspects are what _assess computed)
+        suspects = self._assess(stub, tick) if stub.get_state(ev_key(tick)) is None else self._suspects(stub)
+        return canonical_json({"suspects": sorted(int(k) for k in suspects)})
+
+    def _assess(self, stub: ChaincodeStub, tick: int) -> dict[str, int]:
+        """Check the tick's evidence, write what changed; the suspects after it."""
+        prefix = f"rng/{tick:015d}/"
+        ranges = [r for _, v in stub.get_state_by_range(prefix, prefix[:-1] + "0") for r in json.loads(v)["ranges"]]
+        if not ranges:
+            return self._suspects(stub)  # no evidence this tick: nothing to test, nothing written
+        cfg = _config(stub)
+        owners = _registry(stub)
+        rows = tick_residuals(ranges, _positions_at(stub, tick), cfg["bias_mm"])
+        stub.put_state(ev_key(tick), canonical_json({"pairs": rows, "tick": tick}))
+        t0 = max(0, tick - cfg["window"] + 1)
+        window = [json.loads(v)["pairs"] for _, v in stub.get_state_by_range(ev_key(t0), ev_key(tick))] + [rows]
+        return self._update(stub, tick, judge(window, owners, cfg), cfg)
+
+    def _update(self, stub: ChaincodeStub, tick: int, verdicts: Mapping[int, Mapping[str, Any]],
+                cfg: Mapping[str, int]) -> dict[str, int]:
+        """Advance each tested node's counters; write flags, suspects, log and status if they change."""
+        raw = stub.get_state(STATUS_KEY)
+        status = {} if raw is None else {int(k): list(v) for k, v in json.loads(raw)["nodes"].items()}
+        suspects = self._suspects(stub)
+        new_suspects = dict(suspects)
+        events = []
+        for node in sorted(verdicts):
+            v = verdicts[node]
+            flags, clean, since = status.get(node, [0, 0, -1])
+            if len(v["contra"]) >= 2:
+                flags, clean = flags + 1, 0
+                stub.put_state(flag_key(node, tick), canonical_json(
+                    {"contra": v["contra"], "node": node, "pairs": v["pairs"], "tested": v["tested"],
+                     "tick": tick, "window": cfg["window"]}))
+                if since < 0 and flags >= cfg["flags_to_suspect"]:
+                    since = tick
+                    new_suspects[str(node)] = tick
+                    events.append({"event": "suspect", "node": node, "tick": tick, "by": v["contra"]})
+            elif len(v["tested"]) >= 2 and not v["contra"]:
+                flags = 0
+                if since >= 0:
+                    clean += 1
+                    if clean >= cfg["clean_to_clear"]:
+                        events.append({"event": "cleared", "node": node, "tick": tick, "by": "data",
+                                       "suspect_since": since})
+                        since, clean = -1, 0
+                        new_suspects.pop(str(node), None)
+            if [flags, clean, since] == [0, 0, -1]:
+                status.pop(node, None)
+            else:
+                status[node] = [flags, clean, since]
+        new_raw = canonical_json({"nodes": {str(k): status[k] for k in sorted(status)}})
+        if (raw is not None or status) and (raw is None or bytes(raw) != new_raw):  # only changes are written
+            stub.put_state(STATUS_KEY, new_raw)
+        if new_suspects != suspects:
+            stub.put_state(SUSPECTS_KEY, canonical_json({"suspects": new_suspects}))
+        if events:  # one log write per transaction: the key's history is one entry per change
+            stub.put_state(LOG_KEY, canonical_json({"events": events, "tick": tick}))
+        return new_suspects
+
+    def _suspects(self, stub: ChaincodeStub) -> dict[str, int]:
+        raw = stub.get_state(SUSPECTS_KEY)
+        return {} if raw is None else dict(json.loads(raw)["suspects"])
+
+    # -- reads ------------------------------------------------------------------
+    def _fn_GetSuspects(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """``{"suspects": {id: since tick}, "status": {id: [flags, clean, since]}}``."""
+        check_args(fn, args, 0)
+        raw = stub.get_state(STATUS_KEY)
+        status = {} if raw is None else json.loads(raw)["nodes"]
+        return canonical_json({"status": status, "suspects": self._suspects(stub)})
+
+    def _fn_GetSuspectHistory(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        check_args(fn, args, 0)
+        out = [{"tx_id": h.tx_id, "value": json.loads(h.value)} for h in stub.get_history_for_key(SUSPECTS_KEY)
+               if not h.is_delete]
+        log = [{"tx_id": h.tx_id, "value": json.loads(h.value)} for h in stub.get_history_for_key(LOG_KEY)
+               if not h.is_delete]
+        return canonical_json({"log": log, "suspects": out})
+
+    def _fn_GetFlags(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """``GetFlags(node, t0, t1)``: the flag evidence of ``node`` in ticks ``t0..t1``."""
+        check_args(fn, args, 3)
+        node = parse_int_arg(fn, "node", args[0], 1, MAX_NODE_ID)
+        t0 = parse_int_arg(fn, "t0", args[1], 0, MAX_INT)
+        t1 = parse_int_arg(fn, "t1", args[2], 0, MAX_INT)
+        if t1 < t0 or t1 - t0 >= MAX_FLAG_RANGE:
+            raise ContractError(f"{fn}: tick range {t0}..{t1} must be ascending and under {MAX_FLAG_RANGE} ticks")
+        flags = [json.loads(v) for _, v in stub.get_state_by_range(flag_key(node, t0), flag_key(node, t1 + 1))]
+        return canonical_json({"flags": flags, "node": node})
+
+    # -- clearing by the organisations --------------------------------------------
+    def _fn_ApproveClear(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """``ApproveClear(node)`` by an admin; clears the suspicion once a majority of the
+        node-owning organisations approved it (for the current suspicion only)."""
+        check_args(fn, args, 1)
+        msp = require_role(stub, fn, (ROLE_ADMIN,))
+        node = parse_int_arg(fn, "node", args[0], 1, MAX_NODE_ID)
+        owners = _registry(stub)
+        orgs = sorted(set(owners.values()))
+        if msp not in orgs:
+            raise ContractError(f"{fn}: {msp} owns no node and cannot vote")
+        suspects = self._suspects(stub)
+        since = suspects.get(str(node))
+        if since is None:
+            raise ContractError(f"{fn}: node {node} is not suspect")
+        raw = stub.get_state(approve_key(node))
+        prev = None if raw is None else json.loads(raw)
+        votes = set(prev["msps"]) if prev is not None and prev["since"] == since else set()
+        votes.add(msp)
+        need = len(orgs) // 2 + 1
+        if len(votes) >= need:
+            del suspects[str(node)]
+            stub.put_state(SUSPECTS_KEY, canonical_json({"suspects": suspects}))
+            stub.put_state(approve_key(node), canonical_json({"msps": [], "since": -1}))
+            raw_st = stub.get_state(STATUS_KEY)
+            status = {} if raw_st is None else json.loads(raw_st)["nodes"]
+            status.pop(str(node), None)
+            stub.put_state(STATUS_KEY, canonical_json({"nodes": status}))
+            stub.put_state(LOG_KEY, canonical_json({"events": [{"by": sorted(votes), "event": "cleared",
+                                                                 "node": node, "suspect_since": since}],
+                                                     "tick": None}))
+            return canonical_json({"cleared": True, "node": node, "votes": sorted(votes), "need": need})
+        stub.put_state(approve_key(node), canonical_json({"msps": sorted(votes), "since": since}))
+        return canonical_json({"cleared": False, "node": node, "votes": sorted(votes), "need": need})

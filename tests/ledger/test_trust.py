@@ -1,0 +1,287 @@
+"""The trust contract on an in-memory stub: evidence, the consistency check, suspects, clearing, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from uwbledger.ledger.api import ContractError
+from uwbledger.ledger.client import encode_positions, encode_ranges
+from uwbledger.ledger.contracts.trust import DEFAULTS, judge, tick_residuals
+
+from tests.ledger._harness import Harness, make_identities
+
+ORGS = ("Org1", "Org2", "Org3", "Org4", "Org5")
+OWNERS = {1: "Org1MSP", 2: "Org2MSP", 3: "Org3MSP", 4: "Org4MSP", 5: "Org5MSP", 6: "Org5MSP"}
+TRUTH = {1: (0.0, 0.0), 2: (3.4, 0.0), 3: (1.7, 2.5), 4: (0.0, 3.0), 5: (3.4, 3.0), 6: (1.7, 4.5)}
+BIAS_M = DEFAULTS["bias_mm"] / 1000.0
+ACTIVE = (1, 2, 3, 4, 5)
+
+
+@pytest.fixture(scope="module")
+def ids():
+    return make_identities(ORGS)
+
+
+def setup(ids, trust=True) -> Harness:
+    h = Harness(ids)
+    h.call("Org1/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {str(k): v for k, v in OWNERS.items()}}))
+    h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps(
+        {"k": 4, "always_active": [1, 2], "cost": "tiers-triangles", "solver": "exhaustive", "trust": trust}))
+    return h
+
+
+def org_of(node: int) -> str:
+    return OWNERS[node][:-3]
+
+
+def tick_calls(tick, lies=None, inflate=None, noise=None, order=None):
+    """Every organisation's RecordTick for one tick: true ranges among ACTIVE (+ bias), positions
+    as recorded (``lies``: node -> (dx, dy) m added to its recorded position; ``inflate``: node ->
+    m added to the ranges it records; ``noise``: (from, to) -> m)."""
+    lies, inflate, noise = lies or {}, inflate or {}, noise or {}
+    t = tick * 0.2
+    calls = []
+    for org in order or ORGS:
+        mine = [n for n in OWNERS if org_of(n) == org]
+        pos = {}
+        for n in mine:
+            x, y = TRUTH[n]
+            dx, dy = lies.get(n, (0.0, 0.0))
+            pos[n] = (x + dx, y + dy, 0.0, 0.9)
+        ranges = [(a, b, math.dist(TRUTH[a], TRUTH[b]) + BIAS_M + inflate.get(a, 0.0) + noise.get((a, b), 0.0))
+                  for a in mine if a in ACTIVE for b in ACTIVE if b != a]
+        calls.append((f"{org}/client", encode_positions(tick, t, "uwb", pos), encode_ranges(tick, t, ranges)))
+    return calls
+
+
+def run_tick(h, tick, **kw):
+    for label, pos, rng in tick_calls(tick, **kw):
+        h.call(label, "trust", "RecordTick", pos, rng)
+    return json.loads(h.call("Org1/client", "roleallocation", "AllocateRoles", str(tick)))
+
+
+def suspects(h):
+    return json.loads(h.call("Org2/client", "trust", "GetSuspects"))
+
+
+def test_honest_ticks_flag_nobody_and_write_no_status(ids):
+    h = setup(ids)
+    for tick in range(10):
+        a = run_tick(h, tick, noise={(1, 3): 0.1 * (-1) ** tick, (4, 5): 0.05})
+    s = suspects(h)
+    assert s == {"status": {}, "suspects": {}}
+    assert a["tick"] == 9 and len(a["active"]) == 4
+    ranges = json.loads(h.call("Org3/client", "trust", "GetRanges", "3"))
+    assert [r["msp"] for r in ranges["records"]] == ["Org1MSP", "Org2MSP", "Org3MSP", "Org4MSP", "Org5MSP"]
+    assert ranges["records"][2]["ranges"][0][:2] == [3, 1]
+    assert "status" not in {k for (ns, k) in h.state.values if ns == "trust"}
+
+
+def test_offset_liar_becomes_suspect_and_is_never_active(ids):
+    h = setup(ids)
+    for tick in range(4):
+        run_tick(h, tick)
+    need = DEFAULTS["flags_to_suspect"]
+    seen = []
+    for tick in range(4, 20):
+        a = run_tick(h, tick, lies={3: (0.0, 1.0)})
+        seen.append((tick, a["active"]))
+        if "3" in suspects(h)["suspects"]:
+            break
+    s = suspects(h)
+    assert list(s["suspects"]) == ["3"]
+    since = s["suspects"]["3"]
+    # window mean over 5 ticks passes the 0.3 m tolerance on the 2nd lying tick (|e| ~0.87 m)
+    assert since <= 4 + DEFAULTS["min_ticks"] - 1 + need
+    assert 3 not in a["active"]  # the allocation of the tick it became suspect already excludes it
+    for tick in range(since + 1, since + 6):
+        a = run_tick(h, tick, lies={3: (0.0, 1.0)})
+        assert 3 not in a["active"] and 3 in a["passive"]
+    flags = json.loads(h.call("Org4/client", "trust", "GetFlags", "3", "0", "100"))["flags"]
+    # nodes 4 and 5 see (almost) the true distance to the lie: only the frame nodes' organisations contradict
+    assert flags and flags[0]["contra"] == ["Org1MSP", "Org2MSP"]
+    assert flags[0]["tested"] == ["Org1MSP", "Org2MSP", "Org4MSP", "Org5MSP"]
+    assert flags[0]["pairs"][0]["pos_sum_mm"] < 0
+    for honest in (1, 2, 4, 5):  # every honest node contradicts only the liar's organisation
+        assert json.loads(h.call("Org4/client", "trust", "GetFlags", str(honest), "0", "100"))["flags"] == []
+    hist = json.loads(h.call("Org4/client", "trust", "GetSuspectHistory"))
+    assert hist["log"][0]["value"]["events"][0]["event"] == "suspect"
+
+
+def test_inflated_recorded_ranges_contradict_the_reverse_measurement(ids):
+    h = setup(ids)
+    for tick in range(12):
+        run_tick(h, tick, inflate={4: 0.5})
+    assert list(suspects(h)["suspects"]) == ["4"]
+    flag = json.loads(h.call("Org1/client", "trust", "GetFlags", "4", "0", "100"))["flags"][0]
+    assert all(p["rev_sum_mm"] > DEFAULTS["rev_tol_mm"] * p["rev_n"] for p in flag["pairs"])
+
+
+def test_trust_off_records_evidence_but_allocates_as_before(ids):
+    h = setup(ids, trust=False)
+    for tick in range(12):
+        run_tick(h, tick, lies={3: (0.0, 1.0)})
+    assert suspects(h)["suspects"] == {}  # nothing assessed: AllocateRoles does not call the check
+    assert json.loads(h.call("Org1/client", "trust", "Assess", "11"))["suspects"] == []
+
+
+def test_cleared_by_majority_of_admins_only(ids):
+    h = setup(ids)
+    for tick in range(12):
+        run_tick(h, tick, lies={3: (0.0, 1.0)})
+    assert "3" in suspects(h)["suspects"]
+    with pytest.raises(ContractError, match="access denied"):
+        h.call("Org1/client", "trust", "ApproveClear", "3")
+    with pytest.raises(ContractError, match="node 4 is not suspect"):
+        h.call("Org1/admin", "trust", "ApproveClear", "4")
+    votes = [json.loads(h.call(f"{o}/admin", "trust", "ApproveClear", "3")) for o in ("Org1", "Org2")]
+    assert [v["cleared"] for v in votes] == [False, False] and votes[-1]["need"] == 3
+    assert "3" in suspects(h)["suspects"]
+    assert json.loads(h.call("Org2/admin", "trust", "ApproveClear", "3"))["votes"] == ["Org1MSP", "Org2MSP"]
+    assert json.loads(h.call("Org4/admin", "trust", "ApproveClear", "3"))["cleared"] is True
+    assert suspects(h)["suspects"] == {}
+    log = json.loads(h.call("Org4/client", "trust", "GetSuspectHistory"))["log"]
+    assert log[-1]["value"]["events"][0] == {"by": ["Org1MSP", "Org2MSP", "Org4MSP"], "event": "cleared",
+                                            "node": 3, "suspect_since": log[0]["value"]["tick"]}
+
+
+def test_cleared_by_consistent_data_after_clean_to_clear_ticks(ids):
+    h = setup(ids)
+    h.call("Org1/admin", "trust", "SetConfig", json.dumps({"clean_to_clear": 8}))
+    for tick in range(10):
+        run_tick(h, tick, inflate={1: 0.6})  # node 1 is always active, so it keeps being tested
+    assert list(suspects(h)["suspects"]) == ["1"]
+    tick = 10
+    while "1" in suspects(h)["suspects"]:
+        run_tick(h, tick)
+        tick += 1
+        assert tick < 30
+    # window (5) must drain before the ticks count as clean, then 8 clean ticks
+    assert 10 + 8 <= tick <= 10 + DEFAULTS["window"] + 8
+    assert json.loads(h.call("Org4/client", "trust", "GetSuspectHistory"))["log"][-1]["value"]["events"][0][
+        "by"] == "data"
+
+
+@pytest.mark.parametrize("ranges, msg", [
+    ('{"tick":0,"t_ms":0,"ranges":[[2,1,3777]]}', "node 2 is not one of the nodes"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,9,3777]]}', "unknown node 9"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,1,3777]]}', "to itself"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,2,3777],[1,2,3700]]}', "appears twice"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,2,-1]]}', r"range_mm = -1 is outside"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,2,3777.5]]}', "range_mm must be an integer"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,2]]}', r"ranges\[0\] must be \[from, to, range_mm\]"),
+    ('{"tick":1,"t_ms":200,"ranges":[]}', "ranges are of tick 1"),
+    ('{"tick":0,"t_ms":0}', "missing field"),
+    ('{"tick":0,"t_ms":0,"ranges":[[1,2,NaN]]}', "not valid JSON"),
+    ('[1,2', "not valid JSON"),
+])
+def test_malformed_evidence_rejected_and_nothing_written(ids, ranges, msg):
+    h = setup(ids)
+    before = h.snapshot()
+    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
+    with pytest.raises(ContractError, match=msg):
+        h.call("Org1/client", "trust", "RecordTick", pos, ranges)
+    assert h.snapshot() == before  # not even the positions the call forwarded
+
+
+def test_recording_rules(ids):
+    h = setup(ids)
+    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
+    with pytest.raises(ContractError, match="owned by Org1MSP, caller is Org2MSP"):
+        h.call("Org2/client", "trust", "RecordTick", pos, encode_ranges(0, 0.0, []))
+    with pytest.raises(ContractError, match="source 'uwb'"):
+        h.call("Org1/client", "trust", "RecordTick", encode_positions(0, 0.0, "reference", {1: (0, 0, 0, 1)}),
+               encode_ranges(0, 0.0, []))
+    with pytest.raises(ContractError, match="access denied"):
+        h.call("Org1/admin", "trust", "RecordTick", pos, encode_ranges(0, 0.0, [(1, 2, 3.7)]))
+    h.call("Org1/client", "trust", "RecordTick", pos, encode_ranges(0, 0.0, [(1, 2, 3.7)]))
+    with pytest.raises(ContractError, match="not later than its latest record"):  # written once
+        h.call("Org1/client", "trust", "RecordTick", pos, encode_ranges(0, 0.0, [(1, 2, 3.8)]))
+    for label, p, r in tick_calls(1)[1:]:
+        h.call(label, "trust", "RecordTick", p, r)
+    h.call("Org2/client", "trust", "Assess", "1")  # before Org1 recorded: Org1's evidence is then refused
+    with pytest.raises(ContractError, match="tick 1 has already been assessed"):
+        h.call(*tick_calls(1)[0][:1], "trust", "RecordTick", *tick_calls(1)[0][1:])
+    with pytest.raises(ContractError, match="min_ticks = 9 exceeds window"):
+        h.call("Org1/admin", "trust", "SetConfig", '{"min_ticks":9}')
+    with pytest.raises(ContractError, match="unknown field"):
+        h.call("Org1/admin", "trust", "SetConfig", '{"tolerance":9}')
+    with pytest.raises(ContractError, match="trust must be true or false"):
+        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps(
+            {"k": 4, "always_active": [1, 2], "cost": "tiers-triangles", "trust": 1}))
+
+
+@st.composite
+def mutated_ranges(draw):
+    rows = draw(st.lists(st.tuples(st.integers(-3, 8), st.integers(-3, 8), st.integers(-5, 10**6 + 5)
+                                   | st.floats(allow_nan=True) | st.none() | st.text(max_size=3)), max_size=6))
+    body = {"tick": draw(st.sampled_from([0, 0, 1, -1, "0", 0.0])), "t_ms": draw(st.sampled_from([0, 0, 5, None])),
+            "ranges": [list(r) for r in rows]}
+    if draw(st.booleans()):
+        body[draw(st.sampled_from(["extra", "tick", "ranges"]))] = draw(st.sampled_from([1, [], {}]))
+    raw = json.dumps(body, allow_nan=True).encode()
+    if draw(st.booleans()):
+        raw = raw[:draw(st.integers(0, len(raw)))]
+    return raw
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(raw=mutated_ranges())
+def test_property_record_tick_accepts_or_rejects_cleanly(ids, raw):
+    h = setup(ids)
+    before = h.snapshot()
+    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
+    try:
+        h.call("Org1/client", "trust", "RecordTick", pos, raw)
+    except ContractError as exc:
+        assert str(exc) and "Traceback" not in str(exc)
+        assert h.snapshot() == before
+    else:  # accepted: exactly what it says was written
+        body = json.loads(raw)
+        stored = h.state.values.get(("trust", "rng/000000000000000/Org1MSP"))
+        assert (stored is None) == (not body["ranges"])
+        if stored is not None:
+            assert json.loads(stored[0])["ranges"] == sorted(body["ranges"])
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(noise=st.lists(st.integers(-900, 900), min_size=20, max_size=20),
+       lie=st.sampled_from([None, 3, 4, 5]), perm=st.permutations(ORGS))
+def test_property_check_is_the_same_on_every_endorser(ids, noise, lie, perm):
+    """Two endorsers: same evidence committed in different orders, each assesses independently;
+    their write sets are identical bytes (and so is a second run on the same state)."""
+    pairs = [(a, b) for a in ACTIVE for b in ACTIVE if a != b]
+    noise_m = {p: noise[i] / 1000.0 for i, p in enumerate(pairs)}
+    lies = {lie: (0.7, -0.4)} if lie else None
+    peers = [setup(ids), setup(ids)]
+    for tick in range(6):
+        for h, order in zip(peers, (ORGS, perm)):
+            for label, pos, rng in tick_calls(tick, lies=lies, noise=noise_m, order=order):
+                h.call(label, "trust", "RecordTick", pos, rng)
+        outs = []
+        for h in peers:
+            h.n = 10_000 * (tick + 1)  # same tx id and timestamp on both
+            dry = h.call("Org1/client", "trust", "Assess", str(tick), commit=False)
+            res = h.call("Org1/client", "trust", "Assess", str(tick))
+            assert dry == res
+            outs.append((res, {k: v[0] for k, v in h.state.values.items() if k[0] == "trust" and
+                               not k[1].startswith("rng/")}))
+        assert outs[0] == outs[1]
+
+
+def test_residuals_and_judge_are_integer_exact():
+    rows = tick_residuals([[1, 2, 3777], [2, 1, 3777], [1, 3, 500]], {1: (0, 0, 0), 2: (3400, 0, 0)}, 377)
+    assert rows == [[1, 2, 0, 0]]
+    rows = tick_residuals([[1, 2, 3778]], {1: (0, 0, 0), 2: (1, 1, 0)}, 0)  # isqrt(2) = 1
+    assert rows == [[1, 2, 3777, None]]
+    owners = {1: "A", 2: "B", 3: "C"}
+    cfg = dict(DEFAULTS)
+    window = [[[1, 2, 0, 400], [1, 3, 0, -400], [2, 3, 0, 0]]] * 3
+    v = judge(window, owners, cfg)
+    assert v[1]["contra"] == ["B", "C"] and v[2]["contra"] == ["A"] and v[3]["contra"] == ["A"]
+    assert judge(window[:2], owners, cfg) == {}  # fewer than min_ticks ticks of evidence: untested
