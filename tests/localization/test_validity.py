@@ -43,9 +43,11 @@ def test_far_outside_triangle_run_off_and_track_jump_are_flagged() -> None:
     assert "outside the active hull" in v.reason[2] and "ill-conditioned" in v.reason[2]
     assert "inconsistent with its track" in v.reason[2]
     assert np.isnan(v.track_dev_m[3])
-    # 1.5 m outside, no track: flagged for the hull only
-    w = check_passive_fixes(np.array([[4.5 + 0.6, 1.0, 0]]), tri, pairs)
-    assert not w.ok[0] and w.reason[0].startswith("1.")
+    # 1.5 m outside the middle of an edge, no track: flagged for the hull
+    nrm = np.array([2.5, 1.5]) / np.hypot(2.5, 1.5)
+    p = np.array([2.25, 1.25]) + 1.5 * nrm
+    w = check_passive_fixes(np.array([[p[0], p[1], 0]]), tri, pairs)
+    assert not w.ok[0] and w.reason[0].startswith("1.50 m outside the active hull")
 
 
 def test_singular_geometry_is_ill_conditioned() -> None:
