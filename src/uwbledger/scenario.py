@@ -25,12 +25,15 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
+from importlib import resources
 from typing import Any
 
+from uwbledger import schema as S
+from uwbledger.errors import describe_os_error, is_safe_name
 
-class ScenarioError(ValueError):
+
+class ScenarioError(S.SchemaError):
     """A scenario file is malformed; the message names the offending field."""
 
 
@@ -94,82 +97,157 @@ def k_from_rates(f_uwb_max_hz: float, f_loc_min_hz: float) -> int:
     return int(math.floor(f_uwb_max_hz / f_loc_min_hz))
 
 
-def _req(table: dict[str, Any], key: str, where: str) -> Any:
-    if key not in table:
-        raise ScenarioError(f"{where}: missing required field {key!r}")
-    return table[key]
+#: Bounds (documented in docs/architecture.md, "Scenario files"): seeds are 32-bit, a run is
+#: at most a day of simulated time, coordinates within 100 km (the ledger's limit), node ids
+#: and team sizes as the pathtracking contract accepts them.
+SEED_MAX = 2**32 - 1
+DURATION_MAX_S = 86_400.0
+COORD_MAX_M = 100_000.0
+NODE_ID_MAX = 10**6
+NODES_MAX = 4096
+#: two nodes closer than this at the start stand on each other (ranges of zero length)
+MIN_SEPARATION_M = 0.01
 
 
-def _floats(value: Any, length: int, where: str) -> tuple[float, ...]:
-    if not isinstance(value, (list, tuple)) or len(value) != length:
-        raise ScenarioError(f"{where}: expected a list of {length} numbers, got {value!r}")
-    out = tuple(float(v) for v in value)
-    if not all(math.isfinite(v) for v in out):
-        raise ScenarioError(f"{where}: values must be finite, got {value!r}")
-    return out
+def _schema() -> S.Check:
+    from dataclasses import fields as _fields
+
+    from uwbledger.radio.models import RadioParams
+
+    coord = S.number(-COORD_MAX_M, COORD_MAX_M)
+    rate = S.number(0.0, 1e6, lo_open=True)
+    node = S.table({"id": S.integer(1, NODE_ID_MAX), "owner": S.name(), "fixed": S.boolean(),
+                    "position": S.array(coord, 3, 3), "start": S.array(coord, 3, 3),
+                    "waypoints": S.array(S.array(coord, 2, 2), 0, 100_000), "height_m": S.number(-100.0, 100.0)},
+                   required=("id", "owner"))
+    robot_fields = ("max_speed_mps", "max_turn_rate_rps", "waypoint_tolerance_m", "heading_gain", "distance_gain")
+    return S.table({
+        "name": S.name(), "description": S.text(4000), "seed": S.integer(0, SEED_MAX),
+        "duration_s": S.number(0.0, DURATION_MAX_S, lo_open=True),
+        "rates": S.table({"loop_hz": S.number(0.0, 1000.0, lo_open=True), "f_uwb_max_hz": rate,
+                          "f_loc_min_hz": rate, "mocap_hz": S.number(0.0, 10_000.0, lo_open=True)}),
+        "roles": S.table({"k": S.integer(0, NODES_MAX), "cost": S.text(64), "solver": S.text(64),
+                          "always_active": S.array(S.integer(1, NODE_ID_MAX), 0, NODES_MAX),
+                          "hysteresis": S.number(0.0, 1.0)}),
+        "radio": S.table({f.name: S.number(-1e6, 1e6) for f in _fields(RadioParams)}),
+        "robot": S.table({f: S.number(0.0, 1000.0, lo_open=True) for f in robot_fields}),
+        "orgs": S.array(S.table({"name": S.name(), "msp_id": S.name()}, required=("name",)), 1, 64),
+        "nodes": S.array(node, 1, NODES_MAX),
+    }, required=("orgs", "nodes"))
 
 
-def parse_scenario(data: dict[str, Any], source: str = "") -> Scenario:
-    """Validate a scenario dictionary (as read from TOML) into a :class:`Scenario`."""
-    rates = data.get("rates", {})
-    roles = data.get("roles", {})
-    orgs = tuple(
-        OrgSpec(name=str(_req(o, "name", "orgs")), msp_id=str(o.get("msp_id", f"{o['name']}MSP")))
-        for o in data.get("orgs", [])
-    )
-    if not orgs:
-        raise ScenarioError("orgs: at least one organisation is required")
-    org_names = {o.name for o in orgs}
-    nodes = []
-    seen: set[int] = set()
-    for i, nd in enumerate(_req(data, "nodes", "scenario")):
-        where = f"nodes[{i}]"
-        nid = int(_req(nd, "id", where))
-        if nid in seen or nid < 1:
-            raise ScenarioError(f"{where}: node id {nid} is duplicated or not positive")
-        seen.add(nid)
-        owner = str(_req(nd, "owner", where))
-        if owner not in org_names:
-            raise ScenarioError(f"{where}: owner {owner!r} is not one of the orgs {sorted(org_names)}")
-        fixed = bool(nd.get("fixed", False))
-        if fixed:
-            pos = _floats(_req(nd, "position", where), 3, f"{where}.position")
-            nodes.append(NodeSpec(nid, owner, True, position=pos, height_m=pos[2]))
-        else:
-            start = _floats(_req(nd, "start", where), 3, f"{where}.start")
-            wps = tuple(_floats(w, 2, f"{where}.waypoints") for w in nd.get("waypoints", []))
-            nodes.append(NodeSpec(nid, owner, False, start=start, waypoints=wps,  # type: ignore[arg-type]
-                                  height_m=float(nd.get("height_m", 0.0))))
-    nodes.sort(key=lambda s: s.id)
-    f_uwb = float(rates.get("f_uwb_max_hz", 200.0))
-    f_loc = float(rates.get("f_loc_min_hz", 50.0))
-    k = int(roles["k"]) if "k" in roles else k_from_rates(f_uwb, f_loc)
-    always = tuple(int(a) for a in roles.get("always_active", ()))
-    for a in always:
-        if a not in seen:
-            raise ScenarioError(f"roles.always_active: node {a} is not a node of the scenario")
-    if not (len(always) <= k <= len(nodes)):
-        raise ScenarioError(f"roles.k = {k} must be between len(always_active) = {len(always)} and n = {len(nodes)}")
+def parse_scenario(data: dict[str, Any], source: str = "", *, check_layout: bool = True) -> Scenario:
+    """Validate a scenario dictionary (as read from TOML) into a :class:`Scenario`.
+
+    Every key is checked against the schema (types, ranges, unknown keys with the nearest
+    known one suggested), then the cross-field rules: distinct org names and MSP ids, node
+    owners among the orgs, fixed nodes with a position and robots with a start, no two nodes
+    on one spot, and the role configuration by :func:`uwbledger.roles.config.role_config_problem`
+    (the rule the ``roleallocation`` contract applies too). Raises :class:`ScenarioError`.
+    ``check_layout=False``: the positions are placeholders (a replay or live team built from
+    a mapping), so the no-two-nodes-on-one-spot rule does not apply.
+    """
+    try:
+        return _parse(data, source, check_layout)
+    except S.SchemaError as exc:
+        if isinstance(exc, ScenarioError):
+            raise
+        raise ScenarioError(str(exc)) from None
+
+
+def _parse(data: Any, source: str, check_layout: bool) -> Scenario:
+    top = _schema()(data, "")
+    rates, roles = top.get("rates", {}), top.get("roles", {})
+    orgs = tuple(OrgSpec(o["name"], o.get("msp_id", f"{o['name']}MSP")) for o in top["orgs"])
+    for what, values in (("name", [o.name for o in orgs]), ("msp_id", [o.msp_id for o in orgs])):
+        dup = sorted({v for v in values if values.count(v) > 1})
+        if dup:
+            raise ScenarioError(f"orgs: {what} {dup[0]!r} is used by two organisations")
+    nodes = _nodes(top["nodes"], {o.name for o in orgs})
+    if check_layout:
+        _check_separation(nodes)
+    f_uwb = rates.get("f_uwb_max_hz", 200.0)
+    f_loc = rates.get("f_loc_min_hz", 50.0)
+    k = roles["k"] if "k" in roles else k_from_rates(f_uwb, f_loc)
+    always = roles.get("always_active", ())
+    cost = roles.get("cost", "tiers-triangles")
+    solver = roles.get("solver", "exhaustive")
+    hysteresis = roles.get("hysteresis", 0.0)
+    from uwbledger.roles.config import role_config_problem
+
+    problem = role_config_problem(k, list(always), cost, solver, hysteresis, [nd.id for nd in nodes])
+    if problem:
+        raise ScenarioError(f"roles.{problem}")
+    if k < len(nodes) and k < 3:
+        raise ScenarioError(f"roles.k: {k} active nodes cannot localize the passive ones (TDoA needs at least 3); "
+                            f"use k >= 3 or make every node active")
+    radio = dict(top.get("radio", {}))
+    from uwbledger.radio.models import RadioParams, RadioParamsError
+
+    try:
+        RadioParams.from_mapping(radio)
+    except RadioParamsError as exc:
+        raise ScenarioError(f"radio: {exc}") from None
+    stem = Path(source).stem if source else ""
     return Scenario(
-        name=str(data.get("name", Path(source).stem if source else "scenario")),
-        description=str(data.get("description", "")),
-        seed=int(data.get("seed", 0)),
-        duration_s=float(data.get("duration_s", 600.0)),
-        loop_hz=float(rates.get("loop_hz", 5.0)),
-        f_uwb_max_hz=f_uwb,
-        f_loc_min_hz=f_loc,
-        mocap_hz=float(rates.get("mocap_hz", 120.0)),
-        k=k,
-        cost=str(roles.get("cost", "tiers-triangles")),
-        solver=str(roles.get("solver", "exhaustive")),
-        always_active=always,
-        hysteresis=float(roles.get("hysteresis", 0.0)),
-        orgs=orgs,
-        nodes=tuple(nodes),
-        radio=dict(data.get("radio", {})),
-        robot=dict(data.get("robot", {})),
-        source=source,
-    )
+        name=top.get("name", stem if is_safe_name(stem) else "scenario"),
+        description=top.get("description", ""), seed=top.get("seed", 0),
+        duration_s=top.get("duration_s", 600.0), loop_hz=rates.get("loop_hz", 5.0),
+        f_uwb_max_hz=f_uwb, f_loc_min_hz=f_loc, mocap_hz=rates.get("mocap_hz", 120.0),
+        k=k, cost=cost, solver=solver, always_active=tuple(always), hysteresis=hysteresis,
+        orgs=orgs, nodes=tuple(nodes), radio=radio, robot=dict(top.get("robot", {})), source=source)
+
+
+def _nodes(raw: tuple[dict[str, Any], ...], org_names: set[str]) -> list[NodeSpec]:
+    nodes: list[NodeSpec] = []
+    seen: set[int] = set()
+    for i, nd in enumerate(raw):
+        where = f"nodes[{i}]"
+        nid = nd["id"]
+        if nid in seen:
+            raise ScenarioError(f"{where}.id: node id {nid} is used twice")
+        seen.add(nid)
+        if nd["owner"] not in org_names:
+            raise ScenarioError(f"{where}.owner: {nd['owner']!r} is not one of the orgs {sorted(org_names)}")
+        fixed = nd.get("fixed", False)
+        wrong = [key for key in (("start", "waypoints", "height_m") if fixed else ("position",)) if key in nd]
+        if wrong:
+            kind = "a fixed node takes 'position'" if fixed else "a robot takes 'start', 'waypoints', 'height_m'"
+            raise ScenarioError(f"{where}.{wrong[0]}: not a field of this node ({kind})")
+        need = "position" if fixed else "start"
+        if need not in nd:
+            raise ScenarioError(f"{where}.{need}: missing (required for a {'fixed node' if fixed else 'robot'})")
+        if fixed:
+            pos = nd["position"]
+            nodes.append(NodeSpec(nid, nd["owner"], True, position=pos, height_m=pos[2]))
+        else:
+            nodes.append(NodeSpec(nid, nd["owner"], False, start=nd["start"], waypoints=nd.get("waypoints", ()),
+                                  height_m=nd.get("height_m", 0.0)))
+    nodes.sort(key=lambda s: s.id)
+    return nodes
+
+
+def _check_separation(nodes: list[NodeSpec]) -> None:
+    """No two nodes start on one spot (their range would be zero, their geometry degenerate)."""
+    import numpy as np
+
+    pts = np.array([nd.position if nd.fixed else (nd.start[0], nd.start[1], nd.height_m)  # type: ignore[index]
+                    for nd in nodes], dtype=float)
+    if len(pts) < 2:
+        return
+    order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
+    if len(pts) <= 512:  # all pairs
+        d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+        np.fill_diagonal(d, np.inf)
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[i, j] < MIN_SEPARATION_M:
+            a, b = sorted((nodes[i].id, nodes[j].id))
+            raise ScenarioError(f"nodes: node {b} starts {d[i, j]:.3f} m from node {a} (closer than "
+                                f"{MIN_SEPARATION_M} m: one is placed on the other)")
+        return
+    for a, b in zip(order[:-1], order[1:]):  # large teams: neighbours in sorted order (exact ties)
+        if np.linalg.norm(pts[a] - pts[b]) < MIN_SEPARATION_M:
+            raise ScenarioError(f"nodes: node {nodes[b].id} starts on node {nodes[a].id}")
 
 
 def scenario_dir() -> Path:
@@ -177,24 +255,46 @@ def scenario_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "scenarios"
 
 
+MAX_FILE_BYTES = 16 * 1024 * 1024
+
+
 def load_scenario(path_or_name: str | Path | None = None) -> Scenario:
-    """Load a scenario from a TOML path, or a shipped one by name (default ``paper``)."""
+    """Load a scenario from a TOML path, or a shipped one by name (default ``paper``).
+
+    Every failure is a :class:`ScenarioError` with one line: a missing file, a folder, a
+    binary or non-UTF-8 file, invalid TOML, or a field that breaks the schema.
+    """
     if path_or_name is None:
         path_or_name = "paper"
     p = Path(path_or_name)
     if not p.exists():
         candidate = scenario_dir() / f"{path_or_name}.toml"
-        if candidate.exists():
+        if not is_safe_name(str(path_or_name)):
+            raise ScenarioError(f"no scenario file or shipped scenario named {str(path_or_name)!r}")
+        if candidate.is_file():
             p = candidate
         else:
-            try:
+            try:  # an installed package carries the shipped scenarios as package data
                 text = resources.files("uwbledger").joinpath(f"scenarios/{path_or_name}.toml").read_text()
-                return parse_scenario(tomllib.loads(text), source=str(path_or_name))
-            except (FileNotFoundError, ModuleNotFoundError) as exc:
-                raise ScenarioError(f"no scenario file or shipped scenario named {path_or_name!r}") from exc
-    with open(p, "rb") as fh:
-        try:
-            data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(f"{p}: not valid TOML: {exc}") from exc
-    return parse_scenario(data, source=str(p))
+            except (OSError, ModuleNotFoundError):
+                raise ScenarioError(f"no scenario file or shipped scenario named {str(path_or_name)!r}") from None
+            return parse_scenario(tomllib.loads(text), source=str(path_or_name))
+    try:
+        if p.is_dir():
+            raise ScenarioError(f"{p}: is a folder, not a scenario file")
+        with open(p, "rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario {describe_os_error(exc)}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{p}: larger than {MAX_FILE_BYTES // 2**20} MiB; not a scenario file")
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{p}: not a text (UTF-8) file; a scenario is TOML") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        return parse_scenario(data, source=str(p))
+    except ScenarioError as exc:
+        raise ScenarioError(f"{p}: {exc}") from None

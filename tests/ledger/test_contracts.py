@@ -169,9 +169,9 @@ def test_arity_and_unknown_function(ids):
         h.call("Org1/client", "pathtracking", "__init__")
     with pytest.raises(ContractError, match="unknown node 42"):
         h.call("Org1/client", "pathtracking", "GetLatest", "42", "uwb")
-    with pytest.raises(ContractError, match="k = 9 is outside"):
+    with pytest.raises(ContractError, match="k: 9 must be between 1 and the number of nodes n = 5"):
         h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 9, "always_active": [], "cost": "tiers-triangles"}))
-    with pytest.raises(ContractError, match="always_active: unknown node 7"):
+    with pytest.raises(ContractError, match="always_active: node 7 is not one of the nodes"):
         h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [7], "cost": "tiers-triangles"}))
     with pytest.raises(ContractError, match="hysteresis"):
         h.call("Org1/admin", "roleallocation", "SetConfig",
@@ -181,6 +181,15 @@ def test_arity_and_unknown_function(ids):
     with pytest.raises(ContractError, match="unknown solver 'magic'"):
         h.call("Org1/admin", "roleallocation", "SetConfig",
                b'{"k":3,"always_active":[],"cost":"tiers-triangles","solver":"magic"}')
+    # what AllocateRoles' engine refuses never commits: hysteresis 5.0, a node twice, k = 0, k = 3.0
+    for body, why in (('"hysteresis":5.0', "hysteresis: 5.0 must be a finite relative margin in"),
+                      ('"hysteresis":1', "hysteresis: 1 must be"), ('"always_active":[1,1]', "node 1 is listed twice"),
+                      ('"k":0', "k: 0 must be between 1"), ('"k":3.0', "k: must be an integer, got 3.0"),
+                      ('"k":true', "k: must be an integer, got True"), ('"always_active":"12"', "must be a list")):
+        cfg = {"k": 3, "always_active": [], "cost": "tiers-triangles"}
+        cfg.update(json.loads("{" + body + "}"))
+        with pytest.raises(ContractError, match=why):
+            h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps(cfg))
     assert h.snapshot() == before
 
 
@@ -643,7 +652,7 @@ def test_allocation_engine_result_is_checked(ids, monkeypatch, active, cost, msg
     """Whatever the engine returns is checked before anything is written."""
     from types import SimpleNamespace
 
-    import uwbledger.roles as roles
+    import uwbledger.ledger.contracts.roleallocation as contract
 
     h = setup_ledger(ids)
     before = h.snapshot()
@@ -653,7 +662,7 @@ def test_allocation_engine_result_is_checked(ids, monkeypatch, active, cost, msg
             raise active
         return SimpleNamespace(active=active, cost=cost)
 
-    monkeypatch.setattr(roles, "allocate", fake)
+    monkeypatch.setattr(contract, "allocate", fake)
     with pytest.raises(ContractError, match=msg):
         h.call("Org1/client", "roleallocation", "AllocateRoles", "0")
     assert h.snapshot() == before

@@ -47,6 +47,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.io.bags import (
     BagError,
     Recording,
@@ -62,7 +63,7 @@ from uwbledger.io.bags import (
 )
 
 
-class MappingError(ValueError):
+class MappingError(UwbledgerError, ValueError):
     """The mapping file is malformed or does not fit the recording (message names the field)."""
 
 
@@ -143,6 +144,13 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
     """Validate a mapping dictionary (as read from TOML); raises :class:`MappingError` naming the field."""
     if not isinstance(data, dict):
         raise MappingError("a mapping must be a TOML table")
+    from uwbledger.io.mapping_schema import check_mapping
+    from uwbledger.schema import SchemaError
+
+    try:
+        check_mapping(data)
+    except SchemaError as exc:
+        raise MappingError(str(exc)) from None
     rec = _table(data, "recording")
     roles = _table(data, "roles")
     est = _table(data, "estimation")
@@ -253,7 +261,11 @@ def load_mapping(path: str | Path) -> Mapping:
     if not p.is_file():
         raise MappingError(f"{p}: no such mapping file")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_bytes()[:16 * 2**20].decode("utf-8"))
+    except OSError as exc:
+        raise MappingError(f"{p}: cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise MappingError(f"{p}: not a text (UTF-8) file; a mapping is TOML") from None
     except tomllib.TOMLDecodeError as exc:
         raise MappingError(f"{p}: not valid TOML: {exc}") from exc
     return parse_mapping(data, str(p))
@@ -429,7 +441,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
                    {"id": nd.id, "owner": nd.owner, "start": [0.0, 0.0, 0.0], "height_m": nd.height_m})
                   for nd in mapping.nodes],
     }
-    scenario = parse_scenario(scen_dict, source=mapping.source)
+    scenario = parse_scenario(scen_dict, source=mapping.source, check_layout=False)
     from dataclasses import replace as _dc_replace
 
     improved = EstimatorConfig(

@@ -58,7 +58,7 @@ class LiveLoop:
             "nodes": [({"id": nd.id, "owner": nd.owner, "fixed": True, "position": [0.0, 0.0, nd.height_m]}
                        if nd.fixed else {"id": nd.id, "owner": nd.owner, "start": [0.0, 0.0, 0.0],
                                          "height_m": nd.height_m}) for nd in mapping.nodes],
-        })
+        }, check_layout=False)
         if variant == "improved":
             cfg = EstimatorConfig(name="improved", description="improved (live)", aggregate="median",
                                   range_bias_m=mapping.range_bias_m, loss="soft_l1", tdoa_loss="soft_l1",

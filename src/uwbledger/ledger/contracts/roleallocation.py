@@ -27,11 +27,9 @@ inclusive).
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import math
 import re
-import sys
 from typing import Any, Mapping, NamedTuple, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, TRUST, ChaincodeStub, ContractError
@@ -44,18 +42,20 @@ from uwbledger.ledger.contracts._common import (
     check_args,
     check_int,
     check_keys,
-    check_number,
     json_str,
     parse_int_arg,
     parse_json,
     require_role,
 )
 from uwbledger.ledger.contracts.pathtracking import SOURCES
+# A plain import on both ledgers: the Fabric chaincode is served as a service by
+# uwbledger.ledger.fabric.chaincode_server from this same installed package.
+from uwbledger.roles import allocate
+from uwbledger.roles.config import role_config_problem
 
 CONFIG_KEY = "config"
 LATEST_KEY = "assign/latest"
 MAX_TICK = MAX_INT
-MAX_NAME = 64
 MAX_RANGE = 10000
 
 
@@ -63,27 +63,6 @@ def assign_key(tick: int) -> str:
     return f"assign/{tick:015d}"
 
 
-def _name(fn: str, what: str, value: Any) -> str:
-    if not isinstance(value, str) or not (1 <= len(value) <= MAX_NAME) or not value.isascii() \
-            or not all(c.isalnum() or c in "-_." for c in value):
-        raise ContractError(f"{fn}: {what} must be a short ASCII name, got {value!r}")
-    return value
-
-
-def _roles_module():
-    """The role allocation engine :mod:`uwbledger.roles` (loud if it is missing)."""
-    roles = sys.modules.get("uwbledger.roles")
-    if roles is not None and _ROLES_NAMES <= roles.__dict__.keys():  # imported before: no import machinery
-        return roles
-    try:
-        roles = importlib.import_module("uwbledger.roles")
-        roles.allocate, roles.COSTS, roles.SOLVERS  # noqa: B018 - the names the contract needs
-        return roles
-    except (ImportError, AttributeError) as exc:
-        raise ContractError(f"role allocation engine uwbledger.roles is not available: {exc}") from None
-
-
-_ROLES_NAMES = frozenset({"allocate", "COSTS", "SOLVERS"})
 _DECODER = json.JSONDecoder()
 
 
@@ -223,37 +202,23 @@ class RoleAllocationContract(ContractBase):
         n = len(nodes)
         if "n" in body and check_int(fn, "n", body["n"], 1, MAX_INT) != n:
             raise ContractError(f"{fn}: n = {body['n']} but {n} nodes are registered")
-        always = body["always_active"]
-        if not isinstance(always, list):
-            raise ContractError(f"{fn}: always_active must be a list of node ids")
-        always_ids = []
-        for a in always:
-            a = check_int(fn, "always_active entry", a, 1, MAX_INT)
-            if a not in nodes:
-                raise ContractError(f"{fn}: always_active: unknown node {a}")
-            if a in always_ids:
-                raise ContractError(f"{fn}: always_active: node {a} listed twice")
-            always_ids.append(a)
-        k = check_int(fn, "k", body["k"], 1, n)
-        if k < len(always_ids):
-            raise ContractError(f"{fn}: k = {k} is smaller than the {len(always_ids)} always-active nodes")
         source = body.get("source", "uwb")
         if source not in SOURCES:
             raise ContractError(f"{fn}: source must be one of {list(SOURCES)}, got {source!r}")
-        cost = _name(fn, "cost", body["cost"])
-        solver = _name(fn, "solver", body.get("solver", "exhaustive"))
-        roles = _roles_module()
-        if cost not in roles.COSTS:
-            raise ContractError(f"{fn}: unknown cost {cost!r} (known: {sorted(roles.COSTS)})")
-        if solver not in roles.SOLVERS:
-            raise ContractError(f"{fn}: unknown solver {solver!r} (known: {sorted(roles.SOLVERS)})")
+        k, always, cost = body["k"], body["always_active"], body["cost"]
+        solver, hysteresis = body.get("solver", "exhaustive"), body.get("hysteresis", 0.0)
+        # the rules AllocateRoles' engine applies (one definition, uwbledger.roles.config), so a
+        # configuration that commits is one every later allocation accepts
+        problem = role_config_problem(k, always, cost, solver, hysteresis, nodes)
+        if problem:
+            raise ContractError(f"{fn}: {problem}")
         config = {
             "n": n,
             "k": k,
-            "always_active": sorted(always_ids),
+            "always_active": sorted(always),
             "cost": cost,
             "solver": solver,
-            "hysteresis": check_number(fn, "hysteresis", body.get("hysteresis", 0.0), 0.0, 1e6),
+            "hysteresis": float(hysteresis),
             "source": source,
         }
         if body.get("trust", False) is not False:  # stored only when on: configurations without it keep their bytes
@@ -317,7 +282,6 @@ class RoleAllocationContract(ContractBase):
                                       ).reshape(len(rows), 3) / 1000.0
         except (ValueError, TypeError, IndexError) as exc:
             raise ContractError(f"{fn}: recorded positions are not numeric: {exc}") from None
-        allocate = _roles_module().allocate
         keep = list(range(len(ids))) if not suspects else [i for i, nid in enumerate(ids) if nid not in suspects]
         if len(keep) < cfg["k"]:
             raise ContractError(f"{fn}: only {len(keep)} nodes are not suspect ({sorted(suspects or ())} are), "
