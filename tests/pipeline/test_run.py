@@ -215,7 +215,7 @@ def test_child_started_before_the_ledger_is_killed_when_the_ledger_fails(tmp_pat
     monkeypatch.setattr(ll, "open_session", broken)
     with pytest.raises(RuntimeError, match="ledger unavailable"):
         run_mod.run_experiment(load_scenario("paper"), tmp_path / "o", ledger="embedded", duration_s=2.0, workers=1)
-    assert len(started) == 1 and started[0]._proc.poll() is not None
+    assert len(started) == 1 and started[0]._call._proc.poll() is not None
 
 
 def test_main_waits_for_the_child_only_after_the_last_tick(tmp_path):

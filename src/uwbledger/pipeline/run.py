@@ -15,10 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
-import subprocess
-import sys
-import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -30,6 +26,7 @@ import numpy as np
 from uwbledger.pipeline.calibration import (calibrate_node_offsets, check_calibration_s, default_calibration_s,
                                            measure_session)
 from uwbledger.pipeline.loop import EstimatorConfig, Pipeline, UwbChain, improved_estimator, paper_estimator
+from uwbledger.proc import ChildCall
 from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
 from uwbledger.report.summary import ChainData, RunData, build_summary, write_positions_csv, write_roles_csv
 from uwbledger.scenario import Scenario
@@ -84,46 +81,20 @@ def _run_chain_alone(scenario: Scenario, traj, radio: RadioParams, cfg: Estimato
 
 
 class _ChainWorker:
-    """A secondary chain in a child Python process (``python -c`` calling :func:`_chain_worker_main`).
-
-    A plain subprocess rather than ``multiprocessing``: its "spawn" start re-imports the caller's
-    ``__main__`` (breaking scripts without a main guard), and fork would copy the Fabric client's
-    gRPC threads in an undefined state. Inputs and the result travel as pickles through files in a
-    private temporary folder (our own child, so the pickles are trusted).
-    """
+    """A secondary chain in a child process (:class:`uwbledger.proc.ChildCall`: it dies with
+    this process and leaves no temporary files)."""
 
     def __init__(self, *args: object):
-        self._dir = tempfile.TemporaryDirectory(prefix="uwbledger-chain-")
-        d = Path(self._dir.name)
-        self._in, self._out = d / "in.pickle", d / "out.pickle"
-        self._in.write_bytes(pickle.dumps(args, protocol=pickle.HIGHEST_PROTOCOL))
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c", "from uwbledger.pipeline.run import _chain_worker_main; _chain_worker_main()",
-             str(self._in), str(self._out)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE)
+        self._call = ChildCall("uwbledger.pipeline.run:_run_chain_alone", *args)
 
     def result(self) -> dict:
-        _, err = self._proc.communicate()
         try:
-            if self._proc.returncode != 0 or not self._out.exists():
-                raise RuntimeError(f"secondary chain worker failed (exit {self._proc.returncode}):\n"
-                                   f"{err.decode(errors='replace')[-4000:]}")
-            return pickle.loads(self._out.read_bytes())
-        finally:
-            self._dir.cleanup()
+            return self._call.result()
+        except RuntimeError as exc:
+            raise RuntimeError(f"secondary chain worker failed: {exc}") from None
 
     def kill(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.communicate()
-        self._dir.cleanup()
-
-
-def _chain_worker_main() -> None:
-    """Entry of a :class:`_ChainWorker` child: argv = input pickle, output pickle."""
-    src, dst = sys.argv[1], sys.argv[2]
-    args = pickle.loads(Path(src).read_bytes())
-    Path(dst).write_bytes(pickle.dumps(_run_chain_alone(*args), protocol=pickle.HIGHEST_PROTOCOL))
+        self._call.kill()
 
 
 def _start_from_layout(chain: UwbChain, traj, n: int) -> None:
