@@ -109,7 +109,10 @@ def test_tlv_errors_named() -> None:
 class FakeDwm1001:
     """A pty whose far end behaves like a DWM1001 in shell mode (and answers TLV dwm_loc_get)."""
 
-    def __init__(self, lines: list[str], tlv_answer: bytes | None = None, answer_shell: bool = True) -> None:
+    def __init__(self, lines: list[str], tlv_answer: bytes | None = None, answer_shell: bool = True,
+                 streaming: bool = False) -> None:
+        """``streaming``: the module was left streaming ``lec`` (by an earlier program): it sends
+        its lines every 50 ms and answers carriage returns with no prompt."""
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         self.path = os.ttyname(self.slave)
@@ -117,16 +120,20 @@ class FakeDwm1001:
         self.tlv_answer = tlv_answer
         self.answer_shell = answer_shell
         self.received = bytearray()
-        self.streaming = False
+        self.streaming = streaming
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
 
     def _serve(self) -> None:
         buf = bytearray()
+        left_streaming = self.streaming
         while not self._stop.is_set():
             r, _, _ = select.select([self.master], [], [], 0.05)
             if not r:
+                if left_streaming and self.streaming:
+                    for ln in self.lines:
+                        os.write(self.master, ln.encode("latin-1") + b"\r\n")
                 continue
             try:
                 data = os.read(self.master, 256)
@@ -137,7 +144,7 @@ class FakeDwm1001:
             if self.tlv_answer is not None and b"\x0c\x00" in buf:
                 buf.clear()
                 os.write(self.master, self.tlv_answer)
-            if self.answer_shell and buf.endswith(b"\r\r"):
+            if self.answer_shell and buf.endswith(b"\r\r") and not (left_streaming and self.streaming):
                 buf.clear()
                 os.write(self.master, b"\r\nDWM1001 TWR Real Time Location System\r\n\r\nCopyright :  2016-2019 LEAPS and Decawave\r\n\r\ndwm> ")
             elif b"lec\r" in buf:
@@ -183,6 +190,20 @@ def test_shell_reader_skips_garbled_lines() -> None:
         while fake.received.count(b"lec\r") < 2 and time.monotonic() < deadline:
             time.sleep(0.01)  # the fake reads asynchronously
         assert b"\r\r" in fake.received and fake.received.count(b"lec\r") == 2  # on, then off when leaving
+    finally:
+        fake.close()
+
+
+def test_a_module_already_streaming_lec_is_read() -> None:
+    fake = FakeDwm1001([LINE], streaming=True)
+    try:
+        with Dwm1001Shell(fake.path, timeout_s=0.5) as dev:
+            dev.enter_shell(attempts=1)
+            dev.start_lec()
+            reps = list(dev.reports(3))
+            assert dev.already_streaming
+        assert [len(r.ranges) for r in reps] == [4, 4, 4]
+        assert b"lec" not in fake.received and fake.streaming  # not toggled off: left as it was found
     finally:
         fake.close()
 

@@ -268,6 +268,9 @@ class Dwm1001Shell:
         self.timeout_s = timeout_s
         self.stats = StreamStats()
         self._streaming = False
+        #: the module was streaming ``lec`` when we connected (left so when we leave)
+        self.already_streaming = False
+        self._pending: list[LocationReport] = []
 
     def __enter__(self) -> "Dwm1001Shell":
         return self
@@ -277,28 +280,21 @@ class Dwm1001Shell:
 
     def close(self) -> None:
         try:
-            if self._streaming:
+            if self._streaming and not self.already_streaming:  # stop what we started, only
                 self.port.write(b"lec\r")
                 self._streaming = False
         finally:
             if self._own:
                 self.port.close()
 
-    def _read_until(self, token: bytes, deadline: float) -> bytes:
-        buf = bytearray()
-        while time.monotonic() < deadline:
-            chunk = self.port.read(1)
-            if chunk:
-                buf += chunk
-                if buf.endswith(token):
-                    return bytes(buf)
-        raise Dwm1001Error(
-            f"no {token.decode(errors='replace')!r} from the module within {self.timeout_s:.1f} s "
-            f"(got {bytes(buf[-80:])!r}); is it a DWM1001 with PANS firmware at 115200 baud?"
-        )
-
     def enter_shell(self, attempts: int = 3) -> None:
-        """Send two carriage returns and wait for the ``dwm>`` prompt."""
+        """Send two carriage returns and wait for the ``dwm>`` prompt.
+
+        A module left streaming ``lec`` by an earlier program may answer with report lines
+        and no prompt: a valid report line counts as "in the shell, already streaming"
+        (then :meth:`start_lec` does not send ``lec``, which would toggle the stream off),
+        and the reports read meanwhile are the first ones :meth:`reports` yields.
+        """
         last: Exception | None = None
         for _ in range(attempts):
             self.port.reset_input_buffer()
@@ -306,13 +302,37 @@ class Dwm1001Shell:
             time.sleep(0.05)
             self.port.write(b"\r")
             try:
-                self._read_until(self.PROMPT, time.monotonic() + self.timeout_s)
+                self._await_prompt_or_stream(time.monotonic() + self.timeout_s)
                 return
             except Dwm1001Error as exc:
                 last = exc
         raise Dwm1001Error(f"could not enter shell mode after {attempts} attempts: {last}")
 
+    def _await_prompt_or_stream(self, deadline: float) -> None:
+        buf = bytearray()
+        while time.monotonic() < deadline:
+            chunk = self.port.read(1)
+            if not chunk:
+                continue
+            buf += chunk
+            if buf.endswith(self.PROMPT):
+                return
+            if chunk == b"\n":
+                line = bytes(buf).rsplit(b"\n", 2)[-2].decode("ascii", errors="replace")
+                rep = parse_lec_line(line)
+                if rep is not None:
+                    self.already_streaming = self._streaming = True
+                    self._pending.append(LocationReport(rep.ranges, rep.position, rep.quality, t_s=time.monotonic()))
+                    return
+        raise Dwm1001Error(
+            f"no {self.PROMPT.decode()!r} and no lec report from the module within {self.timeout_s:.1f} s "
+            f"(got {bytes(buf[-80:])!r}); is it a DWM1001 with PANS firmware at 115200 baud?"
+        )
+
     def start_lec(self) -> None:
+        """Start the ``lec`` stream (nothing to send if the module is streaming already)."""
+        if self.already_streaming:
+            return
         self.port.write(b"lec\r")
         self._streaming = True
 
@@ -325,6 +345,11 @@ class Dwm1001Shell:
         idle_limit = max_idle_s if max_idle_s is not None else 5 * self.timeout_s
         last = time.monotonic()
         got = 0
+        while self._pending and (count is None or got < count):
+            self.stats.lines += 1
+            self.stats.reports += 1
+            got += 1
+            yield self._pending.pop(0)
         while count is None or got < count:
             raw = self.port.readline()
             if not raw:
