@@ -106,16 +106,57 @@ def test_access_control(ids):
         ("Org1/peer0", "pathtracking", "RecordPositions", record_payload(1, 2000, [3]), "requires client"),
         ("Org1/client", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [], "cost": "tiers-triangles"}), "requires admin"),
         ("Org2/client", "pathtracking", "SetNodes", json.dumps({"nodes": {"9": "Org2MSP"}}), "requires admin"),
-        ("Org2/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {"3": "Org2MSP"}}), "node 3 is owned by Org1MSP"),
+        ("Org2/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {"3": "Org2MSP"}}), "already set; a change needs"),
+        ("Org1/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {"9": "Org1MSP"}}), "already set; a change needs"),
+        ("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 4, "always_active": [], "cost": "tiers-triangles"}),
+         r"already set; a change needs Propose\('SetConfig', argument\) and Approve by the admins of a majority of "
+         r"the node-owning organisations \(2 of 3\)"),
         ("Org1/peer0", "roleallocation", "AllocateRoles", "1", "requires admin or client"),
     ]
     for label, cc, fn, arg, msg in cases:
         with pytest.raises(ContractError, match=msg):
             h.call(label, cc, fn, arg)
     assert h.snapshot() == before
-    # The owner's admin may hand its node over; afterwards the new owner records it.
-    h.call("Org1/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {"3": "Org2MSP"}}))
+    # Handing a node over is a team decision: proposed by one admin, approved by another (2 of 3)
+    prop = json.loads(h.call("Org1/admin", "pathtracking", "Propose", "SetNodes", json.dumps({"nodes": {"3": "Org2MSP"}})))
+    assert prop["status"] == "open" and prop["approvals"] == ["Org1MSP"] and prop["need"] == 2
+    with pytest.raises(ContractError, match="node 3 is owned by Org1MSP"):
+        h.call("Org2/client", "pathtracking", "RecordPositions", record_payload(1, 2000, [3]))
+    done = json.loads(h.call("Org3/admin", "pathtracking", "Approve", prop["id"]))
+    assert done["status"] == "applied" and done["approvals"] == ["Org1MSP", "Org3MSP"]
     h.call("Org2/client", "pathtracking", "RecordPositions", record_payload(1, 2000, [3]))
+
+
+def test_team_wide_changes_need_a_majority_of_organisation_admins(ids):
+    h = setup_ledger(ids)
+    cfg = {"k": 4, "always_active": [1, 2], "cost": "tiers-triangles", "hysteresis": 0.1}
+    before = h.snapshot()
+    for label, args, msg in [
+        ("Org1/client", ("SetConfig", json.dumps(cfg)), "requires admin"),
+        ("Org1/admin", ("AllocateRoles", "5"), "'AllocateRoles' is not a team-wide function"),
+        ("Org1/admin", ("SetConfig", json.dumps({**cfg, "hysteresis": 5.0})), "hysteresis: 5.0 must be"),
+        ("Org1/admin", ("SetConfig", json.dumps({**cfg, "k": 9})), "k: 9 must be between"),
+    ]:
+        with pytest.raises(ContractError, match=msg):  # checked when proposed: nothing stored
+            h.call(label, "roleallocation", "Propose", *args)
+    assert h.snapshot() == before
+    prop = json.loads(h.call("Org2/admin", "roleallocation", "Propose", "SetConfig", json.dumps(cfg)))
+    with pytest.raises(ContractError, match="Org2MSP has approved proposal .* already"):
+        h.call("Org2/admin", "roleallocation", "Approve", prop["id"])
+    with pytest.raises(ContractError, match="requires admin"):
+        h.call("Org3/client", "roleallocation", "Approve", prop["id"])
+    with pytest.raises(ContractError, match="no proposal nope"):
+        h.call("Org3/admin", "roleallocation", "Approve", "nope")
+    assert json.loads(h.call("Org1/admin", "roleallocation", "GetConfig"))["k"] == 3  # one vote of 2 needed
+    assert json.loads(h.call("Org3/admin", "roleallocation", "Approve", prop["id"]))["status"] == "applied"
+    got = json.loads(h.call("Org1/admin", "roleallocation", "GetConfig"))
+    assert (got["k"], got["hysteresis"]) == (4, 0.1)
+    with pytest.raises(ContractError, match="is applied"):
+        h.call("Org1/admin", "roleallocation", "Approve", prop["id"])
+    assert json.loads(h.call("Org1/admin", "roleallocation", "GetProposal", prop["id"]))["applied_by"]
+    assert json.loads(h.call("Org1/client", "roleallocation", "GetProposals"))["proposals"][0]["id"] == prop["id"]
+    assert json.loads(h.call("Org1/client", "roleallocation", "GetProposals", "open"))["proposals"] == []
+    json.loads(h.call("Org1/client", "roleallocation", "AllocateRoles", "1"))  # the new configuration allocates
 
 
 BAD_RECORDS = [
@@ -170,16 +211,16 @@ def test_arity_and_unknown_function(ids):
     with pytest.raises(ContractError, match="unknown node 42"):
         h.call("Org1/client", "pathtracking", "GetLatest", "42", "uwb")
     with pytest.raises(ContractError, match="k: 9 must be between 1 and the number of nodes n = 5"):
-        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 9, "always_active": [], "cost": "tiers-triangles"}))
+        h.call("Org1/admin", "roleallocation", "Propose", "SetConfig", json.dumps({"k": 9, "always_active": [], "cost": "tiers-triangles"}))
     with pytest.raises(ContractError, match="always_active: node 7 is not one of the nodes"):
-        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps({"k": 3, "always_active": [7], "cost": "tiers-triangles"}))
+        h.call("Org1/admin", "roleallocation", "Propose", "SetConfig", json.dumps({"k": 3, "always_active": [7], "cost": "tiers-triangles"}))
     with pytest.raises(ContractError, match="hysteresis"):
-        h.call("Org1/admin", "roleallocation", "SetConfig",
+        h.call("Org1/admin", "roleallocation", "Propose", "SetConfig",
                b'{"k":3,"always_active":[],"cost":"tiers-triangles","hysteresis":-1}')
     with pytest.raises(ContractError, match="unknown cost 'nope'"):
-        h.call("Org1/admin", "roleallocation", "SetConfig", b'{"k":3,"always_active":[],"cost":"nope"}')
+        h.call("Org1/admin", "roleallocation", "Propose", "SetConfig", b'{"k":3,"always_active":[],"cost":"nope"}')
     with pytest.raises(ContractError, match="unknown solver 'magic'"):
-        h.call("Org1/admin", "roleallocation", "SetConfig",
+        h.call("Org1/admin", "roleallocation", "Propose", "SetConfig",
                b'{"k":3,"always_active":[],"cost":"tiers-triangles","solver":"magic"}')
     # what AllocateRoles' engine refuses never commits: hysteresis 5.0, a node twice, k = 0, k = 3.0
     for body, why in (('"hysteresis":5.0', "hysteresis: 5.0 must be a finite relative margin in"),
@@ -189,7 +230,7 @@ def test_arity_and_unknown_function(ids):
         cfg = {"k": 3, "always_active": [], "cost": "tiers-triangles"}
         cfg.update(json.loads("{" + body + "}"))
         with pytest.raises(ContractError, match=why):
-            h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps(cfg))
+            h.call("Org1/admin", "roleallocation", "Propose", "SetConfig", json.dumps(cfg))
     assert h.snapshot() == before
 
 

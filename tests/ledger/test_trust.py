@@ -35,6 +35,18 @@ def setup(ids, trust=True) -> Harness:
     return h
 
 
+def team_decision(h: Harness, chaincode: str, function: str, argument: dict) -> dict:
+    """Propose a team-wide change and approve it by the admins of a majority of the node owners."""
+    voters = sorted(set(OWNERS.values()))
+    prop = json.loads(h.call(f"{voters[0][:-3]}/admin", chaincode, "Propose", function, json.dumps(argument)))
+    for msp in voters[1:]:
+        if prop["status"] == "applied":
+            break
+        prop = json.loads(h.call(f"{msp[:-3]}/admin", chaincode, "Approve", prop["id"]))
+    assert prop["status"] == "applied" and len(prop["approvals"]) == len(voters) // 2 + 1
+    return prop
+
+
 def org_of(node: int) -> str:
     return OWNERS[node][:-3]
 
@@ -152,7 +164,7 @@ def test_cleared_by_majority_of_admins_only(ids):
 
 def test_cleared_by_consistent_data_after_clean_to_clear_ticks(ids):
     h = setup(ids)
-    h.call("Org1/admin", "trust", "SetConfig", json.dumps({"clean_to_clear": 8}))
+    team_decision(h, "trust", "SetConfig", {"clean_to_clear": 8})
     for tick in range(10):
         run_tick(h, tick, inflate={1: 0.6})  # node 1 is always active, so it keeps being tested
     assert list(suspects(h)["suspects"]) == ["1"]
@@ -208,11 +220,13 @@ def test_recording_rules(ids):
     with pytest.raises(ContractError, match="tick 1 has already been assessed"):
         h.call(*tick_calls(1)[0][:1], "trust", "RecordTick", *tick_calls(1)[0][1:])
     with pytest.raises(ContractError, match="min_ticks = 9 exceeds window"):
-        h.call("Org1/admin", "trust", "SetConfig", '{"min_ticks":9}')
+        h.call("Org1/admin", "trust", "Propose", "SetConfig", '{"min_ticks":9}')
     with pytest.raises(ContractError, match="unknown field"):
-        h.call("Org1/admin", "trust", "SetConfig", '{"tolerance":9}')
+        h.call("Org1/admin", "trust", "Propose", "SetConfig", '{"tolerance":9}')
+    with pytest.raises(ContractError, match="already set; a change needs Propose"):
+        h.call("Org1/admin", "trust", "SetConfig", '{"min_ticks":3}')
     with pytest.raises(ContractError, match="trust must be true or false"):
-        h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps(
+        h.call("Org1/admin", "roleallocation", "Propose", "SetConfig", json.dumps(
             {"k": 4, "always_active": [1, 2], "cost": "tiers-triangles", "trust": 1}))
 
 

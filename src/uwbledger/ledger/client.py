@@ -196,11 +196,41 @@ def get_path(contract: Contract, node: int, source: str, t0_s: float, t1_s: floa
 
 def set_config(contract: Contract, *, k: int, always_active: Iterable[int], cost: str,
                solver: str = "exhaustive", hysteresis: float = 0.0, source: str = "uwb") -> dict[str, Any]:
-    """Admin: set the role configuration (n is taken from the node registry)."""
-    h = _finite("hysteresis", hysteresis, 0.0, 1e6)
-    body = {"k": int(k), "always_active": sorted(int(a) for a in always_active), "cost": cost,
-            "solver": solver, "hysteresis": h, "source": source}
+    """Admin: the deployment's role configuration (n is taken from the node registry); once set,
+    changes go through :func:`team_decision`."""
+    body = config_body(k=k, always_active=always_active, cost=cost, solver=solver, hysteresis=hysteresis,
+                       source=source)
     return json.loads(contract.submit_transaction("SetConfig", canonical_json(body)))
+
+
+def config_body(*, k: int, always_active: Iterable[int], cost: str, solver: str = "exhaustive",
+                hysteresis: float = 0.0, source: str = "uwb") -> dict[str, Any]:
+    """The ``roleallocation:SetConfig`` argument."""
+    h = _finite("hysteresis", hysteresis, 0.0, 1e6)
+    return {"k": int(k), "always_active": sorted(int(a) for a in always_active), "cost": cost,
+            "solver": solver, "hysteresis": h, "source": source}
+
+
+def team_decision(session: Any, voters: Sequence[str], chaincode: str, function: str,
+                  argument: Mapping[str, Any]) -> dict[str, Any]:
+    """Make a team-wide change: ``Propose`` as the admin of ``voters[0]``, ``Approve`` as the admins of
+    the next ones (each its own transaction) until the majority applies it; returns the proposal.
+
+    ``voters``: organisation names owning nodes, e.g. ``["Org1", "Org2", ...]``; ``session`` holds
+    their admin identities (the embedded ledger, or a Fabric network's session).
+    """
+    def contract(org: str) -> Contract:
+        return session.gateway(f"{org}/admin").get_network(CHANNEL).get_contract(chaincode)
+
+    prop = json.loads(contract(voters[0]).submit_transaction("Propose", function, canonical_json(dict(argument))))
+    for org in voters[1:]:
+        if prop["status"] == "applied":
+            break
+        prop = json.loads(contract(org).submit_transaction("Approve", prop["id"]))
+    if prop["status"] != "applied":
+        raise LedgerInputError(f"{chaincode}:{function} proposal {prop['id']} has {len(prop['approvals'])} of the "
+                               f"{prop['need']} approvals it needs")
+    return prop
 
 
 def set_nodes(contract: Contract, owners: Mapping[int, str]) -> dict[str, Any]:

@@ -98,7 +98,7 @@ class LedgerLink:
 
     def _ensure_config(self) -> None:
         """Make the on-ledger role configuration the chain's (an admin transaction, on the record)."""
-        from uwbledger.ledger.client import set_config
+        from uwbledger.ledger.client import config_body, set_config, team_decision
 
         want = self._wanted_config()
         first = self.scenario.orgs[0].name
@@ -108,7 +108,12 @@ class LedgerLink:
         except GatewayError:
             have = {}
         if any(have.get(k) != v for k, v in want.items()):
-            set_config(roles, **want)
+            if not have:  # the deployment's first configuration
+                set_config(roles, **want)
+            else:  # a team-wide change: a majority of the node-owning organisations' admins
+                owners = {self.scenario.owner_of(nid).name for nid in self.scenario.node_ids}
+                team_decision(self.session, [o.name for o in self.scenario.orgs if o.name in owners],
+                              ROLE_ALLOCATION, "SetConfig", config_body(**want))
             have = json.loads(roles.evaluate_transaction("GetConfig"))
             if any(have.get(k) != v for k, v in want.items()):
                 raise LedgerLinkError(f"ledger role configuration {have} does not match the chain's {want}")

@@ -229,8 +229,19 @@ def test_killed_peer_restarts_and_catches_up(fabric_network: net.NetworkInfo) ->
     with pytest.raises(net.FabricNetworkError, match="not running"):
         net.stop_process(d, "peer2")
     # MAJORITY of 6 = 4 endorsements, from peers that are up
-    _invoke(fabric_network, 1, "pathtracking", ["SetNodes", json.dumps({"nodes": {"7": "Org1MSP"}})],
-            [1, 3, 4, 5])
+    change = ["SetNodes", json.dumps({"nodes": {"7": "Org1MSP"}})]
+    current = json.loads(net.peer_cli(d, 1, "chaincode", "query", "-C", "uwbchannel", "-n", "pathtracking",
+                                      "-c", json.dumps({"Args": ["GetNodes"]})))["nodes"]
+    if not current:  # the deployment's first registry
+        _invoke(fabric_network, 1, "pathtracking", change, [1, 3, 4, 5])
+    else:  # a registry change is a team decision: proposed, then approved by a majority of the owners
+        _invoke(fabric_network, 1, "pathtracking", ["Propose", *change], [1, 3, 4, 5])
+        voters = sorted(set(current.values()))
+        pending = json.loads(net.peer_cli(d, 1, "chaincode", "query", "-C", "uwbchannel", "-n", "pathtracking",
+                                          "-c", json.dumps({"Args": ["GetProposals", "open"]})))["proposals"]
+        pid = next(p["id"] for p in pending if p["argument"] == json.loads(change[1]))
+        for msp in [v for v in voters if v not in ("Org1MSP", "Org2MSP")][:len(voters) // 2]:  # peer2 is down
+            _invoke(fabric_network, int(msp[3:-3]), "pathtracking", ["Approve", pid], [1, 3, 4, 5])
     others = [net.channel_height(d, i) for i in (1, 3, 4, 5, 6)]
     assert min(others) > before[0]
     net.start_process(d, "peer2")

@@ -40,7 +40,6 @@ from typing import Any, Mapping, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
-    ContractBase,
     MAX_INT,
     ROLE_ADMIN,
     ROLE_CLIENT,
@@ -54,6 +53,7 @@ from uwbledger.ledger.contracts._common import (
     parse_json,
     require_role,
 )
+from uwbledger.ledger.contracts._governance import GovernedContract
 
 SOURCES = ("uwb", "reference")
 MAX_NODE_ID = 10**6
@@ -198,30 +198,35 @@ _RECORD_FMT = (b'{"msp":%s,"node":%s,"quality_ppm":%s,"source":%s,"t_ms":%s,"tic
 _SOURCE_JS = {src: json_str(src).encode("ascii") for src in SOURCES}
 
 
-class PathTrackingContract(ContractBase):
+class PathTrackingContract(GovernedContract):
     """Positions of the nodes per tick, and which organisation owns each node."""
 
     name = PATH_TRACKING
+    GOVERNED = ("SetNodes",)
 
     # -- registry -------------------------------------------------------
+    def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
+        return _registry(stub)
+
+    def is_set(self, stub: ChaincodeStub, function: str) -> bool:
+        return bool(_registry(stub))
+
     def _fn_SetNodes(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
-        check_args(fn, args, 1)
-        msp = require_role(stub, fn, (ROLE_ADMIN,))
-        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]), {"nodes"})
+        """The deployment's registry (admin, while none exists); later changes: Propose/Approve."""
+        return self._direct(stub, fn, args)
+
+    def _apply_SetNodes(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
+        """Merge ``{"nodes": {id: MSP id}}`` into the registry (new nodes added, owners replaced)."""
+        body = check_keys(fn, "argument", parse_json(fn, "argument", raw), {"nodes"})
         new = body["nodes"]
         if not isinstance(new, dict) or not new:
             raise ContractError(f"{fn}: 'nodes' must be a non-empty object {{node id: MSP id}}")
-        current = read_nodes(stub)
-        merged = dict(current)
+        merged = dict(read_nodes(stub))
         for key, owner in new.items():
             if not isinstance(key, str) or not _NODE_KEY_RE.fullmatch(key):
                 raise ContractError(f"{fn}: node id {key!r} must be a positive decimal integer")
             node = check_int(fn, "node id", int(key), 1, MAX_NODE_ID)
             check_msp_id(fn, f"owner of node {node}", owner)
-            if node in current and current[node] != owner and current[node] != msp:
-                raise ContractError(
-                    f"{fn}: node {node} is owned by {current[node]}; only an admin of {current[node]} "
-                    f"may reassign it (caller is {msp})")
             merged[node] = owner
         if len(merged) > MAX_NODES:
             raise ContractError(f"{fn}: {len(merged)} nodes exceed the limit of {MAX_NODES}")

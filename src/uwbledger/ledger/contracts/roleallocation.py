@@ -34,7 +34,6 @@ from typing import Any, Mapping, NamedTuple, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, TRUST, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
-    ContractBase,
     MAX_INT,
     ROLE_ADMIN,
     ROLE_CLIENT,
@@ -47,6 +46,7 @@ from uwbledger.ledger.contracts._common import (
     parse_json,
     require_role,
 )
+from uwbledger.ledger.contracts._governance import GovernedContract
 from uwbledger.ledger.contracts.pathtracking import SOURCES
 # A plain import on both ledgers: the Fabric chaincode is served as a service by
 # uwbledger.ledger.fabric.chaincode_server from this same installed package.
@@ -181,20 +181,30 @@ _ASSIGNMENT_FMT = (b'{"active":[%s],"cost":%s,"inputs_hash":%s,"k":%d,"n":%d,"pa
                    b'"tx_id":%s,"tx_ts":[%d,%d]}')
 
 
-class RoleAllocationContract(ContractBase):
+class RoleAllocationContract(GovernedContract):
     """Computes and stores the active/passive roles from the positions on the ledger."""
 
     name = ROLE_ALLOCATION
+    GOVERNED = ("SetConfig",)
 
     def _nodes(self, stub: ChaincodeStub) -> list[int]:
         raw = stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])
         return sorted(int(k) for k in json.loads(raw)["nodes"])
 
     # -- configuration --------------------------------------------------
+    def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
+        raw = stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])
+        return {int(k): v for k, v in json.loads(raw)["nodes"].items()}
+
+    def is_set(self, stub: ChaincodeStub, function: str) -> bool:
+        return stub.get_state(CONFIG_KEY) is not None
+
     def _fn_SetConfig(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
-        check_args(fn, args, 1)
-        require_role(stub, fn, (ROLE_ADMIN,))
-        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]),
+        """The deployment's configuration (admin, while none exists); later changes: Propose/Approve."""
+        return self._direct(stub, fn, args)
+
+    def _apply_SetConfig(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
+        body = check_keys(fn, "argument", parse_json(fn, "argument", raw),
                           {"k", "always_active", "cost"}, {"solver", "hysteresis", "source", "n", "trust"})
         nodes = self._nodes(stub)
         if not nodes:

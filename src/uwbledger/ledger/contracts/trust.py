@@ -50,7 +50,6 @@ from typing import Any, Mapping, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, TRUST, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
-    ContractBase,
     MAX_INT,
     ROLE_ADMIN,
     ROLE_CLIENT,
@@ -62,6 +61,7 @@ from uwbledger.ledger.contracts._common import (
     parse_json,
     require_role,
 )
+from uwbledger.ledger.contracts._governance import GovernedContract
 from uwbledger.ledger.contracts.pathtracking import MAX_NODE_ID
 
 CONFIG_KEY = "config"
@@ -228,16 +228,25 @@ def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], 
     return out
 
 
-class TrustContract(ContractBase):
+class TrustContract(GovernedContract):
     """Range evidence per organisation and tick, the consistency check, and the suspects."""
 
     name = TRUST
+    GOVERNED = ("SetConfig",)
 
     # -- configuration ----------------------------------------------------
+    def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
+        return _registry(stub)
+
+    def is_set(self, stub: ChaincodeStub, function: str) -> bool:
+        return True  # the defaults apply from the start: every change is a team decision
+
     def _fn_SetConfig(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
-        check_args(fn, args, 1)
-        require_role(stub, fn, (ROLE_ADMIN,))
-        body = check_keys(fn, "argument", parse_json(fn, "argument", args[0]), set(), set(DEFAULTS))
+        """Refused: the parameters change by Propose("SetConfig", ...) and a majority's Approve."""
+        return self._direct(stub, fn, args)
+
+    def _apply_SetConfig(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
+        body = check_keys(fn, "argument", parse_json(fn, "argument", raw), set(), set(DEFAULTS))
         cfg = _config(stub)
         for key in sorted(body):
             lo, hi = _LIMITS[key]
