@@ -117,6 +117,10 @@ def read_nodes(stub: ChaincodeStub) -> dict[int, str]:
 # does not match -- any other layout, key order, spacing, type or range -- goes through
 # parse_json and the per-field checks, which raise the errors they always raised.
 # tests/ledger/test_contracts.py checks the two paths agree on generated payloads.
+# Kept because the budget needs it (benchmarks/contract_exec.py, goal RecordPositions <= 20 us
+# per endorser): on 2026-12-18 14:44 UTC (2 cores, load 17-24), with this path 10.9-17.5 us for one
+# position and 19.3-25.9 us for three; with only the json + per-field path 24.3-30.9 us and
+# 48.6-63.2 us (same runs, baselines json.dumps of a record 4.6-8.1 us).
 
 #: 0 .. MAX_INT (= 10**15 - 1), written as json.dumps writes an int (no leading zero)
 _R_TIME = rb"(?:0|[1-9][0-9]{0,14})"

@@ -78,6 +78,9 @@ def _load(raw: bytes) -> Any:
 # rebuilding the document from what it matched, proves the whole document is exactly
 # that: canonical JSON whose decoding gives these values). Any other document is decoded
 # with json; tests/ledger/test_contracts.py checks both ways agree.
+# Kept because the budget needs it (benchmarks/contract_exec.py, goal AllocateRoles <= 60 us per
+# endorser, already missed on a loaded machine): on 2026-12-18 14:44 UTC (2 cores, load 17-24)
+# AllocateRoles n = 8 took 145-181 us with this reader and 262-341 us decoding with json.
 _R_INT = rb"(?:0|-?[1-9][0-9]{0,15})"  # an int as json.dumps writes it
 _R_STR = rb'"[ !#-\[\]-~]*"'  # a JSON string json.dumps leaves as it is: printable ASCII, no '"' or '\'
 _ENTRY_RE = re.compile(
