@@ -28,6 +28,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from uwbledger.files import write_atomic
+
 ROLE_NAMES = ("passive", "active")  #: index by bool: False -> passive, True -> active
 POSITIONS_HEADER = ("tick", "t", "node", "role", "x_true", "y_true", "z_true", "x_est", "y_est", "z_est")
 ROLES_HEADER = ("tick", "t", "node", "role_reference", "role_uwb")
@@ -257,8 +259,7 @@ def _write_rows(path: Path, header: Sequence[str], template: str, columns: Seque
     """
     lines = [",".join(header)]
     lines.extend(map(template.__mod__, zip(*columns)))
-    with open(path, "w", newline="") as fh:
-        fh.write("\n".join(lines) + "\n")
+    write_atomic(path, "\n".join(lines) + "\n")  # whole or not at all (e.g. on a full disk)
 
 
 def _tick_columns(run: RunData) -> tuple[list[int], list[str], list[int]]:
