@@ -82,3 +82,17 @@ def test_write_atomic_below_a_file_is_one_line(tmp_path):
 def test_describe_os_error_names_the_reason():
     assert describe_os_error(OSError(errno.ENOSPC, "x", "/d/f")) == "/d/f: no space left on device (the disk is full)"
     assert "read-only" in describe_os_error(OSError(errno.EROFS, "x"))
+
+
+def test_a_folder_lock_refuses_a_second_user_and_is_released(tmp_path):
+    from uwbledger.files import FolderLock
+
+    with FolderLock(tmp_path / "out") as lock:
+        assert lock.path.exists()
+        with pytest.raises(OutputError, match="in use by another uwbledger process"):
+            FolderLock(tmp_path / "out")
+    assert not (tmp_path / "out" / ".uwbledger.lock").exists()
+    FolderLock(tmp_path / "out").release()  # free again
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputError, match="not a folder|a file"):
+        FolderLock(tmp_path / "file" / "out")

@@ -91,3 +91,48 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o
         except OSError:
             pass
         raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
+
+
+LOCK_NAME = ".uwbledger.lock"
+
+
+class FolderLock:
+    """An exclusive claim on an output folder (``flock`` on ``<folder>/.uwbledger.lock``).
+
+    Held while a run writes the folder; a second run on the same folder gets
+    :class:`OutputError` at once instead of both writing it. The kernel releases the
+    lock when the process ends, however it ends; the file is removed on release.
+    """
+
+    def __init__(self, folder: str | os.PathLike[str]) -> None:
+        import fcntl
+
+        self.folder = Path(folder)
+        _mkdir(self.folder)
+        self.path = self.folder / LOCK_NAME
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise OutputError(f"cannot use {self.folder}: {describe_os_error(exc)}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise OutputError(f"{self.folder} is in use by another uwbledger process; choose another folder") from None
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+        os.close(self._fd)  # closing the descriptor releases the flock
+        self._fd = None
+
+    def __enter__(self) -> "FolderLock":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
