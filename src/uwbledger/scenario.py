@@ -12,7 +12,12 @@ Schema (see ``scenarios/paper.toml``)::
     name, description, seed, duration_s
     [rates]  loop_hz, f_uwb_max_hz, f_loc_min_hz, mocap_hz
     [roles]  k (optional, else floor(f_uwb_max_hz / f_loc_min_hz)), cost, solver,
-             always_active (node ids), hysteresis
+             always_active (node ids), hysteresis,
+             frame_nodes = [origin, axis] (optional, both always active; default: the
+             two smallest always_active ids; see uwbledger.localization.frames)
+    [random_waypoints]  rounds, area_m = [x0, y0, x1, y1], min_separation_m (optional:
+             robots listed without waypoints get random lock-step waypoints drawn
+             from the run's seed; uwbledger.sim.waypoints)
     [radio]  overrides of uwbledger.radio defaults
     [robot]  max_speed_mps, max_turn_rate_rps, waypoint_tolerance_m
     [[orgs]] name, msp_id
@@ -73,6 +78,8 @@ class Scenario:
     nodes: tuple[NodeSpec, ...]
     radio: dict[str, Any] = field(default_factory=dict)
     robot: dict[str, Any] = field(default_factory=dict)
+    frame_nodes: tuple[int, int] | None = None  #: (origin, +x axis) node ids, None = by rule
+    random_waypoints: dict[str, Any] = field(default_factory=dict)  #: the [random_waypoints] table
     source: str = ""  #: path or resource name the scenario was read from
 
     @property
@@ -128,7 +135,10 @@ def _schema() -> S.Check:
                           "f_loc_min_hz": rate, "mocap_hz": S.number(0.0, 10_000.0, lo_open=True)}),
         "roles": S.table({"k": S.integer(0, NODES_MAX), "cost": S.text(64), "solver": S.text(64),
                           "always_active": S.array(S.integer(1, NODE_ID_MAX), 0, NODES_MAX),
-                          "hysteresis": S.number(0.0, 1.0)}),
+                          "hysteresis": S.number(0.0, 1.0),
+                          "frame_nodes": S.array(S.integer(1, NODE_ID_MAX), 2, 2)}),
+        "random_waypoints": S.table({"rounds": S.integer(1, 100_000), "area_m": S.array(coord, 4, 4),
+                                     "min_separation_m": S.number(0.0, 100.0)}, required=("area_m",)),
         "radio": S.table({f.name: S.number(-1e6, 1e6) for f in _fields(RadioParams)}),
         "robot": S.table({f: S.number(0.0, 1000.0, lo_open=True) for f in robot_fields}),
         "orgs": S.array(S.table({"name": S.name(), "msp_id": S.name()}, required=("name",)), 1, 64),
@@ -181,6 +191,10 @@ def _parse(data: Any, source: str, check_layout: bool) -> Scenario:
     if k < len(nodes) and k < 3:
         raise ScenarioError(f"roles.k: {k} active nodes cannot localize the passive ones (TDoA needs at least 3); "
                             f"use k >= 3 or make every node active")
+    frame = roles.get("frame_nodes")
+    if frame is not None and (frame[0] == frame[1] or any(f not in always for f in frame)):
+        raise ScenarioError(f"roles.frame_nodes: {list(frame)} must be two different nodes of roles.always_active "
+                            f"{list(always)} (origin, +x axis)")
     radio = dict(top.get("radio", {}))
     from uwbledger.radio.models import RadioParams, RadioParamsError
 
@@ -195,7 +209,9 @@ def _parse(data: Any, source: str, check_layout: bool) -> Scenario:
         duration_s=top.get("duration_s", 600.0), loop_hz=rates.get("loop_hz", 5.0),
         f_uwb_max_hz=f_uwb, f_loc_min_hz=f_loc, mocap_hz=rates.get("mocap_hz", 120.0),
         k=k, cost=cost, solver=solver, always_active=tuple(always), hysteresis=hysteresis,
-        orgs=orgs, nodes=tuple(nodes), radio=radio, robot=dict(top.get("robot", {})), source=source)
+        orgs=orgs, nodes=tuple(nodes), radio=radio, robot=dict(top.get("robot", {})),
+        frame_nodes=(frame[0], frame[1]) if frame is not None else None,
+        random_waypoints=dict(top.get("random_waypoints", {})), source=source)
 
 
 def _nodes(raw: tuple[dict[str, Any], ...], org_names: set[str]) -> list[NodeSpec]:

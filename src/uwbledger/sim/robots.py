@@ -84,13 +84,16 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limits: RobotLimits | None = None) -> Trajectory:
+def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limits: RobotLimits | None = None,
+                          waypoint_seed: int | None = None) -> Trajectory:
     """Drive every robot of ``scenario`` through its waypoints in lock-step.
 
     Args:
         duration_s: simulated time, seconds (> 0).
         dt: integration and sampling step, seconds (e.g. 1 / mocap_hz).
         limits: robot limits; default from the scenario's ``[robot]`` table.
+        waypoint_seed: seed of the random waypoints of a ``[random_waypoints]``
+            scenario (default the scenario's seed); see :mod:`uwbledger.sim.waypoints`.
 
     Returns a :class:`Trajectory` with ``floor(duration_s / dt) + 1`` samples.
     """
@@ -98,6 +101,9 @@ def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limi
         raise ValueError(f"duration_s must be positive and finite, got {duration_s!r}")
     if not (np.isfinite(dt) and 0 < dt <= duration_s):
         raise ValueError(f"dt must be in (0, duration_s], got {dt!r}")
+    from uwbledger.sim.waypoints import with_random_waypoints
+
+    scenario = with_random_waypoints(scenario, waypoint_seed)
     lim = limits or RobotLimits.from_scenario(scenario)
     nodes = scenario.nodes
     n = len(nodes)
