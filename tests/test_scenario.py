@@ -12,6 +12,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from uwbledger.errors import UwbledgerError
 from uwbledger.scenario import ScenarioError, load_scenario, parse_scenario, scenario_dir
 
+from tests._fuzz import edits, hostile_values, mutate, paths
+
 PAPER = tomllib.loads((scenario_dir() / "paper.toml").read_text())
 
 
@@ -111,46 +113,14 @@ def test_shipped_scenarios_pass():
 
 # -- fuzz: any mutation of the paper scenario parses or is a ScenarioError -------------
 
-_VALUES = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**40, 2**40) | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=12) | st.sampled_from(["Org1", "../x", "/abs", "tiers-triangles", "auto", "uwb"]),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=3),
-    max_leaves=8)
-
-
-def _paths(obj, prefix=()):
-    yield prefix
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield from _paths(v, prefix + (i,))
-
-
-ALL_PATHS = [p for p in _paths(PAPER) if p]
+ALL_PATHS = [p for p in paths(PAPER) if p]
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(edits=st.lists(st.tuples(st.sampled_from(ALL_PATHS), st.sampled_from(["set", "delete", "add"]), _VALUES,
-                                st.text(min_size=1, max_size=10)), min_size=1, max_size=3))
-def test_fuzz_scenario_mutations_parse_or_raise_scenario_error(edits):
-    data = copy.deepcopy(PAPER)
-    for path, op, value, key in edits:
-        parent = data
-        try:
-            for part in path[:-1]:
-                parent = parent[part]
-            if op == "set":
-                parent[path[-1]] = value
-            elif op == "delete":
-                del parent[path[-1]]
-            elif isinstance(parent, dict):
-                parent[key] = value
-        except (KeyError, IndexError, TypeError):
-            continue
+@given(changes=edits(ALL_PATHS, hostile_values("Org1", "tiers-triangles", "auto", "uwb")))
+def test_fuzz_scenario_mutations_parse_or_raise_scenario_error(changes):
     try:
-        sc = parse_scenario(data)
+        sc = parse_scenario(mutate(PAPER, changes))
     except ScenarioError as exc:
         assert "\n" not in str(exc)
         return

@@ -46,6 +46,21 @@ def _mkdir(folder: Path) -> None:
         raise OutputError(f"cannot create folder {folder}: {describe_os_error(exc)}") from None
 
 
+def _fill(fd: int, data: bytes, path: Path, written: str) -> None:
+    """Write ``data`` to ``fd`` and fsync it; on failure remove ``written`` and raise OutputError."""
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        try:
+            os.unlink(written)
+        except OSError:
+            pass
+        raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
+
+
 def write_exclusive(path: str | os.PathLike[str], data: bytes, mode: int = 0o644) -> None:
     """Create ``path`` (which must not exist, not even as a link) with ``mode`` and write ``data``."""
     path = Path(path)
@@ -56,17 +71,7 @@ def write_exclusive(path: str | os.PathLike[str], data: bytes, mode: int = 0o644
         raise OutputError(f"{path}: already exists; refusing to write through an existing file") from None
     except OSError as exc:
         raise OutputError(f"cannot create {path}: {describe_os_error(exc)}") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-    except OSError as exc:
-        try:
-            os.unlink(path)
-        except OSError:
-            pass
-        raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
+    _fill(fd, data, path, str(path))
 
 
 def write_atomic(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o644) -> None:
@@ -78,11 +83,8 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
+    _fill(fd, raw, path, tmp)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
         os.chmod(tmp, mode)
         os.replace(tmp, path)
     except OSError as exc:
@@ -91,7 +93,6 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o
         except OSError:
             pass
         raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
-
 
 LOCK_NAME = ".uwbledger.lock"
 

@@ -7,9 +7,11 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
 
 from uwbledger.io.replay import MappingError, load_mapping, parse_mapping
+
+from tests._fuzz import edits, hostile_values, mutate, paths
 
 EXAMPLE = tomllib.loads((Path(__file__).resolve().parents[2] / "examples" / "tiers-shortbag.toml").read_text())
 
@@ -54,42 +56,13 @@ def test_binary_and_folder_mapping_files(tmp_path):
         load_mapping(tmp_path)
 
 
-_VALUES = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**40, 2**40) | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=12) | st.sampled_from(["TIERS", "../x", "estimate", "mocap", "header"]),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=3),
-    max_leaves=8)
-
-
-def _paths(obj, prefix=()):
-    yield prefix
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield from _paths(v, prefix + (i,))
-
-
-PATHS = [p for p in _paths(EXAMPLE) if p]
+PATHS = [p for p in paths(EXAMPLE) if p]
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(edits=st.lists(st.tuples(st.sampled_from(PATHS), st.booleans(), _VALUES), min_size=1, max_size=3))
-def test_fuzz_mapping_mutations_parse_or_raise_mapping_error(edits):
-    data = copy.deepcopy(EXAMPLE)
-    for path, delete, value in edits:
-        parent = data
-        try:
-            for part in path[:-1]:
-                parent = parent[part]
-            if delete:
-                del parent[path[-1]]
-            else:
-                parent[path[-1]] = value
-        except (KeyError, IndexError, TypeError):
-            continue
+@given(changes=edits(PATHS, hostile_values("TIERS", "estimate", "mocap", "header")))
+def test_fuzz_mapping_mutations_parse_or_raise_mapping_error(changes):
     try:
-        parse_mapping(data)
+        parse_mapping(mutate(EXAMPLE, changes))
     except MappingError as exc:
         assert "\n" not in str(exc)

@@ -25,8 +25,7 @@ import json
 import re
 from typing import Any, Iterator, Mapping, Sequence
 
-from uwbledger.ledger.api import ChaincodeStub, Creator, HistoryEntry
-from uwbledger.ledger.api import ContractError
+from uwbledger.ledger.api import PATH_TRACKING, ChaincodeStub, ContractError, Creator, HistoryEntry
 from uwbledger.ledger.contracts._common import (
     ROLE_ADMIN,
     ContractBase,
@@ -87,16 +86,25 @@ class _DryRun:
 class GovernedContract(ContractBase):
     """A contract with team-wide functions ``_apply_<name>(stub, fn, argument)`` (see module doc).
 
-    Subclasses list them in :attr:`GOVERNED` and provide :meth:`owners` (the node registry)
-    and :meth:`is_set` (False while the deployment may still call the function directly).
+    Subclasses list them in :attr:`GOVERNED` and provide :meth:`is_set`.
     """
 
+    #: team-wide functions: ``<name>`` called directly is the deployment's first setting only
+    #: (:meth:`_direct`), the change itself is ``_apply_<name>``
     GOVERNED: tuple[str, ...] = ()
 
+    def invoke(self, stub: ChaincodeStub, function: str, args: Sequence[bytes]) -> bytes:
+        if function in self.GOVERNED:
+            return self._direct(stub, function, args)
+        return super().invoke(stub, function, args)
+
     def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
-        raise NotImplementedError
+        """The node registry ``{node id: owner MSP id}`` (from ``pathtracking:GetNodes``)."""
+        raw = stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])
+        return {int(k): v for k, v in json.loads(raw)["nodes"].items()}
 
     def is_set(self, stub: ChaincodeStub, function: str) -> bool:
+        """False while the deployment may still call ``function`` directly."""
         raise NotImplementedError
 
     def _direct(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:

@@ -206,7 +206,7 @@ class PathTrackingContract(GovernedContract):
     """Positions of the nodes per tick, and which organisation owns each node."""
 
     name = PATH_TRACKING
-    GOVERNED = ("SetNodes",)
+    GOVERNED = ("SetNodes",)  # team-wide: direct only at deployment, then Propose/Approve (_governance.py)
 
     # -- registry -------------------------------------------------------
     def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
@@ -214,10 +214,6 @@ class PathTrackingContract(GovernedContract):
 
     def is_set(self, stub: ChaincodeStub, function: str) -> bool:
         return bool(_registry(stub))
-
-    def _fn_SetNodes(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
-        """The deployment's registry (admin, while none exists); later changes: Propose/Approve."""
-        return self._direct(stub, fn, args)
 
     def _apply_SetNodes(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
         """Merge ``{"nodes": {id: MSP id}}`` into the registry (new nodes added, owners replaced)."""

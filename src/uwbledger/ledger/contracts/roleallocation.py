@@ -188,23 +188,15 @@ class RoleAllocationContract(GovernedContract):
     """Computes and stores the active/passive roles from the positions on the ledger."""
 
     name = ROLE_ALLOCATION
-    GOVERNED = ("SetConfig",)
+    GOVERNED = ("SetConfig",)  # team-wide: direct only at deployment, then Propose/Approve (_governance.py)
 
     def _nodes(self, stub: ChaincodeStub) -> list[int]:
         raw = stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])
         return sorted(int(k) for k in json.loads(raw)["nodes"])
 
     # -- configuration --------------------------------------------------
-    def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
-        raw = stub.invoke_chaincode(PATH_TRACKING, [b"GetNodes"])
-        return {int(k): v for k, v in json.loads(raw)["nodes"].items()}
-
     def is_set(self, stub: ChaincodeStub, function: str) -> bool:
         return stub.get_state(CONFIG_KEY) is not None
-
-    def _fn_SetConfig(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
-        """The deployment's configuration (admin, while none exists); later changes: Propose/Approve."""
-        return self._direct(stub, fn, args)
 
     def _apply_SetConfig(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
         body = check_keys(fn, "argument", parse_json(fn, "argument", raw),

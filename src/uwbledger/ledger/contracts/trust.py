@@ -232,18 +232,11 @@ class TrustContract(GovernedContract):
     """Range evidence per organisation and tick, the consistency check, and the suspects."""
 
     name = TRUST
-    GOVERNED = ("SetConfig",)
+    GOVERNED = ("SetConfig",)  # team-wide: only by Propose/Approve (_governance.py)
 
     # -- configuration ----------------------------------------------------
-    def owners(self, stub: ChaincodeStub) -> Mapping[int, str]:
-        return _registry(stub)
-
     def is_set(self, stub: ChaincodeStub, function: str) -> bool:
         return True  # the defaults apply from the start: every change is a team decision
-
-    def _fn_SetConfig(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
-        """Refused: the parameters change by Propose("SetConfig", ...) and a majority's Approve."""
-        return self._direct(stub, fn, args)
 
     def _apply_SetConfig(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
         body = check_keys(fn, "argument", parse_json(fn, "argument", raw), set(), set(DEFAULTS))
