@@ -97,3 +97,17 @@ def test_chunked_session_covers_every_pair_and_recovers_offsets():
     c = calibrate_node_offsets(m, layout)
     err = max(abs(c[nid] - (rp.tof_bias_m / 2 + biases[nid])) for nid in sc.node_ids)
     assert err < 0.05  # offsets are ~0.1-0.3 m; 3 samples per pair, 49 pairs per node
+
+
+def test_calibration_session_bounds():
+    import math
+
+    import pytest
+
+    from uwbledger.pipeline.calibration import CALIBRATION_MAX_S, CalibrationError, check_calibration_s
+
+    check_calibration_s(0.0, 8, 200.0)
+    check_calibration_s(CALIBRATION_MAX_S, 8, 200.0)
+    for bad in (1e12, math.inf, math.nan, -1.0, True):
+        with pytest.raises(CalibrationError, match=r"number of seconds in \[0, 3600\]"):
+            check_calibration_s(bad, 8, 200.0)

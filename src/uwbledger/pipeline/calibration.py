@@ -14,14 +14,16 @@ from every range instead of one constant.
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.sim.measurements import TickMeasurements
 
 
-class CalibrationError(ValueError):
+class CalibrationError(UwbledgerError, ValueError):
     """The calibration session cannot determine the offsets (missing pairs, bad layout)."""
 
 
@@ -78,8 +80,17 @@ def default_calibration_s(n: int, f_uwb_max_hz: float, rounds: int = DEFAULT_CAL
     return max(float(min_s), rounds * all_pairs_round_s(n, f_uwb_max_hz))
 
 
+#: longest static calibration session accepted, seconds (the default is 2 s at n = 8, 18.4 s at n = 50)
+CALIBRATION_MAX_S = 3600.0
+
+
 def check_calibration_s(session_s: float, n: int, f_uwb_max_hz: float) -> None:
-    """Raise :class:`CalibrationError` if a session of ``session_s`` (s) cannot range every pair once."""
+    """Raise :class:`CalibrationError` if ``session_s`` (s) is not a finite number in
+    [0, :data:`CALIBRATION_MAX_S`] or a session that long cannot range every pair once."""
+    if isinstance(session_s, bool) or not isinstance(session_s, (int, float)) or not math.isfinite(session_s) \
+            or not 0 <= session_s <= CALIBRATION_MAX_S:
+        raise CalibrationError(f"the calibration session must be a number of seconds in [0, {CALIBRATION_MAX_S:g}], "
+                               f"got {session_s!r}")
     need = all_pairs_round_s(n, f_uwb_max_hz)
     if 0 < session_s < need:
         raise CalibrationError(
