@@ -1,102 +1,10 @@
-"""Command line entry point: ``uwbledger <command> ...``.
+"""The ``uwbledger`` console script's entry; the commands are in :mod:`uwbledger.app`."""
 
-This module is deliberately thin. Each command lives in the room (subpackage)
-that owns it, as a module exposing two functions::
+from uwbledger.app.cli import BENCHES, COMMANDS, build_parser, main
 
-    def add_arguments(parser: argparse.ArgumentParser) -> None: ...
-    def main(args: argparse.Namespace) -> int: ...
+__all__ = ["BENCHES", "COMMANDS", "build_parser", "main"]
 
-Modules are imported only when their command runs, so a command whose optional
-dependencies are missing fails loudly on its own without breaking the others.
-"""
+if __name__ == "__main__":  # pragma: no cover - ``python -m uwbledger.cli``
+    import sys
 
-from __future__ import annotations
-
-import argparse
-import importlib
-import sys
-from typing import Sequence
-
-# command -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("uwbledger.pipeline.cli", "run the paper's experiment (or any scenario) end to end"),
-    "replay": ("uwbledger.io.replay_cli", "replay a real ROS 2 recording through localization and role allocation"),
-    "ledger": ("uwbledger.ledger.cli", "embedded ledger: init, verify, show, history, invoke"),
-    "fabric": ("uwbledger.ledger.fabric.cli", "Hyperledger Fabric network: install, up, down, status"),
-    "dwm1001": ("uwbledger.io.dwm1001_cli", "read a Decawave DWM1001 module over its serial port"),
-    "demo": ("uwbledger.pipeline.demo", "small core demo: localize a static layout and allocate roles"),
-    "ros2": ("uwbledger.ros2.cli", "ROS 2 over DDS: run the 5 Hz loop on live ranges, publish positions and roles"),
-}
-
-# ``uwbledger bench <what>``: what -> (module, help)
-BENCHES: dict[str, tuple[str, str]] = {
-    "roles": ("uwbledger.roles.bench", "role allocation latency, baseline vs vectorised vs scalable solvers"),
-    "ledger": ("uwbledger.ledger.bench", "submit->commit latency of the ledger backends"),
-    "localization": ("uwbledger.localization.bench", "multilateration and TDoA solver latency and accuracy"),
-    "pipeline": ("uwbledger.pipeline.bench", "uwbledger run speed: in-process only vs on the embedded ledger"),
-}
-
-
-def _load(module: str):
-    try:
-        return importlib.import_module(module)
-    except ImportError as exc:  # pragma: no cover - exercised only on broken installs
-        raise SystemExit(
-            f"uwbledger: cannot load {module}: {exc}. "
-            "Run ./scripts/setup to install every dependency."
-        ) from exc
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="uwbledger", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text)
-        p.set_defaults(_module=module, _lazy=True)
-    bench = sub.add_parser("bench", help="benchmarks that print their figures")
-    bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="WHAT")
-    for name, (module, help_text) in BENCHES.items():
-        p = bench_sub.add_parser(name, help=help_text)
-        p.set_defaults(_module=module, _lazy=True)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    # Find the command module from the leading words, let it add its own
-    # arguments, then parse everything with the full parser (so that
-    # ``uwbledger CMD --help`` shows the command's own options).
-    words = [a for a in argv if not a.startswith("-")]
-    module_name = None
-    if words and words[0] in COMMANDS:
-        module_name = COMMANDS[words[0]][0]
-    elif len(words) > 1 and words[0] == "bench" and words[1] in BENCHES:
-        module_name = BENCHES[words[1]][0]
-    if module_name is None:
-        parser.parse_args(argv)  # prints help or a usage error and exits
-        raise SystemExit(2)  # pragma: no cover - parse_args always exits here
-    module = _load(module_name)
-    # Re-build the chosen sub-parser with the module's own arguments.
-    parser = build_parser()
-    target = _find_subparser(parser, argv)
-    module.add_arguments(target)
-    args = parser.parse_args(argv)
-    return int(module.main(args) or 0)
-
-
-def _find_subparser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
-    """Walk the sub-parser chain along ``argv`` and return the innermost one."""
-    current = parser
-    for token in argv:
-        actions = [a for a in current._actions if isinstance(a, argparse._SubParsersAction)]
-        if not actions:
-            break
-        choices = actions[0].choices
-        if token in choices:
-            current = choices[token]
-    return current
-
-
-if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-from uwbledger.io.replay import MappingError, load_mapping, parse_mapping
+from uwbledger.io.mapping import MappingError, load_mapping, parse_mapping
 
 from tests._fuzz import edits, hostile_values, mutate, paths
 

@@ -46,7 +46,8 @@ def test_pipeline_with_executor_gives_the_same_roles():
 
 
 def test_plausibility_gate_holds_a_teleporting_fix():
-    from uwbledger.pipeline.loop import SolveStats, improved_estimator, localize_tick
+    from uwbledger.localization import SolveStats, localize_tick
+    from uwbledger.pipeline.loop import improved_estimator
     from uwbledger.radio import RadioParams
     from uwbledger.scenario import load_scenario
     from uwbledger.sim.measurements import MeasurementSimulator
@@ -76,8 +77,8 @@ def test_plausibility_gate_holds_a_teleporting_fix():
 @given(st.integers(0, 2**32 - 1), st.sampled_from(["last", "median"]), st.booleans())
 def test_range_matrix_equals_a_plain_per_pair_reduction(seed, how, offsets):
     # oracle: group the exchanges by unordered pair in a dict, take the latest / the median
-    from uwbledger.pipeline.loop import range_matrix
-    from uwbledger.sim.measurements import TickMeasurements
+    from uwbledger.localization.tick import range_matrix
+    from uwbledger.radio.measurements import TickMeasurements
 
     rng = np.random.default_rng(seed)
     ids = sorted(rng.choice(np.arange(1, 12), size=int(rng.integers(2, 7)), replace=False).tolist())

@@ -56,7 +56,7 @@ def test_swarm_positions_layout():
 
 def _run_available() -> bool:
     try:
-        import uwbledger.pipeline.cli  # noqa: F401
+        import uwbledger.app.run  # noqa: F401
     except ImportError:
         return False
     return True
@@ -65,7 +65,7 @@ def _run_available() -> bool:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["swarm-50", "swarm-200"])
 def test_swarm_scenario_runs_end_to_end(tmp_path, name):
-    assert _run_available(), "uwbledger run (uwbledger.pipeline.cli) is missing"
+    assert _run_available(), "uwbledger run (uwbledger.app.run) is missing"
     out = tmp_path / "run"
     # default options: the calibration session scales with n (3 rounds of all n (n - 1) / 2 pairs)
     proc = subprocess.run([sys.executable, "-m", "uwbledger.cli", "run", name, "--ledger", "none",

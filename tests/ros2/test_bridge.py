@@ -106,7 +106,7 @@ def test_subscribe_ranges_from_other_process() -> None:
     assert [s.range_m for s in got] == pytest.approx([2.5, 3.5, 4.5, 5.5])
     assert [s.t_s for s in got] == pytest.approx([100.0, 101.0, 102.0, 103.0])
     # the received ranges feed the replay's measurement builder (live pipeline input)
-    from uwbledger.io.replay import tick_measurements
+    from uwbledger.io.recorded import tick_measurements
 
     assert list(rec.ranges) == [(3, 5)]
     m = tick_measurements(rec, 0, 101.5, 103.0, (3, 5), [3, 5], 0.3)

@@ -13,7 +13,7 @@ import websockets
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from uwbledger import cli
-from uwbledger.ros2.foxglove_live import EST_TOPIC, REF_TOPIC, SCENE_TOPIC, LiveView, live_pipeline
+from uwbledger.ros2.foxglove_live import EST_TOPIC, REF_TOPIC, SCENE_TOPIC, LiveView, LiveViewSink
 
 
 def _decoder(channel: dict):
@@ -75,7 +75,7 @@ def test_refuses_nan() -> None:
 
 
 def test_run_live_streams_every_tick(tmp_path: Path) -> None:
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     sc = load_scenario("paper")
@@ -85,8 +85,8 @@ def test_run_live_streams_every_tick(tmp_path: Path) -> None:
             ws, chans = await _connect(view.port)
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": chans[SCENE_TOPIC]["id"]}]}))
             await asyncio.sleep(0.3)
-            with live_pipeline(view, sc.node_ids):
-                await asyncio.to_thread(run_experiment, sc, tmp_path / "run", ledger="none", duration_s=3.0)
+            await asyncio.to_thread(run_experiment, sc, tmp_path / "run", ledger="none", duration_s=3.0,
+                                    sinks=[LiveViewSink(view, sc.node_ids)])
             got = 0
             try:
                 while got < 15:
@@ -99,10 +99,6 @@ def test_run_live_streams_every_tick(tmp_path: Path) -> None:
             return got
 
     assert asyncio.run(main()) == 15
-    import uwbledger.pipeline.run as run_mod
-    from uwbledger.pipeline.loop import Pipeline
-
-    assert run_mod.Pipeline is Pipeline  # hook removed after the block
 
 
 def test_run_cli_writes_mcap(tmp_path: Path) -> None:
@@ -136,21 +132,21 @@ def test_realtime_pacer_sleeps_to_the_run_clock(monkeypatch: pytest.MonkeyPatch)
     import time as _time
     from types import SimpleNamespace
 
-    from uwbledger.ros2.hooks import realtime_pacer
+    from uwbledger.session.sinks import RealtimePacer
 
     now = [100.0]
     slept: list[float] = []
     monkeypatch.setattr(_time, "monotonic", lambda: now[0])
     monkeypatch.setattr(_time, "sleep", lambda s: slept.append(s))
-    pace = realtime_pacer(2.0)
-    pace(SimpleNamespace(t=0.2), None)  # first tick sets the origin
+    pace = RealtimePacer(2.0)
+    pace.on_tick(SimpleNamespace(t=0.2))  # first tick sets the origin
     now[0] = 100.05
-    pace(SimpleNamespace(t=0.4), None)  # 0.2 s of run at 2x = 0.1 s wall; 0.05 elapsed
+    pace.on_tick(SimpleNamespace(t=0.4))  # 0.2 s of run at 2x = 0.1 s wall; 0.05 elapsed
     now[0] = 100.5
-    pace(SimpleNamespace(t=0.6), None)  # behind schedule: no sleep
+    pace.on_tick(SimpleNamespace(t=0.6))  # behind schedule: no sleep
     assert slept == [pytest.approx(0.05)]
     with pytest.raises(ValueError):
-        realtime_pacer(0.0)
+        RealtimePacer(0.0)
 
 
 def test_run_cli_live_flag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,6 +1,6 @@
 """The schema of a replay mapping file (``examples/tiers-shortbag.toml``): keys, types, ranges.
 
-:func:`check_mapping` runs before :func:`uwbledger.io.replay.parse_mapping` reads the
+:func:`check_mapping` runs before :func:`uwbledger.io.mapping.parse_mapping` reads the
 values: unknown keys are refused with the nearest known one suggested, identifiers are
 safe names, numbers finite and bounded, and the role configuration follows
 :func:`uwbledger.roles.config.role_config_problem` (the rule the contract applies too).

@@ -8,8 +8,10 @@
 2. **Client side** -- :class:`Gateway` -> :class:`Network` -> :class:`Contract`
    with ``evaluate_transaction`` / ``submit_transaction`` / ``submit_async``,
    shaped after the Hyperledger Fabric Gateway client API, and typed errors
-   that carry the transaction id. ``uwbledger.ledger.connect`` returns a
-   Gateway for either backend.
+   that carry the transaction id. A :class:`LedgerSession` (what
+   :func:`uwbledger.ledger.open_ledger` returns for either backend) hands out a
+   Gateway per identity; what a backend can do beyond that protocol it declares
+   in :data:`BACKEND_CAPABILITIES`.
 
 Nothing here does I/O; it only fixes names and types.
 """
@@ -17,7 +19,9 @@ Nothing here does I/O; it only fixes names and types.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator, Protocol, Sequence, runtime_checkable
+from typing import Any, Iterator, Protocol, Sequence, runtime_checkable
+
+from uwbledger.errors import UwbledgerError
 
 # Chaincode (contract) names, identical on both ledgers.
 PATH_TRACKING = "pathtracking"
@@ -88,7 +92,7 @@ class ChaincodeStub(Protocol):
         ...
 
 
-class ContractError(Exception):
+class ContractError(UwbledgerError):
     """Raised by a contract to reject a transaction; nothing it wrote is kept.
 
     The message must name the problem (argument, node, limit) so the client
@@ -110,7 +114,7 @@ class SmartContract(Protocol):
 # --------------------------------------------------------------------------
 
 
-class GatewayError(Exception):
+class GatewayError(UwbledgerError):
     """Base of every client-side ledger error."""
 
     def __init__(self, message: str, *, transaction_id: str | None = None, details: Sequence[str] = ()):
@@ -218,3 +222,47 @@ class LedgerSession(Protocol):
     def gateway(self, label: str) -> Gateway: ...
 
     def close(self) -> None: ...
+
+
+class BackgroundSyncSession(LedgerSession, Protocol):
+    """A session whose commits can be made durable on a helper thread (``background_sync``)."""
+
+    def sync_in_background(self) -> None:
+        """Start the fsync of everything committed so far; the next call (or :meth:`sync`) waits for it."""
+        ...
+
+    def sync(self) -> None:
+        """Wait until everything committed so far is durable."""
+        ...
+
+
+class BatchSession(LedgerSession, Protocol):
+    """A session that endorses and submits several transactions together (``batch_submit``)."""
+
+    def submit_batch(self, calls: Sequence[tuple[Any, str, Sequence[str | bytes]]]) -> list[Any]:
+        """``[(contract, function, args), ...]`` -> one submitted transaction each, sharing one block."""
+        ...
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a backend's session can do beyond :class:`LedgerSession`."""
+
+    #: :class:`BackgroundSyncSession`: a tick's blocks fsynced on a helper thread
+    background_sync: bool = False
+    #: :class:`BatchSession`: a tick's record transactions endorsed and submitted together
+    batch_submit: bool = False
+    #: ``get_status(durable=False)``: committed and visible before the fsync
+    visible_before_durable: bool = False
+
+
+#: each backend's declared capabilities, by :attr:`LedgerSession.backend`
+BACKEND_CAPABILITIES: dict[str, Capabilities] = {
+    "embedded": Capabilities(background_sync=True, batch_submit=True, visible_before_durable=True),
+    "fabric": Capabilities(batch_submit=True),
+}
+
+
+def capabilities_of(session: LedgerSession) -> Capabilities:
+    """The declared :class:`Capabilities` of ``session``'s backend (none for an unknown backend)."""
+    return BACKEND_CAPABILITIES.get(session.backend, Capabilities())

@@ -18,22 +18,30 @@ import json
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence, cast
 
+import numpy as np
+
+from uwbledger.errors import UwbledgerError
 from uwbledger.ledger.api import (
     CHANNEL,
     PATH_TRACKING,
     ROLE_ALLOCATION,
     TRUST,
+    BackgroundSyncSession,
+    BatchSession,
+    Capabilities,
     CommitError,
     Contract,
+    GatewayError,
     LatencyLog,
+    LedgerSession,
     Status,
     SubmittedTransaction,
+    capabilities_of,
 )
 from uwbledger.ledger.contracts import canonical_json
-
-SOURCES = ("uwb", "reference")
+from uwbledger.ledger.contracts.pathtracking import SOURCES
 #: Same bounds as the contract: 100 km, 1e15 ms.
 MAX_ABS_M = 1e5
 MAX_T_S = 1e12
@@ -41,8 +49,22 @@ MAX_T_S = 1e12
 MAX_RANGE_M = 1e3
 
 
-class LedgerInputError(ValueError):
+class LedgerInputError(UwbledgerError, ValueError):
     """A value the client was asked to send is invalid; nothing was sent."""
+
+
+class LedgerStateError(UwbledgerError, RuntimeError):
+    """The ledger holds something other than what the client asked for (message says what)."""
+
+
+def to_mm(x: np.ndarray) -> np.ndarray:
+    """Metres -> integer millimetres, the contracts' unit (round half to even, elementwise)."""
+    return np.round(np.asarray(x, float) * 1000.0).astype(np.int64)
+
+
+def quantize_m(x: np.ndarray) -> np.ndarray:
+    """Positions as the ledger holds them: rounded to whole millimetres, back in metres."""
+    return to_mm(x) / 1000.0
 
 
 @dataclass(frozen=True)
@@ -243,13 +265,18 @@ class LedgerClient:
     """Per-tick driver for the pipeline: one record transaction per owning organisation, then roles.
 
     ``session`` is what :func:`uwbledger.ledger.open_ledger` returns; ``scenario``
-    gives node ownership. Every call's wall-clock duration (seconds) is added
-    to :attr:`latency` under ``"record_tick"`` / ``"allocate_roles"``.
+    gives node ownership. What the backend can do beyond the
+    :class:`~uwbledger.ledger.api.LedgerSession` protocol is read from its declared
+    :class:`~uwbledger.ledger.api.Capabilities`. Every call's wall-clock duration
+    (seconds) is added to :attr:`latency` under ``"record_tick"`` / ``"allocate_roles"``.
     """
 
-    def __init__(self, session: Any, scenario: Any, *, allocator_org: str | None = None) -> None:
+    def __init__(self, session: LedgerSession, scenario: Any, *, allocator_org: str | None = None) -> None:
         self.session = session
+        self.capabilities: Capabilities = capabilities_of(session)
         self.owner: dict[int, str] = {nd.id: nd.owner for nd in scenario.nodes}
+        self._admin_org = scenario.orgs[0].name
+        self._org_order = [o.name for o in scenario.orgs]
         self._path: dict[str, Contract] = {}
         self._roles: dict[str, Contract] = {}
         self._trust: dict[str, Contract] = {}
@@ -260,8 +287,8 @@ class LedgerClient:
             self._trust[org] = net.get_contract(TRUST)
         self.allocator_org = allocator_org or scenario.orgs[0].name
         self.latency = LatencyLog()
-        #: the backend can report "committed, not yet fsynced" (embedded only)
-        self._visible_ok = getattr(session, "backend", "") == "embedded"
+        #: the backend can report "committed, not yet fsynced"
+        self._visible_ok = self.capabilities.visible_before_durable
 
     def record_tick(self, tick: int, t_s: float,
                     by_source: Mapping[str, Mapping[int, Sequence[float]]], *,
@@ -294,8 +321,8 @@ class LedgerClient:
                     calls.append((self._trust[org], "RecordTick", [body, encode_ranges(tick, t_s, mine)]))
                 else:
                     calls.append((self._path[org], "RecordPositions", [body]))
-        batch = getattr(self.session, "submit_batch", None)
-        if batch is not None:
+        if self.capabilities.batch_submit:
+            batch = cast(BatchSession, self.session).submit_batch
             # Fabric: endorse all of the tick's records concurrently and submit
             # them together, so they share one block (measured the best tick
             # latency on the real network, docs/fabric.md). Embedded: one batch
@@ -339,3 +366,50 @@ class LedgerClient:
 
     def get_path(self, node: int, source: str, t0_s: float, t1_s: float) -> list[PositionRecord]:
         return get_path(self._path[self.allocator_org], node, source, t0_s, t1_s)
+
+    def get_assignments(self, t0: int, t1: int, *, chunk: int = 5000) -> dict[int, tuple[int, ...]]:
+        """Assignments of ticks ``t0..t1`` (inclusive) as stored on the ledger: tick -> active ids."""
+        out: dict[int, tuple[int, ...]] = {}
+        for a in range(t0, t1 + 1, chunk):
+            b = min(t1, a + chunk - 1)
+            raw = self._roles[self.allocator_org].evaluate_transaction("GetAssignments", str(a), str(b))
+            for x in json.loads(raw)["assignments"]:
+                out[int(x["tick"])] = tuple(int(v) for v in x["active"])
+        return out
+
+    def ensure_config(self, want: Mapping[str, Any]) -> dict[str, Any]:
+        """Make the on-ledger role configuration ``want`` (keys of :func:`set_config`), only where it
+        differs: the first configuration is an admin transaction of the first organisation, a change
+        a :func:`team_decision` of the node-owning organisations (both on the record). Returns the
+        configuration as stored; raises :class:`LedgerStateError` if the ledger kept another."""
+        roles = self.session.gateway(f"{self._admin_org}/admin").get_network(CHANNEL).get_contract(ROLE_ALLOCATION)
+        try:
+            have = json.loads(roles.evaluate_transaction("GetConfig"))
+        except GatewayError:
+            have = {}
+        if any(have.get(k) != v for k, v in want.items()):
+            if not have:  # the deployment's first configuration
+                set_config(roles, **want)
+            else:  # a team-wide change: a majority of the node-owning organisations' admins
+                owners = set(self.owner.values())
+                team_decision(self.session, [o for o in self._org_order if o in owners], ROLE_ALLOCATION,
+                              "SetConfig", config_body(**want))
+            have = json.loads(roles.evaluate_transaction("GetConfig"))
+            if any(have.get(k) != v for k, v in want.items()):
+                raise LedgerStateError(f"ledger role configuration {have} does not match the wanted {dict(want)}")
+        return have
+
+    def sync_in_background(self) -> None:
+        """Start the fsync of everything committed so far on the backend's helper thread
+        (:attr:`Capabilities.background_sync` backends; a no-op elsewhere: they commit durably)."""
+        if self.capabilities.background_sync:
+            cast(BackgroundSyncSession, self.session).sync_in_background()
+
+    def wait_durable(self) -> None:
+        """Wait until everything committed so far is durable (the background fsync, if any, is done)."""
+        if self.capabilities.background_sync:
+            cast(BackgroundSyncSession, self.session).sync()
+
+    def close(self) -> None:
+        """Close the session (the backend's files, connections and threads)."""
+        self.session.close()

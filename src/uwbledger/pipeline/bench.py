@@ -36,7 +36,7 @@ def _children_cpu_s() -> float:
 
 
 def main(args: argparse.Namespace) -> int:
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     sc = load_scenario(args.scenario)

@@ -20,7 +20,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from uwbledger.errors import UwbledgerError
-from uwbledger.sim.measurements import TickMeasurements
+from uwbledger.radio.measurements import TickMeasurements
 
 
 class CalibrationError(UwbledgerError, ValueError):

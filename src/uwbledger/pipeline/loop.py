@@ -1,9 +1,10 @@
 """Algorithm 1 of the paper, one tick at a time: measure -> localize -> record -> allocate -> switch.
 
-The per-tick core is pure with respect to I/O: :func:`localize_tick` maps
-(measurements, previous estimates, estimator configuration) to estimates, and
-:class:`UwbChain` keeps the state of one UWB chain (estimates and roles) across
-ticks. The optional ledger (a :class:`~uwbledger.pipeline.ledger_link.LedgerLink`)
+:class:`UwbChain` keeps the state of one UWB chain (estimates and roles)
+across ticks; it localizes with :func:`uwbledger.localization.localize_tick`
+and allocates with :func:`uwbledger.roles.allocate`. :class:`Pipeline` steps
+several chains and the ground-truth reference allocation. The optional ledger
+(a :class:`LedgerPort`, e.g. :class:`~uwbledger.pipeline.ledger_link.LedgerLink`)
 is the only side effect: when attached, the chain's positions are recorded on
 the ledger and the roles for the next tick are *read back from the ledger*
 (computed there by the role-allocation contract); the in-process allocation is
@@ -12,33 +13,31 @@ then only timed and cross-checked.
 Positions are metres in the relative UWB frame (node 1 at the origin, node 2
 on +x, z up; the robots are planar, z is the known antenna height). Node ids
 are 1-based; arrays are indexed in scenario order (``index = position in
-node_ids``).
-
-Used by ``uwbledger run`` (simulated measurements) and meant for
-``uwbledger replay`` (measurements from a real recording):
-``Pipeline(...).step(tick, t, {chain: measurements}, truth)``.
+node_ids``). The session loop (:func:`uwbledger.session.run_session`) drives
+``Pipeline(...).step(tick, t, {chain: measurements}, truth)`` for simulated,
+recorded and live measurements alike.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import lru_cache
 from concurrent.futures import Executor
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from uwbledger.localization import solve_active_frame, tdoa_locate
-from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
-from uwbledger.pipeline.ledger_link import quantize_m
+from uwbledger.errors import UwbledgerError
+from uwbledger.ledger.client import quantize_m
+from uwbledger.localization import SolveStats, localize_tick
 from uwbledger.radio import RadioParams
+from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.roles import allocate
 from uwbledger.scenario import Scenario
-from uwbledger.sim.measurements import TickMeasurements
 
 
-class PipelineError(RuntimeError):
+class PipelineError(UwbledgerError, RuntimeError):
     """The loop cannot continue (e.g. the ledger's roles disagree with the contract's inputs)."""
 
 
@@ -120,106 +119,6 @@ def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float
 
 
 # ---------------------------------------------------------------------------
-# aggregation of a tick's measurements
-# ---------------------------------------------------------------------------
-
-
-def group_reduce(keys: np.ndarray, values: np.ndarray, times: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
-    """Reduce ``values`` grouped by integer ``keys``: the latest (by ``times``) or the median.
-
-    Returns (unique keys, reduced values). Vectorised (one lexsort).
-    """
-    n = len(keys)
-    if n == 0:
-        return keys[:0], values[:0]
-    if how == "last":
-        order = np.lexsort((times, keys))
-        k = keys[order]
-        last = np.empty(n, bool)
-        np.not_equal(k[1:], k[:-1], out=last[:-1])
-        last[-1] = True
-        return k[last], values[order][last]
-    order = np.lexsort((values, keys))
-    k, v = keys[order], values[order]
-    bounds = np.empty(n + 1, dtype=np.int64)  # group starts, then n
-    brk = np.flatnonzero(k[1:] != k[:-1])
-    g = len(brk) + 1
-    bounds[0] = 0
-    bounds[1:g] = brk + 1
-    bounds[g] = n
-    starts = bounds[:g]
-    counts = bounds[1:g + 1] - starts
-    lo = starts + (counts - 1) // 2
-    hi = starts + counts // 2
-    return k[starts], 0.5 * (v[lo] + v[hi])
-
-
-def _lookup(ids: Sequence[int], top: int) -> np.ndarray:
-    """Table of size ``top``: position of every id in ``ids``, -1 elsewhere."""
-    lut = np.full(top, -1, dtype=np.int64)
-    lut[np.asarray(ids, dtype=np.int64)] = np.arange(len(ids))
-    return lut
-
-
-def _positions_of(node_ids: np.ndarray, ids: Sequence[int]) -> np.ndarray:
-    """Position of every id of ``node_ids`` in ``ids`` (-1 where absent), by one table look-up."""
-    q = np.asarray(node_ids, dtype=np.int64)
-    if len(q) == 0:
-        return np.zeros(0, dtype=np.int64)
-    lut = _lookup(ids, max(int(q.max()), max(ids, default=0)) + 1)
-    return np.where(q >= 0, lut[np.clip(q, 0, None)], -1)
-
-
-def _guarded_lookup(ids: Sequence[int], top: int) -> np.ndarray:
-    """:func:`_lookup` shifted by one with a -1 sentinel at both ends (size ``top + 2``):
-    ``table[clip(q + 1, 0, top + 1)]`` is the position of id ``q`` in ``ids``, -1 for any id
-    that is not there (negative or >= ``top`` included), without a bounds check per call."""
-    t = np.full(top + 2, -1, dtype=np.int64)
-    t[np.asarray(ids, dtype=np.int64) + 1] = np.arange(len(ids))
-    return t
-
-
-def _range_matrix(meas: TickMeasurements, ids: Sequence[int], table: np.ndarray, how: str, bias_m: float,
-                  node_offsets_m: Mapping[int, float] | None) -> np.ndarray:
-    """:func:`range_matrix` with a :func:`_guarded_lookup` table of ``ids`` built by the caller."""
-    k = len(ids)
-    R = np.full((k, k), np.nan)
-    E = len(meas.tof_i)
-    if E == 0 or k == 0:
-        return R
-    ends = np.concatenate((np.asarray(meas.tof_i, dtype=np.int64), np.asarray(meas.tof_j, dtype=np.int64)))
-    ab = table[np.clip(ends + 1, 0, len(table) - 1)]
-    a, b = ab[:E], ab[E:]
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    rng = np.asarray(meas.tof_range, float)
-    keep = (lo >= 0) & np.isfinite(rng)  # both ends among ids (lo is the smaller), a finite range
-    if all(keep.tolist()):
-        key, val = group_reduce(lo * k + hi, rng, meas.tof_t, how)
-    else:
-        key, val = group_reduce((lo * k + hi)[keep], rng[keep], np.asarray(meas.tof_t)[keep], how)
-    row, col = np.divmod(key, k)
-    if node_offsets_m is not None:
-        c = np.array([node_offsets_m.get(int(nid), 0.0) for nid in ids])
-        r = np.maximum(val - c[row] - c[col], 0.0)
-    else:
-        r = np.maximum(val - bias_m, 0.0)
-    flat = R.reshape(-1)  # a view: key = row * k + col
-    flat[key] = r
-    flat[col * k + row] = r
-    return R
-
-
-def range_matrix(meas: TickMeasurements, ids: Sequence[int], how: str, bias_m: float = 0.0,
-                 node_offsets_m: Mapping[int, float] | None = None) -> np.ndarray:
-    """(k, k) symmetric matrix of the tick's ranges among ``ids`` (m), NaN where missing.
-
-    Subtracts ``c_i + c_j`` with per-node offsets if given, else the constant ``bias_m``.
-    """
-    top = max(ids, default=0) + 1
-    return _range_matrix(meas, ids, _guarded_lookup(ids, max(top, 1)), how, bias_m, node_offsets_m)
-
-
-# ---------------------------------------------------------------------------
 # one chain
 # ---------------------------------------------------------------------------
 
@@ -237,162 +136,6 @@ class ChainTick:
     ledger_latency_s: dict[str, float] = field(default_factory=dict)
 
 
-def _sigma_xy(cov: np.ndarray) -> float:
-    v = float(cov[0, 0] + cov[1, 1])
-    return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("inf")
-
-
-@dataclass
-class SolveStats:
-    """How often the warm-started fast path was used vs the localization room's solvers."""
-
-    active_fast: int = 0
-    active_fallback: int = 0
-    passive_fast: int = 0
-    passive_fallback: int = 0
-    failed: int = 0  #: node-ticks that kept their previous position
-    gated: int = 0  #: fixes rejected by the plausibility gate (``max_jump_m``)
-
-
-@lru_cache(maxsize=256)
-def _role_tables(ids: tuple[int, ...], active_ids: tuple[int, ...]) -> tuple[dict[int, int], list[int], np.ndarray,
-                                                                           list[int], np.ndarray, np.ndarray,
-                                                                           np.ndarray, np.ndarray]:
-    """Per (nodes, active set), built once: id -> index, active ids and indices (scenario order),
-    passive ids and indices, id -> position tables among the active and the passive nodes, and the
-    active nodes' :func:`_guarded_lookup` table. The arrays are read-only (shared between ticks)."""
-    index = {nid: a for a, nid in enumerate(ids)}
-    active_set = set(active_ids)
-    act = [nid for nid in ids if nid in active_set]
-    passive = [nid for nid in ids if nid not in active_set]
-    ai = np.array([index[a] for a in act], dtype=np.int64)
-    pi = np.array([index[p] for p in passive], dtype=np.int64)
-    top = max(ids) + 1
-    apos, lpos = _lookup(act, top), _lookup(passive, top)
-    gtab = _guarded_lookup(act, top)
-    for arr in (ai, pi, apos, lpos, gtab):
-        arr.flags.writeable = False
-    return index, act, ai, passive, pi, apos, lpos, gtab
-
-
-def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.ndarray, prev: np.ndarray | None,
-                  cfg: EstimatorConfig, stats: SolveStats | None = None,
-                  prev_ok: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Positions of every node from one tick's measurements (pure; no I/O).
-
-    Active nodes: joint least squares over all ranges among them in the
-    relative frame (prior = previous estimates, resolving the mirror and
-    initialising the solve). Passive nodes: TDoA least squares against the
-    active nodes' estimates of this tick, started from their previous estimate.
-    Warm-started vectorised Gauss-Newton (:mod:`uwbledger.localization.warmstart`)
-    first; where it does not converge plausibly, the localization room's
-    ``solve_active_frame`` / ``tdoa_locate``. A node whose solve fails, or
-    whose fix jumps more than ``cfg.max_jump_m`` from its previous fresh fix
-    (``prev_ok``), keeps its previous position (``ok`` False) -- a wrong local
-    minimum (e.g. a node mirrored by an outlier range) must not become the
-    next tick's prior.
-
-    Returns ``(est (n, 3), ok (n,), sigma_xy (n,))`` in metres.
-    """
-    st = stats if stats is not None else SolveStats()
-    ids = list(node_ids)
-    n = len(ids)
-    est = np.zeros((n, 3)) if prev is None else prev.copy()
-    est[:, 2] = heights
-    ok = np.zeros(n, bool)
-    sig = np.full(n, np.inf)
-    index, act, ai, passive, pi, apos, lpos, gtab = _role_tables(tuple(ids), tuple(meas.active_ids))
-    R = _range_matrix(meas, act, gtab, cfg.aggregate, cfg.range_bias_m, cfg.node_offsets_m)
-    def jumped(rows: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        if prev is None or cfg.max_jump_m is None:
-            return np.zeros(len(rows), bool)
-        d = np.hypot(pos[:, 0] - prev[rows, 0], pos[:, 1] - prev[rows, 1])
-        fresh = np.ones(len(rows), bool) if prev_ok is None else prev_ok[rows]
-        return (d > cfg.max_jump_m) & fresh
-
-    done = False
-    if prev is not None and len(act) >= 3:
-        fr = active_frame_gn(R, prev[ai], heights[ai], loss=cfg.loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tof_m,
-                             prior_sigma_m=cfg.motion_prior_m)
-        if all(fr.ok.tolist()) and not any(jumped(ai, fr.pos).tolist()):
-            est[ai] = fr.pos
-            ok[ai] = True
-            sig[ai] = np.sqrt(np.maximum(fr.cov_xy[:, 0, 0] + fr.cov_xy[:, 1, 1], 0.0))
-            st.active_fast += 1
-            done = True
-    if not done:
-        st.active_fallback += 1
-        prior = None if prev is None else {nid: prev[index[nid]] for nid in act}
-        z = {nid: float(heights[index[nid]]) for nid in act}
-        sol = solve_active_frame(act, R, prior, dim=2, z=z, loss=cfg.loss, f_scale=cfg.f_scale_m,
-                                 sigma_m=cfg.sigma_tof_m)
-        for nid, e in sol.items():
-            a = index[nid]
-            good = e.ok and not jumped(np.array([a]), e.position[None, :2])[0]
-            if e.ok and not good:
-                st.gated += 1
-            if good or prev is None:
-                est[a] = e.position
-            ok[a] = good
-            sig[a] = _sigma_xy(e.covariance) if good else np.inf
-    if passive and len(act) >= 3 and len(meas.tdoa_l):
-        k = len(act)
-        anchors = est[ai]
-        li, i_, j_ = lpos[meas.tdoa_l], apos[meas.tdoa_i], apos[meas.tdoa_j]
-        keep = (li >= 0) & (i_ >= 0) & (j_ >= 0) & np.isfinite(meas.tdoa_diff)
-        if keep.all():
-            key, val = group_reduce((li * k + i_) * k + j_, meas.tdoa_diff, meas.tdoa_t, cfg.aggregate)
-        else:
-            key, val = group_reduce(((li * k + i_) * k + j_)[keep], meas.tdoa_diff[keep], meas.tdoa_t[keep],
-                                    cfg.aggregate)
-        pk = key % (k * k)
-        # the anchor pairs heard, sorted, and every reduced entry's column (= np.unique(pk,
-        # return_inverse=True), by a presence table: pk < k * k)
-        present = np.zeros(k * k, bool)
-        present[pk] = True
-        upairs = np.flatnonzero(present)
-        pcol = (np.cumsum(present) - 1)[pk]
-        D = np.full((len(passive), len(upairs)), np.nan)
-        D[key // (k * k), pcol] = val
-        pairs = np.stack([upairs // k, upairs % k], axis=1)
-        if prev is not None:
-            res = tdoa_batch(anchors, pairs, D, prev[pi, :2], heights[pi], loss=cfg.tdoa_loss,
-                             f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m, prior_sigma_m=cfg.motion_prior_m)
-            jump = jumped(pi, res.pos)
-            good = res.ok & ~jump
-            if all(good.tolist()):  # the usual case: every listener's fix taken, no masked copies
-                est[pi] = res.pos
-                ok[pi] = True
-                sig[pi] = np.sqrt(np.maximum(res.cov_xy[:, 0, 0] + res.cov_xy[:, 1, 1], 0.0))
-                st.passive_fast += len(pi)
-            else:
-                est[pi[good]] = res.pos[good]
-                ok[pi[good]] = True
-                sig[pi[good]] = np.sqrt(np.maximum(res.cov_xy[good, 0, 0] + res.cov_xy[good, 1, 1], 0.0))
-                st.passive_fast += int(good.sum())
-        else:
-            good = np.zeros(len(passive), bool)
-        for q in ([] if all(good.tolist()) else np.flatnonzero(~good)):
-            a = pi[q]
-            row = np.isfinite(D[q])
-            st.passive_fallback += 1
-            x0 = est[a] if prev is not None else np.append(anchors[:, :2].mean(axis=0), heights[a])
-            e = tdoa_locate(anchors, pairs[row], D[q, row], np.array([x0[0], x0[1], heights[a]]), dim=2,
-                            z=float(heights[a]), loss=cfg.tdoa_loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
-            good = e.ok and not jumped(np.array([a]), e.position[None, :2])[0]
-            if e.ok and not good:
-                st.gated += 1
-            if good:
-                est[a] = e.position
-                sig[a] = _sigma_xy(e.covariance)
-            ok[a] = good
-    est[:, 2] = heights
-    st.failed += int((~ok).sum())
-    if not np.all(np.isfinite(est)):  # the solvers guarantee finite positions; check anyway
-        raise PipelineError(f"non-finite position estimate at tick {meas.tick}")
-    return est, ok, sig
-
-
 class UwbChain:
     """State of one UWB chain: estimates and roles, tick after tick.
 
@@ -400,7 +143,7 @@ class UwbChain:
     (all nodes before the first tick: Algorithm 1's initialisation).
     """
 
-    def __init__(self, scenario: Scenario, cfg: EstimatorConfig, ledger: "LedgerLinkProtocol | None" = None):
+    def __init__(self, scenario: Scenario, cfg: EstimatorConfig, ledger: "LedgerPort | None" = None):
         self.scenario = scenario
         self.cfg = cfg
         self.ledger = ledger
@@ -466,11 +209,13 @@ class UwbChain:
         return finish
 
 
-class LedgerLinkProtocol:  # pragma: no cover - documentation of the seam
+class LedgerPort(Protocol):
+    """What a chain asks of the ledger each tick (:class:`uwbledger.pipeline.ledger_link.LedgerLink`)."""
+
     def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray,
                 sigma: np.ndarray) -> tuple[tuple[int, ...], dict[str, float]]:
         """Record positions, allocate on the ledger, read the roles back; returns (active ids, latencies s)."""
-        raise NotImplementedError
+        ...
 
 
 @lru_cache(maxsize=32)
@@ -478,7 +223,7 @@ def _reference_setup(node_ids: tuple[int, ...], always_active: tuple[int, ...], 
     """The reference's fixed inputs, once per scenario: always-active indices and the solver."""
     index = {nid: a for a, nid in enumerate(node_ids)}
     always = tuple(index[a] for a in always_active)
-    # (roles engineer) swarm scenarios: C(n, k) is beyond the exhaustive solver there; "auto"
+    # swarm scenarios: C(n, k) is beyond the exhaustive solver there; "auto"
     # then gives the proven optimum where branch and bound finishes, else the swap-optimal set.
     from uwbledger.roles.exhaustive import EXHAUSTIVE_MAX_SETS, n_candidate_sets
     solver = "exhaustive" if n_candidate_sets(len(node_ids), k, len(always)) <= EXHAUSTIVE_MAX_SETS // 100 \

@@ -10,8 +10,9 @@ and RMSE over time. Positions are metres in the relative UWB frame.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from html import escape
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -21,6 +22,20 @@ from uwbledger.report.svg import Axes
 REF_ACTIVE, REF_PASSIVE = "#d62728", "#1f77b4"  # red / blue (paper: MOCAP roles)
 UWB_ACTIVE, UWB_PASSIVE = "#9467bd", "#17becf"  # purple / cyan (paper: UWB roles)
 CHAIN_COLORS = ["#2ca02c", "#ff7f0e", "#8c564b", "#e377c2"]
+
+
+
+@dataclass(frozen=True)
+class ReportSection:
+    """An extra section a caller adds to the report, placed before the role-agreement table.
+
+    ``body_html`` is an HTML fragment the caller built (data in it escaped with
+    :func:`html.escape`); the title is escaped here.
+    """
+
+    title: str
+    body_html: str
+
 
 CSS = """
 body{font-family:sans-serif;max-width:1200px;margin:1em auto;padding:0 1em;color:#222}
@@ -272,20 +287,26 @@ def _calibration(s: dict[str, Any]) -> str:
 
 
 def render_report(run: RunData, summary: dict[str, Any], *, planned: dict[int, list[tuple[float, float]]] | None = None,
-                  mark_every: int = 5, command: str = "") -> str:
-    """The whole report as one HTML string (no external resources)."""
+                  mark_every: int = 5, command: str = "", sections: Sequence[ReportSection] = (),
+                  duration_label: str = "simulated") -> str:
+    """The whole report as one HTML string (no external resources).
+
+    ``sections``: extra sections after the heading; ``duration_label``: what the
+    run's seconds were (``"simulated"``, ``"of recording replayed"``).
+    """
     s = summary
     lat_rows = "".join(
         f"<tr><td>{escape(k)}</td><td>{v.get('n')}</td><td>{v.get('p50')}</td><td>{v.get('p99')}</td></tr>"
         for k, v in s["latency_ms"].items())
     head = (f"<h1>uwbledger run — {escape(str(s['scenario']))}</h1>"
-            f"<p>seed {s['seed']}, {s['ticks']} ticks at {s['rate_hz']:g} Hz ({s['simulated_s']:g} s simulated), "
+            f"<p>seed {s['seed']}, {s['ticks']} ticks at {s['rate_hz']:g} Hz ({s['simulated_s']:g} s {escape(duration_label)}), "
             f"k = {s['k']}, ledger: <b>{escape(str(s['ledger']))}</b>, wall time {s['wall_s']:.1f} s. "
             f"Primary UWB chain (top-level fields of summary.json, roles.csv, positions.csv, the ledger): "
             f"<b>{escape(str(s['primary_variant']))}</b>.</p>"
             + (f"<p>Command: <code>{escape(command)}</code></p>" if command else ""))
     body = [
         head,
+        *(f"<h2>{escape(x.title)}</h2>{x.body_html}" for x in sections),
         "<h2>Role agreement and accuracy (Table I analogue)</h2>",
         "<p>Share of ticks each node is active/passive when roles are allocated from ground truth (reference, "
         "the authors' algorithm exactly) and from UWB estimates, and the share of ticks with the same role "
@@ -298,7 +319,7 @@ def render_report(run: RunData, summary: dict[str, Any], *, planned: dict[int, l
         f"<table><tr><th>call</th><th>n</th><th>p50 [ms]</th><th>p99 [ms]</th></tr>{lat_rows}</table>",
         "<h2>RMSE over time</h2>",
         _rmse_over_time(run),
-        "<h2>Scalability: localization rate vs n (issue 6)</h2>",
+        "<h2>Scalability: localization rate vs n</h2>",
         _scaling(run, s),
         _calibration(s),
         "<h2>summary.json</h2>",

@@ -186,29 +186,6 @@ class Ros2Bridge:
         self.publish("/uwbledger/roles", msgs.ROLES_TYPE,
                      msgs.roles_msg(t_s, self.frame_id, tick, ids, [active[i] for i in ids], cost, source, ledger_tx))
 
-    def on_tick(self, node_ids: Iterable[int]) -> Callable[[Any, Any], None]:
-        """Callback ``cb(result, truth)`` for :func:`uwbledger.ros2.hooks.tick_hook`: publishes, per tick,
-        the primary chain's estimates (``pose``), the ground truth (``reference``, when given) and the
-        roles allocated for the next tick."""
-        ids = [int(n) for n in node_ids]
-        # create the writers now, so discovery runs while the first tick is computed
-        for nid in ids:
-            self.writer(f"/uwbledger/n_{nid}/pose", msgs.POSE_STAMPED)
-            self.writer(f"/uwbledger/n_{nid}/reference", msgs.POSE_STAMPED)
-        self.writer("/uwbledger/roles", msgs.ROLES_TYPE)
-
-        def cb(result: Any, truth: Any = None) -> None:
-            ct = next(iter(result.chains.values()))
-            t = float(result.t)
-            self.publish_positions(t, {nid: tuple(float(v) for v in ct.est[a]) for a, nid in enumerate(ids)})
-            if truth is not None:
-                ref = {nid: tuple(float(v) for v in truth[a]) for a, nid in enumerate(ids)
-                       if all(_finite(float(v)) for v in truth[a])}
-                self.publish_positions(t, ref, kind="reference")
-            nxt = set(ct.next_active)
-            self.publish_roles(t, int(result.tick), {nid: nid in nxt for nid in ids}, 0.0, "uwb")
-        return cb
-
     # -- subscribing ---------------------------------------------------------
     def subscribe_ranges(self, node_ids: Iterable[int], *, both_orders: bool = True,
                          pattern: str = "/uwb/tof/n_{i}/n_{j}/distance",
@@ -248,7 +225,7 @@ class Ros2Bridge:
     def recording(self, keep_s: float = 10.0):
         """Everything received in the last ``keep_s`` seconds (header clock) as a :class:`uwbledger.io.bags.Recording`.
 
-        Feed it to :func:`uwbledger.io.replay.tick_measurements` to run the
+        Feed it to :func:`uwbledger.io.recorded.tick_measurements` to run the
         pipeline on live ranges. Pairs are normalised to ``i < j``.
         """
         import numpy as np
@@ -280,6 +257,37 @@ class Ros2Bridge:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class BridgeSink:
+    """A session sink (:class:`uwbledger.session.loop.Sink`) publishing each tick through ``bridge``:
+    the primary chain's estimates (``pose``), the ground truth (``reference``, when known) and the
+    roles allocated for the next tick. The writers are created here, so DDS discovery runs while
+    the first tick is computed."""
+
+    def __init__(self, bridge: Ros2Bridge, node_ids: Iterable[int]) -> None:
+        self.bridge = bridge
+        self.ids = [int(n) for n in node_ids]
+        for nid in self.ids:
+            bridge.writer(f"/uwbledger/n_{nid}/pose", msgs.POSE_STAMPED)
+            bridge.writer(f"/uwbledger/n_{nid}/reference", msgs.POSE_STAMPED)
+        bridge.writer("/uwbledger/roles", msgs.ROLES_TYPE)
+
+    def on_tick(self, tick: Any) -> None:
+        """``tick``: a :class:`~uwbledger.session.loop.SessionTick` (positions metres, UWB frame)."""
+        ct = tick.primary
+        t = float(tick.t)
+        ids = self.ids
+        self.bridge.publish_positions(t, {nid: tuple(float(v) for v in ct.est[a]) for a, nid in enumerate(ids)})
+        if tick.truth is not None:
+            ref = {nid: tuple(float(v) for v in tick.truth[a]) for a, nid in enumerate(ids)
+                   if all(_finite(float(v)) for v in tick.truth[a])}
+            self.bridge.publish_positions(t, ref, kind="reference")
+        nxt = set(ct.next_active)
+        self.bridge.publish_roles(t, int(tick.tick), {nid: nid in nxt for nid in ids}, 0.0, "uwb")
+
+    def finish(self) -> None:
+        pass
 
 
 def _finite(v: float) -> bool:

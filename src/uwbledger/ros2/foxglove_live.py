@@ -9,15 +9,15 @@ Channels (Foxglove schemas, JSON-free protobuf encoding chosen by the SDK):
 * ``/uwbledger/estimates`` and ``/uwbledger/references`` -- ``foxglove.PosesInFrame``.
 
 Positions are metres in the frame named ``frame_id`` (``"uwb"``: node 1 at the
-origin, node 2 on +x). Call :meth:`LiveView.update` once per tick (5 Hz); it
-refuses non-finite positions. Only the loopback interface is served.
+origin, node 2 on +x). Call :meth:`LiveView.update` once per tick (5 Hz), or
+add a :class:`LiveViewSink` to a session; it refuses non-finite positions. Only
+the loopback interface is served.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-from typing import Callable, Iterator, Mapping
+from typing import Any, Mapping, Sequence
 
 import foxglove
 from foxglove.channels import PosesInFrameChannel, SceneUpdateChannel
@@ -107,22 +107,6 @@ class LiveView:
                                 log_time=log_ns)
         self.ticks += 1
 
-    def on_tick(self, node_ids: tuple[int, ...], frame_id: str | None = None):
-        """A callback for the pipeline: ``cb(result, truth=None)`` with a :class:`~uwbledger.pipeline.loop.TickResult`.
-
-        Publishes the primary chain's estimates and the roles it measured with.
-        """
-        def cb(result, truth=None) -> None:
-            ct = next(iter(result.chains.values()))
-            est = {nid: tuple(float(v) for v in ct.est[a]) for a, nid in enumerate(node_ids)}
-            act = {nid: nid in set(ct.used_active) for nid in node_ids}
-            ref = None
-            if truth is not None:
-                ref = {nid: tuple(float(v) for v in truth[a]) for a, nid in enumerate(node_ids)
-                       if all(math.isfinite(float(v)) for v in truth[a])}
-            self.update(float(result.t), est, act, ref)
-        return cb
-
     def close(self) -> None:
         self.server.stop()
 
@@ -133,14 +117,25 @@ class LiveView:
         self.close()
 
 
-@contextlib.contextmanager
-def live_pipeline(view: LiveView, node_ids: tuple[int, ...], speed: float | None = None
-                  ) -> Iterator[Callable[..., None]]:
-    """Make ``uwbledger.pipeline.run.run_experiment`` report every tick to ``view`` while in the block
-    (see :mod:`uwbledger.ros2.hooks`). ``speed``: pace the run at ``speed`` x real time (None: as fast as it computes)."""
-    from uwbledger.ros2.hooks import realtime_pacer, tick_hook
+class LiveViewSink:
+    """A session sink (:class:`uwbledger.session.loop.Sink`) showing each tick in ``view``: the primary
+    chain's estimates, the roles it measured with, and the ground truth when known (metres)."""
 
-    cb = view.on_tick(node_ids)
-    cbs = [cb] if speed is None else [realtime_pacer(speed), cb]
-    with tick_hook(*cbs):
-        yield cb
+    def __init__(self, view: LiveView, node_ids: Sequence[int]) -> None:
+        self.view = view
+        self.node_ids = tuple(node_ids)
+
+    def on_tick(self, tick: Any) -> None:
+        """``tick``: a :class:`~uwbledger.session.loop.SessionTick`."""
+        ct = tick.primary
+        est = {nid: tuple(float(v) for v in ct.est[a]) for a, nid in enumerate(self.node_ids)}
+        used = set(ct.used_active)
+        act = {nid: nid in used for nid in self.node_ids}
+        ref = None
+        if tick.truth is not None:
+            ref = {nid: tuple(float(v) for v in tick.truth[a]) for a, nid in enumerate(self.node_ids)
+                   if all(math.isfinite(float(v)) for v in tick.truth[a])}
+        self.view.update(float(tick.t), est, act, ref)
+
+    def finish(self) -> None:
+        pass

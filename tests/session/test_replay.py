@@ -12,7 +12,9 @@ import pytest
 
 from uwbledger import cli
 from uwbledger.io.bags import Recording, best_mapping, read_bag
-from uwbledger.io.replay import MappingError, load_mapping, parse_mapping, replay, tick_measurements
+from uwbledger.io.mapping import MappingError, load_mapping, parse_mapping
+from uwbledger.io.recorded import tick_measurements
+from uwbledger.session.replay import replay
 
 ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / ".." / "shared" / "data" / "tiers-shortbag"
@@ -165,14 +167,14 @@ def test_exported_mcap_reads_back_as_a_bag(replayed: Path, recording: Recording)
 
 
 def test_replay_feeds_live_view_every_tick(tmp_path: Path, recording: Recording) -> None:
-    from uwbledger.ros2.foxglove_live import LiveView
+    from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
+    from uwbledger.session.sinks import CallbackSink
 
     mp = load_mapping(MAPPING)
     with LiveView(port=0) as view:
-        cb = view.on_tick(mp.node_ids)
         seen = []
         out = replay(BAG, mp, tmp_path / "r", ledger="none", variants=("improved",), recording=recording,
-                     on_tick=lambda res: (seen.append(res.tick), cb(res, None)))
+                     sinks=[CallbackSink(lambda tick: seen.append(tick.tick)), LiveViewSink(view, mp.node_ids)])
         assert view.ticks == out.summary["ticks"] == len(seen)
     assert seen == list(range(len(seen)))
 

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from uwbledger.io.bags import mapping_residuals, read_bag
-from uwbledger.io.replay import load_mapping, replay
+from uwbledger.io.mapping import load_mapping
 from uwbledger.ros2 import msgs
 from uwbledger.ros2.bridge import Ros2Bridge
-from uwbledger.ros2.live_loop import LiveLoop
+from uwbledger.session.live import LiveLoop
+from uwbledger.session.replay import replay
+from uwbledger.session.sinks import CallbackSink
 
 ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / ".." / "shared" / "data" / "tiers-shortbag"
@@ -33,7 +35,7 @@ def test_live_loop_matches_replay(tmp_path: Path) -> None:
     short = type(rec)(rec.source, cut, {b: (t[t < t0 + 6.5], x[t < t0 + 6.5]) for b, (t, x) in rec.mocap.items()})
     offline: list[np.ndarray] = []
     replay(BAG, mp, tmp_path / "r", ledger="none", variants=("improved",), recording=short,
-           on_tick=lambda res: offline.append(res.chains["improved"].est.copy()))
+           sinks=[CallbackSink(lambda tick: offline.append(tick.chains["improved"].est.copy()))])
     # live: the same ranges published over DDS, the loop fed by a subscriber (fixed bias: no mocap live)
     bias = float(np.median([m for m, _ in mapping_residuals(short, mp.bodies).values()]))  # as the replay did
     mp_live = replace(mp, range_bias_m=bias, range_bias_from_mocap=False)
@@ -83,7 +85,7 @@ def test_ros2_live_cli_on_ranges_from_another_process(capsys: pytest.CaptureFixt
         pytest.fail(f"the real recording is missing: expected it at {BAG}")
     dom = 100 + (os.getpid() + 29) % 100
     env = {k: v for k, v in os.environ.items() if k != "CYCLONEDDS_URI"}
-    peer = subprocess.Popen([sys.executable, str(Path(__file__).with_name("dds_peer.py")), "tiers", str(dom),
+    peer = subprocess.Popen([sys.executable, str(Path(__file__).parents[1] / "ros2" / "dds_peer.py"), "tiers", str(dom),
                              str(BAG), "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         rc = cli.main(["ros2", "live", "--mapping", str(MAPPING), "--domain", str(dom), "--duration", "60",

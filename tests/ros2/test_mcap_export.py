@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from uwbledger.io.bags import Recording
-from uwbledger.io.mcap_export import ExportError, export_mcap, export_rosbag2
+from uwbledger.ros2.mcap_export import ExportError, export_mcap, export_rosbag2
 from uwbledger.ros2 import msgs
 
 

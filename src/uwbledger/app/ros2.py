@@ -2,7 +2,7 @@
 
 Subscribes to UWB ranges on ROS 2 (``/uwb/tof/n_<i>/n_<j>/distance``,
 ``sensor_msgs/Range``) over DDS, runs the 5 Hz loop on them
-(:class:`uwbledger.ros2.live_loop.LiveLoop`) and publishes estimates
+(:class:`uwbledger.session.live.LiveLoop`) and publishes estimates
 (``/uwbledger/n_<id>/pose``, UWB frame) and roles (``/uwbledger/roles``).
 Loopback only unless ``--lan`` (then ``CYCLONEDDS_URI`` decides).
 """
@@ -30,9 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from uwbledger.io.replay import MappingError, load_mapping
+    from uwbledger.io.mapping import MappingError, load_mapping
     from uwbledger.ros2.bridge import Ros2Bridge
-    from uwbledger.ros2.live_loop import LiveLoop
+    from uwbledger.session.live import LiveLoop
 
     try:
         mp = load_mapping(args.mapping)

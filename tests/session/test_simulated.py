@@ -160,7 +160,7 @@ def test_crlb_variant_as_primary_goes_on_the_ledger_config(tmp_path):
 
 
 def test_secondary_chain_in_child_process_gives_identical_results(tmp_path):
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     sc = load_scenario("paper")
@@ -178,7 +178,7 @@ def test_secondary_chain_in_child_process_gives_identical_results(tmp_path):
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
 def test_bad_workers_refused_before_anything_is_written(tmp_path, bad):
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     with pytest.raises(ValueError, match="workers"):
@@ -187,7 +187,7 @@ def test_bad_workers_refused_before_anything_is_written(tmp_path, bad):
 
 
 def test_failing_chain_worker_raises_with_its_error():
-    from uwbledger.pipeline.run import _ChainWorker
+    from uwbledger.session.simulated import _ChainWorker
 
     w = _ChainWorker("not", "the", "right", "arguments")
     with pytest.raises(RuntimeError, match="(?s)secondary chain worker failed.*TypeError"):
@@ -197,8 +197,8 @@ def test_failing_chain_worker_raises_with_its_error():
 def test_child_started_before_the_ledger_is_killed_when_the_ledger_fails(tmp_path, monkeypatch):
     # the secondary chain's child starts before the ledger is opened (its start-up overlaps the
     # ledger's); if opening the ledger fails, no child may be left running
-    import uwbledger.pipeline.ledger_link as ll
-    import uwbledger.pipeline.run as run_mod
+    import uwbledger.ledger as ledger_pkg
+    import uwbledger.session.simulated as run_mod
     from uwbledger.scenario import load_scenario
 
     started = []
@@ -212,14 +212,14 @@ def test_child_started_before_the_ledger_is_killed_when_the_ledger_fails(tmp_pat
         raise RuntimeError("ledger unavailable (test)")
 
     monkeypatch.setattr(run_mod, "_ChainWorker", Recording)
-    monkeypatch.setattr(ll, "open_session", broken)
+    monkeypatch.setattr(ledger_pkg, "open_client", broken)
     with pytest.raises(RuntimeError, match="ledger unavailable"):
         run_mod.run_experiment(load_scenario("paper"), tmp_path / "o", ledger="embedded", duration_s=2.0, workers=1)
     assert len(started) == 1 and started[0]._call._proc.poll() is not None
 
 
 def test_main_waits_for_the_child_only_after_the_last_tick(tmp_path):
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     out = run_experiment(load_scenario("paper"), tmp_path / "w", ledger="none", duration_s=2.0, workers=1)
@@ -228,7 +228,7 @@ def test_main_waits_for_the_child_only_after_the_last_tick(tmp_path):
 
 
 def test_summary_splits_the_main_threads_cpu_by_stage(tmp_path):
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     out = run_experiment(load_scenario("paper"), tmp_path / "c", ledger="embedded", duration_s=2.0, workers=1)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from uwbledger.pipeline.calibration import CalibrationError
-from uwbledger.pipeline.run import run_experiment
+from uwbledger.session.simulated import run_experiment
 from uwbledger.scenario import load_scenario
 
 

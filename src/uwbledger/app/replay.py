@@ -10,6 +10,7 @@ the rigid alignment stated in the report). ``--mcap`` adds ``DIR/run.mcap``
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import shlex
 import sys
@@ -41,7 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from uwbledger.io.bags import BagError
-    from uwbledger.io.replay import MappingError, load_mapping, replay
+    from uwbledger.io.mapping import MappingError, load_mapping
+    from uwbledger.session.replay import replay
+    from uwbledger.session.sinks import RealtimePacer
 
     try:
         mapping = load_mapping(args.mapping)
@@ -54,45 +57,24 @@ def main(args: argparse.Namespace) -> int:
         out = Path("runs") / f"{mapping.name}-{stamp}"
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     command = "uwbledger replay " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-    callbacks = []
-    view = bridge = None
-    if args.live is not None:
-        from uwbledger.ros2.foxglove_live import LiveView
-
-        view = LiveView(port=args.live)
-        print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
-        callbacks.append(view.on_tick(mapping.node_ids))
-    if args.ros2 is not None:
-        from uwbledger.ros2.bridge import Ros2Bridge
-
-        bridge = Ros2Bridge(args.ros2)
-        callbacks.append(bridge.on_tick(mapping.node_ids))
-    pace = {"wall0": None, "t0": None}
-
-    def on_tick(res) -> None:
-        if args.realtime:
-            import time
-
-            if pace["wall0"] is None:
-                pace["wall0"], pace["t0"] = time.monotonic(), float(res.t)
-            delay = (float(res.t) - pace["t0"]) - (time.monotonic() - pace["wall0"])
-            if delay > 0:
-                time.sleep(delay)
-        for cb in callbacks:
-            cb(res, None)
-
     try:
-        outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
-                         on_tick=on_tick if (callbacks or args.realtime) else None,
-                         motion_prior_m=args.motion_prior if args.motion_prior else None)
+        with contextlib.ExitStack() as stack:
+            sinks: list = [RealtimePacer(1.0)] if args.realtime else []
+            if args.live is not None:
+                from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
+
+                view = stack.enter_context(LiveView(port=args.live))
+                print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
+                sinks.append(LiveViewSink(view, mapping.node_ids))
+            if args.ros2 is not None:
+                from uwbledger.ros2.bridge import BridgeSink, Ros2Bridge
+
+                sinks.append(BridgeSink(stack.enter_context(Ros2Bridge(args.ros2)), mapping.node_ids))
+            outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
+                             sinks=sinks, motion_prior_m=args.motion_prior if args.motion_prior else None)
     except (BagError, MappingError, ValueError, FileExistsError, RuntimeError) as exc:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return 2
-    finally:
-        if view is not None:
-            view.close()
-        if bridge is not None:
-            bridge.close()
     s = outcome.summary
     print(f"{s['ticks']} ticks at {s['rate_hz']:g} Hz from {args.bag} ({s['replay']['duration_s']:g} s recorded), "
           f"ledger {s['ledger']}")
@@ -104,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"  {name:9s} overlap % (mocap nodes) {ov} | RMSE active "
               f"{'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
     if args.mcap or args.bag_out:
-        from uwbledger.io.mcap_export import export_mcap, export_rosbag2
+        from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
 
         if args.mcap:
             print(f"  wrote {export_mcap(out, ranges_from=outcome.recording)}")

@@ -9,10 +9,12 @@ Runs a scenario (default: the paper's experiment, 600 s simulated) through the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,9 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
                         help="improved chains: constant-position prior per tick, metres (default 0.1; 0: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    # Added by the Replay/ecosystem engineer (uwbledger.io / uwbledger.ros2); additive only.
     parser.add_argument("--mcap", action="store_true",
-                        help="also write DIR/run.mcap (ROS 2 messages for Foxglove; uwbledger.io.mcap_export)")
+                        help="also write DIR/run.mcap (ROS 2 messages for Foxglove; uwbledger.ros2.mcap_export)")
     parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
     parser.add_argument("--live", nargs="?", const=8765, type=int, default=None, metavar="PORT",
                         help="serve a Foxglove WebSocket on 127.0.0.1:PORT (default 8765) with the nodes coloured "
@@ -52,94 +53,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(uwbledger.ros2.bridge; topics /uwbledger/n_<id>/pose|reference, /uwbledger/roles)")
 
 
-def main(args: argparse.Namespace) -> int:
-    from uwbledger.pipeline.run import run_experiment
-    from uwbledger.scenario import ScenarioError, load_scenario
+def _sinks(args: argparse.Namespace, scenario, ticks: int, stack: contextlib.ExitStack) -> tuple[list, Any]:
+    """The sinks the flags ask for (progress bar, Foxglove view, ROS 2 bridge, range capture); the
+    resources they hold are closed by ``stack``. Returns (sinks, range capture or None)."""
+    from uwbledger.session.sinks import CallbackSink, RangeCapture, RealtimePacer
 
-    try:
-        scenario = load_scenario(args.scenario)
-    except ScenarioError as exc:
-        print(f"uwbledger run: {exc}", file=sys.stderr)
-        return 2
-    if args.duration is not None and not (args.duration > 0):
-        print(f"uwbledger run: --duration must be a positive number of seconds, got {args.duration}", file=sys.stderr)
-        return 2
-    out = args.out
-    if out is None:
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        out = Path("runs") / f"{scenario.name}-{stamp}"
-    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
-    duration = scenario.duration_s if args.duration is None else args.duration
-    ticks = int(round(duration * scenario.loop_hz))
-    bar = None
+    sinks: list = []
     if not args.quiet and sys.stderr.isatty():
         from tqdm import tqdm
 
-        bar = tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})", file=sys.stderr)
-    command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
-    import contextlib
+        bar = stack.enter_context(tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})",
+                                       file=sys.stderr))
+        sinks.append(CallbackSink(lambda tick: bar.update(1)))
+    if args.live is not None:  # Foxglove live view
+        from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
 
-    live_cm: contextlib.AbstractContextManager = contextlib.nullcontext()
-    view = None
-    if getattr(args, "live", None) is not None:  # Foxglove live view (ecosystem room)
-        from uwbledger.ros2.foxglove_live import LiveView, live_pipeline
-
-        view = LiveView(port=args.live)
+        view = stack.enter_context(LiveView(port=args.live))
         print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
-        if not args.live_speed > 0:
-            print(f"uwbledger run: --live-speed must be positive, got {args.live_speed}", file=sys.stderr)
-            view.close()
-            return 2
-        live_cm = live_pipeline(view, scenario.node_ids, speed=args.live_speed)
-    bridge = None
-    if getattr(args, "ros2", None) is not None:  # ROS 2 DDS bridge (ecosystem room)
-        from uwbledger.ros2.bridge import Ros2Bridge
-        from uwbledger.ros2.hooks import tick_hook
+        sinks += [RealtimePacer(args.live_speed), LiveViewSink(view, scenario.node_ids)]
+    if args.ros2 is not None:  # ROS 2 DDS bridge
+        from uwbledger.ros2.bridge import BridgeSink, Ros2Bridge
 
-        bridge = Ros2Bridge(args.ros2)
-        publish_tick = bridge.on_tick(scenario.node_ids)  # creates the writers
+        bridge = stack.enter_context(Ros2Bridge(args.ros2))
+        sinks.append(BridgeSink(bridge, scenario.node_ids))  # creates the writers
         bridge.wait_for_subscribers(1.0, any_writer=True)  # give DDS discovery a moment before tick 0
-        outer = live_cm
-        live_cm = contextlib.ExitStack()
-        live_cm.enter_context(outer)
-        live_cm.enter_context(tick_hook(publish_tick))
     capture = None
-    if getattr(args, "mcap", False) or getattr(args, "bag_out", False):  # keep the ranges for the export
-        from uwbledger.ros2.hooks import RangeCapture, tick_hook
-
+    if args.mcap or args.bag_out:  # keep the ranges for the export
         capture = RangeCapture()
-        outer_cm = live_cm
-        live_cm = contextlib.ExitStack()
-        live_cm.enter_context(outer_cm)
-        live_cm.enter_context(tick_hook(on_measurements=capture))
-    try:
-        with live_cm:
-            outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
-                                     variants=variants, hysteresis=args.hysteresis,
-                                     calibration_s=args.calibration_s, motion_prior_m=args.motion_prior,
-                                     progress=bar.update if bar is not None else None, command=command.strip())
-    except (ValueError, FileExistsError) as exc:
-        print(f"uwbledger run: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:  # ledger unavailable or a ledger/pipeline consistency check failed
-        print(f"uwbledger run: FAILED: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        if bar is not None:
-            bar.close()
-        if view is not None:
-            view.close()
-        if bridge is not None:
-            bridge.close()
-    if capture is not None:  # ecosystem room: MCAP / ROS 2 bag built from the run's files + its ranges
-        from uwbledger.io.mcap_export import export_mcap, export_rosbag2
+        sinks.append(capture)
+    return sinks, capture
 
-        rec = capture.recording()
-        if args.mcap:
-            print(f"wrote {export_mcap(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
-        if args.bag_out:
-            print(f"wrote {export_rosbag2(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
-    s = outcome.summary
+
+def _print_summary(s: dict, scenario) -> None:
     robots = [nid for nid in s["nodes"] if int(nid) not in scenario.always_active]
     print(f"{s['ticks']} ticks ({s['simulated_s']:g} s simulated) in {s['wall_s']:.1f} s wall "
           f"({s['simulated_s'] / max(s['wall_s'], 1e-9):.1f}x real time), ledger {s['ledger']}")
@@ -154,5 +99,51 @@ def main(args: argparse.Namespace) -> int:
         ov = " ".join(f"{nid}:{100 * v['nodes'][nid]['overlap']:.1f}" for nid in robots)
         print(f"  {name:9s} overlap % per node {ov} | outside hull {100 * v['passive_outside_hull']:.2f} % | "
               f"RMSE active {v['rmse_active_m']:.3f} m passive {v['rmse_passive_m']:.3f} m")
+
+
+def main(args: argparse.Namespace) -> int:
+    from uwbledger.scenario import ScenarioError, load_scenario
+    from uwbledger.session.simulated import run_experiment
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"uwbledger run: {exc}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not (args.duration > 0):
+        print(f"uwbledger run: --duration must be a positive number of seconds, got {args.duration}", file=sys.stderr)
+        return 2
+    if args.live is not None and not args.live_speed > 0:
+        print(f"uwbledger run: --live-speed must be positive, got {args.live_speed}", file=sys.stderr)
+        return 2
+    out = args.out
+    if out is None:
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"{scenario.name}-{stamp}"
+    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    duration = scenario.duration_s if args.duration is None else args.duration
+    command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
+    try:
+        with contextlib.ExitStack() as stack:
+            sinks, capture = _sinks(args, scenario, int(round(duration * scenario.loop_hz)), stack)
+            outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
+                                     variants=variants, hysteresis=args.hysteresis,
+                                     calibration_s=args.calibration_s, motion_prior_m=args.motion_prior,
+                                     sinks=sinks, command=command.strip())
+    except (ValueError, FileExistsError) as exc:
+        print(f"uwbledger run: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:  # ledger unavailable or a ledger/pipeline consistency check failed
+        print(f"uwbledger run: FAILED: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    if capture is not None:  # MCAP / ROS 2 bag built from the run's files + its ranges
+        from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
+
+        rec = capture.recording()
+        if args.mcap:
+            print(f"wrote {export_mcap(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
+        if args.bag_out:
+            print(f"wrote {export_rosbag2(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
+    _print_summary(outcome.summary, scenario)
     print(outcome.out_dir)
     return 0

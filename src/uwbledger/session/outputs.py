@@ -1,0 +1,75 @@
+"""What every session does around its loop: refuse a used output folder, open the ledger, check and write.
+
+Shared by the simulated run (:mod:`uwbledger.session.simulated`) and the
+replay (:mod:`uwbledger.session.replay`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from uwbledger.errors import UwbledgerError
+from uwbledger.ledger.client import LedgerClient
+from uwbledger.pipeline.ledger_link import LedgerLink
+from uwbledger.pipeline.loop import EstimatorConfig
+from uwbledger.report.html import ReportSection, render_report
+from uwbledger.report.summary import RunData, build_summary, write_positions_csv, write_roles_csv
+from uwbledger.scenario import Scenario
+
+OUTPUT_NAMES = ("summary.json", "positions.csv", "roles.csv", "report.html", "ledger")
+
+
+class LedgerMismatchError(UwbledgerError, RuntimeError):
+    """The roles stored on the ledger differ from the roles the session used."""
+
+
+def check_out_dir(out_dir: Path) -> None:
+    """Refuse a folder that already holds a run's outputs (nothing is changed)."""
+    for name in OUTPUT_NAMES:
+        if (out_dir / name).exists():
+            raise FileExistsError(f"{out_dir / name} already exists; choose a new --out folder (nothing was changed)")
+
+
+def open_ledger_link(ledger: str, out_dir: Path, scenario: Scenario, primary: EstimatorConfig,
+                     latency: dict[str, list[float]]) -> tuple[LedgerClient | None, LedgerLink | None]:
+    """The ledger ``ledger`` ("embedded", "fabric" or "none") at ``out_dir/ledger`` and the primary
+    chain's link to it; (None, None) for "none". The caller closes the client."""
+    if ledger == "none":
+        return None, None
+    from uwbledger.ledger import open_client
+
+    client = open_client(ledger, out_dir / "ledger", scenario)
+    try:
+        return client, LedgerLink(client, scenario, primary, latency)
+    except BaseException:
+        client.close()
+        raise
+
+
+def verify_ledger_roles(link: LedgerLink, node_ids: Sequence[int], alloc: np.ndarray) -> dict:
+    """Every tick's roles on the ledger equal what the primary chain used (``alloc`` (T, n) bool); the summary's
+    ``ledger_check``. Raises :class:`LedgerMismatchError` naming the first ticks that differ."""
+    T = len(alloc)
+    stored = link.read_assignments(0, T - 1)
+    mismatch = [s for s in range(T) if stored.get(s) != tuple(node_ids[a] for a in np.flatnonzero(alloc[s]))]
+    if mismatch:
+        raise LedgerMismatchError(f"ledger assignments differ from the run's roles at ticks {mismatch[:10]}")
+    return {"assignments_on_ledger": len(stored), "roles_match_ledger": True, "config_on_ledger": link.config}
+
+
+def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[float, float]]] | None = None,
+                  command: str = "", sections: Sequence[ReportSection] = (),
+                  duration_label: str = "simulated") -> dict:
+    """Write ``summary.json``, ``positions.csv``, ``roles.csv`` and ``report.html``; returns the summary."""
+    summary = build_summary(run)
+    write_positions_csv(out_dir / "positions.csv", run)
+    write_roles_csv(out_dir / "roles.csv", run)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    html = render_report(run, summary, planned=planned, command=command, sections=sections,
+                         duration_label=duration_label)
+    (out_dir / "report.html").write_text(html)
+    return summary
