@@ -28,7 +28,7 @@ def test_port_base(skip: int = 0) -> int:
     env = os.environ.get("UWBLEDGER_TEST_FABRIC_PORT_BASE")
     if env:
         return int(env) + 1000 * skip
-    # left out: 24000 (ledger bench), 28000 (test_fabric_e2e's own network), 29000 (benchmarks/);
+    # left out: 24000 (ledger bench), 28000 (a developer's second network), 29000 (benchmarks/);
     # free_port_base also skips blocks inside the kernel's ephemeral port range (from 32768 here)
     blocks = [20000 + 1000 * k for k in range(20) if 20000 + 1000 * k not in (24000, 28000, 29000)]
     start = (os.getpid() + skip) % len(blocks)

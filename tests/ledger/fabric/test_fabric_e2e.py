@@ -369,8 +369,10 @@ def test_uwbledger_run_on_fabric_gives_the_embedded_roles(tmp_path, monkeypatch)
     from the session network's registry, and Fabric state cannot be reset."""
     from uwbledger.cli import main as cli_main
 
+    from .conftest import test_port_base
+
     d = tmp_path / "net"
-    port_base = int(__import__("os").environ.get("UWBLEDGER_TEST_FABRIC_PORT_BASE", "27000")) + 1000
+    port_base = test_port_base(skip=3)  # a free block: other test sessions on the machine may hold 28000
     try:
         fabnet.up(d, port_base=port_base)
         monkeypatch.setenv("UWBLEDGER_FABRIC_DIR", str(d))

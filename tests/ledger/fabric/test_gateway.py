@@ -346,3 +346,32 @@ def test_submit_batch_submits_after_every_endorsement(pipelined):
     with pytest.raises(EndorseError) as ei:
         subs[5].get_status()
     assert ei.value.transaction_id == subs[5].transaction_id
+
+
+def test_read_your_writes_waits_only_for_peers_behind_the_latest_commit() -> None:
+    from uwbledger.ledger.api import CommitStatusError, Status
+    from uwbledger.ledger.fabric.gateway import ReadYourWrites, Timeouts
+
+    class Peer:  # stands in for a FabricGateway: records Gateway.CommitStatus calls
+        def __init__(self, endpoint: str, fail: bool = False) -> None:
+            self.endpoint, self.timeouts, self.calls, self.fail = endpoint, Timeouts(), [], fail
+
+        def _commit_status(self, channel: str, tx_id: str, timeout_s: float | None) -> None:
+            self.calls.append((channel, tx_id, timeout_s))
+            if self.fail:
+                raise CommitStatusError("peer down", transaction_id=tx_id)
+
+    ryw = ReadYourWrites()
+    p1, p2, p3 = Peer("127.0.0.1:1"), Peer("127.0.0.1:2"), Peer("127.0.0.1:3", fail=True)
+    ryw.wait(p1)  # nothing committed yet: nothing to wait for
+    ryw.committed(p1, "ch", Status("tx5", "VALID", 5))
+    ryw.committed(p2, "ch", Status("tx4", "MVCC_READ_CONFLICT", 4))  # an invalid tx is in its block too
+    ryw.wait(p1)
+    assert p1.calls == []  # p1 reported block 5 itself
+    ryw.wait(p2)
+    assert p2.calls == [("ch", "tx5", Timeouts().read_your_writes_s)]  # p2 had only seen block 4
+    ryw.wait(p2)
+    assert len(p2.calls) == 1  # now known to have block 5
+    ryw.wait(p3)  # a peer that cannot answer: the caller's own call goes ahead (and reports what it finds)
+    ryw.wait(p3)
+    assert len(p3.calls) == 2  # not marked as caught up

@@ -18,7 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
-from uwbledger.ledger.fabric.gateway import FabricGateway, Timeouts
+from uwbledger.ledger.fabric.gateway import FabricGateway, ReadYourWrites, Timeouts
 from uwbledger.ledger.fabric.signing import Identity, Signer
 
 _LABEL_RE = re.compile(r"(Org[1-9][0-9]*)/(admin|client)")
@@ -125,6 +125,8 @@ class FabricLedgerSession:
         self._lock = threading.Lock()
         self._executor = (ThreadPoolExecutor(self.PIPELINE_THREADS, thread_name_prefix="fabric-submit")
                           if pipelined else None)
+        #: a transaction this session saw committed is visible to its next proposal on any gateway
+        self._read_your_writes = ReadYourWrites()
 
     @property
     def organisations(self) -> list[str]:
@@ -140,6 +142,7 @@ class FabricLedgerSession:
             if gw is None:
                 gw = connect(None, label, timeouts=self.timeouts, network=self.info)
                 gw.executor = self._executor
+                gw.read_your_writes = self._read_your_writes
                 self._gateways[label] = gw
             return gw
 

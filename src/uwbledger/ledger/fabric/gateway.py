@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 import time
 from concurrent.futures import Executor, Future
 from concurrent.futures import wait as wait_futures
@@ -76,6 +77,8 @@ class Timeouts:
     endorse_retries: int = 6
     #: first back-off before re-endorsing, doubled each retry (seconds)
     endorse_retry_backoff_s: float = 0.005
+    #: longest wait for a gateway's peer to commit what the session saw committed elsewhere
+    read_your_writes_s: float = 10.0
 
 
 def _error_details(err: grpc.RpcError) -> list[str]:
@@ -109,6 +112,50 @@ def _as_bytes(arg: str | bytes) -> bytes:
     if isinstance(arg, str):
         return arg.encode("utf-8")
     raise TypeError(f"transaction arguments must be str or bytes, not {type(arg).__name__}")
+
+
+class ReadYourWrites:
+    """Read-your-writes across the gateways (peers) of one client session.
+
+    Each organisation's peer commits a block on its own schedule, so a transaction
+    whose commit was reported by one organisation's peer may not yet be visible on
+    another's. The Fabric Gateway runs a proposal first on its own peer and gives up
+    if that one fails (it has no other peer of the organisation), so a proposal that
+    reads what the session just wrote (role allocation reading the tick's positions)
+    can fail on a peer one block behind. Before a gateway endorses or evaluates, this
+    waits (Gateway.CommitStatus on that peer, which returns once the peer has
+    committed the transaction) until its peer has committed the latest transaction
+    the session saw committed anywhere; a peer known to be there already costs nothing.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: tuple[int, str, str] | None = None  #: (block, transaction id, channel)
+        self._seen: dict[str, int] = {}  #: peer endpoint -> highest block known committed there
+
+    def committed(self, gw: "FabricGateway", channel: str, status: Status) -> None:
+        """``status`` was reported by ``gw``'s peer (so that peer has its block)."""
+        with self._lock:
+            if self._latest is None or status.block_number > self._latest[0]:
+                self._latest = (status.block_number, status.transaction_id, channel)
+            self._seen[gw.endpoint] = max(self._seen.get(gw.endpoint, -1), status.block_number)
+
+    def wait(self, gw: "FabricGateway") -> None:
+        """Return once ``gw``'s peer has committed the session's latest committed transaction.
+
+        Best effort: if the peer cannot say within ``read_your_writes_s`` (down,
+        restarting), the caller's own call goes ahead and reports what it finds.
+        """
+        with self._lock:
+            latest = self._latest
+            if latest is None or self._seen.get(gw.endpoint, -1) >= latest[0]:
+                return
+        try:
+            gw._commit_status(latest[2], latest[1], gw.timeouts.read_your_writes_s)
+        except GatewayError:
+            return
+        with self._lock:
+            self._seen[gw.endpoint] = max(self._seen.get(gw.endpoint, -1), latest[0])
 
 
 class FabricGateway:
@@ -159,6 +206,8 @@ class FabricGateway:
         self.executor: Executor | None = None
         #: re-endorsements done by :meth:`Proposal.endorse_with_retry` on this connection
         self.endorse_retries = 0
+        #: shared by the gateways of one ledger session (see :class:`ReadYourWrites`); None: off
+        self.read_your_writes: ReadYourWrites | None = None
 
     # -- Gateway protocol ---------------------------------------------------
     def get_network(self, name: str = CHANNEL) -> "FabricNetwork":
@@ -324,6 +373,8 @@ class Proposal:
             proposed_transaction=self.signed_proposal,
             target_organizations=list(target_organizations or []),
         )
+        if self._gw.read_your_writes is not None and not target_organizations:
+            self._gw.read_your_writes.wait(self._gw)
         resp = self._gw._evaluate(req)
         if resp.result.status >= 400:  # the gateway normally raises; guard anyway
             raise EvaluateError(resp.result.message, transaction_id=self.transaction_id)
@@ -338,6 +389,8 @@ class Proposal:
             proposed_transaction=self.signed_proposal,
             endorsing_organizations=orgs,
         )
+        if self._gw.read_your_writes is not None:
+            self._gw.read_your_writes.wait(self._gw)
         resp = self._gw._endorse(req)
         env = resp.prepared_transaction
         try:
@@ -432,6 +485,8 @@ class Commit:
                 code=validation_code_name(resp.result),
                 block_number=int(resp.block_number),
             )
+            if gw.read_your_writes is not None:
+                gw.read_your_writes.committed(gw, self.contract.network.name, self._status)
         return self._status
 
     def require_valid(self, timeout_s: float | None = None) -> Status:
