@@ -42,7 +42,7 @@ def test_run_rejects_bad_input_and_writes_nothing(tmp_path, capsys):
     assert cli.main(["run", "--duration", "2", "--hysteresis", "1.5", "--out", str(out), "--quiet"]) == 2
     assert "hysteresis" in capsys.readouterr().err
     assert cli.main(["run", "--duration", "2", "--motion-prior", "-1", "--out", str(out), "--quiet"]) == 2
-    assert "motion_prior" in capsys.readouterr().err
+    assert "--motion-prior must be in [0, 100] metres, got -1" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -175,7 +175,9 @@ def test_verify_is_correct_beside_a_live_writer(tmp_path):
     writer = threading.Thread(target=write)
     writer.start()
     try:
-        reports = [verify_ledger(d) for _ in range(5)]
+        reports = [verify_ledger(d)]
+        while len(reports) < 5 or (reports[-1].blocks <= reports[0].blocks and writer.is_alive()):
+            reports.append(verify_ledger(d))  # until five verifies ran and the ledger grew meanwhile
     finally:
         stop.set()
         writer.join()

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
-from typing import Sequence
+from typing import NoReturn, Sequence
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -47,8 +48,22 @@ def _load(module: str):
         ) from exc
 
 
+#: Exit codes (README, "Exit codes"): 0 done; 1 the command ran and failed (a check found a
+#: problem, the ledger refused, an OS error such as a full disk or a read-only folder); 2 bad
+#: input (usage, an option out of its range, a scenario or mapping file); 70 an internal error
+#: (a bug: the message says so; UWBLEDGER_DEBUG=1 shows the traceback); 130 interrupted.
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 70, 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (``uwbledger run: error: ... (see --help)``), exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="uwbledger", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="uwbledger", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
@@ -62,7 +77,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``uwbledger ARGV...``; every failure is one line on standard error and an exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    for i, arg in enumerate(argv):
+        if any("\udc80" <= c <= "\udcff" for c in arg):  # undecodable bytes, as Python maps them
+            shown = arg.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+            print(f"uwbledger: argument {i + 1} ({shown!r}) is not valid UTF-8", file=sys.stderr)
+            return EXIT_INPUT
+    prog = "uwbledger " + " ".join(argv[:1])
+    try:
+        return _dispatch(argv)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: one line, never a traceback
+        code, text = _explain(exc)
+        if os.environ.get("UWBLEDGER_DEBUG"):
+            raise
+        print(f"{prog}: {text}", file=sys.stderr)
+        return code
+
+
+def _explain(exc: BaseException) -> tuple[int, str]:
+    """(exit code, one line) for an exception that reached the dispatcher."""
+    from uwbledger.errors import UwbledgerError, describe_os_error
+    from uwbledger.schema import SchemaError
+
+    first = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, SchemaError):
+        return EXIT_INPUT, first
+    if isinstance(exc, UwbledgerError):
+        return EXIT_FAILED, first
+    if isinstance(exc, OSError):
+        return EXIT_FAILED, describe_os_error(exc)
+    if isinstance(exc, MemoryError):
+        return EXIT_FAILED, "out of memory (choose a shorter run or fewer nodes)"
+    if isinstance(exc, ValueError):
+        return EXIT_INPUT, first
+    return EXIT_INTERNAL, (f"internal error: {type(exc).__name__}: {first} (a bug; UWBLEDGER_DEBUG=1 shows "
+                           f"the traceback)")
+
+
+def _dispatch(argv: list[str]) -> int:
     parser = build_parser()
     # Find the command module from the leading words, let it add its own
     # arguments, then parse everything with the full parser (so that
@@ -82,7 +138,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     target = _find_subparser(parser, argv)
     module.add_arguments(target)
     args = parser.parse_args(argv)
+    inner = _find_subparser(parser, argv)  # now including the command's own sub-commands (ledger show)
+    problem = _bounds_problem(inner, args)
+    if problem:
+        print(f"{inner.prog}: error: {problem} (see {inner.prog} --help)", file=sys.stderr)
+        return EXIT_INPUT
     return int(module.main(args) or 0)
+
+
+def _bounds_problem(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """The first numeric option of the command outside its range (uwbledger.bounds), or None."""
+    from uwbledger.bounds import option_problem
+
+    command = parser.prog.removeprefix("uwbledger ")
+    for action in parser._actions:
+        if action.type in (int, float):
+            flag = action.option_strings[0] if action.option_strings else action.dest
+            problem = option_problem(command, action.dest, flag, getattr(args, action.dest, None))
+            if problem:
+                return problem
+    return None
 
 
 def _find_subparser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:

@@ -12,7 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
-from uwbledger.errors import UwbledgerError
+from uwbledger.errors import UwbledgerError, describe_os_error
+from uwbledger.files import FolderLock, OutputError, write_atomic
 from uwbledger.ledger.client import LedgerClient
 from uwbledger.pipeline.ledger_link import LedgerLink
 from uwbledger.pipeline.loop import EstimatorConfig
@@ -28,10 +29,35 @@ class LedgerMismatchError(UwbledgerError, RuntimeError):
 
 
 def check_out_dir(out_dir: Path) -> None:
-    """Refuse a folder that already holds a run's outputs (nothing is changed)."""
+    """Refuse a folder that already holds a run's outputs, or a path that cannot be a folder
+    (nothing is changed)."""
+    for parent in (out_dir, *out_dir.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(f"--out {out_dir}: {parent} is a file, not a folder (nothing was changed)")
+            break
     for name in OUTPUT_NAMES:
         if (out_dir / name).exists():
             raise FileExistsError(f"{out_dir / name} already exists; choose a new --out folder (nothing was changed)")
+
+
+def claim_out_dir(out_dir: Path) -> FolderLock:
+    """Create ``out_dir`` and hold it for this session (a second session on it gets one line);
+    checks again that it holds no earlier outputs. The caller releases the lock at the end."""
+    check_out_dir(out_dir)
+    lock = FolderLock(out_dir)
+    try:
+        check_out_dir(out_dir)
+        probe = out_dir / ".uwbledger-write-probe"
+        try:
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as exc:
+            raise OutputError(f"--out {out_dir}: cannot write there: {describe_os_error(exc)}") from None
+    except BaseException:
+        lock.release()
+        raise
+    return lock
 
 
 def open_ledger_link(ledger: str, out_dir: Path, scenario: Scenario, primary: EstimatorConfig,
@@ -68,8 +94,10 @@ def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[
     summary = build_summary(run)
     write_positions_csv(out_dir / "positions.csv", run)
     write_roles_csv(out_dir / "roles.csv", run)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     html = render_report(run, summary, planned=planned, command=command, sections=sections,
                          duration_label=duration_label)
-    (out_dir / "report.html").write_text(html)
+    # each file whole or not at all (temporary file + rename); summary.json last, so a complete-looking
+    # summary never stands beside a missing or truncated report (e.g. on a full disk)
+    write_atomic(out_dir / "report.html", html)
+    write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary

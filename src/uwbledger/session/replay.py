@@ -62,7 +62,7 @@ from uwbledger.report.html import ReportSection
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import Scenario, parse_scenario
 from uwbledger.session.loop import Sink, Tick, run_session
-from uwbledger.session.outputs import check_out_dir, open_ledger_link, write_outputs
+from uwbledger.session.outputs import check_out_dir, claim_out_dir, open_ledger_link, write_outputs
 from uwbledger.session.sinks import ResultCollector
 
 
@@ -365,7 +365,18 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     scenario = _scenario(mapping, prep.static_pos)
     cfgs = replay_estimators(mapping, variants, motion_prior_m)
     source = RecordedSource(prep.rec, ids, mapping.loop_hz, mapping.max_range_age_s, name=str(bag))
-    out_dir.mkdir(parents=True, exist_ok=True)
+    lock = claim_out_dir(out_dir)
+    try:
+        return _replay_into(out_dir, bag, prep, mapping, ids, scenario, cfgs, source, ledger, sinks, command,
+                            wall0)
+    finally:
+        lock.release()
+
+
+def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mapping, ids: list[int], scenario: Any,
+                 cfgs: Sequence[EstimatorConfig], source: RecordedSource, ledger: str, sinks: Sequence[Any],
+                 command: str, wall0: float) -> ReplayOutcome:
+    """The loop over the recording and the outputs, in the claimed ``out_dir``."""
     latency: dict[str, list[float]] = {}
     client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency)
     collector = ResultCollector(ids)

@@ -30,9 +30,10 @@ from uwbledger.proc import ChildCall
 from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.summary import ChainData, RunData
-from uwbledger.scenario import Scenario
+from uwbledger.scenario import SEED_MAX, Scenario
 from uwbledger.session.loop import Session, SessionStats, Sink, Tick, run_session
-from uwbledger.session.outputs import check_out_dir, open_ledger_link, verify_ledger_roles, write_outputs
+from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, verify_ledger_roles,
+                                      write_outputs)
 from uwbledger.session.sinks import ResultCollector
 from uwbledger.sim.measurements import MeasurementSimulator
 from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, MocapStream, sample_mocap
@@ -55,7 +56,7 @@ class RunOutcome:
 
 
 def _child_rng(seed: int, *labels: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *labels]))
+    return np.random.default_rng(np.random.SeedSequence([int(seed), *labels]))  # seeds: 0..2^32-1, checked
 
 
 class SimulatedSource:
@@ -134,7 +135,9 @@ def _check_arguments(scenario: Scenario, out_dir: Path, ledger: str, seed: int |
     """Every argument checked before anything is written (ValueError / FileExistsError naming it)."""
     if ledger not in LEDGERS:
         raise ValueError(f"ledger must be one of {LEDGERS}, got {ledger!r}")
-    seed = scenario.seed if seed is None else int(seed)
+    seed = scenario.seed if seed is None else seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise ValueError(f"seed must be an integer in [0, {SEED_MAX}], got {seed!r}")
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
@@ -350,8 +353,16 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     out_dir = Path(out_dir)
     opt = _check_arguments(scenario, out_dir, ledger, seed, duration_s, variants, hysteresis, calibration_s,
                            motion_prior_m, workers)
+    lock = claim_out_dir(out_dir)
+    try:
+        return _run(scenario, out_dir, opt, ledger, variants, hysteresis, sinks, command)
+    finally:
+        lock.release()
+
+
+def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variants: Sequence[str],
+         hysteresis: float, sinks: Sequence[Sink], command: str) -> RunOutcome:
     radio = RadioParams.from_mapping(scenario.radio)
-    out_dir.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
     cpu_start = time.thread_time()
     dt_tick = 1.0 / scenario.loop_hz
