@@ -23,6 +23,9 @@ Schema (see ``scenarios/paper.toml``)::
     [[orgs]] name, msp_id
     [[nodes]] id, owner, fixed, position = [x, y, z]  (fixed nodes)
               start = [x, y, heading_rad], waypoints = [[x, y], ...]  (robots)
+    [adversary] nodes (ids; several of different organisations: collusion), kind ("offset" |
+             "ranges" | "replay"), schedule = [[t_s, magnitude], ...] (offset or range inflation
+             in m from t_s on; replay: the lag in s), direction = [dx, dy] (offset only)
 """
 
 from __future__ import annotations
@@ -59,6 +62,42 @@ class NodeSpec:
     height_m: float = 0.0  #: antenna height above the floor, metres
 
 
+ADVERSARY_KINDS = ("offset", "ranges", "replay")
+
+
+@dataclass(frozen=True)
+class AdversarySpec:
+    """Who lies, how and from when (the simulation knows the truth; see :mod:`uwbledger.sim.adversary`)."""
+
+    nodes: tuple[int, ...]  #: the lying nodes (two or more of different organisations: collusion)
+    kind: str  #: "offset" (recorded positions moved), "ranges" (ranges inflated), "replay" (old positions)
+    schedule: tuple[tuple[float, float], ...]  #: (from t s, magnitude: m, or the replay lag s), ascending t
+    direction: tuple[float, float] = (0.0, 1.0)  #: unit vector of the offset, relative UWB frame
+
+    @property
+    def start_s(self) -> float:
+        """When the lie starts, s."""
+        return self.schedule[0][0]
+
+
+def _adversary(table: dict[str, Any] | None, node_ids: set[int]) -> AdversarySpec | None:
+    """Cross-field rules of the ``[adversary]`` table (its types are the schema's)."""
+    if table is None:
+        return None
+    nodes = tuple(sorted(set(table["nodes"])))
+    unknown = [n for n in nodes if n not in node_ids]
+    if unknown:
+        raise ScenarioError(f"adversary.nodes: node {unknown[0]} is not a node of the scenario")
+    steps = tuple((a, b) for a, b in table["schedule"])
+    if any(b[0] <= a[0] for a, b in zip(steps, steps[1:])):
+        raise ScenarioError("adversary.schedule: times must be ascending")
+    dx, dy = table.get("direction", (0.0, 1.0))
+    norm = math.hypot(dx, dy)
+    if norm == 0:
+        raise ScenarioError("adversary.direction: must not be zero")
+    return AdversarySpec(nodes, table["kind"], steps, (dx / norm, dy / norm))
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -81,6 +120,7 @@ class Scenario:
     frame_nodes: tuple[int, int] | None = None  #: (origin, +x axis) node ids, None = by rule
     random_waypoints: dict[str, Any] = field(default_factory=dict)  #: the [random_waypoints] table
     source: str = ""  #: path or resource name the scenario was read from
+    adversary: AdversarySpec | None = None  #: the ``[adversary]`` table, if any
 
     @property
     def n(self) -> int:
@@ -143,6 +183,11 @@ def _schema() -> S.Check:
         "robot": S.table({f: S.number(0.0, 1000.0, lo_open=True) for f in robot_fields}),
         "orgs": S.array(S.table({"name": S.name(), "msp_id": S.name()}, required=("name",)), 1, 64),
         "nodes": S.array(node, 1, NODES_MAX),
+        "adversary": S.table({"nodes": S.array(S.integer(1, NODE_ID_MAX), 1, 64),
+                              "kind": S.literal(*ADVERSARY_KINDS),
+                              "schedule": S.array(S.array(S.number(0.0, DURATION_MAX_S), 2, 2), 1, 1000),
+                              "direction": S.array(S.number(-1e6, 1e6), 2, 2)},
+                             required=("nodes", "kind", "schedule")),
     }, required=("orgs", "nodes"))
 
 
@@ -211,7 +256,8 @@ def _parse(data: Any, source: str, check_layout: bool) -> Scenario:
         k=k, cost=cost, solver=solver, always_active=tuple(always), hysteresis=hysteresis,
         orgs=orgs, nodes=tuple(nodes), radio=radio, robot=dict(top.get("robot", {})),
         frame_nodes=(frame[0], frame[1]) if frame is not None else None,
-        random_waypoints=dict(top.get("random_waypoints", {})), source=source)
+        random_waypoints=dict(top.get("random_waypoints", {})), source=source,
+        adversary=_adversary(top.get("adversary"), {nd.id for nd in nodes}))
 
 
 def _nodes(raw: tuple[dict[str, Any], ...], org_names: set[str]) -> list[NodeSpec]:

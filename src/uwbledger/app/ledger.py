@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from uwbledger.errors import UwbledgerError, describe_os_error
-from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, GatewayError
+from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, TRUST, GatewayError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("dir", type=Path)
     p.add_argument("--identity", required=True, help="ORG/USER, e.g. Org1/client")
     p.add_argument("--evaluate", "--query", action="store_true", help="evaluate only (no commit)")
-    p.add_argument("chaincode", choices=[PATH_TRACKING, ROLE_ALLOCATION])
+    p.add_argument("chaincode", choices=[PATH_TRACKING, ROLE_ALLOCATION, TRUST])
     p.add_argument("function")
     p.add_argument("args", nargs="*")
 

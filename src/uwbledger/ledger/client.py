@@ -217,20 +217,22 @@ def get_path(contract: Contract, node: int, source: str, t0_s: float, t1_s: floa
 
 
 def set_config(contract: Contract, *, k: int, always_active: Iterable[int], cost: str,
-               solver: str = "exhaustive", hysteresis: float = 0.0, source: str = "uwb") -> dict[str, Any]:
+               solver: str = "exhaustive", hysteresis: float = 0.0, source: str = "uwb",
+               trust: bool = False) -> dict[str, Any]:
     """Admin: the deployment's role configuration (n is taken from the node registry); once set,
-    changes go through :func:`team_decision`."""
+    changes go through :func:`team_decision`. ``trust``: see :func:`config_body`."""
     body = config_body(k=k, always_active=always_active, cost=cost, solver=solver, hysteresis=hysteresis,
-                       source=source)
+                       source=source, trust=trust)
     return json.loads(contract.submit_transaction("SetConfig", canonical_json(body)))
 
 
 def config_body(*, k: int, always_active: Iterable[int], cost: str, solver: str = "exhaustive",
-                hysteresis: float = 0.0, source: str = "uwb") -> dict[str, Any]:
-    """The ``roleallocation:SetConfig`` argument."""
+                hysteresis: float = 0.0, source: str = "uwb", trust: bool = False) -> dict[str, Any]:
+    """The ``roleallocation:SetConfig`` argument; ``trust``: every allocation runs the consistency
+    check (``trust:Assess``) and never makes a suspect node active."""
     h = _finite("hysteresis", hysteresis, 0.0, 1e6)
     return {"k": int(k), "always_active": sorted(int(a) for a in always_active), "cost": cost,
-            "solver": solver, "hysteresis": h, "source": source}
+            "solver": solver, "hysteresis": h, "source": source, **({"trust": True} if trust else {})}
 
 
 def team_decision(session: Any, voters: Sequence[str], chaincode: str, function: str,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Mapping, NamedTuple, Protocol, Sequence
+from typing import Callable, Mapping, NamedTuple, Protocol, Sequence
 
 import numpy as np
 
@@ -270,10 +270,12 @@ def _tdoa_table(meas: TickMeasurements, tables: RoleTables, how: str) -> tuple[n
     return np.stack([heard // k, heard % k], axis=1), D
 
 
-def _solve_passive(state: _TickState, tables: RoleTables, meas: TickMeasurements) -> None:
+def _solve_passive(state: _TickState, tables: RoleTables, meas: TickMeasurements,
+                   anchors_of: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
     """The listeners: batched warm-started TDoA Gauss-Newton, else :func:`tdoa_locate` one by one."""
     cfg, prev, heights, rows, st = state.settings, state.prev, state.heights, tables.passive_rows, state.stats
-    anchors = state.est[tables.active_rows]
+    anchors = state.est[tables.active_rows] if anchors_of is None else \
+        np.asarray(anchors_of(state.est.copy()), dtype=np.float64)[tables.active_rows]
     pairs, D = _tdoa_table(meas, tables, cfg.aggregate)
     if prev is not None:
         fit = tdoa_batch(anchors, pairs, D, prev[rows, :2], heights[rows], loss=cfg.tdoa_loss,
@@ -304,7 +306,9 @@ def _solve_passive(state: _TickState, tables: RoleTables, meas: TickMeasurements
 
 def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.ndarray, prev: np.ndarray | None,
                   settings: TickSettings, stats: SolveStats | None = None,
-                  prev_ok: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  prev_ok: np.ndarray | None = None,
+                  anchors_of: Callable[[np.ndarray], np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Positions of every node from one tick's measurements (pure; no I/O).
 
     Active nodes: joint least squares over all ranges among them in the
@@ -316,6 +320,9 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     previous position (``ok`` False) -- a wrong local minimum (e.g. a node
     mirrored by an outlier range) must not become the next tick's prior.
     ``heights`` (n,) m: the known antenna heights (z of every estimate).
+    ``anchors_of``: maps the estimates after the active solve (n, 3) to the
+    positions the listeners take as anchors (e.g. what the owners record on the
+    ledger); default: the estimates themselves.
 
     Returns ``(est (n, 3), ok (n,), sigma_xy (n,))`` in metres.
     """
@@ -325,7 +332,7 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
                            settings.range_bias_m, settings.node_offsets_m)
     _solve_active(state, tables, ranges)
     if tables.passive_ids and len(tables.active_ids) >= 3 and len(meas.tdoa_l):
-        _solve_passive(state, tables, meas)
+        _solve_passive(state, tables, meas, anchors_of)
     state.est[:, 2] = heights
     state.stats.failed += int((~state.ok).sum())
     if not np.all(np.isfinite(state.est)):  # the solvers guarantee finite positions; check anyway

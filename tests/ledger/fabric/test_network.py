@@ -62,9 +62,9 @@ def test_network_json_describes_every_org_and_process(fabric_network: net.Networ
             assert ident.cert.is_file() and ident.key.is_file(), ident
         assert org.peer.tls_ca_cert.is_file()
     assert info.orderer.tls_ca_cert.is_file()
-    assert sorted(info.chaincodes) == ["pathtracking", "roleallocation"]
+    assert sorted(info.chaincodes) == ["pathtracking", "roleallocation", "trust"]
     st = net.status(info.dir)
-    expected = {"orderer", *(f"peer{i}" for i in range(1, 7)), "pathtracking", "roleallocation"}
+    expected = {"orderer", *(f"peer{i}" for i in range(1, 7)), "pathtracking", "roleallocation", "trust"}
     if info.raw["crypto"] == "fabric-ca":
         expected |= {"ca-orderer", *(f"ca-org{i}" for i in range(1, 7))}
     else:
@@ -127,7 +127,7 @@ def test_every_peer_joined_the_channel_at_the_same_height(fabric_network: net.Ne
 def test_chaincodes_committed_with_majority_policy_and_all_approvals(fabric_network: net.NetworkInfo) -> None:
     from fabric_protos.peer import policy_pb2
 
-    for name in ("pathtracking", "roleallocation"):
+    for name in ("pathtracking", "roleallocation", "trust"):
         for org in (1, 4, 6):
             q = net.query_committed(fabric_network.dir, name, org)
             assert q["approvals"] == {m: True for m in MSPS}, q

@@ -73,14 +73,17 @@ MAX_RANGE_MM = 10**6
 MAX_RANGES_PER_TX = 2048
 MAX_FLAG_RANGE = 10000
 
-#: Parameters of the check (integers; mm and ticks). Reasons in docs/trust.md:
-#: ``bias_mm`` the radio's constant SS-TWR bias (RadioParams().tof_bias_m = 0.377 m);
-#: ``pos_tol_mm`` / ``rev_tol_mm`` the largest window-mean residual of an honest pair
-#: (per-pair bias sigma ~0.08 m plus noise: 0.30 m is > 3.5 sigma); ``window`` ticks
+#: Parameters of the check (integers; mm and ticks), for the default radio model;
+#: :func:`uwbledger.trust.check_config` derives them from a radio model. Reasons in
+#: docs/trust.md: ``bias_mm`` the constant SS-TWR bias (RadioParams().tof_bias_m =
+#: 0.377 m); ``pos_tol_mm`` the largest window-mean residual of an honest pair
+#: (max(150 mm, 2 tof_sigma): 2.5x the worst honest window mean seen with the default
+#: radio, 1.4x with the conservative one); ``rev_tol_mm`` the largest window-mean
+#: difference of the two ends' records of one pair (honest: equal); ``window`` ticks
 #: of evidence (1 s at 5 Hz), of which ``min_ticks`` must hold the pair; a node is
 #: suspect after ``flags_to_suspect`` consecutive flagged ticks and is cleared after
 #: ``clean_to_clear`` consecutive consistent ones (60 s at 5 Hz).
-DEFAULTS: Mapping[str, int] = {"bias_mm": 377, "pos_tol_mm": 300, "rev_tol_mm": 150, "window": 5,
+DEFAULTS: Mapping[str, int] = {"bias_mm": 377, "pos_tol_mm": 150, "rev_tol_mm": 150, "window": 5,
                                "min_ticks": 3, "flags_to_suspect": 3, "clean_to_clear": 300}
 _LIMITS: Mapping[str, tuple[int, int]] = {"bias_mm": (-10**5, 10**5), "pos_tol_mm": (1, 10**6),
                                           "rev_tol_mm": (1, 10**6), "window": (1, 100), "min_ticks": (1, 100),
@@ -297,16 +300,25 @@ class TrustContract(GovernedContract):
 
     def _assess(self, stub: ChaincodeStub, tick: int) -> dict[str, int]:
         """Check the tick's evidence, write what changed; the suspects after it."""
-        prefix = f"rng/{tick:015d}/"
-        ranges = [r for _, v in stub.get_state_by_range(prefix, prefix[:-1] + "0") for r in json.loads(v)["ranges"]]
+        # point reads only (one per organisation, one per tick of the window): a range scan costs
+        # more on every backend and the keys are known
+        owners = _registry(stub)
+        ranges = []
+        for msp in sorted(set(owners.values())):
+            raw = stub.get_state(rng_key(tick, msp))
+            if raw is not None:
+                ranges += json.loads(raw)["ranges"]
         if not ranges:
             return self._suspects(stub)  # no evidence this tick: nothing to test, nothing written
         cfg = _config(stub)
-        owners = _registry(stub)
         rows = tick_residuals(ranges, _positions_at(stub, tick), cfg["bias_mm"])
         stub.put_state(ev_key(tick), canonical_json({"pairs": rows, "tick": tick}))
-        t0 = max(0, tick - cfg["window"] + 1)
-        window = [json.loads(v)["pairs"] for _, v in stub.get_state_by_range(ev_key(t0), ev_key(tick))] + [rows]
+        window = []
+        for t in range(max(0, tick - cfg["window"] + 1), tick):
+            raw = stub.get_state(ev_key(t))
+            if raw is not None:
+                window.append(json.loads(raw)["pairs"])
+        window.append(rows)
         return self._update(stub, tick, judge(window, owners, cfg), cfg)
 
     def _update(self, stub: ChaincodeStub, tick: int, verdicts: Mapping[int, Mapping[str, Any]],

@@ -137,7 +137,7 @@ def _read(path: str | None) -> bytes | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m uwbledger.ledger.fabric.chaincode_server", description=__doc__.splitlines()[0])
-    ap.add_argument("--chaincode", required=True, choices=["pathtracking", "roleallocation"])
+    ap.add_argument("--chaincode", required=True, choices=["pathtracking", "roleallocation", "trust"])
     ap.add_argument("--address", required=True, help="HOST:PORT to listen on (loopback)")
     ap.add_argument("--package-id", required=True, help="the chaincode package id the peer knows (label:hash)")
     ap.add_argument("--tls-cert", help="server TLS certificate (PEM)")

@@ -61,7 +61,7 @@ from .install import FABRIC_VERSION, Installation, installed
 
 CHANNEL = "uwbchannel"
 N_ORGS = 6
-CHAINCODES = ("pathtracking", "roleallocation")
+CHAINCODES = ("pathtracking", "roleallocation", "trust")
 CHAINCODE_VERSION = "1.0"
 CHAINCODE_SEQUENCE = 1
 DOMAIN = "uwbledger.local"

@@ -1,0 +1,46 @@
+"""Evidence for the ledger's consistency check (:mod:`uwbledger.ledger.contracts.trust`) from a tick's measurements."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from uwbledger.radio import RadioParams
+from uwbledger.radio.measurements import TickMeasurements
+
+#: smallest position tolerance, mm: the pair biases (antenna delays) and the solve's own
+#: residuals stay below ~60 mm in a 5-tick window mean with the default radio (docs/trust.md)
+MIN_POS_TOL_MM = 150
+
+
+def check_config(radio: RadioParams) -> dict[str, Any]:
+    """The ``trust:SetConfig`` argument for a radio model: its bias, and a position tolerance of
+    ``max(150 mm, 2 tof_sigma)`` (the worst honest 5-tick window mean seen was ~1.0 sigma with
+    the default radio and ~1.4 sigma with the conservative one; docs/trust.md)."""
+    return {"bias_mm": int(round(radio.tof_bias_m * 1000)),
+            "pos_tol_mm": max(MIN_POS_TOL_MM, int(round(2000 * radio.tof_sigma_m)))}
+
+
+def tick_ranges(meas: TickMeasurements) -> list[tuple[int, int, float]]:
+    """``[(from, to, range m), ...]``: per measured pair the median raw range of the tick, both directions.
+
+    Both ends of a two-way exchange hold its range (the responder learns it from
+    the exchange's final report), so each end's organisation records it for its
+    own node; an honest pair's two records agree.
+    """
+    if not len(meas.tof_t):
+        return []
+    i = np.minimum(meas.tof_i, meas.tof_j).astype(np.int64)
+    j = np.maximum(meas.tof_i, meas.tof_j).astype(np.int64)
+    r = np.asarray(meas.tof_range, dtype=np.float64)
+    ok = np.isfinite(r)
+    keys = i[ok] * (1 << 21) + j[ok]
+    order = np.argsort(keys, kind="stable")
+    keys, r = keys[order], r[ok][order]
+    uniq, start = np.unique(keys, return_index=True)
+    out = []
+    for k, seg in zip(uniq.tolist(), np.split(r, start[1:])):
+        a, b, med = k >> 21, k & ((1 << 21) - 1), float(np.median(seg))
+        out += [(a, b, med), (b, a, med)]
+    return out
