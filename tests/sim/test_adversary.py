@@ -97,3 +97,11 @@ def test_shipped_byzantine_scenarios_are_the_paper_with_a_liar():
     owners = {load_scenario("byzantine-collude").owner_of(n).name for n in (5, 6)}
     assert owners == {"Org3", "Org4"}
     assert replace(paper, adversary=None) == paper
+
+
+def test_uwbledger_run_refuses_a_scenario_with_liars(tmp_path):
+    from uwbledger.session.simulated import run_experiment
+
+    with pytest.raises(ValueError, match=r"has an \[adversary\]"):
+        run_experiment(load_scenario("byzantine-offset"), tmp_path / "out", ledger="none", duration_s=1.0)
+    assert not (tmp_path / "out").exists()

@@ -351,6 +351,9 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     None = 1 if the machine has >= 2 CPUs, 0 = all in line.
     """
     out_dir = Path(out_dir)
+    if scenario.adversary is not None:  # the session does not simulate liars: refuse rather than run honestly
+        raise ValueError(f"scenario {scenario.name!r} has an [adversary]; uwbledger run does not simulate "
+                         f"liars yet (benchmarks/trust.py runs the byzantine scenarios, docs/trust.md)")
     opt = _check_arguments(scenario, out_dir, ledger, seed, duration_s, variants, hysteresis, calibration_s,
                            motion_prior_m, workers)
     lock = claim_out_dir(out_dir)

@@ -1,0 +1,76 @@
+"""A lying robot on the real Fabric network: the trust chaincode flags it, role allocation keeps it passive.
+
+Uses the session network (tests/ledger/fabric/conftest.py) after the other
+Fabric tests: continues the ledger's timeline with whatever nodes are
+registered, switches trust on in the role configuration for its ticks and off
+again at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, TRUST, EvaluateError
+from uwbledger.ledger.client import LedgerClient, set_config
+from uwbledger.ledger.contracts import canonical_json
+from uwbledger.ledger.contracts.trust import DEFAULTS
+from uwbledger.ledger.fabric.backend import open_fabric_ledger
+from uwbledger.ledger.fabric.gateway import Timeouts
+from uwbledger.scenario import parse_scenario
+
+pytestmark = pytest.mark.fabric
+FAST = Timeouts(evaluate_s=5, endorse_s=10, submit_s=10, commit_status_s=20)
+BIAS_M = DEFAULTS["bias_mm"] / 1000
+
+
+def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
+    session = open_fabric_ledger(fabric_network.dir, None, create=False, timeouts=FAST)
+    try:
+        admin = session.gateway("Org1/admin").get_network()
+        path, roles = admin.get_contract(PATH_TRACKING), admin.get_contract(ROLE_ALLOCATION)
+        owners = {int(k): v for k, v in json.loads(path.evaluate_transaction("GetNodes"))["nodes"].items()}
+        if not owners:  # run alone: register a team
+            owners = {1: "Org1MSP", 2: "Org1MSP", 3: "Org2MSP", 4: "Org3MSP", 5: "Org4MSP", 6: "Org5MSP"}
+            path.submit_transaction("SetNodes", canonical_json({"nodes": {str(k): v for k, v in owners.items()}}))
+        ids = sorted(owners)
+        # a fixed layout on a 2 m grid (x: 0, 2, 4, ...; rows of four), frame nodes first
+        layout = {n: (2.0 * (i % 4), 2.0 * (i // 4) + (0.0 if i < 2 else 1.5)) for i, n in enumerate(ids)}
+        sc = parse_scenario({
+            "name": "fabric-trust", "roles": {"k": 4, "always_active": ids[:2]},
+            "orgs": [{"name": f"Org{i}"} for i in range(1, 7)],
+            "nodes": [{"id": n, "owner": owners[n][:-3], "start": [*layout[n], 0.0]} for n in ids]})
+        liar = next(n for n in ids[2:] if owners[n] not in (owners[ids[0]],))
+        try:
+            tick = json.loads(roles.evaluate_transaction("GetAssignment"))["tick"] + 1
+        except EvaluateError:
+            tick = 0
+        set_config(roles, k=4, always_active=ids[:2], cost="tiers-triangles", trust=True)
+        client = LedgerClient(session, sc)
+        became = None
+        try:
+            for step in range(12):
+                t_s = 10_000.0 + 0.2 * (tick + step)  # after anything earlier tests recorded
+                pos = {n: (layout[n][0], layout[n][1] + (1.0 if n == liar else 0.0), 0.0, 0.9) for n in ids}
+                # every node ranges with every other (evidence beyond the active set is allowed)
+                ranges = [(a, b, math.dist(layout[a], layout[b]) + BIAS_M) for a in ids for b in ids if a != b]
+                statuses = client.record_tick(tick + step, t_s, {"uwb": pos}, ranges=ranges)
+                assert all(s.successful for s in statuses)
+                a = client.allocate_roles(tick + step)
+                if became is not None:
+                    assert liar not in a.active, (step, a)
+                sus = json.loads(admin.get_contract(TRUST).evaluate_transaction("GetSuspects"))["suspects"]
+                if became is None and str(liar) in sus:
+                    became = step
+                    assert liar not in a.active
+                assert set(sus) <= {str(liar)}, sus
+            assert became is not None and became <= DEFAULTS["min_ticks"] + DEFAULTS["flags_to_suspect"], became
+            flags = json.loads(admin.get_contract(TRUST).evaluate_transaction(
+                "GetFlags", str(liar), str(tick), str(tick + 11)))["flags"]
+            assert flags and len(flags[0]["contra"]) >= 2
+        finally:
+            set_config(roles, k=4, always_active=ids[:2], cost="tiers-triangles")  # trust off again
+    finally:
+        session.close()
