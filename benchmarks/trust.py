@@ -186,7 +186,7 @@ def ledger_cost(ticks: int) -> dict[str, Any]:
 
     from uwbledger.ledger import open_ledger
     from uwbledger.ledger.api import ROLE_ALLOCATION, TRUST
-    from uwbledger.ledger.client import LedgerClient, set_config, team_decision
+    from uwbledger.ledger.client import LedgerClient, config_body, team_decision
 
     sc = load_scenario(ROOT / "scenarios" / "paper.toml")
     radio = RadioParams()
@@ -197,10 +197,11 @@ def ledger_cost(ticks: int) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as d:
             session = open_ledger("embedded", Path(d) / "ledger", sc)
             try:
-                admin = session.gateway(f"{sc.orgs[0].name}/admin").get_network(CHANNEL)
-                set_config(admin.get_contract(ROLE_ALLOCATION), k=sc.k, always_active=sc.always_active,
-                           cost=sc.cost, solver=sc.solver, trust=trust)
-                team_decision(session, [o.name for o in sc.orgs], TRUST, "SetConfig", check_config(radio))
+                voters = [o.name for o in sc.orgs]
+                if trust:
+                    team_decision(session, voters, ROLE_ALLOCATION, "SetConfig", config_body(
+                        k=sc.k, always_active=sc.always_active, cost=sc.cost, solver=sc.solver, trust=True))
+                team_decision(session, voters, TRUST, "SetConfig", check_config(radio))
                 client = LedgerClient(session, sc)
                 size0 = sum(f.stat().st_size for f in (Path(d) / "ledger").rglob("*") if f.is_file())
                 active, lat = tuple(sc.node_ids), []

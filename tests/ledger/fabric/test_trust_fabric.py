@@ -14,7 +14,7 @@ import math
 import pytest
 
 from uwbledger.ledger.api import PATH_TRACKING, ROLE_ALLOCATION, TRUST, EvaluateError
-from uwbledger.ledger.client import LedgerClient, set_config
+from uwbledger.ledger.client import LedgerClient, config_body, team_decision
 from uwbledger.ledger.contracts import canonical_json
 from uwbledger.ledger.contracts.trust import DEFAULTS
 from uwbledger.ledger.fabric.backend import open_fabric_ledger
@@ -47,7 +47,15 @@ def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
             tick = json.loads(roles.evaluate_transaction("GetAssignment"))["tick"] + 1
         except EvaluateError:
             tick = 0
-        set_config(roles, k=4, always_active=ids[:2], cost="tiers-triangles", trust=True)
+        voters = sorted({m[:-3] for m in owners.values()})
+        want = config_body(k=4, always_active=ids[:2], cost="tiers-triangles", trust=True)
+        try:
+            before = json.loads(roles.evaluate_transaction("GetConfig"))
+        except EvaluateError:  # run alone on a fresh network: the deployment's first configuration
+            before = config_body(k=4, always_active=ids[:2], cost="tiers-triangles")
+            roles.submit_transaction("SetConfig", canonical_json(want))
+        else:
+            team_decision(session, voters, ROLE_ALLOCATION, "SetConfig", want)
         client = LedgerClient(session, sc)
         became = None
         try:
@@ -71,6 +79,7 @@ def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
                 "GetFlags", str(liar), str(tick), str(tick + 11)))["flags"]
             assert flags and len(flags[0]["contra"]) >= 2
         finally:
-            set_config(roles, k=4, always_active=ids[:2], cost="tiers-triangles")  # trust off again
+            team_decision(session, voters, ROLE_ALLOCATION, "SetConfig",  # as it was: trust off again
+                          {k: v for k, v in before.items() if k != "n"})
     finally:
         session.close()
