@@ -38,12 +38,13 @@ from uwbledger.ledger.contracts import all_contracts, canonical_json
 from uwbledger.ledger.embedded.stub import MemoryState, simulate
 from uwbledger.ledger.identity import create_ca, issue_identity
 from uwbledger.pipeline.ledger_link import quality_ppm
-from uwbledger.pipeline.loop import improved_estimator, localize_tick, reference_allocation
-from uwbledger.pipeline.run import SIM_DT_S
+from uwbledger.localization import localize_tick
+from uwbledger.pipeline.loop import improved_estimator, reference_allocation
 from uwbledger.radio import RadioParams, draw_node_biases
 from uwbledger.scenario import Scenario, load_scenario
 from uwbledger.sim.adversary import Adversary
 from uwbledger.sim.measurements import MeasurementSimulator
+from uwbledger.session.simulated import SIM_DT_S
 from uwbledger.sim.robots import RobotLimits, simulate_trajectories
 from uwbledger.trust import check_config, tick_ranges
 

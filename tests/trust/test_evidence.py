@@ -47,8 +47,9 @@ def test_check_config_follows_the_radio():
 
 def test_listeners_take_the_recorded_anchors():
     """localize_tick's anchors_of: the TDoA fixes use what it returns for the active nodes."""
-    from uwbledger.pipeline.loop import improved_estimator, localize_tick
-    from uwbledger.pipeline.run import SIM_DT_S
+    from uwbledger.localization import localize_tick
+    from uwbledger.pipeline.loop import improved_estimator
+    from uwbledger.session.simulated import SIM_DT_S
     from uwbledger.radio import draw_node_biases
     from uwbledger.scenario import load_scenario
     from uwbledger.sim.measurements import MeasurementSimulator
