@@ -13,7 +13,8 @@ from hypothesis.extra.numpy import arrays
 
 from uwbledger.roles import COSTS, AllocationError, allocate, batch_cost
 from uwbledger.roles import api as allocate_mod
-from uwbledger.roles.bnb import branch_and_bound, triangles_global_lower_bound
+from uwbledger.bench.roles_bounds import triangles_global_lower_bound
+from uwbledger.roles.bnb import branch_and_bound
 from uwbledger.roles.heuristic import heuristic_solve
 
 #: the heuristic's promised worst relative gap to the optimum on random instances (docs/roles.md)

@@ -1,7 +1,7 @@
 import argparse
 import json
 
-from uwbledger.pipeline import bench
+from uwbledger.bench import pipeline as bench
 
 
 def test_bench_pipeline_prints_rows_stage_split_and_checks_roles(capsys):

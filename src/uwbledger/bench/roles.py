@@ -16,11 +16,11 @@ Rows (one JSON object each): ``{"n", "k", "impl", "median_us", "cost", "gap", ..
   loop, found on positions perturbed by 5 cm). ``gap`` is the relative cost
   gap to the exact optimum (``gap_to = "optimum"``) where exhaustive or branch
   and bound ran or, failing those, the exact enumeration of
-  :func:`uwbledger.roles.bnb.triangles_exact_enumeration` is feasible (at most
+  :func:`uwbledger.bench.roles_bounds.triangles_exact_enumeration` is feasible (at most
   ``--enumerate-max-sets`` sets, default ``ENUM_MAX_SETS``, and ``ENUM_MAX_FREE``
   free nodes: n = 50 by default; run once, its CPU time in a row
   ``impl = "exact-enumeration"``); otherwise to the
-  largest proven lower bound of :func:`uwbledger.roles.bnb.triangles_lower_bounds`
+  largest proven lower bound of :func:`uwbledger.bench.roles_bounds.triangles_lower_bounds`
   (``gap_to = "lower-bound"``, an upper bound on the true gap; the row also gives
   ``lower_bound``, which bound it was (``lower_bound_kind``) and the CPU seconds
   spent on the bounds (``lower_bound_cpu_s``)).
@@ -48,11 +48,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .api import allocate
-from .baseline import baseline_allocate
-from .bnb import ENUM_MAX_FREE, ENUM_MAX_SETS, triangles_exact_enumeration, triangles_lower_bounds
-from .exhaustive import n_candidate_sets
-from .swarm import SWARM_ALWAYS_ACTIVE, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions
+from uwbledger.bench.roles_bounds import (ENUM_MAX_FREE, ENUM_MAX_SETS, triangles_exact_enumeration,
+                                          triangles_lower_bounds)
+from uwbledger.roles.api import allocate
+from uwbledger.roles.baseline import baseline_allocate
+from uwbledger.roles.exhaustive import n_candidate_sets
+from uwbledger.roles.swarm import SWARM_ALWAYS_ACTIVE, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions
 
 PAPER_F_UWB_MAX_HZ = 200.0
 PAPER_F_LOC_MIN_HZ = 50.0
@@ -197,7 +198,7 @@ def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles",
 
 
 def scaling_json(quick: bool, max_n: int) -> list[dict[str, Any]]:
-    from .scaling import scaling_rows
+    from uwbledger.roles.scaling import scaling_rows
 
     ns = [n for n in (8, 16, 24, 50, 100, 200, 500) if n <= (16 if quick else max_n)]
     rows = []

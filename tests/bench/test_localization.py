@@ -6,7 +6,7 @@ import json
 import math
 
 from uwbledger.cli import main as cli_main
-from uwbledger.localization.bench import _two_anchor_acos, run
+from uwbledger.bench.localization import _two_anchor_acos, run
 
 
 def test_bench_run_small():

@@ -44,7 +44,7 @@ def test_scaling_rows_rates():
 
 def test_scale_row_without_exact_solver_uses_the_proven_bound(monkeypatch):
     """n = 50: no exact solver runs, so the gap is to the largest proven lower bound, stated in the row."""
-    from uwbledger.roles import bench
+    from uwbledger.bench import roles as bench
 
     monkeypatch.setattr(bench, "SCALE_NS", (50,))
     monkeypatch.setattr(bench, "_time", _once)
@@ -60,7 +60,7 @@ def test_scale_row_without_exact_solver_uses_the_proven_bound(monkeypatch):
 
 def test_scale_row_proved_by_exact_enumeration(monkeypatch):
     """n = 30: no allocate() solver is exact there, the enumeration proves the optimum."""
-    from uwbledger.roles import bench
+    from uwbledger.bench import roles as bench
 
     monkeypatch.setattr(bench, "SCALE_NS", (30,))
     monkeypatch.setattr(bench, "_time", _once)
@@ -76,7 +76,7 @@ def test_scale_row_proved_by_exact_enumeration(monkeypatch):
 
 def _once(fn, runs, budget_s):
     """Stand-in for bench._time: one call, no timing figures asserted."""
-    from uwbledger.roles import bench
+    from uwbledger.bench import roles as bench
 
     out = fn()
     bench._time.last_wall_us = 1.0

@@ -1,4 +1,4 @@
-"""The spread lower bound of tiers-triangles (roles/bnb.py): each inequality, the pointwise bound,
+"""The spread lower bound of tiers-triangles (uwbledger.bench.roles_bounds): each inequality, the pointwise bound,
 the cell bounds, the exact s-minimisation, and the global bound against exhaustive optima."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from uwbledger.roles import allocate
-from uwbledger.roles.bnb import (_SpreadBound, _min_spread_term, spread_bound_at, spread_lower_bound,
+from uwbledger.bench.roles_bounds import (_SpreadBound, _min_spread_term, spread_bound_at, spread_lower_bound,
                                  triangles_global_lower_bound)
 from uwbledger.roles.costs import batch_cost
 from uwbledger.roles.swarm import swarm_positions
@@ -202,7 +202,7 @@ def test_lower_bounds_reject_bad_input_with_a_clear_message():
        grid=st.booleans())
 def test_exact_enumeration_equals_exhaustive(seed, n, k, n_aa, grid):
     """Same set (lexicographic ties) and cost as the exhaustive solver, every k and always-active count."""
-    from uwbledger.roles.bnb import triangles_exact_enumeration
+    from uwbledger.bench.roles_bounds import triangles_exact_enumeration
 
     k = min(k, n)
     n_aa = min(n_aa, k)
@@ -217,7 +217,7 @@ def test_exact_enumeration_equals_exhaustive(seed, n, k, n_aa, grid):
 
 def test_exact_enumeration_on_a_swarm_layout_and_its_limits():
     import pytest
-    from uwbledger.roles.bnb import triangles_exact_enumeration
+    from uwbledger.bench.roles_bounds import triangles_exact_enumeration
 
     pos = swarm_positions(20, seed=20)
     ref = allocate(pos, 8, always_active=(0, 1), solver="exhaustive")
