@@ -26,10 +26,12 @@ from typing import Iterable, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
+from uwbledger.errors import UwbledgerError
+
 FloatArray = NDArray[np.float64]
 
 
-class BagError(ValueError):
+class BagError(UwbledgerError, ValueError):
     """A recording cannot be used: the message names the file/topic and the problem."""
 
 

@@ -433,10 +433,6 @@ def solve_active_frame(node_ids: Sequence[int], ranges: ArrayLike,
     return {nid: out[nid] for nid in ids}
 
 
-def _frame_cost(P: FloatArray, pi: np.ndarray, pj: np.ndarray, pr: FloatArray) -> float:
-    return float(np.sum((np.linalg.norm(P[pi] - P[pj], axis=1) - pr) ** 2))
-
-
 def _sequential_init(S: FloatArray, Z: FloatArray, dim: int, seeds: Mapping[int, FloatArray]) -> FloatArray:
     """Initial positions (k, 3) in the solve's gauge by sequential trilateration.
 

@@ -18,13 +18,14 @@ from typing import Callable, Mapping, NamedTuple, Protocol, Sequence
 
 import numpy as np
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.localization.multilateration import solve_active_frame
 from uwbledger.localization.tdoa import tdoa_locate
 from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
 from uwbledger.radio.measurements import TickMeasurements
 
 
-class LocalizationError(RuntimeError):
+class LocalizationError(UwbledgerError, RuntimeError):
     """A tick's solve produced something that must not be published (e.g. a non-finite position)."""
 
 

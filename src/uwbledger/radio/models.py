@@ -35,10 +35,12 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from uwbledger.errors import UwbledgerError
+
 FloatArray = NDArray[np.float64]
 
 
-class RadioParamsError(ValueError):
+class RadioParamsError(UwbledgerError, ValueError):
     """A radio parameter is out of its valid range; the message names it."""
 
 
@@ -127,7 +129,7 @@ class RadioParams:
 
     @classmethod
     def conservative(cls) -> "RadioParams":
-        """The authors' coarser figures for their lab (issue 2): +0.3 m bias, sigma 0.15 m.
+        """The authors' coarser figures for their lab: +0.3 m bias, sigma 0.15 m.
 
         Use it to stress the pipeline; the default is the fit to the recording.
         """

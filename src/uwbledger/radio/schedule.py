@@ -1,6 +1,6 @@
 """Air-time schedule of two-way ranging among the active nodes.
 
-Model (issue 2 and the paper): the UWB channel carries at most
+Model (after the paper): the UWB channel carries at most
 ``f_uwb_max_hz`` two-way-ranging exchanges per second, one at a time, so each
 exchange occupies the channel for ``1 / f_uwb_max_hz`` seconds. A ranging
 round among ``k`` active nodes ranges every unordered pair once:

@@ -17,6 +17,7 @@ from typing import Iterable, NamedTuple, Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
+from uwbledger.errors import UwbledgerError
 from .bnb import branch_and_bound
 from .costs import COSTS, batch_cost
 from .exhaustive import EXHAUSTIVE_MAX_SETS, exhaustive_costs, n_candidate_sets, set_table
@@ -37,7 +38,7 @@ AUTO_BNB_BUDGET = 60.0
 BNB_BUDGET = 200_000.0
 
 
-class AllocationError(ValueError):
+class AllocationError(UwbledgerError, ValueError):
     """Invalid input to :func:`allocate`; the message names the problem."""
 
 

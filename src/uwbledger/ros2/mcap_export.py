@@ -31,6 +31,7 @@ import json
 from pathlib import Path
 from typing import Any, Iterator
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.ros2 import msgs
 
 ROLES_REFERENCE_TOPIC = "/uwbledger/roles_reference"
@@ -38,7 +39,7 @@ ROLES_TOPIC = "/uwbledger/roles"
 MARKERS_TOPIC = "/uwbledger/markers"
 
 
-class ExportError(ValueError):
+class ExportError(UwbledgerError, ValueError):
     """The run folder cannot be exported (message names the file and problem)."""
 
 

@@ -80,10 +80,6 @@ class Trajectory:
         return self.pos[i0] * (1.0 - w) + self.pos[i0 + 1] * w
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limits: RobotLimits | None = None,
                           waypoint_seed: int | None = None) -> Trajectory:
     """Drive every robot of ``scenario`` through its waypoints in lock-step.
