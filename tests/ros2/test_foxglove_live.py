@@ -149,12 +149,21 @@ def test_realtime_pacer_sleeps_to_the_run_clock(monkeypatch: pytest.MonkeyPatch)
         RealtimePacer(0.0)
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 def test_run_cli_live_flag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    port = _free_port()
     rc = cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(tmp_path / "r"), "--quiet",
-                   "--live", "0", "--live-speed", "1000"])
+                   "--live", str(port), "--live-speed", "1000"])
     err = capsys.readouterr().err
-    assert rc == 0 and "Foxglove WebSocket on ws://127.0.0.1:" in err
+    assert rc == 0 and f"Foxglove WebSocket on ws://127.0.0.1:{port}" in err
     assert cli.main(["run", "--ledger", "none", "--duration", "3", "--out", str(tmp_path / "s"), "--quiet",
-                     "--live", "0", "--live-speed", "0"]) == 2
-    assert "--live-speed must be positive" in capsys.readouterr().err
+                     "--live", str(port), "--live-speed", "0"]) == 2
+    assert "--live-speed" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()

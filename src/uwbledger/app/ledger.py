@@ -61,8 +61,8 @@ def _err(msg: str) -> int:
 
 
 def _init(args: argparse.Namespace) -> int:
-    from uwbledger.ledger.embedded import EmbeddedLedger, LedgerError, create_ledger
-    from uwbledger.scenario import ScenarioError, load_scenario
+    from uwbledger.ledger.embedded import EmbeddedLedger, create_ledger
+    from uwbledger.scenario import load_scenario
 
     try:
         scenario = load_scenario(args.scenario)

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime as _dt
 import shlex
 import sys
 from pathlib import Path
+
+from uwbledger.app.viewers import default_out_dir, viewer_sinks
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,32 +45,19 @@ def main(args: argparse.Namespace) -> int:
     from uwbledger.io.bags import BagError
     from uwbledger.io.mapping import MappingError, load_mapping
     from uwbledger.session.replay import replay
-    from uwbledger.session.sinks import RealtimePacer
 
     try:
         mapping = load_mapping(args.mapping)
     except MappingError as exc:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return 2
-    out = args.out
-    if out is None:
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        out = Path("runs") / f"{mapping.name}-{stamp}"
+    out = args.out if args.out is not None else default_out_dir(mapping.name)
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     command = "uwbledger replay " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     try:
         with contextlib.ExitStack() as stack:
-            sinks: list = [RealtimePacer(1.0)] if args.realtime else []
-            if args.live is not None:
-                from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
-
-                view = stack.enter_context(LiveView(port=args.live))
-                print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
-                sinks.append(LiveViewSink(view, mapping.node_ids))
-            if args.ros2 is not None:
-                from uwbledger.ros2.bridge import BridgeSink, Ros2Bridge
-
-                sinks.append(BridgeSink(stack.enter_context(Ros2Bridge(args.ros2)), mapping.node_ids))
+            sinks = viewer_sinks(stack, mapping.node_ids, live_port=args.live, ros2_domain=args.ros2,
+                                 pace=1.0 if args.realtime else None)
             outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
                              sinks=sinks, motion_prior_m=args.motion_prior if args.motion_prior else None)
     except (BagError, MappingError, ValueError, FileExistsError, RuntimeError) as exc:

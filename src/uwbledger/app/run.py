@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime as _dt
 import shlex
 import sys
 from pathlib import Path
 from typing import Any
+
+from uwbledger.app.viewers import default_out_dir, viewer_sinks
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _sinks(args: argparse.Namespace, scenario, ticks: int, stack: contextlib.ExitStack) -> tuple[list, Any]:
     """The sinks the flags ask for (progress bar, Foxglove view, ROS 2 bridge, range capture); the
     resources they hold are closed by ``stack``. Returns (sinks, range capture or None)."""
-    from uwbledger.session.sinks import CallbackSink, RangeCapture, RealtimePacer
+    from uwbledger.session.sinks import CallbackSink, RangeCapture
 
     sinks: list = []
     if not args.quiet and sys.stderr.isatty():
@@ -65,18 +66,8 @@ def _sinks(args: argparse.Namespace, scenario, ticks: int, stack: contextlib.Exi
         bar = stack.enter_context(tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})",
                                        file=sys.stderr))
         sinks.append(CallbackSink(lambda tick: bar.update(1)))
-    if args.live is not None:  # Foxglove live view
-        from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
-
-        view = stack.enter_context(LiveView(port=args.live))
-        print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
-        sinks += [RealtimePacer(args.live_speed), LiveViewSink(view, scenario.node_ids)]
-    if args.ros2 is not None:  # ROS 2 DDS bridge
-        from uwbledger.ros2.bridge import BridgeSink, Ros2Bridge
-
-        bridge = stack.enter_context(Ros2Bridge(args.ros2))
-        sinks.append(BridgeSink(bridge, scenario.node_ids))  # creates the writers
-        bridge.wait_for_subscribers(1.0, any_writer=True)  # give DDS discovery a moment before tick 0
+    sinks += viewer_sinks(stack, scenario.node_ids, live_port=args.live, ros2_domain=args.ros2,
+                          pace=args.live_speed if args.live is not None else None, ros2_wait_s=1.0)
     capture = None
     if args.mcap or args.bag_out:  # keep the ranges for the export
         capture = RangeCapture()
@@ -116,10 +107,7 @@ def main(args: argparse.Namespace) -> int:
     if args.live is not None and not args.live_speed > 0:
         print(f"uwbledger run: --live-speed must be positive, got {args.live_speed}", file=sys.stderr)
         return 2
-    out = args.out
-    if out is None:
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        out = Path("runs") / f"{scenario.name}-{stamp}"
+    out = args.out if args.out is not None else default_out_dir(scenario.name)
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     duration = scenario.duration_s if args.duration is None else args.duration
     command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
