@@ -37,7 +37,6 @@ from uwbledger.ledger.api import (
     LatencyLog,
     LedgerSession,
     Status,
-    SubmittedTransaction,
     capabilities_of,
 )
 from uwbledger.ledger.contracts import canonical_json
@@ -162,16 +161,6 @@ def encode_ranges(tick: int, t_s: float, ranges: Iterable[tuple[int, int, float]
     return canonical_json({"ranges": sorted(rows), "t_ms": t_ms, "tick": int(tick)})
 
 
-def record_positions(contract: Contract, tick: int, t_s: float, source: str,
-                     positions: Mapping[int, Sequence[float]], *, wait: bool = True
-                     ) -> Status | SubmittedTransaction:
-    """Record one organisation's nodes for one tick. ``wait``: return the commit Status (raise if invalid)."""
-    sub = contract.submit_async("RecordPositions", encode_positions(tick, t_s, source, positions))
-    if not wait:
-        return sub
-    return _check(sub.get_status())
-
-
 def _check(status: Status) -> Status:
     if not status.successful:
         raise CommitError(f"transaction {status.transaction_id} was invalidated: {status.code}",
@@ -197,11 +186,6 @@ def allocate_roles(contract: Contract, tick: int, *, durable: bool = True) -> As
 def get_assignment(contract: Contract, tick: int | None = None) -> Assignment:
     args = () if tick is None else (str(int(tick)),)
     return Assignment.from_json(json.loads(contract.evaluate_transaction("GetAssignment", *args)))
-
-
-def get_assignment_history(contract: Contract) -> list[Assignment]:
-    raw = json.loads(contract.evaluate_transaction("GetAssignmentHistory"))
-    return [Assignment.from_json(a) for a in raw["assignments"]]
 
 
 def get_latest(contract: Contract, node: int, source: str = "uwb") -> PositionRecord:
@@ -255,12 +239,6 @@ def team_decision(session: Any, voters: Sequence[str], chaincode: str, function:
         raise LedgerInputError(f"{chaincode}:{function} proposal {prop['id']} has {len(prop['approvals'])} of the "
                                f"{prop['need']} approvals it needs")
     return prop
-
-
-def set_nodes(contract: Contract, owners: Mapping[int, str]) -> dict[str, Any]:
-    """Admin: register nodes with their owning organisations' MSP ids."""
-    return json.loads(contract.submit_transaction(
-        "SetNodes", canonical_json({"nodes": {str(int(k)): v for k, v in owners.items()}})))
 
 
 class LedgerClient:
