@@ -111,3 +111,41 @@ def test_calibration_session_bounds():
     for bad in (1e12, math.inf, math.nan, -1.0, True):
         with pytest.raises(CalibrationError, match=r"number of seconds in \[0, 3600\]"):
             check_calibration_s(bad, 8, 200.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(3, 14), rounds=st.integers(1, 4), seed=st.integers(0, 10**6), outliers=st.booleans())
+def test_closed_form_equals_the_dense_least_squares(n, rounds, seed, outliers):
+    """Large teams take the closed form of the same least-squares problem; it equals the dense solve."""
+    from uwbledger.pipeline import calibration as cal
+    from uwbledger.radio.measurements import TickMeasurements
+
+    rng = np.random.default_rng(seed)
+    ids = [int(x) for x in rng.choice(np.arange(1, 3 * n + 1), n, replace=False)]
+    P = rng.uniform(0, 10, (n, 3))
+    layout = {nid: tuple(P[a]) for a, nid in enumerate(ids)}
+    c_true = rng.normal(0, 0.05, n)
+    a_idx, b_idx = np.triu_indices(n, 1)
+    a_idx, b_idx = np.tile(a_idx, rounds), np.tile(b_idx, rounds)
+    flip = rng.random(len(a_idx)) < 0.5  # either end may be the initiator
+    a_idx, b_idx = np.where(flip, b_idx, a_idx), np.where(flip, a_idx, b_idx)
+    r = np.linalg.norm(P[a_idx] - P[b_idx], axis=1) + c_true[a_idx] + c_true[b_idx] + rng.normal(0, 0.02, len(a_idx))
+    if outliers:
+        r[rng.random(len(r)) < 0.1] += 3.0
+    r[rng.random(len(r)) < 0.02] = np.nan  # lost exchanges are skipped
+    ids_arr = np.asarray(ids)
+    m = TickMeasurements(tick=-1, t=0.0, active_ids=tuple(sorted(ids)), passive_ids=(), tof_t=np.zeros(len(r)),
+                         tof_i=ids_arr[a_idx], tof_j=ids_arr[b_idx], tof_range=r, tdoa_t=np.zeros(0),
+                         tdoa_l=np.zeros(0, int), tdoa_i=np.zeros(0, int), tdoa_j=np.zeros(0, int),
+                         tdoa_diff=np.zeros(0))
+    try:
+        dense = calibrate_node_offsets(m, layout)
+    except CalibrationError as exc:
+        with pytest.raises(CalibrationError, match="lacks ranges"):
+            cal._offsets_closed_form(m, sorted(ids), np.array([layout[i] for i in sorted(ids)]))
+        assert "lacks ranges" in str(exc)
+        return
+    closed = cal._offsets_closed_form(m, sorted(ids), np.array([layout[i] for i in sorted(ids)]))
+    assert closed.keys() == dense.keys()
+    for nid in ids:
+        assert closed[nid] == pytest.approx(dense[nid], abs=1e-9)

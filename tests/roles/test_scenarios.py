@@ -12,17 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uwbledger.roles.swarm import SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions, write_swarm_scenario
+from uwbledger.roles.swarm import SWARM_COST, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions, write_swarm_scenario
 from uwbledger.scenario import k_from_rates, load_scenario, scenario_dir
 
 
-@pytest.mark.parametrize("name, n, n_orgs", [("swarm-50", 50, 6), ("swarm-200", 200, 10)])
+@pytest.mark.parametrize("name, n, n_orgs", [("swarm-50", 50, 6), ("swarm-200", 200, 10), ("swarm-500", 500, 10)])
 def test_swarm_scenarios_load(name, n, n_orgs):
     sc = load_scenario(name)
     assert sc.n == n and sc.node_ids == tuple(range(1, n + 1))
     assert sc.k == 8 == k_from_rates(sc.f_uwb_max_hz, sc.f_loc_min_hz)
     assert (sc.f_uwb_max_hz, sc.f_loc_min_hz) == (SWARM_F_UWB_MAX_HZ, SWARM_F_LOC_MIN_HZ)
-    assert sc.solver == "auto" and sc.cost == "tiers-triangles" and sc.always_active == (1, 2)
+    # the swarm scenarios allocate by the listeners' TDoA bound (the paper's cost clusters at scale)
+    assert sc.solver == "auto" and sc.cost == "tdoa-crlb" == SWARM_COST and sc.always_active == (1, 2)
     assert len(sc.orgs) == n_orgs
     fixed = [nd for nd in sc.nodes if nd.fixed]
     assert [nd.id for nd in fixed] == [1, 2, 3, 4]
@@ -37,7 +38,8 @@ def test_swarm_scenarios_load(name, n, n_orgs):
     assert sc.duration_s <= 60.0  # kept short so the pipeline's run time stays reasonable
 
 
-@pytest.mark.parametrize("name, n, seed, duration", [("swarm-50", 50, 50, 60.0), ("swarm-200", 200, 200, 30.0)])
+@pytest.mark.parametrize("name, n, seed, duration", [("swarm-50", 50, 50, 60.0), ("swarm-200", 200, 200, 60.0),
+                                                     ("swarm-500", 500, 500, 30.0)])
 def test_shipped_scenarios_match_the_generator(tmp_path, name, n, seed, duration):
     out = tmp_path / f"{name}.toml"
     write_swarm_scenario(out, n, n_orgs=6 if n == 50 else 10, seed=seed, duration_s=duration)

@@ -167,3 +167,13 @@ def test_round_by_round_equals_step_by_step_on_the_paper_scenario():
     for got, want in zip((tr.pos, tr.heading, tr.speed, tr.turn_rate, tr.target_index, tr.reached),
                          _step_by_step_reference(sc, 120.0, 0.02)):
         assert got.tobytes() == want.tobytes()
+
+
+@settings(max_examples=40, deadline=None)
+@given(times=st.lists(st.floats(-5.0, 700.0, allow_nan=False), min_size=1, max_size=30), seed=st.integers(0, 10**6))
+def test_at_nodes_equals_at_bit_for_bit(paper_traj, times, seed):
+    traj = paper_traj[1]
+    t = np.asarray(times)
+    nodes = np.random.default_rng(seed).integers(0, traj.pos.shape[1], len(t))
+    want = traj.at(t)[np.arange(len(t)), nodes]
+    assert np.array_equal(traj.at_nodes(t, nodes), want)

@@ -21,6 +21,7 @@ import numpy as np
 from uwbledger.errors import UwbledgerError
 from uwbledger.localization.multilateration import solve_active_frame
 from uwbledger.localization.tdoa import tdoa_locate
+from uwbledger.localization.coverage import rigid_core
 from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
 from uwbledger.radio.measurements import TickMeasurements
 
@@ -331,7 +332,15 @@ def localize_tick(meas: TickMeasurements, node_ids: Sequence[int], heights: np.n
     tables = _role_tables(tuple(node_ids), tuple(meas.active_ids))
     ranges = _range_matrix(meas, tables.active_ids, tables.active_guarded, settings.aggregate,
                            settings.range_bias_m, settings.node_offsets_m)
-    _solve_active(state, tables, ranges)
+    # only the active nodes the tick's ranges can determine are solved; the others hold their prior
+    # (the first tick of a large team: all n nodes active, few of the n (n - 1) / 2 pairs ranged)
+    core = rigid_core(ranges)
+    if core is None:
+        _solve_active(state, tables, ranges)
+    else:
+        kept = tables._replace(active_ids=[a for a, c in zip(tables.active_ids, core.tolist()) if c],
+                               active_rows=tables.active_rows[core])
+        _solve_active(state, kept, ranges[np.ix_(core, core)])
     if tables.passive_ids and len(tables.active_ids) >= 3 and len(meas.tdoa_l):
         _solve_passive(state, tables, meas, anchors_of)
     state.est[:, 2] = heights

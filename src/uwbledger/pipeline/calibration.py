@@ -27,22 +27,31 @@ class CalibrationError(UwbledgerError, ValueError):
     """The calibration session cannot determine the offsets (missing pairs, bad layout)."""
 
 
+#: up to this many nodes the offsets are solved as they always were (dense least squares over
+#: the per-pair medians, so earlier runs reproduce bit for bit); beyond, by the closed form of
+#: the same least-squares problem (:func:`_offsets_closed_form`): the dense design matrix has
+#: n (n - 1) / 2 rows of n columns (10^8 entries at n = 500)
+DENSE_CALIBRATION_MAX_NODES = 64
+
+
 def calibrate_node_offsets(meas: TickMeasurements, layout: Mapping[int, tuple[float, float, float]]
                            ) -> dict[int, float]:
     """Offsets ``c_i`` (metres) from all-pairs ranges taken while every node stood at ``layout`` (metres)."""
     ids = sorted(layout)
-    index = {nid: a for a, nid in enumerate(ids)}
-    P = np.array([layout[nid] for nid in ids], dtype=float)
+    n = len(ids)
+    P = np.array([layout[nid] for nid in ids], dtype=float).reshape(n, 3)
     if not np.all(np.isfinite(P)):
         raise CalibrationError("calibration layout must be finite")
+    if n < 3:
+        raise CalibrationError(f"need at least 3 nodes to separate per-node offsets, got {n}")
+    if n > DENSE_CALIBRATION_MAX_NODES:
+        return _offsets_closed_form(meas, ids, P)
+    index = {nid: a for a, nid in enumerate(ids)}
     pairs: dict[tuple[int, int], list[float]] = {}
     for i, j, r in zip(meas.tof_i, meas.tof_j, meas.tof_range):
         if int(i) in index and int(j) in index and np.isfinite(r):
             a, b = sorted((index[int(i)], index[int(j)]))
             pairs.setdefault((a, b), []).append(float(r))
-    n = len(ids)
-    if n < 3:
-        raise CalibrationError(f"need at least 3 nodes to separate per-node offsets, got {n}")
     missing = [(ids[a], ids[b]) for a in range(n) for b in range(a + 1, n) if (a, b) not in pairs]
     if missing:
         raise CalibrationError(f"calibration session lacks ranges for pair(s) {missing[:5]}")
@@ -54,6 +63,41 @@ def calibrate_node_offsets(meas: TickMeasurements, layout: Mapping[int, tuple[fl
         y[row] = float(np.median(pairs[(a, b)])) - float(np.linalg.norm(P[a] - P[b]))
     c, *_ = np.linalg.lstsq(A, y, rcond=None)
     return {nid: float(c[index[nid]]) for nid in ids}
+
+
+def _offsets_closed_form(meas: TickMeasurements, ids: Sequence[int], P: np.ndarray) -> dict[int, float]:
+    """The least-squares offsets of :func:`calibrate_node_offsets`, vectorised, for a complete graph.
+
+    Per-pair medians by one sort; then the normal equations of ``y_ab = c_a + c_b`` over all
+    pairs, ``(n - 2) c + (sum c) 1 = b`` with ``b_a = sum_{b != a} y_ab``, have the closed form
+    ``sum c = sum(b) / (2 (n - 1))``, ``c = (b - sum c) / (n - 2)`` (n >= 3: the matrix
+    ``(n - 2) I + 1 1^T`` is positive definite, so this is the unique minimiser).
+    """
+    n = len(ids)
+    top = max(int(max(ids)), int(np.max(meas.tof_i, initial=0)), int(np.max(meas.tof_j, initial=0))) + 2
+    lut = np.full(top, -1, dtype=np.int64)
+    lut[np.asarray(ids, dtype=np.int64)] = np.arange(n)
+    ii = lut[np.clip(np.asarray(meas.tof_i, dtype=np.int64), -1, top - 1)]
+    jj = lut[np.clip(np.asarray(meas.tof_j, dtype=np.int64), -1, top - 1)]
+    r = np.asarray(meas.tof_range, dtype=float)
+    keep = (ii >= 0) & (jj >= 0) & (ii != jj) & np.isfinite(r)
+    a, b, r = np.minimum(ii, jj)[keep], np.maximum(ii, jj)[keep], r[keep]
+    key = a * n + b
+    order = np.lexsort((r, key))
+    key, r = key[order], r[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    counts = np.diff(np.r_[starts, len(key)])
+    if len(starts) < n * (n - 1) // 2:
+        have = set(key[starts].tolist())
+        missing = [(ids[x], ids[y]) for x in range(n) for y in range(x + 1, n) if x * n + y not in have][:5]
+        raise CalibrationError(f"calibration session lacks ranges for pair(s) {missing}")
+    med = 0.5 * (r[starts + (counts - 1) // 2] + r[starts + counts // 2])
+    pa, pb = np.divmod(key[starts], n)
+    y = med - np.linalg.norm(P[pa] - P[pb], axis=1)
+    rhs = np.bincount(pa, weights=y, minlength=n) + np.bincount(pb, weights=y, minlength=n)
+    total = rhs.sum() / (2.0 * (n - 1))
+    c = (rhs - total) / (n - 2)
+    return {nid: float(c[x]) for x, nid in enumerate(ids)}
 
 
 #: rounds of all pairs in the default session: the per-pair median of 3 rejects one gross outlier

@@ -44,10 +44,27 @@ CRLB_EPS = 1e-6
 
 def unit_vectors(p2: FloatArray) -> FloatArray:
     """``U[l, i]`` = unit vector from node i to node l (zero where they coincide), shape (n, n, 2)."""
-    diff = p2[:, None, :] - p2[None, :, :]
-    norm = np.sqrt((diff * diff).sum(axis=-1))
-    safe = np.where(norm > 1e-12, norm, 1.0)
-    return np.where((norm > 1e-12)[..., None], diff / safe[..., None], 0.0)
+    every = np.arange(p2.shape[0])
+    return np.stack(unit_xy(p2, every[:, None], every[None, :]), axis=-1)
+
+
+def unit_xy(p2: FloatArray, listeners: IntArray, anchors: IntArray) -> tuple[FloatArray, FloatArray]:
+    """x and y components of the unit vectors from node ``anchors`` to node ``listeners`` (zero
+    where they coincide); the index arrays broadcast as in ``u[listeners, anchors]`` of
+    :func:`unit_vectors` (same values). Separate contiguous x / y arrays: several times faster
+    than a trailing axis of 2."""
+    x, y = p2[:, 0], p2[:, 1]
+    dx = x[listeners] - x[anchors]
+    dy = y[listeners] - y[anchors]
+    norm = np.sqrt(dx * dx + dy * dy)
+    far = norm > 1e-12
+    if not far.all():
+        np.copyto(norm, 1.0, where=~far)
+        dx[~far] = 0.0
+        dy[~far] = 0.0
+    dx /= norm
+    dy /= norm
+    return dx, dy
 
 
 def crlb_from_sums(sxx: FloatArray, sxy: FloatArray, syy: FloatArray,
@@ -98,9 +115,7 @@ def batch_cost(p2: FloatArray, sets: IntArray, cost: str) -> FloatArray:
         diff = p2[passive] - cen[:, None, :]
         return (diff * diff).sum(axis=-1).sum(axis=1)
     if cost == "tdoa-crlb":
-        u = unit_vectors(p2)  # (n, n, 2): from node i to node l
-        ua = u[passive[:, :, None], sets[:, None, :]]  # (S, m, k, 2)
-        ux, uy = ua[..., 0], ua[..., 1]
+        ux, uy = unit_xy(p2, passive[:, :, None], sets[:, None, :])  # (S, m, k): from anchor to listener
         val = crlb_from_sums((ux * ux).sum(-1), (ux * uy).sum(-1), (uy * uy).sum(-1),
                              ux.sum(-1), uy.sum(-1), k)
         return val.sum(axis=1)

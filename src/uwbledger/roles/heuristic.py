@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._screen import TangentGrid, weber_sums
-from .costs import batch_cost, crlb_from_sums, unit_vectors
+from .costs import CRLB_EPS, batch_cost, crlb_from_sums, unit_xy
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -232,29 +232,67 @@ def _swap_costs(p2: FloatArray, active: list[int], free_act: list[int], passive:
         mu = vn / k
         return q_all - wn - 2.0 * (mu @ s_all) + (n + k) * (mu * mu).sum(axis=-1)
     if cost == "tdoa-crlb":
-        u = cache.get("u")
-        if u is None:
-            u = cache["u"] = unit_vectors(p2)
-        ux, uy = u[..., 0], u[..., 1]  # (listener, anchor)
-        sxx = (ux[:, A] ** 2).sum(1)
-        syy = (uy[:, A] ** 2).sum(1)
-        sxy = (ux[:, A] * uy[:, A]).sum(1)
-        mx = ux[:, A].sum(1)
-        my = uy[:, A].sum(1)
-        # listener l, out-going a, in-coming b: sums - t(l, a) + t(l, b)
-        def upd(s: FloatArray, f) -> FloatArray:
-            return s[None, None, :] - f(Fa)[:, None, :] + f(B)[None, :, :]
-        val = crlb_from_sums(
-            upd(sxx, lambda idx: (ux[:, idx] ** 2).T), upd(sxy, lambda idx: (ux[:, idx] * uy[:, idx]).T),
-            upd(syy, lambda idx: (uy[:, idx] ** 2).T), upd(mx, lambda idx: ux[:, idx].T),
-            upd(my, lambda idx: uy[:, idx].T), k)  # (r, c, n)
-        is_p = np.zeros(n, dtype=bool)
-        is_p[P] = True
-        mask = np.broadcast_to(is_p, val.shape).copy()
-        mask[np.arange(len(Fa)), :, Fa] = True
-        mask[:, np.arange(len(B)), B] = False
-        return np.where(mask, val, 0.0).sum(axis=-1)
+        return _crlb_swap_costs(p2, A, Fa, P, B, cache)
     raise ValueError(f"unknown cost {cost!r}")
+
+
+def _crlb_swap_costs(p2: FloatArray, A: IntArray, Fa: IntArray, P: IntArray, B: IntArray,
+                     cache: dict) -> FloatArray:
+    """tdoa-crlb: new cost of every swap (a in ``Fa`` out, b in ``B`` in), shape (|Fa|, |B|).
+
+    For listener l the Fisher sums over the anchors are ``S_l(A) - t(l, a) + t(l, b)``: a part
+    that depends on the outgoing node only plus one that depends on the incoming node only, so a
+    swap's cost is an (a, b, l) broadcast of two small tables. It is evaluated one outgoing node
+    at a time over the listeners of A (arrays of |B| x |P|, which stay in cache) and then
+    corrected by the two listeners that change: b stops listening, a starts (its own anchors
+    A - a + b; its unit vector to itself is zero). ``B`` must be a subset of ``P``.
+    """
+    u = cache.get("uxy")
+    if u is None:
+        every = np.arange(p2.shape[0])
+        u = cache["uxy"] = unit_xy(p2, every[:, None], every[None, :])
+    k = len(A)
+    ux, uy = u  # (listener, anchor)
+    uxA, uyA = ux[:, A], uy[:, A]
+    sums = np.stack([(uxA * uxA).sum(1), (uxA * uyA).sum(1), (uyA * uyA).sum(1), uxA.sum(1), uyA.sum(1)])  # (5, n)
+
+    def terms(lis: IntArray, anc: IntArray) -> FloatArray:  # (5, |anc|, |lis|): t(l, i) for l in lis, i in anc
+        x, y = ux[np.ix_(lis, anc)].T, uy[np.ix_(lis, anc)].T
+        return np.stack([x * x, x * y, y * y, x, y])
+
+    inv_k = 1.0 / k
+    out_t = terms(P, Fa)  # (5, r, |P|)
+    in_t = terms(P, B)  # (5, c, |P|)
+    rest = sums[:, P][:, None, :] - out_t  # (5, r, |P|): sums without the outgoing node
+    rest[0] += CRLB_EPS
+    rest[2] += CRLB_EPS
+    bx, bxy, by, bmx, bmy = in_t
+    col_b = np.searchsorted(P, B)  # P is sorted; B is a subset of P
+    rows_c = np.arange(len(B))
+    res = np.empty((len(Fa), len(B)))
+    for r in range(len(Fa)):
+        mx = bmx + rest[3, r]
+        my = bmy + rest[4, r]
+        jxx = bx + rest[0, r]
+        jxx -= mx * mx * inv_k
+        jyy = by + rest[2, r]
+        jyy -= my * my * inv_k
+        jxy = bxy + rest[1, r]
+        mx *= my
+        mx *= inv_k
+        jxy -= mx
+        den = jxx * jyy
+        jxy *= jxy
+        den -= jxy
+        jxx += jyy
+        jxx /= den
+        res[r] = jxx.sum(axis=1) - jxx[rows_c, col_b]  # listener b is active after the swap
+    # listener a after the swap: anchors A - a + b
+    ta = np.stack([ux[Fa[:, None], B] ** 2, ux[Fa[:, None], B] * uy[Fa[:, None], B], uy[Fa[:, None], B] ** 2,
+                   ux[Fa[:, None], B], uy[Fa[:, None], B]])  # (5, r, c)
+    sa = sums[:, Fa][:, :, None] + ta
+    res += crlb_from_sums(sa[0], sa[1], sa[2], sa[3], sa[4], k)
+    return res
 
 
 def _initial(p2: FloatArray, k: int, always_active: tuple[int, ...]) -> list[int]:

@@ -44,13 +44,19 @@ def swarm_positions(n: int, seed: int = 0, area_per_node_m2: float = AREA_PER_NO
     return np.vstack([fixed, np.round(robots, 2)])
 
 
+#: the allocation cost of the swarm scenarios: the listeners' TDoA Cramer-Rao bound keeps them
+#: inside the active nodes' hull at scale, where the paper's ``tiers-triangles`` clusters the
+#: active nodes (docs/roles.md, "Swarm scenarios"); the paper's scenario keeps its own cost
+SWARM_COST = "tdoa-crlb"
+
+
 def write_swarm_scenario(path: Path, n: int, n_orgs: int, seed: int, duration_s: float,
-                         n_waypoints: int = 4) -> None:
+                         n_waypoints: int = 4, cost: str = SWARM_COST) -> None:
     """Write a swarm scenario TOML: 4 fixed corner nodes (Org1), robots round-robin over the orgs.
 
     Robots start at :func:`swarm_positions` and visit ``n_waypoints`` random
     waypoints in lock-step, so they keep crossing between inner and outer
-    positions of the team's envelope.
+    positions of the team's envelope. ``cost``: the allocation cost (roles.costs).
     """
     pos = swarm_positions(n, seed)
     side = swarm_side_m(n)
@@ -63,7 +69,7 @@ def write_swarm_scenario(path: Path, n: int, n_orgs: int, seed: int, duration_s:
         f"# {n - N_FIXED} robots moving in lock-step through random waypoints, {n_orgs} organisations.",
         f'name = "swarm-{n}"',
         f'description = "scaling study: {n} nodes ({N_FIXED} fixed + {n - N_FIXED} robots) in {side} x {side} m, '
-        f'k = {k}, solver auto"',
+        f'k = {k}, cost {cost}, solver auto"',
         f"seed = {seed}",
         f"duration_s = {duration_s}",
         "",
@@ -75,7 +81,7 @@ def write_swarm_scenario(path: Path, n: int, n_orgs: int, seed: int, duration_s:
         "",
         "[roles]",
         f"k = {k}",
-        'cost = "tiers-triangles"',
+        f'cost = "{cost}"',
         'solver = "auto"',
         "always_active = [1, 2]",
         "hysteresis = 0.0",
@@ -109,5 +115,6 @@ if __name__ == "__main__":  # pragma: no cover - regeneration script
 
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("scenarios")
     write_swarm_scenario(out / "swarm-50.toml", 50, n_orgs=6, seed=50, duration_s=60.0)
-    write_swarm_scenario(out / "swarm-200.toml", 200, n_orgs=10, seed=200, duration_s=30.0)
-    print(f"wrote {out / 'swarm-50.toml'} and {out / 'swarm-200.toml'}")
+    write_swarm_scenario(out / "swarm-200.toml", 200, n_orgs=10, seed=200, duration_s=60.0)
+    write_swarm_scenario(out / "swarm-500.toml", 500, n_orgs=10, seed=500, duration_s=30.0)
+    print(f"wrote swarm-50.toml, swarm-200.toml and swarm-500.toml in {out}")

@@ -84,9 +84,12 @@ class MeasurementSimulator:
         ii = pair_i[nn % len(pair_i)]
         jj = pair_j[nn % len(pair_j)]
         ex = te
-        pos = self.traj.at(te)  # (E, n, 3)
-        e_idx = np.arange(len(ex))
-        pi, pj = pos[e_idx, ii], pos[e_idx, jj]
+        if passive:
+            pos = self.traj.at(te)  # (E, n, 3): the listeners hear every exchange
+            e_idx = np.arange(len(ex))
+            pi, pj = pos[e_idx, ii], pos[e_idx, jj]
+        else:  # e.g. an all-pairs session: only the two ends of each exchange (E x n would not fit at large n)
+            pi, pj = self.traj.at_nodes(te, ii), self.traj.at_nodes(te, jj)
         rng = self.rng
         ranges = simulate_tof(pi, pj, rng, self.params, extra_bias_m=self._bias[ii] + self._bias[jj])
         ids = self._ids

@@ -79,6 +79,18 @@ class Trajectory:
             return np.broadcast_to(self.pos[0], tt.shape + self.pos.shape[1:]).copy()
         return self.pos[i0] * (1.0 - w) + self.pos[i0 + 1] * w
 
+    def at_nodes(self, times: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """Positions (E, 3) of node ``nodes[e]`` (0-based) at ``times[e]`` (s): ``at(times)[e, nodes[e]]``
+        with the same arithmetic (so the same bits), without the (E, n, 3) array of every node."""
+        tt = np.asarray(times, dtype=float)
+        nd = np.asarray(nodes, dtype=np.intp)
+        if len(self.t) == 1:
+            return self.pos[0, nd].copy()
+        f = np.clip(tt / self.dt, 0.0, len(self.t) - 1.0)
+        i0 = np.minimum(np.floor(f).astype(int), len(self.t) - 2)
+        w = (f - i0)[..., None]
+        return self.pos[i0, nd] * (1.0 - w) + self.pos[i0 + 1, nd] * w
+
 
 def simulate_trajectories(scenario: Scenario, duration_s: float, dt: float, limits: RobotLimits | None = None,
                           waypoint_seed: int | None = None) -> Trajectory:
