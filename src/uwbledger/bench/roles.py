@@ -50,7 +50,7 @@ import numpy as np
 
 from uwbledger.bench.roles_bounds import (ENUM_MAX_FREE, ENUM_MAX_SETS, triangles_exact_enumeration,
                                           triangles_lower_bounds)
-from uwbledger.roles.api import allocate
+from uwbledger.roles.api import allocate, clear_memo
 from uwbledger.roles.baseline import baseline_allocate
 from uwbledger.roles.exhaustive import n_candidate_sets
 from uwbledger.roles.swarm import SWARM_ALWAYS_ACTIVE, SWARM_F_LOC_MIN_HZ, SWARM_F_UWB_MAX_HZ, swarm_positions
@@ -88,10 +88,12 @@ def _time(fn: Callable[[], Any], runs: int, budget_s: float) -> tuple[float, int
 
     The wall-clock median of the same calls is left in ``_time.last_wall_us``.
     """
+    clear_memo()
     out = fn()  # warm-up
     cpu, wall = [], []
     used = 0.0
     for _ in range(runs):
+        clear_memo()  # every timed call searches (a repeated input would be a memo look-up)
         c0 = time.process_time_ns()
         w0 = time.perf_counter_ns()
         out = fn()

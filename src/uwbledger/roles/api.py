@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 import operator
+import threading
+from collections import OrderedDict
 from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
@@ -161,6 +163,49 @@ def allocate(positions: ArrayLike, k: int, *, cost: str = "tiers-triangles",
         count = n_candidate_sets(n, k, len(aa))
         if count <= EXHAUSTIVE_MAX_SETS and count * _terms_per_set(n, k, cost) <= AUTO_EXHAUSTIVE_TERMS:
             solver = "exhaustive"
+    if solver != "exhaustive":
+        key = (np.ascontiguousarray(xy).tobytes(), n, k, cost, aa, solver, prev, float(hysteresis))
+        with _MEMO_LOCK:
+            hit = _MEMO.get(key)
+            if hit is not None:
+                _MEMO.move_to_end(key)
+                return hit
+        got = _allocate_solved(xy, k, cost, aa, solver, prev, hysteresis)
+        with _MEMO_LOCK:
+            _MEMO[key] = got
+            while len(_MEMO) > MEMO_SIZE:
+                _MEMO.popitem(last=False)
+        return got
+    return _allocate_solved(xy, k, cost, aa, solver, prev, hysteresis)
+
+
+#: Results of the searching solvers (heuristic, branch and bound, auto beyond exhaustive) for
+#: the last few distinct inputs. Sound because :func:`allocate` is a pure function: its result
+#: depends on its arguments only (module docstring: fixed evaluation order, work budgets counted
+#: in subproblems, never the clock) and is an immutable tuple, so for byte-equal arguments the
+#: stored result is exactly what a new search would return. It shares one search between the
+#: callers that allocate the same positions in one tick: the UWB chain's in-process allocation
+#: and every endorsing peer of the embedded ledger executing ``roleallocation:AllocateRoles``
+#: on the same committed state (7 searches -> 1 with 6 endorsers). Each peer still executes
+#: the contract itself -- access control, its own state reads, the read-write set -- and the
+#: ledger still compares their responses byte for byte; only re-running this deterministic
+#: computation is saved (whose repetition could reveal nothing the determinism tests do not).
+#: The exhaustive solver is not memoised: it is cheaper than the key at its sizes.
+MEMO_SIZE = 16
+_MEMO: "OrderedDict[tuple, Allocation]" = OrderedDict()
+_MEMO_LOCK = threading.Lock()
+
+
+def clear_memo() -> None:
+    """Forget the stored search results (tests, benchmarks of cold searches)."""
+    with _MEMO_LOCK:
+        _MEMO.clear()
+
+
+def _allocate_solved(xy: np.ndarray, k: int, cost: str, aa: tuple[int, ...], solver: str,
+                     prev: tuple[int, ...] | None, hysteresis: float) -> Allocation:
+    """:func:`allocate` after validation and the choice of ``auto`` between exhaustive and search."""
+    n = xy.shape[0]
     lower_bound: float | None
     if solver == "exhaustive":
         table = set_table(n, k, aa)
