@@ -63,3 +63,16 @@ def test_too_short_calibration_is_refused_before_anything_is_written(tmp_path):
         run_experiment(load_scenario("swarm-50"), tmp_path / "run", ledger="none", duration_s=1.0,
                        calibration_s=2.0)
     assert not (tmp_path / "run").exists()
+
+
+def test_many_rejected_listeners_are_solved_together(tmp_path):
+    """The plain chain (no bias calibration) has its warm fixes rejected by the residual test at
+    scale; the batch fallback then fixes them in one call, and the fixes are good."""
+    from uwbledger.localization.tick import MANY_FALLBACK_MIN
+
+    out = run_experiment(load_scenario("swarm-200"), tmp_path / "run", ledger="none", duration_s=2.0,
+                         variants=("paper",), calibration_s=0, workers=0)
+    st = out.summary["solver_stats"]["paper"]
+    assert st["passive_many"] >= MANY_FALLBACK_MIN
+    assert out.summary["rmse_passive_m"] < 0.5
+    assert np.isfinite(out.run.chains[0].est).all()

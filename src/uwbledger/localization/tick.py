@@ -22,6 +22,7 @@ from uwbledger.errors import UwbledgerError
 from uwbledger.localization.multilateration import solve_active_frame
 from uwbledger.localization.tdoa import tdoa_locate
 from uwbledger.localization.coverage import rigid_core
+from uwbledger.localization.tdoa_many import tdoa_locate_many
 from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
 from uwbledger.radio.measurements import TickMeasurements
 
@@ -45,6 +46,12 @@ class TickSettings(Protocol):
     max_jump_m: float | None  #: plausibility gate against the previous fresh fix, m (None: off)
 
 
+#: when at least this many listeners of a tick were rejected by the warm-started solve, they are
+#: solved together (:func:`~uwbledger.localization.tdoa_many.tdoa_locate_many`) before the scalar
+#: solver takes the rest; below, the scalar solver alone (a few per tick cost little)
+MANY_FALLBACK_MIN = 8
+
+
 @dataclass
 class SolveStats:
     """How often the warm-started fast path was used vs the full solvers."""
@@ -53,6 +60,7 @@ class SolveStats:
     active_fallback: int = 0
     passive_fast: int = 0
     passive_fallback: int = 0
+    passive_many: int = 0  #: listener fixes by the batch fallback (tdoa_locate_many)
     failed: int = 0  #: node-ticks that kept their previous position
     gated: int = 0  #: fixes rejected by the plausibility gate (``max_jump_m``)
 
@@ -295,7 +303,19 @@ def _solve_passive(state: _TickState, tables: RoleTables, meas: TickMeasurements
         st.passive_fast += int(good.sum())
     else:
         good = np.zeros(len(rows), bool)
-    for q in np.flatnonzero(~good):
+    bad = np.flatnonzero(~good)
+    if prev is not None and len(bad) >= MANY_FALLBACK_MIN:  # many rejected: one batch, two starts each
+        many = tdoa_locate_many(anchors, pairs, D[bad], state.est[rows[bad], :2], heights[rows[bad]],
+                                loss=cfg.tdoa_loss, f_scale=cfg.f_scale_m, sigma_m=cfg.sigma_tdoa_m)
+        fixed = many.ok & ~state.jumped(rows[bad], many.pos)
+        st.gated += int((many.ok & ~fixed).sum())
+        st.passive_many += int(fixed.sum())
+        took = rows[bad[fixed]]
+        state.est[took] = many.pos[fixed]
+        state.ok[took] = True
+        state.sigma[took] = np.sqrt(np.maximum(many.cov_xy[fixed, 0, 0] + many.cov_xy[fixed, 1, 1], 0.0))
+        bad = bad[~fixed]
+    for q in bad:
         row = rows[q]
         heard = np.isfinite(D[q])
         st.passive_fallback += 1
