@@ -242,3 +242,18 @@ def test_summary_splits_the_main_threads_cpu_by_stage(tmp_path):
     assert abs(mc["non_ledger_per_tick_ms"] - (sum(pt.values()) - pt["ledger_calls"])) < 1e-3
     none = run_experiment(load_scenario("paper"), tmp_path / "n", ledger="none", duration_s=2.0, workers=1)
     assert none.summary["main_process_cpu"]["per_tick_ms"]["ledger_calls"] == 0.0
+
+
+def test_tick_time_is_in_the_summary(tmp_path):
+    from uwbledger.scenario import load_scenario
+    from uwbledger.session.simulated import run_experiment
+    from uwbledger.session.sinks import RealtimePacer
+
+    out = run_experiment(load_scenario("paper"), tmp_path / "run", ledger="none", duration_s=2.0, workers=0)
+    tt = out.summary["tick_time"]
+    assert tt["ticks"] == 10 and tt["period_ms"] == 200.0 and "paced" not in tt
+    assert 0 < tt["wall_p50_ms"] <= tt["wall_p99_ms"] <= tt["wall_max_ms"]
+    assert 0 <= tt["over_period"] <= 10 and tt["cpu_p50_ms"] > 0
+    paced = run_experiment(load_scenario("paper"), tmp_path / "paced", ledger="none", duration_s=1.0, workers=0,
+                           sinks=[RealtimePacer(1.0)])
+    assert paced.summary["tick_time"]["paced"]["speed"] == 1.0 and paced.summary["wall_s"] >= 0.8

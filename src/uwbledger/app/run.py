@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
                         help="improved chains: constant-position prior per tick, metres (default 0.1; 0: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace the loop to the scenario's loop_hz of wall time, as a live team runs, and say so "
+                             "if it cannot keep up (summary.json tick_time has the tick figures either way)")
     parser.add_argument("--mcap", action="store_true",
                         help="also write DIR/run.mcap (ROS 2 messages for Foxglove; uwbledger.ros2.mcap_export)")
     parser.add_argument("--bag-out", action="store_true", help="also write a ROS 2 bag folder DIR/rosbag2 (sqlite3)")
@@ -66,13 +69,18 @@ def _sinks(args: argparse.Namespace, scenario, ticks: int, stack: contextlib.Exi
         bar = stack.enter_context(tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})",
                                        file=sys.stderr))
         sinks.append(CallbackSink(lambda tick: bar.update(1)))
+    pace = args.live_speed if args.live is not None else (1.0 if args.realtime else None)
     sinks += viewer_sinks(stack, scenario.node_ids, live_port=args.live, ros2_domain=args.ros2,
-                          pace=args.live_speed if args.live is not None else None, ros2_wait_s=1.0)
+                          pace=pace, ros2_wait_s=1.0, warn=_warn)
     capture = None
     if args.mcap or args.bag_out:  # keep the ranges for the export
         capture = RangeCapture()
         sinks.append(capture)
     return sinks, capture
+
+
+def _warn(line: str) -> None:
+    print(f"uwbledger run: {line}", file=sys.stderr, flush=True)
 
 
 def _print_summary(s: dict, scenario) -> None:
@@ -86,8 +94,18 @@ def _print_summary(s: dict, scenario) -> None:
               f"(measurements {pt['simulate_measurements']:.2f}, chains {pt['uwb_chains_in_process']:.2f}, "
               f"reference {pt['reference_allocation']:.2f}, other {pt['loop_other']:.2f}), "
               f"ledger calls {pt['ledger_calls']:.2f} ms; set-up {mc['setup_s']:.2f} s")
+    tt = s.get("tick_time")
+    if tt:
+        paced = tt.get("paced")
+        pace = (f"; paced at {paced['speed']:g}x: {'kept up' if paced['kept_up'] else 'could NOT keep up'} "
+                f"({paced['late_ticks']} late ticks, max lag {paced['max_lag_ms']:.0f} ms)" if paced else "")
+        print(f"  tick time p50 {tt['wall_p50_ms']:.1f} ms, p99 {tt['wall_p99_ms']:.1f} ms wall (CPU p50 "
+              f"{tt['cpu_p50_ms']:.1f}, p99 {tt['cpu_p99_ms']:.1f} ms); {tt['over_period']} of {tt['ticks']} ticks "
+              f"over {tt['period_ms']:.0f} ms{pace}")
     for name, v in s["variants"].items():
-        ov = " ".join(f"{nid}:{100 * v['nodes'][nid]['overlap']:.1f}" for nid in robots)
+        per = [100 * v["nodes"][nid]["overlap"] for nid in robots]
+        ov = (" ".join(f"{nid}:{x:.1f}" for nid, x in zip(robots, per)) if len(robots) <= 24 else
+              f"min {min(per):.1f} median {sorted(per)[len(per) // 2]:.1f} ({len(per)} robots)")
         print(f"  {name:9s} overlap % per node {ov} | outside hull {100 * v['passive_outside_hull']:.2f} % | "
               f"RMSE active {v['rmse_active_m']:.3f} m passive {v['rmse_passive_m']:.3f} m")
 

@@ -6,7 +6,7 @@ import contextlib
 import datetime as _dt
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 
 def default_out_dir(name: str) -> Path:
@@ -16,12 +16,14 @@ def default_out_dir(name: str) -> Path:
 
 
 def viewer_sinks(stack: contextlib.ExitStack, node_ids: Sequence[int], *, live_port: int | None,
-                 ros2_domain: int | None, pace: float | None = None, ros2_wait_s: float = 0.0) -> list:
+                 ros2_domain: int | None, pace: float | None = None, ros2_wait_s: float = 0.0,
+                 warn: Callable[[str], None] | None = None) -> list:
     """The session sinks of ``--live [PORT]`` (Foxglove WebSocket on 127.0.0.1), ``--ros2 DOMAIN`` (DDS,
-    loopback) and pacing at ``pace`` x real time; their servers are closed by ``stack``."""
+    loopback) and pacing at ``pace`` x real time (``warn`` gets one line if it cannot keep up); their
+    servers are closed by ``stack``."""
     from uwbledger.session.sinks import RealtimePacer
 
-    sinks: list = [RealtimePacer(pace)] if pace is not None else []
+    sinks: list = [RealtimePacer(pace, warn=warn)] if pace is not None else []
     if live_port is not None:
         from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
 

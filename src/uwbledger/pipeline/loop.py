@@ -231,16 +231,27 @@ def _reference_setup(node_ids: tuple[int, ...], always_active: tuple[int, ...], 
     return always, solver
 
 
-def reference_allocation(scenario: Scenario, truth: np.ndarray) -> tuple[int, ...]:
+def reference_allocation(scenario: Scenario, truth: np.ndarray,
+                         previous: tuple[int, ...] | None = None) -> tuple[int, ...]:
     """The reference: the authors' algorithm exactly on ground-truth positions (ids of the active nodes).
 
     Always ``cost="tiers-triangles"``, exhaustive, the scenario's k and
     always-active nodes, no hysteresis -- whatever the UWB chains use.
+    Beyond the exhaustive solver's reach (swarm scenarios: ``auto``, a
+    swap-optimal search) ``previous`` (the reference's active ids of the last
+    tick) warm-starts the search: ground truth moves ~5 cm per tick, so it
+    converges in a scan or two instead of searching from scratch; the set found
+    is swap-optimal either way (proven optimal where branch and bound finishes).
+    The exhaustive reference ignores ``previous``.
     """
     ids = tuple(scenario.node_ids)
     always, solver = _reference_setup(ids, tuple(scenario.always_active), int(scenario.k))
+    prev = None
+    if previous is not None and solver != "exhaustive":
+        index = {nid: a for a, nid in enumerate(ids)}
+        prev = tuple(sorted(index[i] for i in previous))
     alloc = allocate(np.asarray(truth)[:, :2], scenario.k, cost="tiers-triangles",
-                     always_active=always, solver=solver, previous=None, hysteresis=0.0)
+                     always_active=always, solver=solver, previous=prev, hysteresis=0.0)
     return tuple(sorted(ids[a] for a in alloc.active))
 
 
@@ -267,13 +278,15 @@ class Pipeline:
         self.scenario = scenario
         self.chains = list(chains)
         self.reference_cpu_s = 0.0  #: CPU time (this thread) spent in the reference allocation, seconds
+        self._ref_prev: tuple[int, ...] | None = None  #: the reference's last active ids (warm start)
 
     def step(self, tick: int, t: float, measurements: Mapping[str, TickMeasurements],
              truth: np.ndarray | None = None) -> TickResult:
         """One tick of Algorithm 1 for every chain; ``truth`` (n, 3) m enables the reference allocation."""
         pending = [(c.cfg.name, c.start(tick, t, measurements[c.cfg.name], self.executor)) for c in self.chains]
         c0 = time.thread_time()
-        ref = reference_allocation(self.scenario, truth) if truth is not None else None
+        ref = reference_allocation(self.scenario, truth, self._ref_prev) if truth is not None else None
+        self._ref_prev = ref
         self.reference_cpu_s += time.thread_time() - c0
         out = {name: finish() for name, finish in pending}
         return TickResult(tick, t, out, ref)

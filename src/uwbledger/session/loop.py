@@ -28,6 +28,7 @@ from uwbledger.pipeline.ledger_link import LedgerLink
 from uwbledger.pipeline.loop import ChainTick, EstimatorConfig, Pipeline, UwbChain
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.scenario import Scenario
+from uwbledger.session.ticks import TickClock
 
 
 @dataclass(frozen=True)
@@ -117,10 +118,12 @@ class Session:
         self.sinks = list(sinks)
         self.reference = reference
         self.stats = SessionStats()
+        self.clock = TickClock(1.0 / scenario.loop_hz)  #: every tick's wall and CPU time
 
     def step(self, source: Source, tick: Tick) -> SessionTick:
         """Measure, localize, record and allocate one tick on every chain; hand it to the sinks."""
         cpu = time.thread_time
+        self.clock.start()
         c0 = cpu()
         meas = {c.cfg.name: source.measure(tick, c.cfg.name, c.next_active) for c in self.chains}
         c1 = cpu()
@@ -129,6 +132,7 @@ class Session:
         self.stats.measure_s += c1 - c0
         self.stats.step_s += cpu() - c1
         self.stats.ticks += 1
+        self.clock.stop()
         out = SessionTick(res.tick, res.t, res.chains, res.reference_active, truth, meas)
         for sink in self.sinks:
             sink.on_tick(out)

@@ -34,7 +34,7 @@ from uwbledger.scenario import SEED_MAX, Scenario
 from uwbledger.session.loop import Session, SessionStats, Sink, Tick, run_session
 from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, verify_ledger_roles,
                                       write_outputs)
-from uwbledger.session.sinks import ResultCollector
+from uwbledger.session.sinks import RealtimePacer, ResultCollector
 from uwbledger.sim.measurements import MeasurementSimulator
 from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, MocapStream, sample_mocap
 from uwbledger.sim.robots import RobotLimits, Trajectory, simulate_trajectories
@@ -395,7 +395,9 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
         "secondary_chains": (f"{loop.n_offloaded} in child process(es), concurrently with the primary chain"
                              if loop.n_offloaded else "in line"),
         "secondary_chains_wait_s": round(loop.child_wait_s, 3),
-        "main_process_cpu": cpu}, loop.collector)
+        "main_process_cpu": cpu,
+        "tick_time": {**loop.session.clock.summary(),
+                      **{"paced": p.summary() for p in sinks if isinstance(p, RealtimePacer)}}}, loop.collector)
     planned = {nd.id: list(nd.waypoints) for nd in scenario.nodes if not nd.fixed}
     summary = write_outputs(out_dir, run, planned=planned, command=command)
     return RunOutcome(out_dir, summary, run)

@@ -112,24 +112,49 @@ class RealtimePacer:
     """Sleeps so the session's clock (``tick.t``, seconds) advances at ``speed`` x wall time.
 
     A simulated run or a replay computes far faster than real time; a live
-    viewer wants the ticks at the loop rate (5 Hz at ``speed=1``).
+    viewer wants the ticks at the loop rate (5 Hz at ``speed=1``). A tick handed
+    over after its slot is late (``late_ticks``, ``max_lag_s``); the first time the
+    loop falls more than one tick period behind, ``warn`` gets one line saying it
+    cannot keep up. The pacer never skips ticks, so the results do not depend on it.
     """
 
-    def __init__(self, speed: float = 1.0) -> None:
+    def __init__(self, speed: float = 1.0, warn: Callable[[str], None] | None = None) -> None:
         if not (speed > 0):
             raise ValueError(f"speed must be positive, got {speed!r}")
         self.speed = float(speed)
+        self._warn = warn
         self._wall0: float | None = None
         self._t0 = 0.0
+        self._t_prev = 0.0
+        self.ticks = 0
+        self.late_ticks = 0
+        self.max_lag_s = 0.0
+        self.warned = False
 
     def on_tick(self, tick: SessionTick) -> None:
         now = time.monotonic()
+        t = float(tick.t)
+        self.ticks += 1
         if self._wall0 is None:
-            self._wall0, self._t0 = now, float(tick.t)
+            self._wall0, self._t0, self._t_prev = now, t, t
             return
-        delay = (float(tick.t) - self._t0) / self.speed - (now - self._wall0)
+        period = (t - self._t_prev) / self.speed
+        self._t_prev = t
+        delay = (t - self._t0) / self.speed - (now - self._wall0)
         if delay > 0:
             time.sleep(delay)
+            return
+        self.late_ticks += 1
+        self.max_lag_s = max(self.max_lag_s, -delay)
+        if -delay > period and not self.warned and self._warn is not None:
+            self.warned = True
+            self._warn(f"cannot keep up with {self.speed:g}x real time: tick {tick.tick} is {-delay:.2f} s "
+                       f"behind schedule (the run goes on, as fast as it can, until it catches up)")
+
+    def summary(self) -> dict:
+        """How the pacing went: ticks late, the largest lag (ms), whether it kept up."""
+        return {"speed": self.speed, "late_ticks": self.late_ticks, "max_lag_ms": round(self.max_lag_s * 1e3, 3),
+                "kept_up": self.late_ticks == 0}
 
     def finish(self) -> None:
         pass
