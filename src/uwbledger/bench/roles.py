@@ -128,9 +128,9 @@ def paper_rows(quick: bool) -> list[dict[str, Any]]:
 
 
 def scale_rows(quick: bool, max_n: int, cost: str = "tiers-triangles",
-               enumerate_max_sets: int | None = None) -> list[dict[str, Any]]:
+               enumerate_max_sets: int | None = None, only: tuple[int, ...] | None = None) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
-    ns = [n for n in SCALE_NS if n <= (16 if quick else max_n)]
+    ns = [n for n in SCALE_NS if n <= (16 if quick else max_n) and (only is None or n in only)]
     for n in ns:
         if n == 8:
             pos, f_loc = paper_layout(8), PAPER_F_LOC_MIN_HZ
@@ -221,6 +221,8 @@ def main(args: argparse.Namespace) -> int:
     else:
         rows = paper_rows(args.quick) + scale_rows(args.quick, args.max_n,
                                                    enumerate_max_sets=args.enumerate_max_sets)
+        # the swarm scenarios' cost beside the paper's, cold (heuristic, auto) and warm-started
+        rows += scale_rows(args.quick, args.max_n, cost="tdoa-crlb", only=(200, 500))
     if args.json:
         json.dump(rows, sys.stdout, indent=1)
         print()
