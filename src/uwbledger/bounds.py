@@ -36,6 +36,7 @@ BOUNDS: dict[tuple[str, str], Bound] = {
     ("*", "seed"): Bound(0, SEED_MAX),
     ("run", "duration"): Bound(0, DURATION_MAX_S, True, "seconds"),
     ("bench pipeline", "duration"): Bound(0, DURATION_MAX_S, True, "seconds"),
+    ("bench pipeline", "scale_duration"): Bound(0, DURATION_MAX_S, True, "seconds"),
     ("ros2 live", "duration"): Bound(0, 10**7, False, "wall seconds (0 = until interrupted)"),
     ("*", "calibration_s"): Bound(0, 3600, False, "seconds"),
     ("*", "hysteresis"): Bound(0, 1, False, "(relative margin)", hi_open=True),
