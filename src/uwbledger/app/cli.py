@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("uwbledger.app.run", "run the paper's experiment (or any scenario) end to end"),
     "replay": ("uwbledger.app.replay", "replay a real ROS 2 recording through localization and role allocation"),
     "ledger": ("uwbledger.app.ledger", "embedded ledger: init, verify, show, history, invoke"),
-    "fabric": ("uwbledger.ledger.fabric.cli", "Hyperledger Fabric network: install, up, down, status"),
+    "fabric": ("uwbledger.app.fabric", "Hyperledger Fabric network: install, up, down, status"),
     "dwm1001": ("uwbledger.app.dwm1001", "read a Decawave DWM1001 module over its serial port"),
     "demo": ("uwbledger.app.demo", "small core demo: localize a static layout and allocate roles"),
     "ros2": ("uwbledger.app.ros2", "ROS 2 over DDS: run the 5 Hz loop on live ranges, publish positions and roles"),

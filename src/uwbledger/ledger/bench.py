@@ -29,7 +29,9 @@ ledger figures can be read against the cost of their ingredients. The paper's
 Fabric + Go median (~32 ms, not measured here) is quoted for reference only.
 
 ``bench_session(session, scenario, ...)`` works on any backend's session (the
-Fabric backend reuses it); ``bench_embedded`` creates a fresh embedded ledger.
+Fabric bench, :mod:`uwbledger.ledger.fabric.bench`, reuses it with ``paced``,
+``tick_positions`` and ``latency_row``); ``bench_embedded`` creates a fresh
+embedded ledger.
 """
 
 from __future__ import annotations
@@ -82,7 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dir", type=Path, default=None, help="ledger directory (default: a temporary one)")
 
 
-def _row(backend: str, op: str, samples_s: list[float], **extra: Any) -> dict[str, Any]:
+def latency_row(backend: str, op: str, samples_s: list[float], **extra: Any) -> dict[str, Any]:
+    """One bench row: p50 / p99 / mean of ``samples_s`` in milliseconds, plus ``extra`` fields."""
     ms = np.asarray(samples_s, dtype=float) * 1e3
     row = {"backend": backend, "op": op, "p50_ms": round(float(np.percentile(ms, 50)), 4),
            "p99_ms": round(float(np.percentile(ms, 99)), 4), "mean_ms": round(float(ms.mean()), 4),
@@ -121,11 +124,13 @@ def baselines(n: int = 300) -> list[dict[str, Any]]:
             db.execute("COMMIT")
             commits.append(time.perf_counter() - t)
         db.close()
-    return [_row("baseline", "ecdsa_p256_sign", sign), _row("baseline", "ecdsa_p256_verify", verify),
-            _row("baseline", "sqlite_durable_commit", commits)]
+    return [latency_row("baseline", "ecdsa_p256_sign", sign),
+            latency_row("baseline", "ecdsa_p256_verify", verify),
+            latency_row("baseline", "sqlite_durable_commit", commits)]
 
 
-def _positions(scenario: Any, tick: int) -> dict[int, tuple[float, float, float, float]]:
+def tick_positions(scenario: Any, tick: int) -> dict[int, tuple[float, float, float, float]]:
+    """Every node's (x, y, z, quality) at ``tick``: its start, moved 0.3 m on a slow circle (metres)."""
     out = {}
     for nd in scenario.nodes:
         x, y = (nd.position or nd.start)[:2]
@@ -178,7 +183,7 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
     crypto0 = COUNTS.snapshot()
     for i in paced(ticks, hz):
         tick = first_tick + i
-        pos = _positions(scenario, tick)
+        pos = tick_positions(scenario, tick)
         owners.clear()
         for node, p in pos.items():
             owners.setdefault(client.owner[node], {})[node] = p
@@ -230,16 +235,16 @@ def bench_session(session: Any, scenario: Any, backend: str, *, ticks: int = 150
         return {"cpu_p50_ms": round(float(np.percentile(ms, 50)), 4), "cpu_mean_ms": round(float(ms.mean()), 4)}
 
     return [
-        _row(backend, "record_tick", tick_s, txs_per_tick=n_rec, positions_per_tick=len(pos), commit=note,
+        latency_row(backend, "record_tick", tick_s, txs_per_tick=n_rec, positions_per_tick=len(pos), commit=note,
              **cpu_of(tick_cpu)),
-        _row(backend, "record_tx", per_tx, commit=note,
+        latency_row(backend, "record_tx", per_tx, commit=note,
              **({"submitted": "LedgerClient.record_tick" + (" (session.submit_batch: one batch)"
                                                             if getattr(session, "submit_batch", None) else "")}
                 if through_client else {"submitted": "one submit_async per transaction"})),
-        _row(backend, "allocate_roles", alloc_s, commit="durably committed (fsync covers the tick)",
+        latency_row(backend, "allocate_roles", alloc_s, commit="durably committed (fsync covers the tick)",
              **cpu_of(alloc_cpu)),
-        _row(backend, "tick_acknowledged", whole, commit="records + allocation durably committed"),
-        _row(backend, "record_tx_alone", alone, commit="durably committed, own block"),
+        latency_row(backend, "tick_acknowledged", whole, commit="records + allocation durably committed"),
+        latency_row(backend, "record_tx_alone", alone, commit="durably committed, own block"),
         {"backend": backend, "op": "throughput", "tx_per_s": round(n_tx / busy, 1), "n": n_tx,
          "busy_s": round(busy, 3), "ticks": ticks, "hz": hz,
          # CPU time of this process per tick (all threads): robust to other load on the machine

@@ -18,13 +18,14 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.ledger.fabric.gateway import FabricGateway, ReadYourWrites, Timeouts
 from uwbledger.ledger.fabric.signing import Identity, Signer
 
 _LABEL_RE = re.compile(r"(Org[1-9][0-9]*)/(admin|client)")
 
 
-class FabricBackendError(RuntimeError):
+class FabricBackendError(UwbledgerError, RuntimeError):
     """The Fabric network cannot be used (missing network.json, unknown identity, ...)."""
 
 
@@ -160,6 +161,12 @@ class FabricLedgerSession:
         if self._executor is None:
             raise FabricBackendError("submit_batch needs a pipelined session (open_fabric_ledger(..., pipelined=True))")
         return submit_batch(calls, self._executor)
+
+    @property
+    def endorse_retries(self) -> int:
+        """Re-endorsements after a payload mismatch between lagging peers, over this session's gateways."""
+        with self._lock:
+            return sum(gw.endorse_retries for gw in self._gateways.values())
 
     def height(self, org: str = "Org1") -> int:
         """Block height of ``org``'s peer on the channel (via the peer CLI)."""

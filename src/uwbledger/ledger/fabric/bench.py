@@ -36,7 +36,7 @@ BENCH_PORT_BASE = int(os.environ.get("UWBLEDGER_BENCH_FABRIC_PORT_BASE", "24000"
 
 def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING
-    from uwbledger.ledger.bench import _positions, _row, paced
+    from uwbledger.ledger.bench import latency_row, paced, tick_positions
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -45,7 +45,7 @@ def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     endorse, submit, commit, retries = [], [], [], 0
     for j in paced(n, hz):
         tick = first_tick + j
-        mine = {k: v for k, v in _positions(scenario, tick).items() if owner[k] == org}
+        mine = {k: v for k, v in tick_positions(scenario, tick).items() if owner[k] == org}
         body = encode_positions(tick, tick / (hz or 5.0), "uwb", mine)
         t0 = time.perf_counter()
         tx = contract.new_proposal("RecordPositions", body).endorse_with_retry()
@@ -59,9 +59,9 @@ def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
         commit.append(t3 - t2)
         retries += tx.retries
     return [
-        _row("fabric", "endorse", endorse, note="Gateway.Endorse: 4 of 6 peers run the chaincode"),
-        _row("fabric", "submit", submit, note="Gateway.Submit: to the orderer"),
-        _row("fabric", "commit_status", commit, note="Gateway.CommitStatus: ordered, validated, committed"),
+        latency_row("fabric", "endorse", endorse, note="Gateway.Endorse: 4 of 6 peers run the chaincode"),
+        latency_row("fabric", "submit", submit, note="Gateway.Submit: to the orderer"),
+        latency_row("fabric", "commit_status", commit, note="Gateway.CommitStatus: ordered, validated, committed"),
         {"backend": "fabric", "op": "re_endorsements", "n": n, "count": retries},
     ]
 
@@ -70,7 +70,7 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     """A tick's record transactions through :meth:`FabricLedgerSession.submit_batch` (endorsed
     concurrently, submitted together: one block), then role allocation, like ``bench_session``."""
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION
-    from uwbledger.ledger.bench import _positions, _row, paced
+    from uwbledger.ledger.bench import latency_row, paced, tick_positions
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -80,7 +80,7 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     tick_s, alloc_s, blocks = [], [], []
     for j in paced(n, hz):
         tick = first_tick + j
-        pos = _positions(scenario, tick)
+        pos = tick_positions(scenario, tick)
         calls = [(path[o], "RecordPositions",
                   [encode_positions(tick, tick / (hz or 5.0), "uwb", {k: v for k, v in pos.items() if owner[k] == o})])
                  for o in orgs]
@@ -93,10 +93,10 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
         alloc_s.append(t2 - t1)
         blocks.append(len({st.block_number for st in statuses}))
     return [
-        _row("fabric", "record_tick_batch", tick_s, txs_per_tick=len(orgs),
+        latency_row("fabric", "record_tick_batch", tick_s, txs_per_tick=len(orgs),
              blocks_per_tick_mean=round(sum(blocks) / len(blocks), 2),
              note="session.submit_batch: endorsed concurrently, submitted together"),
-        _row("fabric", "allocate_roles_after_batch", alloc_s),
+        latency_row("fabric", "allocate_roles_after_batch", alloc_s),
     ]
 
 
@@ -148,7 +148,7 @@ def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, net
             rows += _batch_rows(session, scenario, first_tick=ticks + 2 * min(ticks, 100), n=min(ticks, 50), hz=hz)
             rows += _sequential_rows(network_dir, scenario, first_tick=ticks + 2 * min(ticks, 100) + min(ticks, 50),
                                      n=min(ticks, 50), hz=hz)
-            retries = sum(gw.endorse_retries for gw in session._gateways.values())
+            retries = session.endorse_retries
             rows.append({"backend": "fabric", "op": "re_endorsements_total", "count": retries,
                          "note": "re-endorsements after a payload mismatch between peers at different heights"})
             for r in rows:

@@ -24,18 +24,18 @@ half-built, tampered) is rebuilt. A cached run only checks (about a second).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
 import shutil
 import stat
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from uwbledger.errors import UwbledgerError
 
 from . import source as _source
 from .source import FABRIC_COMMIT, FABRIC_MODULE, FABRIC_TAG, FABRIC_VERSION, Source, SourceError
@@ -64,7 +64,7 @@ MANIFEST = "install.json"
 PROGRESS_EVERY_S = 30.0
 
 
-class InstallError(RuntimeError):
+class InstallError(UwbledgerError, RuntimeError):
     """Fabric could not be installed; the message says why and what to do."""
 
 
@@ -455,20 +455,3 @@ def _ensure_ca(inst: Installation, go: str, manifest: dict) -> None:
     else:
         _log(f"fabric-ca {FABRIC_CA_VERSION} did not build earlier (the network uses cryptogen); "
              "'uwbledger fabric install --force' retries")
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--force", action="store_true", help="rebuild even if cached")
-    parser.add_argument(
-        "--source", metavar="PATH", default=None,
-        help=f"build offline from the release's source archive ({_source.FABRIC_ARCHIVE_NAME}) or an unpacked "
-             f"tree, verified first (default: ${_source.SOURCE_ENV}, else Fabric's Go module)")
-
-
-def main(args: argparse.Namespace) -> int:
-    try:
-        install(force=getattr(args, "force", False), source=getattr(args, "source", None))
-    except InstallError as exc:
-        print(f"uwbledger fabric install: error: {exc}", file=sys.stderr)
-        return 1
-    return 0

@@ -29,6 +29,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from uwbledger.errors import UwbledgerError
+
 FABRIC_MODULE = "github.com/hyperledger/fabric"
 FABRIC_VERSION = "2.5.16"
 FABRIC_TAG = "v2.5.16"
@@ -47,7 +49,7 @@ SOURCE_ENV = "UWBLEDGER_FABRIC_SOURCE"
 _CHUNK = 1 << 20
 
 
-class SourceError(RuntimeError):
+class SourceError(UwbledgerError, RuntimeError):
     """The named source is not the pinned Fabric release (one line: what and why)."""
 
 

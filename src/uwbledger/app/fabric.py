@@ -8,13 +8,17 @@ import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from . import install as _install
-    from . import network as _net
+    from uwbledger.ledger.fabric import network as _net
+    from uwbledger.ledger.fabric import source as _source
 
     sub = parser.add_subparsers(dest="fabric_command", required=True, metavar="ACTION")
 
     p = sub.add_parser("install", help="build Fabric v2.5 binaries from source (cached)")
-    _install.add_arguments(p)
+    p.add_argument("--force", action="store_true", help="rebuild even if cached")
+    p.add_argument(
+        "--source", metavar="PATH", default=None,
+        help=f"build offline from the release's source archive ({_source.FABRIC_ARCHIVE_NAME}) or an unpacked "
+             f"tree, verified first (default: ${_source.SOURCE_ENV}, else Fabric's Go module)")
 
     def add_dir(p: argparse.ArgumentParser) -> None:
         p.add_argument(
@@ -53,12 +57,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from . import install as _install
-    from . import network as _net
+    from uwbledger.ledger.fabric import install as _install
+    from uwbledger.ledger.fabric import network as _net
 
     cmd = args.fabric_command
     if cmd == "install":
-        return _install.main(args)
+        try:
+            _install.install(force=args.force, source=args.source)
+        except _install.InstallError as exc:
+            print(f"uwbledger fabric install: error: {exc}", file=sys.stderr)
+            return 1
+        return 0
     directory = _net.state_dir(getattr(args, "dir", None))
     try:
         if cmd == "up":

@@ -1,0 +1,184 @@
+"""Configuration generated from Fabric's sampleconfig: configtx.yaml, orderer.yaml, core.yaml.
+
+Each function returns the YAML document as a dict (the caller writes it); only
+paths, ports, TLS, NodeOUs, gossip timings and the builders are overridden.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import yaml
+
+from .install import Installation
+from .layout import ENDORSEMENT_POLICY, N_ORGS, Layout
+from .ports import Ports
+
+
+def _sig(rule: str) -> dict[str, str]:
+    return {"Type": "Signature", "Rule": rule}
+
+
+def _meta(rule: str) -> dict[str, str]:
+    return {"Type": "ImplicitMeta", "Rule": rule}
+
+
+def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: int) -> dict[str, Any]:
+    """``configtx.yaml`` of the channel: organisations, etcdraft orderer, policies, capabilities."""
+    orderer_org = {
+        "Name": "OrdererMSP", "ID": "OrdererMSP", "MSPDir": str(lay.orderer_org_dir / "msp"),
+        "Policies": {
+            "Readers": _sig("OR('OrdererMSP.member')"),
+            "Writers": _sig("OR('OrdererMSP.member')"),
+            "Admins": _sig("OR('OrdererMSP.admin')"),
+        },
+        "OrdererEndpoints": [f"127.0.0.1:{ports.orderer}"],
+    }
+    orgs = []
+    for i in range(1, N_ORGS + 1):
+        m = f"Org{i}MSP"
+        orgs.append({
+            "Name": m, "ID": m, "MSPDir": str(lay.org_dir(i) / "msp"),
+            "Policies": {
+                "Readers": _sig(f"OR('{m}.admin', '{m}.peer', '{m}.client')"),
+                "Writers": _sig(f"OR('{m}.admin', '{m}.client')"),
+                "Admins": _sig(f"OR('{m}.admin')"),
+                "Endorsement": _sig(f"OR('{m}.peer')"),
+            },
+            # every peer is its organisation's anchor peer (written into the genesis block)
+            "AnchorPeers": [{"Host": "127.0.0.1", "Port": ports.peer(i)}],
+        })
+    tls = lay.orderer_node_dir / "tls"
+    orderer = {
+        "OrdererType": "etcdraft",
+        "EtcdRaft": {
+            "Consenters": [{
+                "Host": "127.0.0.1", "Port": ports.orderer,
+                "ClientTLSCert": str(tls / "server.crt"), "ServerTLSCert": str(tls / "server.crt"),
+            }],
+            # single consenter: short ticks so the leader is elected about 1 s after start
+            "Options": {
+                "TickInterval": "100ms", "ElectionTick": 10, "HeartbeatTick": 1,
+                "MaxInflightBlocks": 5, "SnapshotIntervalSize": "16 MB",
+            },
+        },
+        "BatchTimeout": batch_timeout,
+        "BatchSize": {"MaxMessageCount": max_message_count, "AbsoluteMaxBytes": "10 MB",
+                      "PreferredMaxBytes": "2 MB"},
+        "Organizations": [orderer_org],
+        "Policies": {
+            "Readers": _meta("ANY Readers"), "Writers": _meta("ANY Writers"),
+            "Admins": _meta("MAJORITY Admins"), "BlockValidation": _meta("ANY Writers"),
+        },
+        "Capabilities": {"V2_0": True},
+    }
+    application = {
+        "Organizations": orgs,
+        "Policies": {
+            "Readers": _meta("ANY Readers"), "Writers": _meta("ANY Writers"),
+            "Admins": _meta("MAJORITY Admins"),
+            "LifecycleEndorsement": _meta(ENDORSEMENT_POLICY),
+            "Endorsement": _meta(ENDORSEMENT_POLICY),
+        },
+        "Capabilities": {"V2_5": True},
+    }
+    channel = {
+        "Policies": {"Readers": _meta("ANY Readers"), "Writers": _meta("ANY Writers"),
+                     "Admins": _meta("MAJORITY Admins")},
+        "Capabilities": {"V2_0": True},
+    }
+    return {
+        "Organizations": [orderer_org, *orgs],
+        "Profiles": {"UwbChannel": {**channel, "Orderer": orderer, "Application": application}},
+    }
+
+
+def orderer_yaml(inst: Installation, lay: Layout, ports: Ports) -> dict[str, Any]:
+    """The orderer's ``orderer.yaml``: Fabric's sampleconfig with this network's paths, ports and TLS."""
+    cfg = yaml.safe_load((inst.config_dir / "orderer.yaml").read_text())
+    tls = lay.orderer_node_dir / "tls"
+    home = lay.orderer_home
+    g = cfg["General"]
+    g["ListenAddress"] = "127.0.0.1"
+    g["ListenPort"] = ports.orderer
+    g["TLS"].update({
+        "Enabled": True, "PrivateKey": str(tls / "server.key"), "Certificate": str(tls / "server.crt"),
+        "RootCAs": [str(tls / "ca.crt")], "ClientAuthRequired": False, "ClientRootCAs": [],
+    })
+    # Raft traffic (none with a single consenter, but required) shares the main listener.
+    g["Cluster"].update({
+        "ClientCertificate": str(tls / "server.crt"), "ClientPrivateKey": str(tls / "server.key"),
+        "ListenPort": None, "ListenAddress": None, "ServerCertificate": None, "ServerPrivateKey": None,
+    })
+    g["BootstrapMethod"] = "none"
+    g["BootstrapFile"] = ""
+    g["LocalMSPDir"] = str(lay.orderer_node_dir / "msp")
+    g["LocalMSPID"] = "OrdererMSP"
+    cfg["FileLedger"]["Location"] = str(home / "ledger")
+    cfg["Consensus"] = {"WALDir": str(home / "etcdraft" / "wal"), "SnapDir": str(home / "etcdraft" / "snapshot")}
+    cfg["Operations"]["ListenAddress"] = f"127.0.0.1:{ports.orderer_operations}"
+    cfg["Operations"]["TLS"]["Enabled"] = False
+    cfg["Metrics"]["Provider"] = "disabled"
+    cfg["Admin"]["ListenAddress"] = f"127.0.0.1:{ports.orderer_admin}"
+    cfg["Admin"]["TLS"].update({
+        "Enabled": True, "Certificate": str(tls / "server.crt"), "PrivateKey": str(tls / "server.key"),
+        "RootCAs": [str(tls / "ca.crt")], "ClientAuthRequired": True,
+        "ClientRootCAs": [str(lay.orderer_admin_dir / "tls" / "ca.crt")],
+    })
+    cfg["ChannelParticipation"]["Enabled"] = True
+    return cfg
+
+
+def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str, Any]:
+    """Peer ``i``'s ``core.yaml``: sampleconfig with paths, ports, TLS, gossip and the ccaas builder."""
+    cfg = yaml.safe_load((inst.config_dir / "core.yaml").read_text())
+    p = cfg["peer"]
+    addr = f"127.0.0.1:{ports.peer(i)}"
+    cc_addr = f"127.0.0.1:{ports.peer_chaincode(i)}"
+    tls = lay.peer_dir(i) / "tls"
+    home = lay.peer_home(i)
+    p["id"] = lay.peer_host(i)
+    p["networkId"] = "uwbledger"
+    p["listenAddress"] = addr
+    p["address"] = addr
+    p["chaincodeListenAddress"] = cc_addr
+    p["chaincodeAddress"] = cc_addr
+    gossip = p["gossip"]
+    gossip["bootstrap"] = addr
+    gossip["endpoint"] = ""
+    gossip["externalEndpoint"] = addr  # needed for discovery across organisations
+    # one peer per organisation: each pulls blocks from the orderer itself, no election delay
+    gossip["useLeaderElection"] = False
+    gossip["orgLeader"] = True
+    # Loopback network of 6 peers: gossip faster than the WAN-minded defaults (5 s alive,
+    # 25 s expiry, 25 s reconnect, 4 s state info push) so a restarted peer is back in every
+    # gateway's discovery view (and endorses again) within a couple of seconds. State-info
+    # snapshot pulls stay at the default 4 s: each one costs an ECDSA verify per member, and
+    # a CPU profile of a peer under load showed gossip verification at ~25 % of its CPU.
+    gossip.update({
+        "aliveTimeInterval": "1s", "aliveExpirationTimeout": "10s", "reconnectInterval": "2s",
+        "publishStateInfoInterval": "1s",
+    })
+    # Each peer is its organisation's only peer and static leader: it gets every block from
+    # the orderer itself, nobody in its organisation to gossip blocks to.
+    p["deliveryclient"]["blockGossipEnabled"] = False
+    p["deliveryclient"]["reconnectTotalTimeThreshold"] = "3600s"
+    p["tls"].update({
+        "enabled": True, "clientAuthRequired": False,
+        "cert": {"file": str(tls / "server.crt")}, "key": {"file": str(tls / "server.key")},
+        "rootcert": {"file": str(tls / "ca.crt")},
+    })
+    p["fileSystemPath"] = str(home / "production")
+    p["mspConfigPath"] = str(lay.peer_dir(i) / "msp")
+    p["localMspId"] = f"Org{i}MSP"
+    p.setdefault("gateway", {})["enabled"] = True
+    cfg["vm"]["endpoint"] = ""  # no Docker: chaincode only through the external builder
+    cfg["chaincode"]["externalBuilders"] = [{
+        "name": "ccaas", "path": str(inst.builder_dir), "propagateEnvironment": ["HOME", "PATH"],
+    }]
+    cfg["ledger"]["state"]["stateDatabase"] = "goleveldb"
+    cfg["ledger"].setdefault("snapshots", {})["rootDir"] = str(home / "production" / "snapshots")
+    cfg["operations"]["listenAddress"] = f"127.0.0.1:{ports.peer_operations(i)}"
+    cfg["operations"]["tls"]["enabled"] = False
+    cfg["metrics"]["provider"] = "disabled"
+    return cfg
