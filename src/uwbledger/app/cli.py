@@ -32,7 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 # ``uwbledger bench <what>``: what -> (module, help)
 BENCHES: dict[str, tuple[str, str]] = {
     "roles": ("uwbledger.bench.roles", "role allocation latency, baseline vs vectorised vs scalable solvers"),
-    "ledger": ("uwbledger.ledger.bench", "submit->commit latency of the ledger backends"),
+    "ledger": ("uwbledger.bench.ledger", "submit->commit latency of the ledger backends"),
     "localization": ("uwbledger.bench.localization", "multilateration and TDoA solver latency and accuracy"),
     "pipeline": ("uwbledger.bench.pipeline", "uwbledger run speed: in-process only vs on the embedded ledger"),
 }

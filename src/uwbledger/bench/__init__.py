@@ -3,8 +3,10 @@
 * :mod:`~uwbledger.bench.roles`: allocation latency and quality, baselines in the same run;
 * :mod:`~uwbledger.bench.roles_bounds`: lower bounds and exact enumeration that certify it;
 * :mod:`~uwbledger.bench.localization`: solver latency and accuracy;
-* :mod:`~uwbledger.bench.pipeline`: ``uwbledger run`` speed, in-process vs on the embedded ledger.
+* :mod:`~uwbledger.bench.pipeline`: ``uwbledger run`` speed, in-process vs on the embedded ledger;
+* :mod:`~uwbledger.bench.ledger`: submit->commit latency of the ledger backends (``bench_session``
+  runs on any backend's session);
+* :mod:`~uwbledger.bench.fabric`: the Fabric rows of it, on a fresh network.
 
-Nothing in the library imports this package. (The ledger benchmarks are still
-``uwbledger.ledger.bench`` and ``uwbledger.ledger.fabric.bench``.)
+Nothing in the library imports this package.
 """

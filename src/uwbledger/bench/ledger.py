@@ -29,7 +29,7 @@ ledger figures can be read against the cost of their ingredients. The paper's
 Fabric + Go median (~32 ms, not measured here) is quoted for reference only.
 
 ``bench_session(session, scenario, ...)`` works on any backend's session (the
-Fabric bench, :mod:`uwbledger.ledger.fabric.bench`, reuses it with ``paced``,
+Fabric bench, :mod:`uwbledger.bench.fabric`, reuses it with ``paced``,
 ``tick_positions`` and ``latency_row``); ``bench_embedded`` creates a fresh
 embedded ledger.
 """
@@ -327,9 +327,9 @@ def bench_embedded(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, p
 
 
 def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, **kw: Any) -> list[dict[str, Any]]:
-    """Fabric backend, provided by the Fabric room (``uwbledger.ledger.fabric.bench.bench_fabric``)."""
+    """Fabric backend (:func:`uwbledger.bench.fabric.bench_fabric`)."""
     try:
-        from uwbledger.ledger.fabric.bench import bench_fabric as run  # type: ignore[import-not-found]
+        from uwbledger.bench.fabric import bench_fabric as run
     except ImportError as exc:
         raise RuntimeError(f"fabric benchmark is not available: {exc}") from exc
     return run(ticks=ticks, hz=hz, scenario=scenario, **kw)

@@ -3,11 +3,11 @@
 Brings up a *fresh* six-organisation network (majority endorsement, the
 Python chaincode servers) in a temporary directory -- or uses an already
 running fresh one given by ``network_dir`` -- runs the same tick loop as the
-embedded backend (:func:`uwbledger.ledger.bench.bench_session`: one record
+embedded backend (:func:`uwbledger.bench.ledger.bench_session`: one record
 transaction per owning organisation, then role allocation, paced at 5 Hz),
 and returns the same latency rows, tagged with the network's orderer batch
 settings. The embedded rows measured in the same run come from
-``uwbledger.ledger.bench``; ``--backend both`` prints them side by side.
+``uwbledger.bench.ledger``; ``--backend both`` prints them side by side.
 
 The session is ``pipelined`` (the default): a tick's record transactions are
 endorsed concurrently. ``record_tick_sequential`` / ``allocate_roles_sequential``
@@ -36,7 +36,7 @@ BENCH_PORT_BASE = int(os.environ.get("UWBLEDGER_BENCH_FABRIC_PORT_BASE", "24000"
 
 def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING
-    from uwbledger.ledger.bench import latency_row, paced, tick_positions
+    from uwbledger.bench.ledger import latency_row, paced, tick_positions
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -70,7 +70,7 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     """A tick's record transactions through :meth:`FabricLedgerSession.submit_batch` (endorsed
     concurrently, submitted together: one block), then role allocation, like ``bench_session``."""
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION
-    from uwbledger.ledger.bench import latency_row, paced, tick_positions
+    from uwbledger.bench.ledger import latency_row, paced, tick_positions
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -104,7 +104,7 @@ def _sequential_rows(network_dir: Any, scenario: Any, first_tick: int, n: int, h
     """``record_tick`` / ``allocate_roles`` again with ``pipelined=False`` (each ``submit_async``
     returns after Gateway.Submit, so a tick's 6 record transactions are endorsed one after
     another): the baseline of the session's concurrent endorsement, same network, same run."""
-    from uwbledger.ledger.bench import bench_session
+    from uwbledger.bench.ledger import bench_session
     from uwbledger.ledger.fabric.backend import open_fabric_ledger
 
     session = open_fabric_ledger(network_dir, scenario, require_fresh=False, pipelined=False)
@@ -123,7 +123,7 @@ def _sequential_rows(network_dir: Any, scenario: Any, first_tick: int, n: int, h
 def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, network_dir: str | os.PathLike[str] | None = None,
                  port_base: int = BENCH_PORT_BASE, **_: Any) -> list[dict[str, Any]]:
     """Latency rows of the Fabric backend for ``scenario`` (default: paper, 6 organisations)."""
-    from uwbledger.ledger.bench import bench_session
+    from uwbledger.bench.ledger import bench_session
     from uwbledger.ledger.fabric import network as fabnet
     from uwbledger.ledger.fabric.backend import open_fabric_ledger
     from uwbledger.scenario import load_scenario

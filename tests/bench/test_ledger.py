@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from uwbledger.ledger.bench import bench_embedded
+from uwbledger.bench.ledger import bench_embedded
 from uwbledger.scenario import load_scenario
 
 
