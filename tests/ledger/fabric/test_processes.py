@@ -60,3 +60,12 @@ def test_a_process_that_exits_while_starting_is_an_error_with_its_log(tmp_path: 
                                  log=tmp_path / "l.log", ports=(1,), marker="never")
     with pytest.raises(FabricNetworkError, match=r"(?s)exited with code 3 while starting.*bye"):
         processes.launch(tmp_path, "quitter", spec)
+
+
+def test_a_spec_in_a_namespace_keeps_its_namespace_and_address() -> None:
+    spec = processes.ProcessSpec(argv=("peer", "node", "start"), cwd=Path("/x"), log=Path("/x/p.log"), ports=(7051,),
+                                 marker="peer", netns="uwb1-org1", address="10.211.0.1")
+    doc = spec.to_json()
+    assert doc["netns"] == "uwb1-org1" and doc["address"] == "10.211.0.1"
+    assert processes.ProcessSpec.from_json(json.loads(json.dumps(doc))) == spec
+    assert spec.command() == ["ip", "netns", "exec", "uwb1-org1", "peer", "node", "start"]

@@ -90,8 +90,8 @@ def ephemeral_port_range() -> tuple[int, int]:
         return 32768, 60999
 
 
-def port_open(port: int) -> bool:
-    """True if something accepts TCP connections on 127.0.0.1:``port``."""
+def port_open(port: int, host: str = "127.0.0.1") -> bool:
+    """True if something accepts TCP connections on ``host``:``port``."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        return s.connect_ex((host, port)) == 0

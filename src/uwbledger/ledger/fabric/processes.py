@@ -30,16 +30,28 @@ class ProcessSpec:
     ports: tuple[int, ...]  #: 127.0.0.1 ports it listens on once ready
     marker: str  #: a string its command line contains (guards against pid reuse)
     env: Mapping[str, str] = field(default_factory=dict)  #: added to the cleaned parent environment
+    netns: str | None = None  #: network namespace to run in (a separate host, see .hosts); None: this one
+    address: str = "127.0.0.1"  #: where its ports are probed for readiness
 
     def to_json(self) -> dict[str, Any]:
-        """The ``processes.json`` entry."""
-        return {"argv": list(self.argv), "cwd": str(self.cwd), "env": dict(self.env), "log": str(self.log),
-                "ports": list(self.ports), "marker": self.marker}
+        """The ``processes.json`` entry (``netns`` / ``address`` only when not the defaults)."""
+        doc: dict[str, Any] = {"argv": list(self.argv), "cwd": str(self.cwd), "env": dict(self.env),
+                               "log": str(self.log), "ports": list(self.ports), "marker": self.marker}
+        if self.netns is not None:
+            doc["netns"] = self.netns
+        if self.address != "127.0.0.1":
+            doc["address"] = self.address
+        return doc
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "ProcessSpec":
         return cls(argv=tuple(d["argv"]), cwd=Path(d["cwd"]), log=Path(d["log"]),
-                   ports=tuple(int(p) for p in d["ports"]), marker=str(d["marker"]), env=dict(d.get("env", {})))
+                   ports=tuple(int(p) for p in d["ports"]), marker=str(d["marker"]), env=dict(d.get("env", {})),
+                   netns=d.get("netns"), address=str(d.get("address", "127.0.0.1")))
+
+    def command(self) -> list[str]:
+        """The argv to execute: inside ``netns`` through ``ip netns exec`` (which execs, keeping the pid)."""
+        return (["ip", "netns", "exec", self.netns] if self.netns else []) + list(self.argv)
 
 
 def clean_env() -> dict[str, str]:
@@ -109,9 +121,9 @@ def launch(d: Path, name: str, spec: ProcessSpec, timeout: float = READY_TIMEOUT
     if running_pid(d, name, spec) is not None:
         raise FabricNetworkError(f"{name} is already running")
     for port in spec.ports:
-        if port_open(port):
+        if port_open(port, spec.address):
             raise FabricNetworkError(
-                f"cannot start {name}: 127.0.0.1:{port} is already in use by another program "
+                f"cannot start {name}: {spec.address}:{port} is already in use by another program "
                 "(choose another --port-base)"
             )
     log_path = spec.log
@@ -122,7 +134,7 @@ def launch(d: Path, name: str, spec: ProcessSpec, timeout: float = READY_TIMEOUT
         log.write(f"\n==== {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} starting {name}\n".encode())
         log.flush()
         proc = subprocess.Popen(
-            list(spec.argv), cwd=spec.cwd, env=env, stdin=subprocess.DEVNULL, stdout=log,
+            spec.command(), cwd=spec.cwd, env=env, stdin=subprocess.DEVNULL, stdout=log,
             stderr=subprocess.STDOUT, start_new_session=True,
         )
     (d / "run").mkdir(exist_ok=True)
@@ -134,7 +146,7 @@ def launch(d: Path, name: str, spec: ProcessSpec, timeout: float = READY_TIMEOUT
                 f"{name} exited with code {proc.returncode} while starting; last lines of {log_path}:\n"
                 f"{log_tail(log_path)}"
             )
-        if all(port_open(p) for p in spec.ports):
+        if all(port_open(p, spec.address) for p in spec.ports):
             break
         if time.monotonic() > deadline:
             terminate(proc.pid, spec.marker, kill=True)
