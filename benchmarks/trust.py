@@ -128,7 +128,7 @@ def run(scenario: Scenario, radio: RadioParams, seed: int, duration_s: float, de
             adv.remember(est)
         c0 = time.thread_time()
         q = quality_ppm(ok, sig) / 1e6
-        ranges = tick_ranges(meas)
+        ranges = tick_ranges(meas) if adv is None else adv.evidence(t1, tick_ranges(meas))
         for org in orgs:
             pos = {n: (*rec[a].tolist(), float(q[a])) for a, n in enumerate(ids) if owner[n] == org}
             body = encode_positions(tick, t1, "uwb", pos)
@@ -277,6 +277,21 @@ def main(argv: list[str] | None = None) -> int:
               f"({off['honest_relative_rmse_m'] / base['honest_relative_rmse_m']:.2f}x); role agreement "
               f"{base['honest_role_agreement']} / {on['honest_role_agreement']} / {off['honest_role_agreement']}",
               flush=True)
+    if "byzantine-ranges" in args.only:
+        # the same liar lying only in its records of the ranges (the radio honest)
+        sc = load_scenario(ROOT / "scenarios" / "byzantine-ranges.toml")
+        sc = replace(sc, adversary=replace(sc.adversary, kind="recorded-ranges"))
+        rows = {d: run(sc, RadioParams.from_mapping(sc.radio), args.byzantine_seed, sc.duration_s, d)
+                for d in (True, False)}
+        on, liar = rows[True], str(sc.adversary.nodes[0])
+        since = on["suspect_since_s"].get(liar)
+        ttd = None if since is None else round(since - sc.adversary.start_s, 3)
+        false = sorted(n for n in on["flagged_ticks"] if n != liar)
+        out["recorded_ranges"] = {"defence": on, "no_defence": rows[False], "time_to_suspect_s": ttd,
+                                  "honest_nodes_flagged": false}
+        print(f"byzantine-ranges as recorded-ranges (radio honest): time to suspect {ttd} s; honest nodes flagged "
+              f"{false or 'none'}; honest relative RMSE defence {on['honest_relative_rmse_m']} m, no defence "
+              f"{rows[False]['honest_relative_rmse_m']} m", flush=True)
     if "byzantine-offset" in args.only and args.sweep:
         # the ranges only see the offset's component along each measured pair: the same lie in 8 directions
         sc = load_scenario(ROOT / "scenarios" / "byzantine-offset.toml")

@@ -53,6 +53,15 @@ def test_ranges_inflate_every_exchange_of_a_liar_from_its_start():
     assert np.array_equal(adv.apply(2.0, np.ones((4, 3))), np.ones((4, 3)))  # positions recorded as estimated
 
 
+def test_recorded_ranges_inflate_only_the_liars_records():
+    adv = Adversary(AdversarySpec((3,), "recorded-ranges", ((1.0, 0.5),)), IDS, 5.0)
+    rows = [(3, 1, 4.0), (1, 3, 4.0), (1, 2, 3.0)]
+    assert adv.evidence(0.5, rows) == rows
+    assert adv.evidence(1.0, rows) == [(3, 1, 4.5), (1, 3, 4.0), (1, 2, 3.0)]
+    assert adv.measurements(meas(1.0)).tof_range.tolist() == [3.0, 4.0, 5.0]  # the radio is honest
+    assert np.array_equal(adv.apply(2.0, np.ones((4, 3))), np.ones((4, 3)))
+
+
 @settings(max_examples=60, deadline=None)
 @given(t=st.floats(0, 100), steps=st.lists(st.floats(0, 50), min_size=1, max_size=4, unique=True))
 def test_magnitude_is_the_last_step_started(t, steps):

@@ -11,6 +11,9 @@ scenario's ``[adversary]`` table, :class:`uwbledger.scenario.AdversarySpec`):
   they take part in reads ``magnitude`` m long (a distance-enlargement attack:
   both ends measure the inflated range); positions are recorded honestly as
   estimated. The TDoA the listeners hear is left as the radio made it.
+- ``recorded-ranges``: the radio is honest, but the liars' organisations record
+  every range their nodes measured ``magnitude`` m long (:meth:`Adversary.evidence`);
+  the other end's record of the same exchange contradicts it.
 - ``replay``: the liars record the position their node had ``magnitude`` s
   earlier (their own estimate then) instead of the current one.
 
@@ -64,6 +67,14 @@ class Adversary:
         extra = np.array([self.magnitude(float(t)) for t in meas.tof_t]) * liar
         return replace(meas, tof_range=meas.tof_range + extra)
 
+    def evidence(self, t: float, ranges: Sequence[tuple[int, int, float]]) -> list[tuple[int, int, float]]:
+        """The ranges ``(from, to, m)`` as the organisations record them at time ``t`` s."""
+        mag = self.magnitude(t)
+        if self.spec.kind != "recorded-ranges" or mag <= 0:
+            return list(ranges)
+        liars = set(self.spec.nodes)
+        return [(a, b, r + mag if a in liars else r) for a, b, r in ranges]
+
     def remember(self, est: np.ndarray) -> None:
         """Keep this tick's estimates (n, 3) m: what a replay re-records later. Once per tick, in order."""
         self._past.append(np.asarray(est, dtype=np.float64)[self.rows].copy())
@@ -72,7 +83,7 @@ class Adversary:
         """The positions (n, 3) m the organisations record at time ``t`` s, given the estimates ``est``."""
         est = np.asarray(est, dtype=np.float64)
         mag = self.magnitude(t)
-        if mag <= 0 or self.spec.kind == "ranges":
+        if mag <= 0 or self.spec.kind in ("ranges", "recorded-ranges"):
             return est
         out = est.copy()
         if self.spec.kind == "offset":
