@@ -27,6 +27,7 @@ PAPER_PATHS = [p for p in paths(PAPER) if p]
 #: examples per fuzz test (each run example is a real short run: about a second)
 RUN_EXAMPLES = 40
 LEDGER_EXAMPLES = 80
+MAPPING_EXAMPLES = 100
 _SLOW = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
 
 
@@ -209,3 +210,35 @@ def test_fuzz_ledger_commands(ledger_dir, capsys, action, words, evaluate, ident
     captured = capsys.readouterr()
     event(f"ledger {action} exit {rc}")
     _check_outcome(rc, captured.err if rc else "", ledger_dir)
+
+
+MAPPING = tomllib.loads((Path(__file__).resolve().parents[1] / "examples" / "tiers-shortbag.toml").read_text())
+MAPPING_PATHS = [p for p in paths(MAPPING) if p]
+
+
+@settings(max_examples=MAPPING_EXAMPLES, deadline=None, suppress_health_check=_SLOW)
+@given(changes=edits(MAPPING_PATHS, hostile_values("TIERS", "estimate", "mocap", "header")),
+       options=st.lists(st.tuples(st.sampled_from(["--motion-prior", "--ledger", "--variants"]),
+                                  _NUMBERS), max_size=2))
+def test_fuzz_replay_mapping_files(tmp_path_factory, capsys, changes, options):
+    """Mutated mapping files and options through ``uwbledger replay`` (on a bag that is not there, so
+    every example stops at the mapping, an option or the missing bag: one line each)."""
+    base = tmp_path_factory.mktemp("replay")
+    text = _toml(mutate(MAPPING, changes))
+    if text is None:
+        return
+    (base / "m.toml").write_text(text)
+    out = base / "out"
+    argv = ["replay", str(base / "no-bag"), "--mapping", str(base / "m.toml"), "--out", str(out)]
+    for flag, value in options:
+        argv += [flag, value]
+    before = _tree(base)
+    try:
+        rc = cli.main(argv)
+    except SystemExit as exc:
+        rc = int(exc.code or 0)
+    err = capsys.readouterr().err
+    event(f"replay exit {rc}")
+    assert rc != 0
+    _check_outcome(rc, err, out)
+    assert _tree(base, skip=out) == before
