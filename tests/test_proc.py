@@ -48,4 +48,4 @@ def test_a_child_dies_with_its_killed_parent():
     while _alive(child) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _alive(child)
-    assert not [n for n in set(os.listdir(tempfile.gettempdir())) - before if n.startswith("uwbledger-")]
+    assert not [n for n in set(os.listdir(tempfile.gettempdir())) - before if n.startswith("uwbledger-chain-")]

@@ -61,7 +61,7 @@ def _one_robot(wps):
             {"id": 2, "owner": "A", "fixed": True, "position": [3, 0, 0]},
             {"id": 3, "owner": "A", "start": [1.0, 1.0, 0.0], "waypoints": wps},
         ],
-        "roles": {"k": 2, "always_active": [1, 2]},
+        "roles": {"k": 3, "always_active": [1, 2]},
     })
 
 
@@ -152,8 +152,10 @@ def test_round_by_round_integration_equals_step_by_step(robots, tol, timing):
         if wps and on_first:
             wps[0] = [x, y]  # starts on its first waypoint: the planner advances at step 0
         nodes.append({"id": 3 + r, "owner": "A", "start": [x, y, yaw], **({"waypoints": wps} if wps else {})})
-    sc = parse_scenario({"orgs": [{"name": "A"}], "nodes": nodes, "roles": {"k": 2, "always_active": [1, 2]},
-                         "robot": {"waypoint_tolerance_m": tol}})
+    # robots may start on one spot here: the integrator is under test, not the layout
+    sc = parse_scenario({"orgs": [{"name": "A"}], "nodes": nodes, "roles": {"k": min(3, len(nodes)),
+                                                                            "always_active": [1, 2]},
+                         "robot": {"waypoint_tolerance_m": tol}}, check_layout=False)
     duration, dt = timing
     tr = simulate_trajectories(sc, duration, dt)
     for got, want in zip((tr.pos, tr.heading, tr.speed, tr.turn_rate, tr.target_index, tr.reached),
