@@ -45,3 +45,20 @@ def test_degenerate_inputs_fail_cleanly() -> None:
     R2 = np.full((4, 4), np.nan)
     R2[0, 1] = R2[1, 0] = 1.0
     assert "connect" in classical_mds(R2).reason
+
+
+def test_series_keeps_one_handedness() -> None:
+    from uwbledger.localization.mds import mds_series
+
+    rng = np.random.default_rng(0)
+    P = np.array([[0.0, 0], [4, 0], [4, 3], [0, 3], [1, 1]])
+    snaps = []
+    truth = []
+    for t in range(20):
+        Q = P + 0.05 * t * np.array([1.0, 0.3]) * (np.arange(5)[:, None] % 2)
+        truth.append(Q)
+        snaps.append(_ranges(Q, np.zeros(5)) + 0.0 * rng.normal(size=(5, 5)))
+    xy, ok = mds_series(np.array(snaps))
+    assert ok.all()
+    err = relative_errors(xy, np.array(truth), list(range(5)))
+    assert err.overall < 1e-6  # one mirror fits every snapshot

@@ -98,3 +98,26 @@ def test_bad_active_sets_rejected_on_every_call_not_only_the_first(traj):
         sim.measure(0, 0.2, 0.2, [1, 2, 3])
     with pytest.raises(ValueError, match="too long"):
         sim.measure(0, 0.0, 1e9, [1, 2, 3])
+
+
+def test_windows_shorter_than_a_round_continue_the_round() -> None:
+    """Ranges slower than the loop (20 exchanges/s, 6 pairs, 5 Hz ticks): every pair gets its turn."""
+    import numpy as _np
+
+    from uwbledger.radio import RadioParams as _RP
+    from uwbledger.scenario import load_scenario as _load
+    from uwbledger.sim.measurements import MeasurementSimulator as _MS
+    from uwbledger.sim.robots import simulate_trajectories as _traj
+
+    sc = _load("team-4-moving")
+    sim = _MS(_traj(sc, 5.0, 0.02), _RP.noise_free(), _np.random.default_rng(0), 20.0)
+    seen = []
+    for s in range(3):
+        m = sim.measure(s, s * 0.2, (s + 1) * 0.2, sc.node_ids)
+        seen += [tuple(sorted(p)) for p in zip(m.tof_i.tolist(), m.tof_j.tolist())]
+    assert len(seen) == 12 and len(set(seen)) == 6  # two full rounds over three ticks
+    # a window of at least one round starts at the round's first pair, as before
+    sim2 = _MS(_traj(sc, 5.0, 0.02), _RP.noise_free(), _np.random.default_rng(0), 200.0)
+    a = sim2.measure(0, 0.0, 0.2, sc.node_ids)
+    b = sim2.measure(1, 0.2, 0.4, sc.node_ids)
+    assert (a.tof_i[0], a.tof_j[0]) == (b.tof_i[0], b.tof_j[0])

@@ -12,10 +12,8 @@ Positions are metres; the estimate is in the relative UWB frame, the
 reference in the motion-capture (world) frame; only x, y are used. Pure numpy,
 no I/O.
 
-The per-tick fit is the closed form of the 2-D Kabsch/Umeyama problem without
-scale: with centred point sets e and r, the rotation angle is
-``atan2(sum(e x r), sum(e . r))``. Written out (a few vectorised lines over all
-ticks at once) rather than one SVD call per tick.
+The per-tick fit is :func:`uwbledger.localization.rigid.batched_rigid_fit_2d`
+(closed-form 2-D Kabsch/Umeyama without scale, all ticks at once).
 """
 
 from __future__ import annotations
@@ -25,6 +23,8 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+from uwbledger.localization.rigid import batched_rigid_fit_2d as _fit, rigid_fit_2d  # noqa: F401 (re-exported)
 
 #: fewest nodes with a valid estimate for a tick to be scored (2 points only fix a distance)
 MIN_NODES = 3
@@ -66,34 +66,6 @@ class RelativeErrors:
 
 def _r(v: float) -> float | None:
     return round(float(v), 6) if np.isfinite(v) else None
-
-
-def rigid_fit_2d(est: ArrayLike, ref: ArrayLike, weights: ArrayLike | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R (2, 2) and translation t (2,) minimising sum w |R e + t - r|^2 (no reflection, no scale).
-
-    est, ref: (m, 2) metres (extra columns ignored); weights (m,) >= 0, default 1.
-    """
-    e = np.asarray(est, float)[:, :2]
-    r = np.asarray(ref, float)[:, :2]
-    w = np.ones(len(e)) if weights is None else np.asarray(weights, float)
-    R, t = _fit(e[None], r[None], w[None])
-    return R[0], t[0]
-
-
-def _fit(e: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched :func:`rigid_fit_2d`: e, r (T, m, 2), w (T, m) -> R (T, 2, 2), t (T, 2)."""
-    sw = np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-    ce = (w[..., None] * e).sum(axis=1) / sw
-    cr = (w[..., None] * r).sum(axis=1) / sw
-    e0, r0 = e - ce[:, None], r - cr[:, None]
-    dot = (w * (e0 * r0).sum(-1)).sum(axis=1)
-    crs = (w * (e0[..., 0] * r0[..., 1] - e0[..., 1] * r0[..., 0])).sum(axis=1)
-    th = np.arctan2(crs, dot)
-    c, s = np.cos(th), np.sin(th)
-    R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-    t = cr - np.einsum("tij,tj->ti", R, ce)
-    return R, t
 
 
 def align_per_tick(est: ArrayLike, ref: ArrayLike, valid: ArrayLike | None = None, *,

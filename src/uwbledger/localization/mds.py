@@ -70,3 +70,36 @@ def classical_mds(R: ArrayLike, z: ArrayLike | float = 0.0) -> MdsResult:
     m = meas[iu]
     stress = float(np.sqrt(np.mean((fit[iu][m] - D[iu][m]) ** 2))) if m.any() else float("inf")
     return MdsResult(xy, True, "ok", stress, missing)
+
+
+def mds_series(snapshots: ArrayLike, z: ArrayLike | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Classical MDS of every snapshot (T, n, n), each oriented like the previous good one.
+
+    MDS fixes each snapshot only up to a rigid motion *and a mirror*; a
+    sequence scored with one mirror per run needs consistent handedness, so
+    each snapshot is reflected when its mirror image fits the previous
+    snapshot's configuration better (no reference data used). Returns (xy
+    (T, n, 2) metres, ok (T,)).
+    """
+    from uwbledger.localization.rigid import rigid_fit_2d
+
+    S = np.asarray(snapshots, float)
+    T, n = S.shape[0], S.shape[1]
+    out = np.zeros((T, n, 2))
+    ok = np.zeros(T, bool)
+    last: np.ndarray | None = None
+    zz = np.broadcast_to(np.asarray(z, float), (n,))
+    for s in range(T):
+        m = classical_mds(S[s], zz)
+        if not m.ok:
+            continue
+        xy = m.xy
+        if last is not None:
+            fits = []
+            for cand in (xy, xy * np.array([1.0, -1.0])):
+                Rm, t = rigid_fit_2d(cand, last)
+                fits.append((float(((cand @ Rm.T + t - last) ** 2).sum()), cand, Rm, t))
+            _, xy, Rm, t = min(fits, key=lambda f: f[0])
+            xy = xy @ Rm.T + t
+        out[s], ok[s], last = xy, True, xy
+    return out, ok

@@ -42,6 +42,9 @@ class MeasurementSimulator:
         self.node_biases = dict(node_biases) if node_biases is not None else draw_node_biases(self.node_ids, rng, params)
         self._bias = np.array([self.node_biases.get(nid, 0.0) for nid in self.node_ids])
         self._ids = np.array(self.node_ids)
+        #: where the round schedule stands (active set, end of the last window, next pair) when a
+        #: window is too short for one round of pairs: the next window continues the round
+        self._phase: tuple[tuple[int, ...], float, int] | None = None
         #: per active set (validated once): pair index arrays, slot length, passive ids and indices
         self._rounds: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, float, tuple[int, ...], np.ndarray]] = {}
 
@@ -60,7 +63,12 @@ class MeasurementSimulator:
         return got
 
     def measure(self, tick: int, t0: float, t1: float, active_ids: Sequence[int]) -> TickMeasurements:
-        """Measurements of the exchanges starting in ``[t0, t1)`` (s) among ``active_ids``."""
+        """Measurements of the exchanges starting in ``[t0, t1)`` (s) among ``active_ids``.
+
+        Each window starts a round at its first pair, except when the window
+        holds fewer exchanges than a round has pairs: then it continues the
+        round of the previous, adjacent window of the same active set.
+        """
         active = tuple(sorted(int(a) for a in active_ids))
         # the exchanges of Schedule(active).exchanges(t0, t1), vectorised: rounds back to back from t0,
         # exchange n at t0 + n * slot on pair n mod (pairs per round)
@@ -81,8 +89,16 @@ class MeasurementSimulator:
             raise ValueError(f"window [{t0}, {t1}) s is shorter than one exchange slot")
         nn = np.arange(n_ex)
         te = t0 + nn * slot
-        ii = pair_i[nn % len(pair_i)]
-        jj = pair_j[nn % len(pair_j)]
+        # a window shorter than one round of pairs (ranges slower than the loop) continues the round
+        # where the previous window of the same active set left it, so every pair gets its turn
+        off = 0
+        if n_ex < len(pair_i):
+            ph = self._phase
+            if ph is not None and ph[0] == active and abs(ph[1] - t0) < 1e-9:
+                off = ph[2]
+            self._phase = (active, float(t1), (off + n_ex) % len(pair_i))
+        ii = pair_i[(nn + off) % len(pair_i)]
+        jj = pair_j[(nn + off) % len(pair_j)]
         ex = te
         if passive:
             pos = self.traj.at(te)  # (E, n, 3): the listeners hear every exchange

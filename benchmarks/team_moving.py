@@ -1,0 +1,139 @@
+"""team-4-moving: the moving-team chain against the same-run classical-MDS baseline, frame-free.
+
+For seeds 1-5 and k = 4, 3: simulate the scenario (random lock-step waypoints of the seed, radio
+model with per-node biases), calibrate the range bias from UWB alone (all-pairs stream, no
+mocap), run the team localizer (named frame, held ranges, adaptive tracker, passive-fix
+validity) with the authors' role allocation, and score per robot the relative RMSE (per-tick
+rigid fit; mirror once per run) beside classical MDS of the bias-corrected ranges among all
+nodes (as if every node were active), and the largest error of a published fix.
+
+    .venv/bin/python benchmarks/team_moving.py [--seeds 1 2 3 4 5] [--k 4 3] [--duration 300] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from uwbledger.evaluation import align_per_tick, relative_errors
+from uwbledger.localization.frames import resolve_frame
+from uwbledger.localization.mds import mds_series
+from uwbledger.localization.selfcal import calibrate
+from uwbledger.localization.team import RangeHold, TeamLocalizer
+from uwbledger.radio import RadioParams, draw_node_biases
+from uwbledger.roles import allocate
+from uwbledger.scenario import load_scenario
+from uwbledger.sim.measurements import MeasurementSimulator
+from uwbledger.sim.robots import simulate_trajectories
+
+
+def _rng(seed: int, *labels: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed & 0xFFFFFFFF, *labels]))
+
+
+def all_pairs_snapshots(sim: MeasurementSimulator, ids: list[int], ticks: int, dt: float,
+                        max_age_s: float) -> np.ndarray:
+    """(T, n, n) raw ranges per tick among all nodes (every node ranging), newest per pair held."""
+    hold = RangeHold(max_age_s)
+    n = len(ids)
+    out = np.full((ticks, n, n), np.nan)
+    for s in range(ticks):
+        m = sim.measure(s, s * dt, (s + 1) * dt, ids)
+        for t, i, j, r in zip(m.tof_t, m.tof_i, m.tof_j, m.tof_range):
+            hold.put(tuple(sorted((int(i), int(j)))), float(t), float(r))
+        for a in range(n):
+            for b in range(a + 1, n):
+                out[s, a, b] = out[s, b, a] = hold.get((ids[a], ids[b]), (s + 1) * dt)
+    return out
+
+
+def run_one(seed: int, k: int, duration: float) -> dict:
+    sc = load_scenario("team-4-moving")
+    radio = RadioParams.from_mapping(sc.radio)
+    ids = list(sc.node_ids)
+    n = len(ids)
+    dt = 1.0 / sc.loop_hz
+    ticks = int(round(duration * sc.loop_hz))
+    traj = simulate_trajectories(sc, ticks * dt + dt, 0.02, waypoint_seed=seed)
+    biases = draw_node_biases(ids, _rng(seed, 2), radio)
+    heights = np.array([nd.height_m for nd in sc.nodes])
+    # UWB-only calibration and the MDS baseline from the all-pairs stream (no mocap)
+    allp = all_pairs_snapshots(MeasurementSimulator(traj, radio, _rng(seed, 5), sc.f_uwb_max_hz, biases),
+                               ids, ticks, dt, 0.6)
+    cal = calibrate(allp[::5], ids, heights, prior_bias_m=radio.tof_bias_m, node_sigma_m=radio.node_bias_sigma_m)
+    a_, b_ = np.triu_indices(n, 1)
+    B = np.zeros((n, n))
+    B[a_, b_] = B[b_, a_] = [cal.pair_bias(ids[i], ids[j]) for i, j in zip(a_, b_)]
+    mds, good = mds_series(allp - B[None], heights)
+    mds_ok = np.repeat(good[:, None], n, axis=1)
+    frame = resolve_frame(ids, sc.always_active, {nd.id: nd.fixed for nd in sc.nodes}, sc.frame_nodes)
+    loc = TeamLocalizer(ids, heights, frame, cal.pair_bias, sigma_tof_m=radio.tof_sigma_m,
+                        sigma_tdoa_m=radio.tdoa_sigma_m)
+    sim = MeasurementSimulator(traj, radio, _rng(seed, 3), sc.f_uwb_max_hz, biases)
+    always = tuple(ids.index(a) for a in sc.always_active)
+    active = tuple(ids)
+    est = np.zeros((ticks, n, 3)); ok = np.zeros((ticks, n), bool); used = np.zeros((ticks, n), bool)
+    truth = np.zeros((ticks, n, 3)); flagged = 0
+    cpu0 = time.process_time()
+    for s in range(ticks):
+        t1 = (s + 1) * dt
+        meas = sim.measure(s, s * dt, t1, active)
+        tk = loc.step(meas, t1)
+        est[s], ok[s], truth[s] = tk.est, tk.ok, traj.at(t1)
+        used[s] = [i in active for i in ids]
+        flagged += len(tk.flags)
+        alloc = allocate(tk.est[:, :2], k, cost=sc.cost, always_active=always, solver=sc.solver)
+        active = tuple(sorted(ids[a] for a in alloc.active))
+    cpu = time.process_time() - cpu0
+    skip = 5  # the first second: the trackers start
+    chain = relative_errors(est[skip:], truth[skip:], ids, roles=used[skip:])
+    base = relative_errors(mds[skip:], truth[skip:], ids, valid=mds_ok[skip:])
+    A, scored, _ = align_per_tick(est[skip:], truth[skip:], mirror=chain.mirrored)
+    err = np.hypot(*(A - truth[skip:, :, :2]).transpose(2, 0, 1))
+    pub = ok[skip:] & scored[:, None]
+    max_pub = {ids[a]: float(err[pub[:, a], a].max()) if pub[:, a].any() else float("nan") for a in range(n)}
+    return {"seed": seed, "k": k, "ticks": ticks, "cpu_s": round(cpu, 2),
+            "chain_m": chain.per_node, "mds_m": base.per_node, "chain_role_m": chain.per_role,
+            "passive_share": {ids[a]: float(1 - used[skip:, a].mean()) for a in range(n)},
+            "max_published_error_m": max_pub, "published_share": float(pub.mean()), "flagged_fixes": flagged,
+            "calibration": cal.as_dict(), "frame": frame.statement(), "mirrored": chain.mirrored}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--k", type=int, nargs="+", default=[4, 3])
+    ap.add_argument("--duration", type=float, default=300.0)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    rows = []
+    print(f"machine load (1/5/15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    for k in a.k:
+        for seed in a.seeds:
+            r = run_one(seed, k, a.duration)
+            rows.append(r)
+            if a.json:
+                continue
+            cal = r["calibration"]
+            print(f"k={k} seed={seed}: calibration used={cal['used']} offsets={cal['offsets_m']} se={cal['se_m']}; "
+                  f"flagged fixes {r['flagged_fixes']}, published {100 * r['published_share']:.1f} %, "
+                  f"cpu {r['cpu_s']} s")
+            for nid in r["chain_m"]:
+                c, m = r["chain_m"][nid], r["mds_m"][nid]
+                verdict = "below" if c < m else "NOT below"
+                print(f"  robot {nid}: chain {c:.3f} m vs MDS {m:.3f} m ({verdict}; ratio {c / m:.2f}), passive "
+                      f"{100 * r['passive_share'][nid]:.0f} % of ticks, max published-fix error "
+                      f"{r['max_published_error_m'][nid]:.2f} m")
+    if a.json:
+        json.dump(rows, sys.stdout, indent=1, default=float)
+    print(f"machine load after (1/5/15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,69 @@
+"""The moving-team localizer on simulated measurements (radio model, any ids, no fixed node)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from uwbledger.evaluation import relative_errors
+from uwbledger.localization.frames import resolve_frame
+from uwbledger.localization.team import RangeHold, TeamLocalizer
+from uwbledger.radio import RadioParams
+from uwbledger.scenario import load_scenario
+from uwbledger.sim.measurements import MeasurementSimulator
+from uwbledger.sim.robots import simulate_trajectories
+
+
+def _run(params: RadioParams, seconds: float, seed: int = 1, active=None):
+    sc = load_scenario("team-4-moving")
+    ids = list(sc.node_ids)
+    dt = 1.0 / sc.loop_hz
+    traj = simulate_trajectories(sc, seconds + 1.0, 0.02, waypoint_seed=seed)
+    sim = MeasurementSimulator(traj, params, np.random.default_rng(seed), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
+    frame = resolve_frame(ids, sc.always_active, {}, sc.frame_nodes)
+    loc = TeamLocalizer(ids, np.zeros(len(ids)), frame, lambda i, j: params.tof_bias_m)
+    E, T, ticks = [], [], []
+    for s in range(int(seconds / dt)):
+        t1 = (s + 1) * dt
+        tk = loc.step(sim.measure(s, s * dt, t1, tuple(active or ids)), t1)
+        E.append(tk.est)
+        T.append(traj.at(t1))
+        ticks.append(tk)
+    return ids, np.array(E), np.array(T), ticks, frame
+
+
+def test_noise_free_moving_team_with_gapped_ids_is_localized_in_the_named_frame() -> None:
+    ids, E, T, ticks, frame = _run(RadioParams.noise_free(), 30.0)
+    err = relative_errors(E[10:], T[10:], ids)
+    # ranges arrive at ~3.3 Hz per pair while the robots drive: held ranges are up to 0.3 s old
+    assert err.overall < 0.1, err.per_node
+    o, x = ids.index(frame.origin), ids.index(frame.axis)
+    assert np.allclose(E[10:, o, :2], 0.0, atol=1e-6)
+    assert np.allclose(E[10:, x, 1], 0.0, atol=1e-6) and np.all(E[10:, x, 0] > 0)
+    assert all(np.isfinite(tk.est).all() for tk in ticks)
+
+
+def test_default_radio_moving_team_is_not_far_off() -> None:
+    ids, E, T, ticks, _ = _run(RadioParams(), 30.0, seed=2)
+    err = relative_errors(E[10:], T[10:], ids)
+    assert err.overall < 0.3, err.per_node
+
+
+def test_passive_listener_outside_the_active_triangle_is_flagged_not_published() -> None:
+    ids, E, T, ticks, _ = _run(RadioParams(), 30.0, seed=1, active=(2, 5, 6))
+    flagged = [tk for tk in ticks[5:] if 9 in tk.flags]
+    assert flagged, "some fix of the passive robot 9 must be flagged in 30 s of random motion"
+    for tk in flagged:
+        assert not tk.ok[ids.index(9)] and tk.flags[9]
+    assert all(isinstance(r, str) and r for tk in flagged for r in tk.flags.values())
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.0, 10.0), st.floats(0.0, 2.0), st.floats(-5, 5))
+def test_range_hold_keeps_the_newest_while_young(t: float, age: float, v: float) -> None:
+    h = RangeHold(0.6)
+    h.put((2, 5), t, v)
+    h.put((2, 5), t - 1.0, v + 1.0)  # an older sample never replaces a newer one
+    got = h.get((2, 5), t + age)
+    assert (got == v) if age <= 0.6 else np.isnan(got)
+    assert np.isnan(h.get((5, 6), t))
