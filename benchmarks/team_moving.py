@@ -104,12 +104,65 @@ def run_one(seed: int, k: int, duration: float) -> dict:
             "calibration": cal.as_dict(), "frame": frame.statement(), "mirrored": chain.mirrored}
 
 
+def shortbag(bag: str, mapping_path: str) -> dict:
+    """The TIERS recording: relative RMSE per mocap robot, UWB-only calibration vs the in-sample mocap bias."""
+    import tempfile
+    from dataclasses import replace
+    from pathlib import Path
+
+    from uwbledger.io.bags import read_bag
+    from uwbledger.io.mapping import load_mapping
+    from uwbledger.session.replay import replay
+
+    mp = load_mapping(mapping_path)
+    rec = read_bag(bag, mp.topics, time_source=mp.time_source)
+    ids = list(mp.node_ids)
+    n = len(ids)
+    t0 = min(float(t[0]) for t, _ in rec.ranges.values())
+    t1 = max(float(t[-1]) for t, _ in rec.ranges.values())
+    ticks = np.arange(t0 + 1.0 / mp.loop_hz, t1, 1.0 / mp.loop_hz)
+    snaps = np.full((len(ticks), n, n), np.nan)
+    for (i, j), (t, r) in rec.ranges.items():
+        if i not in ids or j not in ids:
+            continue
+        a, b = ids.index(i), ids.index(j)
+        # newest range at each tick, at most max_range_age_s old
+        k = np.searchsorted(t, ticks, side="right") - 1
+        okk = (k >= 0) & (ticks - t[np.maximum(k, 0)] <= mp.max_range_age_s)
+        snaps[okk, a, b] = snaps[okk, b, a] = r[k[okk]]
+    heights = np.array([nd.height_m for nd in mp.nodes])
+    cal = calibrate(snaps, ids, heights, prior_bias_m=RadioParams().tof_bias_m,
+                    node_sigma_m=RadioParams().node_bias_sigma_m, order=("node", "common"))
+    out = {"calibration": cal.as_dict()}
+    common = cal.offsets["all"] if cal.model == "common" and cal.used == "common" else None
+    if cal.used == "node":  # the replay subtracts one constant: the mean pair bias of the per-node fit
+        common = float(np.mean([cal.pair_bias(ids[a], ids[b]) for a in range(n) for b in range(a + 1, n)]))
+    runs = {"uwb-only": replace(mp, range_bias_m=cal.prior_bias_m if common is None else common,
+                                range_bias_from_mocap=False, range_bias_note="UWB-only calibration")}
+    runs["mocap (in-sample)"] = replace(mp, range_bias_from_mocap=True)
+    for label, m in runs.items():
+        with tempfile.TemporaryDirectory() as d:
+            o = replay(bag, m, Path(d) / "out", recording=rec)
+        robots = o.run.robot_mask
+        per = {}
+        for ch in o.run.chains:
+            valid = np.tile(robots, (len(o.run.t), 1))
+            err = relative_errors(ch.est, o.run.truth, o.run.node_ids, valid=valid & ch.est_ok, roles=ch.used)
+            per[ch.name] = {"per_node_m": {k: v for k, v in err.per_node.items() if robots[o.run.node_ids.index(k)]},
+                            "per_role_m": err.per_role, "mirrored": err.mirrored}
+        out[label] = {"range_bias_m": m.range_bias_m if not m.range_bias_from_mocap
+                      else o.summary.get("replay", {}).get("range_bias_m"), "chains": per}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--k", type=int, nargs="+", default=[4, 3])
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--shortbag", help="also: this recording (e.g. the TIERS shortbag folder) ...")
+    ap.add_argument("--mapping", default="examples/tiers-shortbag.toml", help="... with this mapping")
     a = ap.parse_args(argv)
     rows = []
     print(f"machine load (1/5/15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
@@ -129,6 +182,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  robot {nid}: chain {c:.3f} m vs MDS {m:.3f} m ({verdict}; ratio {c / m:.2f}), passive "
                       f"{100 * r['passive_share'][nid]:.0f} % of ticks, max published-fix error "
                       f"{r['max_published_error_m'][nid]:.2f} m")
+    if a.shortbag:
+        sb = shortbag(a.shortbag, a.mapping)
+        rows.append({"shortbag": sb})
+        if not a.json:
+            c = sb["calibration"]
+            print(f"shortbag UWB-only calibration: model {c['model']}, used {c['used']}: {c['reason']}; "
+                  f"offsets {c['offsets_m']} se {c['se_m']}")
+            for label in ("uwb-only", "mocap (in-sample)"):
+                r = sb[label]
+                print(f"  {label}: range bias {r['range_bias_m']:.3f} m")
+                for name, ch in r["chains"].items():
+                    per = " ".join(f"{k}:{v:.3f}" for k, v in ch["per_node_m"].items())
+                    print(f"    {name}: relative RMSE per robot (m) {per}; per role "
+                          + " ".join(f"{k} {v:.3f}" for k, v in ch["per_role_m"].items()))
     if a.json:
         json.dump(rows, sys.stdout, indent=1, default=float)
     print(f"machine load after (1/5/15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")

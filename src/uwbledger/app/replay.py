@@ -73,6 +73,10 @@ def main(args: argparse.Namespace) -> int:
         ra, rp = v["rmse_active_m"], v["rmse_passive_m"]
         print(f"  {name:9s} overlap % (mocap nodes) {ov} | RMSE active "
               f"{'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
+    from uwbledger.evaluation.summary import relative_lines
+
+    for line in relative_lines(s.get("relative", {})):
+        print(line)
     if args.mcap or args.bag_out:
         from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
 

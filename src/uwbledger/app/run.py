@@ -108,6 +108,10 @@ def _print_summary(s: dict, scenario) -> None:
               f"min {min(per):.1f} median {sorted(per)[len(per) // 2]:.1f} ({len(per)} robots)")
         print(f"  {name:9s} overlap % per node {ov} | outside hull {100 * v['passive_outside_hull']:.2f} % | "
               f"RMSE active {v['rmse_active_m']:.3f} m passive {v['rmse_passive_m']:.3f} m")
+    from uwbledger.evaluation.summary import relative_lines
+
+    for line in relative_lines(s.get("relative", {})):
+        print(line)
 
 
 def main(args: argparse.Namespace) -> int:

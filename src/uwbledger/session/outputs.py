@@ -92,6 +92,10 @@ def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[
                   duration_label: str = "simulated") -> dict:
     """Write ``summary.json``, ``positions.csv``, ``roles.csv`` and ``report.html``; returns the summary."""
     summary = build_summary(run)
+    from uwbledger.evaluation.summary import relative_section, relative_summary
+
+    summary["relative"] = relative_summary(run)
+    sections = [*sections, relative_section(summary["relative"])]
     write_positions_csv(out_dir / "positions.csv", run)
     write_roles_csv(out_dir / "roles.csv", run)
     html = render_report(run, summary, planned=planned, command=command, sections=sections,

@@ -1,0 +1,58 @@
+"""Relative (frame-free) errors of a run's chains for ``summary.json``, the console and the report.
+
+Computed from the run's arrays (:class:`uwbledger.report.summary.RunData`):
+per chain, :func:`~uwbledger.evaluation.relative.relative_errors` over the
+mobile nodes (``robot_mask``) with a fresh estimate, roles as while measuring.
+The report section is passed as data (:class:`uwbledger.report.html.ReportSection`).
+"""
+
+from __future__ import annotations
+
+import html
+from typing import Any
+
+import numpy as np
+
+from uwbledger.evaluation.relative import relative_errors
+
+
+def relative_summary(run: Any) -> dict[str, Any]:
+    """``{"measures": ..., "chains": {name: RelativeErrors.as_dict()}}`` for a RunData-like ``run``."""
+    robots = np.asarray(run.robot_mask, bool)
+    out: dict[str, Any] = {"scored_nodes": [int(i) for i, r in zip(run.node_ids, robots) if r], "chains": {}}
+    for ch in run.chains:
+        valid = np.asarray(ch.est_ok, bool) & robots[None, :]
+        err = relative_errors(ch.est, run.truth, run.node_ids, valid=valid, roles=ch.used).as_dict()
+        err["per_node_m"] = {k: v for k, v in err["per_node_m"].items() if int(k) in out["scored_nodes"]}
+        out["measures"] = err.pop("measures")
+        out["chains"][ch.name] = err
+    return out
+
+
+def relative_lines(rel: dict[str, Any]) -> list[str]:
+    """Console lines: per chain, relative RMSE per node and per role (metres)."""
+    lines = []
+    for name, c in rel.get("chains", {}).items():
+        per = " ".join(f"{k}:{v:.3f}" for k, v in c["per_node_m"].items() if v is not None)
+        role = " ".join(f"{k} {v:.3f}" for k, v in c["per_role_m"].items() if v is not None)
+        lines.append(f"  {name:9s} relative RMSE (per-tick rigid fit, m) per node {per} | {role}"
+                     f"{' | mirrored' if c['mirrored'] else ''}")
+    return lines
+
+
+def relative_section(rel: dict[str, Any]):
+    """The report section: one row per chain and node."""
+    from uwbledger.report.html import ReportSection
+
+    rows = []
+    for name, c in rel.get("chains", {}).items():
+        for k, v in c["per_node_m"].items():
+            rows.append(f"<tr><td>{html.escape(name)}</td><td>{html.escape(k)}</td>"
+                        f"<td>{'' if v is None else f'{v:.3f}'}</td></tr>")
+        for k, v in c["per_role_m"].items():
+            rows.append(f"<tr><td>{html.escape(name)}</td><td>{html.escape(k)}</td>"
+                        f"<td>{'' if v is None else f'{v:.3f}'}</td></tr>")
+    body = (f"<p>{html.escape(rel.get('measures', ''))}. Mobile nodes only.</p>"
+            "<table><tr><th>chain</th><th>node / role</th><th>relative RMSE (m)</th></tr>" + "".join(rows)
+            + "</table>")
+    return ReportSection("Relative (frame-free) errors", body)
