@@ -106,8 +106,9 @@ def _print_summary(s: dict, scenario) -> None:
         per = [100 * v["nodes"][nid]["overlap"] for nid in robots]
         ov = (" ".join(f"{nid}:{x:.1f}" for nid, x in zip(robots, per)) if len(robots) <= 24 else
               f"min {min(per):.1f} median {sorted(per)[len(per) // 2]:.1f} ({len(per)} robots)")
-        print(f"  {name:9s} overlap % per node {ov} | outside hull {100 * v['passive_outside_hull']:.2f} % | "
-              f"RMSE active {v['rmse_active_m']:.3f} m passive {v['rmse_passive_m']:.3f} m")
+        oh, ra, rp = v["passive_outside_hull"], v["rmse_active_m"], v["rmse_passive_m"]
+        print(f"  {name:9s} overlap % per node {ov} | outside hull {'-' if oh is None else f'{100 * oh:.2f}'} % | "
+              f"RMSE active {'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
     from uwbledger.evaluation.summary import relative_lines
 
     for line in relative_lines(s.get("relative", {})):

@@ -256,9 +256,10 @@ def _scaling(run: RunData, s: dict[str, Any], n_min: int = 4, n_max: int = 500) 
     meas = s.get("localization_rate_hz") or {}
     pub = ""
     if "published_active" in meas:
+        pas = meas.get("published_passive")
         pub = (f" Measured in this run (fresh fixes per node per second, primary chain): active "
-               f"{meas['published_active']:g} Hz, passive {meas.get('published_passive', float('nan')):g} Hz "
-               f"(bounded by the {run.rate_hz:g} Hz loop).")
+               f"{meas['published_active']:g} Hz, passive "
+               f"{'none (every node active)' if pas is None else f'{pas:g} Hz'} (bounded by the {run.rate_hz:g} Hz loop).")
     return (svg + leg +
             f"<p>At n = {n_run}: every node localizes at {row['min_rate_allocated_hz']:.3g} Hz with role allocation "
             f"vs {row['all_active_hz']:.3g} Hz with all nodes active ({row['rate_gain']:.3g}x), on the schedule "
