@@ -2,7 +2,9 @@
 
 Computed from the run's arrays (:class:`uwbledger.report.summary.RunData`):
 per chain, :func:`~uwbledger.evaluation.relative.relative_errors` over the
-mobile nodes (``robot_mask``) with a fresh estimate, roles as while measuring.
+mobile nodes (``robot_mask``) at every tick -- the published positions, held
+ones included (what a user of the positions gets) -- roles as while measuring;
+``fresh_share`` says how many of them were fresh fixes.
 The report section is passed as data (:class:`uwbledger.report.html.ReportSection`).
 """
 
@@ -21,8 +23,10 @@ def relative_summary(run: Any) -> dict[str, Any]:
     robots = np.asarray(run.robot_mask, bool)
     out: dict[str, Any] = {"scored_nodes": [int(i) for i, r in zip(run.node_ids, robots) if r], "chains": {}}
     for ch in run.chains:
-        valid = np.asarray(ch.est_ok, bool) & robots[None, :]
+        valid = np.broadcast_to(robots[None, :], np.asarray(ch.est_ok).shape)
         err = relative_errors(ch.est, run.truth, run.node_ids, valid=valid, roles=ch.used).as_dict()
+        ok = np.asarray(ch.est_ok, bool)[:, robots]
+        err["fresh_share"] = round(float(ok.mean()), 4) if ok.size else None
         err["per_node_m"] = {k: v for k, v in err["per_node_m"].items() if int(k) in out["scored_nodes"]}
         out["measures"] = err.pop("measures")
         out["chains"][ch.name] = err
