@@ -52,6 +52,20 @@ def all_pairs_snapshots(sim: MeasurementSimulator, ids: list[int], ticks: int, d
     return out
 
 
+def per_tick_mirror_rmse(est: np.ndarray, ref: np.ndarray, ids: list[int], valid: np.ndarray | None = None
+                         ) -> dict[int, float]:
+    """Diagnostic: relative RMSE per node with the mirror chosen per tick against the reference (a
+    whole-team mirror flip then costs nothing: what remains is the error of the shape)."""
+    A0, s0, _ = align_per_tick(est, ref, valid, mirror=False)
+    A1, _, _ = align_per_tick(est, ref, valid, mirror=True)
+    e0 = ((A0 - ref[..., :2]) ** 2).sum(-1)
+    e1 = ((A1 - ref[..., :2]) ** 2).sum(-1)
+    v = np.ones(e0.shape, bool) if valid is None else np.asarray(valid, bool)
+    pick = np.where((np.where(v, e0, 0).sum(1) <= np.where(v, e1, 0).sum(1))[:, None], e0, e1)
+    m = v & s0[:, None]
+    return {nid: float(np.sqrt(pick[m[:, a], a].mean())) for a, nid in enumerate(ids)}
+
+
 def run_one(seed: int, k: int, duration: float) -> dict:
     sc = load_scenario("team-4-moving")
     radio = RadioParams.from_mapping(sc.radio)
@@ -100,7 +114,10 @@ def run_one(seed: int, k: int, duration: float) -> dict:
     return {"seed": seed, "k": k, "ticks": ticks, "cpu_s": round(cpu, 2),
             "chain_m": chain.per_node, "mds_m": base.per_node, "chain_role_m": chain.per_role,
             "passive_share": {ids[a]: float(1 - used[skip:, a].mean()) for a in range(n)},
-            "max_published_error_m": max_pub, "published_share": float(pub.mean()), "flagged_fixes": flagged,
+            "max_published_error_m": max_pub,
+            "chain_mirror_per_tick_m": per_tick_mirror_rmse(est[skip:], truth[skip:], ids),
+            "mds_mirror_per_tick_m": per_tick_mirror_rmse(np.concatenate([mds[skip:], np.zeros_like(mds[skip:, :, :1])], -1),
+                                                          truth[skip:], ids, mds_ok[skip:]), "published_share": float(pub.mean()), "flagged_fixes": flagged,
             "calibration": cal.as_dict(), "frame": frame.statement(), "mirrored": chain.mirrored}
 
 
@@ -181,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
                 verdict = "below" if c < m else "NOT below"
                 print(f"  robot {nid}: chain {c:.3f} m vs MDS {m:.3f} m ({verdict}; ratio {c / m:.2f}), passive "
                       f"{100 * r['passive_share'][nid]:.0f} % of ticks, max published-fix error "
-                      f"{r['max_published_error_m'][nid]:.2f} m")
+                      f"{r['max_published_error_m'][nid]:.2f} m | mirror per tick (diagnostic): chain "
+                      f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m")
     if a.shortbag:
         sb = shortbag(a.shortbag, a.mapping)
         rows.append({"shortbag": sb})
