@@ -6,6 +6,7 @@ paths, ports, TLS, NodeOUs, gossip timings and the builders are overridden.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -96,37 +97,47 @@ def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: i
 def orderer_yaml(inst: Installation, lay: Layout, ports: Ports) -> dict[str, Any]:
     """The orderer's ``orderer.yaml``: Fabric's sampleconfig with this network's paths, ports and TLS."""
     cfg = yaml.safe_load((inst.config_dir / "orderer.yaml").read_text())
-    tls = lay.orderer_node_dir / "tls"
-    home = lay.orderer_home
+    orderer_node(cfg, tls=lay.orderer_node_dir / "tls", msp_dir=lay.orderer_node_dir / "msp", home=lay.orderer_home,
+                 address="127.0.0.1", port=ports.orderer, admin=f"127.0.0.1:{ports.orderer_admin}",
+                 operations=f"127.0.0.1:{ports.orderer_operations}",
+                 admin_client_ca=lay.orderer_admin_dir / "tls" / "ca.crt")
+    cfg["Metrics"]["Provider"] = "disabled"
+    return cfg
+
+
+def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, address: str, port: int, admin: str,
+                 operations: str, admin_client_ca: Path) -> None:
+    """Set one orderer node's listeners, TLS, MSP and files in a sampleconfig ``orderer.yaml`` (in place).
+
+    No system channel (channel participation API, admin endpoint with mutual TLS);
+    Raft traffic shares the main TLS listener, the node's TLS certificate being its
+    cluster client certificate.
+    """
     g = cfg["General"]
-    g["ListenAddress"] = "127.0.0.1"
-    g["ListenPort"] = ports.orderer
+    g["ListenAddress"] = address
+    g["ListenPort"] = port
     g["TLS"].update({
         "Enabled": True, "PrivateKey": str(tls / "server.key"), "Certificate": str(tls / "server.crt"),
         "RootCAs": [str(tls / "ca.crt")], "ClientAuthRequired": False, "ClientRootCAs": [],
     })
-    # Raft traffic (none with a single consenter, but required) shares the main listener.
     g["Cluster"].update({
         "ClientCertificate": str(tls / "server.crt"), "ClientPrivateKey": str(tls / "server.key"),
         "ListenPort": None, "ListenAddress": None, "ServerCertificate": None, "ServerPrivateKey": None,
     })
     g["BootstrapMethod"] = "none"
     g["BootstrapFile"] = ""
-    g["LocalMSPDir"] = str(lay.orderer_node_dir / "msp")
+    g["LocalMSPDir"] = str(msp_dir)
     g["LocalMSPID"] = "OrdererMSP"
     cfg["FileLedger"]["Location"] = str(home / "ledger")
     cfg["Consensus"] = {"WALDir": str(home / "etcdraft" / "wal"), "SnapDir": str(home / "etcdraft" / "snapshot")}
-    cfg["Operations"]["ListenAddress"] = f"127.0.0.1:{ports.orderer_operations}"
+    cfg["Operations"]["ListenAddress"] = operations
     cfg["Operations"]["TLS"]["Enabled"] = False
-    cfg["Metrics"]["Provider"] = "disabled"
-    cfg["Admin"]["ListenAddress"] = f"127.0.0.1:{ports.orderer_admin}"
+    cfg["Admin"]["ListenAddress"] = admin
     cfg["Admin"]["TLS"].update({
         "Enabled": True, "Certificate": str(tls / "server.crt"), "PrivateKey": str(tls / "server.key"),
-        "RootCAs": [str(tls / "ca.crt")], "ClientAuthRequired": True,
-        "ClientRootCAs": [str(lay.orderer_admin_dir / "tls" / "ca.crt")],
+        "RootCAs": [str(tls / "ca.crt")], "ClientAuthRequired": True, "ClientRootCAs": [str(admin_client_ca)],
     })
     cfg["ChannelParticipation"]["Enabled"] = True
-    return cfg
 
 
 def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str, Any]:
