@@ -51,6 +51,9 @@ class Mapping:
     #: True: range_bias_m is calibrated at replay time as the median over mocap pairs of the
     #: median (UWB range - mocap distance) -- in-sample, stated in the summary
     range_bias_from_mocap: bool = False
+    #: True (the default): range_bias_m is calibrated at replay time from the UWB ranges alone
+    #: (uwbledger.localization.selfcal; no mocap), the prior when the data do not identify it
+    range_bias_from_uwb: bool = False
     #: seconds the ranges lag the mocap (range stamped t <-> mocap at t - lag); None = estimate it
     mocap_lag_s: float | None = 0.0
     source: str = ""
@@ -184,12 +187,14 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         lag = float(lag_raw)
         if not (math.isfinite(lag) and abs(lag) <= 2.0):
             raise MappingError(f"recording.mocap_lag_s must be finite and within +-2 s, got {lag_raw!r}")
-    bias_raw = est.get("range_bias_m", 0.0)
+    bias_raw = est.get("range_bias_m", "uwb")
     bias_auto = bias_raw == "mocap"
-    if not bias_auto and (isinstance(bias_raw, bool) or not isinstance(bias_raw, (int, float))
-                          or not math.isfinite(bias_raw)):
-        raise MappingError(f"estimation.range_bias_m must be a finite number (metres) or \"mocap\", got {bias_raw!r}")
-    bias = 0.0 if bias_auto else float(bias_raw)
+    bias_uwb = bias_raw == "uwb"
+    if not (bias_auto or bias_uwb) and (isinstance(bias_raw, bool) or not isinstance(bias_raw, (int, float))
+                                        or not math.isfinite(bias_raw)):
+        raise MappingError(f"estimation.range_bias_m must be a finite number (metres), \"uwb\" or \"mocap\", "
+                           f"got {bias_raw!r}")
+    bias = 0.0 if (bias_auto or bias_uwb) else float(bias_raw)
     time_source = rec.get("time_source", "header")
     if time_source not in ("header", "receive"):
         raise MappingError(f"recording.time_source must be 'header' or 'receive', got {time_source!r}")
@@ -207,7 +212,7 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         time_source=time_source, max_range_age_s=age, loop_hz=loop_hz, k=k,
         always_active=always, cost=cost, solver=solver, hysteresis=hyst,
         range_bias_m=bias, range_bias_note=str(est.get("range_bias_note", "")), range_bias_from_mocap=bias_auto,
-        mocap_lag_s=lag, source=source,
+        range_bias_from_uwb=bias_uwb, mocap_lag_s=lag, source=source,
     )
 
 

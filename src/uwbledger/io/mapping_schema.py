@@ -25,7 +25,7 @@ MAPPING = S.table({
     "rates": S.table({"loop_hz": S.number(0.0, 1000.0, lo_open=True)}),
     "roles": S.table({"k": S.integer(0, 4096), "always_active": S.array(S.integer(1, 10**6), 0, 4096),
                       "cost": S.text(64), "solver": S.text(64), "hysteresis": S.number(0.0, 1.0)}),
-    "estimation": S.table({"range_bias_m": S.either(S.number(-10.0, 10.0), S.literal("mocap")),
+    "estimation": S.table({"range_bias_m": S.either(S.number(-10.0, 10.0), S.either(S.literal("mocap"), S.literal("uwb"))),
                            "range_bias_note": S.text(4000)}),
     "orgs": S.array(S.table({"name": S.name(), "msp_id": S.name()}, required=("name",)), 0, 64),
     "nodes": S.array(_NODE, 0, 4096),

@@ -31,7 +31,7 @@ prior-corrected ranges. Pure numpy/scipy, no I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -338,3 +338,20 @@ def calibrate(snapshots: ArrayLike, node_ids: Sequence[int], z: ArrayLike | floa
 def _with_reason(c: SelfCalibration, reason: str) -> SelfCalibration:
     from dataclasses import replace
     return replace(c, reason=reason)
+
+
+def snapshots_from_ranges(ranges: Mapping[tuple[int, int], tuple[np.ndarray, np.ndarray]], node_ids: Sequence[int],
+                          times: np.ndarray, max_age_s: float) -> np.ndarray:
+    """(T, n, n) snapshots for :func:`calibrate`: at each time (s), the newest range of every pair
+    (``ranges[(i, j)] = (t (m,) s sorted, r (m,) m)``) at most ``max_age_s`` old, NaN otherwise."""
+    ids = [int(i) for i in node_ids]
+    tt = np.asarray(times, float)
+    out = np.full((len(tt), len(ids), len(ids)), np.nan)
+    for (i, j), (t, r) in ranges.items():
+        if i not in ids or j not in ids or len(t) == 0:
+            continue
+        a, b = ids.index(i), ids.index(j)
+        k = np.searchsorted(t, tt, side="right") - 1
+        ok = (k >= 0) & (tt - np.asarray(t)[np.maximum(k, 0)] <= max_age_s)
+        out[ok, a, b] = out[ok, b, a] = np.asarray(r)[k[ok]]
+    return out

@@ -151,6 +151,29 @@ class _Prepared:
     moving: set[int]
     static_ids: list[int]
     static_pos: dict[int, np.ndarray]
+    uwb_calibration: dict[str, Any] | None = None  #: findings of the UWB-only calibration, if it ran
+
+
+def _uwb_bias(mapping: Mapping, rec: Recording) -> tuple[float, str, dict[str, Any]]:
+    """The range bias (m) from the UWB ranges alone (no mocap): per-node offsets, else one common bias,
+    else the radio's prior; the mean pair bias of the model used (the replay subtracts one constant)."""
+    from uwbledger.localization.selfcal import SelfCalibrationError, calibrate, snapshots_from_ranges
+    from uwbledger.radio import RadioParams
+
+    ids = list(mapping.node_ids)
+    prior = RadioParams()
+    t0 = min(float(t[0]) for t, _ in rec.ranges.values())
+    t1 = max(float(t[-1]) for t, _ in rec.ranges.values())
+    ticks = np.arange(t0 + 1.0 / mapping.loop_hz, t1, 1.0 / mapping.loop_hz)
+    snaps = snapshots_from_ranges(rec.ranges, ids, ticks, mapping.max_range_age_s)
+    z = np.array([n_.height_m for n_ in mapping.nodes])
+    try:
+        cal = calibrate(snaps, ids, z, prior_bias_m=prior.tof_bias_m, node_sigma_m=prior.node_bias_sigma_m)
+    except SelfCalibrationError as exc:
+        return prior.tof_bias_m, f"UWB-only calibration impossible ({exc}); the radio's prior used", {"error": str(exc)}
+    n = len(ids)
+    bias = float(np.mean([cal.pair_bias(ids[a], ids[b]) for a in range(n) for b in range(a + 1, n)]))
+    return bias, f"UWB-only calibration (no mocap): {cal.reason}", cal.as_dict()
 
 
 def _prepare(bag: str | Path, mapping: Mapping, recording: Recording | None) -> _Prepared:
@@ -170,11 +193,15 @@ def _prepare(bag: str | Path, mapping: Mapping, recording: Recording | None) -> 
         mapping = replace(mapping, range_bias_m=float(np.median([m for m, _ in bias_res.values()])),
                           range_bias_note="calibrated on this recording: median over mocap pairs of median(UWB - "
                                           "mocap distance), in-sample")
+    uwb_cal = None
+    if mapping.range_bias_from_uwb:
+        bias, note, uwb_cal = _uwb_bias(mapping, rec)
+        mapping = replace(mapping, range_bias_m=bias, range_bias_note=note)
     # static nodes: fixed ones plus mocap nodes that do not move (> 5 cm) during the recording
     moving = {nid for nid, b in mapping.bodies.items() if np.ptp(rec.mocap[b][1][:, :2], axis=0).max() > 0.05}
     static_ids = [nid for nid in mapping.node_ids if nid not in moving]
     return _Prepared(mapping, rec, t_origin, lag_info, bias_res, moving, static_ids,
-                     locate_static(mapping, rec, static_ids))
+                     locate_static(mapping, rec, static_ids), uwb_cal)
 
 
 def _scenario(mapping: Mapping, static_pos: dict[int, np.ndarray]) -> Scenario:
@@ -324,6 +351,7 @@ def _replay_info(bag: str | Path, prep: _Prepared, al: _Aligned) -> dict[str, An
                               for (a, b), (m, sd) in prep.bias_res.items()},
         "range_bias_m": round(mp.range_bias_m, 4),
         "range_bias_note": mp.range_bias_note,
+        "uwb_calibration": prep.uwb_calibration,
         "errors_frame": "mocap frame (after the alignment above); planar (x, y) errors",
         "overlap_definition": ("per node, share of ticks whose allocation from UWB equals the allocation from the "
                                "reference positions (mocap nodes: mocap; fixed nodes: located once)"),
