@@ -128,6 +128,7 @@ def shortbag(bag: str, mapping_path: str) -> dict:
     from pathlib import Path
 
     from uwbledger.io.bags import read_bag
+    from uwbledger.localization.selfcal import snapshots_from_ranges
     from uwbledger.io.mapping import load_mapping
     from uwbledger.session.replay import replay
 
@@ -138,15 +139,7 @@ def shortbag(bag: str, mapping_path: str) -> dict:
     t0 = min(float(t[0]) for t, _ in rec.ranges.values())
     t1 = max(float(t[-1]) for t, _ in rec.ranges.values())
     ticks = np.arange(t0 + 1.0 / mp.loop_hz, t1, 1.0 / mp.loop_hz)
-    snaps = np.full((len(ticks), n, n), np.nan)
-    for (i, j), (t, r) in rec.ranges.items():
-        if i not in ids or j not in ids:
-            continue
-        a, b = ids.index(i), ids.index(j)
-        # newest range at each tick, at most max_range_age_s old
-        k = np.searchsorted(t, ticks, side="right") - 1
-        okk = (k >= 0) & (ticks - t[np.maximum(k, 0)] <= mp.max_range_age_s)
-        snaps[okk, a, b] = snaps[okk, b, a] = r[k[okk]]
+    snaps = snapshots_from_ranges(rec.ranges, ids, ticks, mp.max_range_age_s)
     heights = np.array([nd.height_m for nd in mp.nodes])
     cal = calibrate(snaps, ids, heights, prior_bias_m=RadioParams().tof_bias_m,
                     node_sigma_m=RadioParams().node_bias_sigma_m, order=("node", "common"))
@@ -155,8 +148,9 @@ def shortbag(bag: str, mapping_path: str) -> dict:
     if cal.used == "node":  # the replay subtracts one constant: the mean pair bias of the per-node fit
         common = float(np.mean([cal.pair_bias(ids[a], ids[b]) for a in range(n) for b in range(a + 1, n)]))
     runs = {"uwb-only": replace(mp, range_bias_m=cal.prior_bias_m if common is None else common,
-                                range_bias_from_mocap=False, range_bias_note="UWB-only calibration")}
-    runs["mocap (in-sample)"] = replace(mp, range_bias_from_mocap=True)
+                                range_bias_from_mocap=False, range_bias_from_uwb=False,
+                                range_bias_note="UWB-only calibration")}
+    runs["mocap (in-sample)"] = replace(mp, range_bias_from_mocap=True, range_bias_from_uwb=False)
     for label, m in runs.items():
         with tempfile.TemporaryDirectory() as d:
             o = replay(bag, m, Path(d) / "out", recording=rec)
