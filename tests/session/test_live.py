@@ -27,7 +27,7 @@ def test_live_loop_matches_replay(tmp_path: Path) -> None:
         pytest.fail(f"the real recording is missing: expected it at {BAG}")
     from dataclasses import replace
 
-    mp = load_mapping(MAPPING)
+    mp = replace(load_mapping(MAPPING), range_bias_from_uwb=False, range_bias_from_mocap=True)  # in-sample bias
     rec = read_bag(BAG, mp.topics)
     # offline: replay the first 6 s, keeping the UWB-frame estimates of each tick
     t0 = rec.t_start
@@ -38,7 +38,7 @@ def test_live_loop_matches_replay(tmp_path: Path) -> None:
            sinks=[CallbackSink(lambda tick: offline.append(tick.chains["improved"].est.copy()))])
     # live: the same ranges published over DDS, the loop fed by a subscriber (fixed bias: no mocap live)
     bias = float(np.median([m for m, _ in mapping_residuals(short, mp.bodies).values()]))  # as the replay did
-    mp_live = replace(mp, range_bias_m=bias, range_bias_from_mocap=False)
+    mp_live = replace(mp, range_bias_m=bias, range_bias_from_mocap=False, range_bias_from_uwb=False)
     dom = 100 + (os.getpid() + 71) % 100
     with Ros2Bridge(dom) as pub, Ros2Bridge(dom) as sub:
         loop = LiveLoop(mp_live, sub, publish=False)
@@ -65,7 +65,7 @@ def test_live_loop_matches_replay(tmp_path: Path) -> None:
 def test_ros2_live_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from uwbledger import cli
 
-    # the shipped mapping calibrates its bias against mocap: a live run must be told the bias
+    # the shipped mapping calibrates its bias from the whole recording: a live run must be told the bias
     assert cli.main(["ros2", "live", "--mapping", str(MAPPING), "--duration", "0.1"]) == 2
     assert "--range-bias" in capsys.readouterr().err
     dom = 100 + (os.getpid() + 13) % 100

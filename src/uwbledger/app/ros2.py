@@ -40,10 +40,11 @@ def main(args: argparse.Namespace) -> int:
         print(f"uwbledger ros2: {exc}", file=sys.stderr)
         return 2
     if args.range_bias is not None:
-        mp = replace(mp, range_bias_m=float(args.range_bias), range_bias_from_mocap=False)
-    if mp.range_bias_from_mocap:
-        print("uwbledger ros2: the mapping calibrates the bias against mocap, which a live run has not: "
-              "pass --range-bias M", file=sys.stderr)
+        mp = replace(mp, range_bias_m=float(args.range_bias), range_bias_from_mocap=False, range_bias_from_uwb=False)
+    if mp.range_bias_from_mocap or mp.range_bias_from_uwb:
+        what = "against mocap, which a live run has not" if mp.range_bias_from_mocap else \
+            "from the whole recording's ranges, which a live run has not yet"
+        print(f"uwbledger ros2: the mapping calibrates the bias {what}: pass --range-bias M", file=sys.stderr)
         return 2
     if args.duration < 0 or args.ticks < 0:
         print("uwbledger ros2: --duration and --ticks must be >= 0", file=sys.stderr)

@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="simulated seconds (default: the scenario's duration_s)")
     parser.add_argument("--variants", default="improved,paper",
-                        help="comma-separated UWB chains, primary first: improved, paper, improved-crlb "
+                        help="comma-separated UWB chains, primary first: improved, paper, improved-crlb, team "
                              "(default: improved,paper)")
     parser.add_argument("--hysteresis", type=float, default=0.0,
                         help="relative cost hysteresis of the improved chains' allocation, in [0, 1) (default 0: "

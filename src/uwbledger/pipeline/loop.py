@@ -72,6 +72,9 @@ class EstimatorConfig:
     #: physical plausibility gate (m): a fresh fix more than this far from the node's previous
     #: fresh fix is rejected (the node holds its position); robots move ~5 cm per tick. None = off
     max_jump_m: float | None = 1.0
+    #: localize with :class:`uwbledger.localization.team.TeamLocalizer` (any team, moving frame nodes,
+    #: held ranges, adaptive trackers, passive-fix validity) instead of the per-tick solves
+    team: bool = False
 
     def __post_init__(self) -> None:
         if self.aggregate not in ("last", "median"):
@@ -156,6 +159,17 @@ class UwbChain:
         self.next_active: tuple[int, ...] = tuple(self.node_ids)
         self._prev_alloc: tuple[int, ...] | None = None
         self.stats = SolveStats()
+        self.team = None
+        if cfg.team:
+            from uwbledger.localization.frames import resolve_frame
+            from uwbledger.localization.team import TeamLocalizer
+
+            frame = resolve_frame(self.node_ids, scenario.always_active, {nd.id: nd.fixed for nd in scenario.nodes},
+                                  scenario.frame_nodes)
+            offs = cfg.node_offsets_m
+            bias = ((lambda i, j: offs.get(i, 0.0) + offs.get(j, 0.0)) if offs else (lambda i, j: cfg.range_bias_m))
+            self.team = TeamLocalizer(self.node_ids, self.heights, frame, bias, loss=cfg.loss, f_scale_m=cfg.f_scale_m,
+                                      sigma_tof_m=cfg.sigma_tof_m, sigma_tdoa_m=cfg.sigma_tdoa_m)
 
     def step(self, tick: int, t: float, meas: TickMeasurements) -> ChainTick:
         """One tick of Algorithm 1 for this chain (localize, allocate, ledger round trip)."""
@@ -172,7 +186,12 @@ class UwbChain:
         if tuple(sorted(meas.active_ids)) != tuple(sorted(self.next_active)):
             raise PipelineError(f"tick {tick}: measurements were taken with active set {meas.active_ids}, "
                                 f"but chain {self.cfg.name!r} allocated {self.next_active}")
-        est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats, self.prev_ok)
+        if self.team is not None:
+            tk = self.team.step(meas, float(t))
+            est, ok, sig = tk.est, tk.ok, tk.sigma
+        else:
+            est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats,
+                                         self.prev_ok)
         used = tuple(meas.active_ids)
         # published positions are what the ledger holds: integer millimetres
         est = quantize_m(est)

@@ -107,8 +107,9 @@ class LiveLoop:
     def __init__(self, mapping: Mapping, bridge: Ros2Bridge, *, variant: str = "improved",
                  motion_prior_m: float | None = 0.1, keep_s: float = 5.0, sinks: Sequence[Sink] = (),
                  publish: bool = True, t_first: float | None = None) -> None:
-        if mapping.range_bias_from_mocap:
-            raise ValueError("a live loop has no mocap: give estimation.range_bias_m as a number (metres)")
+        if mapping.range_bias_from_mocap or mapping.range_bias_from_uwb:
+            raise ValueError("a live loop has neither mocap nor the whole recording to calibrate the bias from: "
+                             "give estimation.range_bias_m as a number (metres)")
         self.mapping = mapping
         self.ids = list(mapping.node_ids)
         cfg = live_estimator(mapping, variant, motion_prior_m)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator, Mapping, Sequence
 
@@ -40,7 +40,7 @@ from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, MocapStream, sample_mocap
 from uwbledger.sim.robots import RobotLimits, Trajectory, simulate_trajectories
 
 LEDGERS = ("embedded", "fabric", "none")
-VARIANTS = ("improved", "paper", "improved-crlb")
+VARIANTS = ("improved", "paper", "improved-crlb", "team")
 SIM_DT_S = 0.02
 
 
@@ -200,6 +200,11 @@ def _estimators(scenario: Scenario, radio: RadioParams, variants: Sequence[str],
                                            motion_prior_m=prior))
         elif v == "paper":
             cfgs.append(paper_estimator(scenario))
+        elif v == "team":
+            base = improved_estimator(scenario, radio, hysteresis=hysteresis, node_offsets_m=offsets, name="team")
+            cfgs.append(replace(base, team=True, description=(
+                "team: moving-team localizer (named frame, ranges held while young, adaptive constant-velocity "
+                "trackers, passive-fix validity), " + base.description.split(": ", 1)[1])))
         else:
             cfgs.append(improved_estimator(scenario, radio, hysteresis=hysteresis, cost="tdoa-crlb",
                                            name="improved-crlb", node_offsets_m=offsets, motion_prior_m=prior))
