@@ -124,7 +124,7 @@ def test_a_full_disk_is_named_and_leaves_no_partial_output(tmp_path):
     got = _in_small_mount(tmp_path, "size=3m", f'{UWB} run --duration 60 --quiet --out "$M/o"; echo "rc=$?"; '
                                                f'{UWB} ledger verify "$M/o/ledger"; echo "rc=$?"; '
                                                f'{UWB} run --duration 300 --quiet --ledger none --out "$M/n"; '
-                                               f'echo "rc=$?"; ls -a "$M/n"')
+                                               f'echo "rc=$?"; ls -a "$M/n" 2>/dev/null || echo "(no folder)"')
     out, err = got.stdout, got.stderr
     assert "Traceback" not in err, err
     assert err.count("\n") == 2 and err.count("no space left on device (the disk is full)") == 2, err

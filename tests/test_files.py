@@ -91,8 +91,11 @@ def test_a_folder_lock_refuses_a_second_user_and_is_released(tmp_path):
         assert lock.path.exists()
         with pytest.raises(OutputError, match="in use by another uwbledger process"):
             FolderLock(tmp_path / "out")
-    assert not (tmp_path / "out" / ".uwbledger.lock").exists()
-    FolderLock(tmp_path / "out").release()  # free again
+    assert not (tmp_path / "out").exists()  # created by the lock, still empty: removed again
+    (tmp_path / "out").mkdir()
+    with FolderLock(tmp_path / "out"):
+        (tmp_path / "out" / "summary.json").write_text("{}")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["summary.json"]  # outputs stay
     (tmp_path / "file").write_text("x")
     with pytest.raises(OutputError, match="not a folder|a file"):
         FolderLock(tmp_path / "file" / "out")

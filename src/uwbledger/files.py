@@ -102,13 +102,15 @@ class FolderLock:
 
     Held while a run writes the folder; a second run on the same folder gets
     :class:`OutputError` at once instead of both writing it. The kernel releases the
-    lock when the process ends, however it ends; the file is removed on release.
+    lock when the process ends, however it ends; the file is removed on release, and the
+    folder too if this lock created it and it is still empty.
     """
 
     def __init__(self, folder: str | os.PathLike[str]) -> None:
         import fcntl
 
         self.folder = Path(folder)
+        self._created = not os.path.lexists(self.folder)  #: removed again on release if still empty
         _mkdir(self.folder)
         self.path = self.folder / LOCK_NAME
         try:
@@ -131,6 +133,11 @@ class FolderLock:
             pass
         os.close(self._fd)  # closing the descriptor releases the flock
         self._fd = None
+        if self._created:  # a session that failed before writing anything leaves no empty folder
+            try:
+                os.rmdir(self.folder)
+            except OSError:
+                pass
 
     def __enter__(self) -> "FolderLock":
         return self
