@@ -54,11 +54,16 @@ def _fill(fd: int, data: bytes, path: Path, written: str) -> None:
             fh.flush()
             os.fsync(fh.fileno())
     except OSError as exc:
-        try:
-            os.unlink(written)
-        except OSError:
-            pass
-        raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
+        raise _failed(path, exc, written) from None
+
+
+def _failed(path: Path, exc: OSError, partial: str) -> OutputError:
+    """The error for a failed write of ``path``, after removing the ``partial`` file."""
+    try:
+        os.unlink(partial)
+    except OSError:
+        pass
+    return OutputError(f"cannot write {path}: {describe_os_error(exc)}")
 
 
 def write_exclusive(path: str | os.PathLike[str], data: bytes, mode: int = 0o644) -> None:
@@ -88,11 +93,8 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o
         os.chmod(tmp, mode)
         os.replace(tmp, path)
     except OSError as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise OutputError(f"cannot write {path}: {describe_os_error(exc)}") from None
+        raise _failed(path, exc, tmp) from None
+
 
 LOCK_NAME = ".uwbledger.lock"
 
