@@ -63,7 +63,6 @@ def test_scaling_section_plots_both_schemes_with_the_run_marked():
     row = scaling_rows([50], 200.0, 25.0)[0]
     assert f"{row['min_rate_allocated_hz']:.3g} Hz with role allocation" in html
     assert f"vs {row['all_active_hz']:.3g} Hz with all nodes active" in html
-    assert "allocate() in-process, improved" in html
     # the curves span n = 4 .. 500 on a log rate axis: 500 nodes all active is ~0.0016 Hz
     assert ">0.001<" in html and ">10<" in html
 
@@ -74,3 +73,32 @@ def test_scaling_section_without_rates_says_so():
     run = _run(3)
     html = _scaling(run, {"radio": {}})
     assert "nothing to plot" in html
+
+
+def test_report_states_its_encodings_and_links_the_summary_instead_of_dumping_it():
+    from uwbledger.report.html import OVERLAP_GOOD, Section
+
+    run = _run(40)
+    s = build_summary(run)
+    html = render_report(run, s, sections=[Section("Extra <checks>", "<p id=extra>body</p>")])
+    assert "<title>uwbledger — short, seed 1, none ledger</title>" in html
+    assert f"≥ {100 * OVERLAP_GOOD:g} %" in html  # the overlap colour threshold is stated
+    assert '<a href="summary.json">summary.json</a>' in html
+    assert '"rmse_active_m"' not in html and "<pre>" not in html  # no raw JSON
+    assert html.index("<h2>Extra &lt;checks&gt;</h2><p id=extra>body</p>") > html.index("Range-offset calibration")
+    assert "issue" not in html.lower()
+    # every chart is labelled on both axes
+    assert html.count("<svg") == html.count('class="xlabel"') == html.count('class="ylabel"')
+    # the latency numbers appear once (the list under the box plot), not in a second table
+    assert html.count("allocate() in-process") == 1
+
+
+@pytest.mark.parametrize("err", [0.013, 0.2, 0.77, 3.0])
+def test_rmse_axis_is_labelled_at_zero_and_at_its_top(err):
+    from uwbledger.report.html import _rmse_over_time
+
+    svg = _rmse_over_time(_run(30, err_m=err))
+    labels = re.findall(r'text-anchor="end">([^<]+)</text>', svg)
+    vals = [float(v) for v in labels]
+    assert vals[0] == 0.0 and vals[-1] >= err  # both ends of the y axis carry a tick
+    assert vals[-1] <= max(0.05, 2.5 * err * 1.1)  # the axis floor is 5 cm

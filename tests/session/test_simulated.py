@@ -133,12 +133,14 @@ def test_same_seed_identical_csvs_and_ledger_does_not_change_roles(run_dir, tmp_
 
 def test_report_sections_and_self_contained(run_dir):
     html = (run_dir / "report.html").read_text()
-    for section in ("Table I analogue", "Fig. 3 analogue", "Fig. 4 analogue", "RMSE over time", "<svg"):
+    for section in ("Table I analogue", "Estimated vs reference paths", "Role timeline", "Fig. 4 analogue",
+                    "RMSE over time", "<svg"):
         assert section in html, section
-    assert html.count("UWB node ") >= 12  # six robots x two chains
+    assert html.count('aria-label="robot ') == 6  # one path panel per robot, both chains in it
+    assert '<a href="summary.json">' in html and "<pre>" not in html
     low = html.lower()
     assert "<script" not in low and "<link" not in low and "<img" not in low and "@import" not in low
-    assert "url(" not in low and "src=" not in low
+    assert "url(" not in low.replace("url(#", "") and "src=" not in low  # url(#id): a clip path in the page
     stripped = low.replace('xmlns="http://www.w3.org/2000/svg"', "")
     assert "http://" not in stripped and "https://" not in stripped
 

@@ -10,6 +10,7 @@ marks, box plots, and text. Coordinates in data units are mapped to pixels by
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 from html import escape
 from typing import Iterable, Sequence
@@ -51,6 +52,7 @@ class Axes:
     title: str = ""
     xlabel: str = ""
     ylabel: str = ""
+    clip: bool = False  #: clip what is drawn to the plotting area (lines that leave it are cut at its edge)
     parts: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -129,6 +131,15 @@ class Axes:
         self.parts.append(f'<text x="{_f(x)}" y="{_f(y)}" font-size="{size}" text-anchor="{anchor}" '
                           f'fill="{color}"{rot}>{escape(s)}</text>')
 
+    def spans(self, x0: Sequence[float], x1: Sequence[float], y0: float, y1: float, fill: str) -> None:
+        """Filled rectangles ``[x0[i], x1[i]] x [y0, y1]`` (data units) as one path: a timeline strip."""
+        a, b = self.px(np.asarray(x0, float)), self.px(np.asarray(x1, float))
+        top, bot = sorted((float(self.py(y0)), float(self.py(y1))))
+        segs = "".join(f"M{_f(u)},{_f(top)}H{_f(max(v, u + 0.6))}V{_f(bot)}H{_f(u)}Z"
+                       for u, v in zip(a, b) if math.isfinite(u) and math.isfinite(v))
+        if segs:
+            self.parts.append(f'<path fill="{fill}" stroke="none" d="{segs}"/>')
+
     def box(self, x: float, samples: np.ndarray, width: float, fill: str) -> None:
         """Box (quartiles), median line, whiskers at the 1st/99th percentiles."""
         q1, q2, q3, lo, hi = np.percentile(samples, [25, 50, 75, 1, 99])
@@ -139,11 +150,13 @@ class Axes:
         self.rect(x - width / 2, x + width / 2, q1, q3, fill)
         self.segment(x - width / 2, q2, x + width / 2, q2, color="#000", width=2.0)
 
-    def svg(self, xticks: Iterable[tuple[float, str]] | None = None, yticks: Iterable[float] | None = None) -> str:
+    def svg(self, xticks: Iterable[tuple[float, str]] | None = None,
+            yticks: Iterable[float | tuple[float, str]] | None = None) -> str:
+        """The chart as one ``<svg>``; axis titles carry ``class="xlabel"`` / ``class="ylabel"``."""
         w, h = self.width, self.height
         top, right, bottom, left = self.margin
         out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" '
-               f'font-family="sans-serif">']
+               f'font-family="sans-serif" role="img" aria-label="{escape(self.title)}">']
         out.append(f'<rect x="{left}" y="{top}" width="{w - left - right}" height="{h - top - bottom}" '
                    f'fill="#fff" stroke="#888"/>')
         if xticks is None:
@@ -158,21 +171,38 @@ class Axes:
                 yticks = [10.0 ** e for e in range(math.floor(self.ylim[0]), math.ceil(self.ylim[1]) + 1)]
             else:
                 yticks = nice_ticks(*self.ylim)
-        for v in yticks:
+        for tick in yticks:
+            v, lab = tick if isinstance(tick, tuple) else (tick, f"{tick:g}")
             yy = float(self.py(v))
             if top - 0.5 <= yy <= h - bottom + 0.5:
                 out.append(f'<line x1="{left}" x2="{w - right}" y1="{_f(yy)}" y2="{_f(yy)}" stroke="#eee"/>')
-                out.append(f'<text x="{left - 4}" y="{_f(yy + 3)}" font-size="10" text-anchor="end">{v:g}</text>')
-        out.extend(self.parts)
+                out.append(f'<text x="{left - 4}" y="{_f(yy + 3)}" font-size="10" text-anchor="end">{escape(lab)}</text>')
+        if self.clip:
+            body = "".join(self.parts)
+            cid = f"clip{zlib.crc32(body.encode()):08x}"  # deterministic, distinct per drawing
+            out.append(f'<clipPath id="{cid}"><rect x="{left}" y="{top}" width="{w - left - right}" '
+                       f'height="{h - top - bottom}"/></clipPath><g clip-path="url(#{cid})">{body}</g>')
+        else:
+            out.extend(self.parts)
         if self.title:
             out.append(f'<text x="{left + (w - left - right) / 2:.1f}" y="{top - 6}" font-size="12" '
                        f'text-anchor="middle" font-weight="bold">{escape(self.title)}</text>')
         if self.xlabel:
-            out.append(f'<text x="{left + (w - left - right) / 2:.1f}" y="{h - 6}" font-size="11" '
+            out.append(f'<text class="xlabel" x="{left + (w - left - right) / 2:.1f}" y="{h - 6}" font-size="11" '
                        f'text-anchor="middle">{escape(self.xlabel)}</text>')
         if self.ylabel:
             cy = top + (h - top - bottom) / 2
-            out.append(f'<text x="12" y="{cy:.1f}" font-size="11" text-anchor="middle" '
+            out.append(f'<text class="ylabel" x="12" y="{cy:.1f}" font-size="11" text-anchor="middle" '
                        f'transform="rotate(-90 12 {cy:.1f})">{escape(self.ylabel)}</text>')
         out.append("</svg>")
         return "".join(out)
+
+
+def zero_based_ticks(hi: float, n: int = 5) -> list[float]:
+    """Ticks from 0 up to the first round value at or above ``hi`` (so both ends of the axis are labelled)."""
+    hi = hi if math.isfinite(hi) and hi > 0 else 1.0
+    ticks = nice_ticks(0.0, hi, n)
+    if ticks[-1] < hi - 1e-12:
+        step = ticks[1] - ticks[0] if len(ticks) > 1 else hi
+        ticks.append(round(ticks[-1] + step, 10))
+    return ticks
