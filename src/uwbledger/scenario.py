@@ -9,7 +9,7 @@ on +x).
 
 Schema (see ``scenarios/paper.toml``)::
 
-    name, description, seed, duration_s
+    name, description, seed, duration_s, start_time
     [rates]  loop_hz, f_uwb_max_hz, f_loc_min_hz, mocap_hz
     [roles]  k (optional, else floor(f_uwb_max_hz / f_loc_min_hz)), cost, solver,
              always_active (node ids), hysteresis,
@@ -26,6 +26,11 @@ Schema (see ``scenarios/paper.toml``)::
     [adversary] nodes (ids; several of different organisations: collusion), kind ("offset" |
              "ranges" | "recorded-ranges" | "replay"), schedule = [[t_s, magnitude], ...] (offset or range inflation
              in m from t_s on; replay: the lag in s), direction = [dx, dy] (offset only)
+
+``start_time`` is the wall-clock instant of the run's first tick, a TOML
+offset date-time or an ISO 8601 string with a UTC offset (``2026-01-01T00:00:00Z``);
+exported stamps (MCAP, ROS 2 bag, TUM) are this plus the run time. Default:
+:data:`DEFAULT_START_TIME`, fixed so that a run's outputs stay byte-identical.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from importlib import resources
 from typing import Any
@@ -100,6 +106,28 @@ def _adversary(table: dict[str, Any] | None, node_ids: set[int]) -> AdversarySpe
     return AdversarySpec(nodes, table["kind"], steps, (dx / norm, dy / norm))
 
 
+#: start of every run whose scenario sets no ``start_time`` (UTC)
+DEFAULT_START_TIME = "2026-01-01T00:00:00Z"
+
+
+def parse_start_time(value: Any, where: str = "start_time") -> float:
+    """A scenario's ``start_time`` (TOML date-time or ISO 8601 string with offset) as Unix seconds (UTC)."""
+    if isinstance(value, str):
+        try:
+            value = datetime.fromisoformat(value.strip().replace("Z", "+00:00").replace("z", "+00:00"))
+        except ValueError:
+            raise ScenarioError(f"{where}: {value!r} is not an ISO 8601 date-time "
+                                "(e.g. 2026-01-01T00:00:00Z)") from None
+    if not isinstance(value, datetime):
+        raise ScenarioError(f"{where}: expected a date-time such as 2026-01-01T00:00:00Z, got {value!r}")
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise ScenarioError(f"{where}: {value.isoformat()} has no UTC offset (add Z or +hh:mm)")
+    ts = value.timestamp()
+    if not (0.0 <= ts < 2 ** 32):
+        raise ScenarioError(f"{where}: {value.isoformat()} is outside 1970..2106 (ROS 2 stamps hold 32-bit seconds)")
+    return ts
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -122,6 +150,7 @@ class Scenario:
     frame_nodes: tuple[int, int] | None = None  #: (origin, +x axis) node ids, None = by rule
     random_waypoints: dict[str, Any] = field(default_factory=dict)  #: the [random_waypoints] table
     source: str = ""  #: path or resource name the scenario was read from
+    start_time_unix_s: float = parse_start_time(DEFAULT_START_TIME)  #: first tick's wall-clock time, UTC seconds
     adversary: AdversarySpec | None = None  #: the ``[adversary]`` table, if any
 
     @property
@@ -173,6 +202,7 @@ def _schema() -> S.Check:
     return S.table({
         "name": S.name(), "description": S.text(4000), "seed": S.integer(0, SEED_MAX),
         "duration_s": S.number(0.0, DURATION_MAX_S, lo_open=True),
+        "start_time": parse_start_time,
         "rates": S.table({"loop_hz": S.number(0.0, 1000.0, lo_open=True), "f_uwb_max_hz": rate,
                           "f_loc_min_hz": rate, "mocap_hz": S.number(0.0, 10_000.0, lo_open=True)}),
         "roles": S.table({"k": S.integer(0, NODES_MAX), "cost": S.text(64), "solver": S.text(64),
@@ -259,7 +289,8 @@ def _parse(data: Any, source: str, check_layout: bool) -> Scenario:
         orgs=orgs, nodes=tuple(nodes), radio=radio, robot=dict(top.get("robot", {})),
         frame_nodes=(frame[0], frame[1]) if frame is not None else None,
         random_waypoints=dict(top.get("random_waypoints", {})), source=source,
-        adversary=_adversary(top.get("adversary"), {nd.id for nd in nodes}))
+        adversary=_adversary(top.get("adversary"), {nd.id for nd in nodes}),
+        start_time_unix_s=top.get("start_time", parse_start_time(DEFAULT_START_TIME)))
 
 
 def _nodes(raw: tuple[dict[str, Any], ...], org_names: set[str]) -> list[NodeSpec]:

@@ -101,3 +101,38 @@ def test_export_needs_a_run_folder(tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="summary.json"):
         export_mcap(tmp_path)
     assert not (tmp_path / "run.mcap").exists()
+
+
+def test_a_run_exports_with_its_start_time_and_the_ledgers_cost_and_tx(short_run, tmp_path: Path) -> None:
+    import shutil
+
+    from tests.io.conftest import START_UNIX_S
+    from uwbledger.io.mcap_export import ledger_assignments
+    from uwbledger.roles.costs import set_cost
+
+    run = tmp_path / "run"
+    shutil.copytree(short_run, run)
+    on_ledger = ledger_assignments(run / "ledger")
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(on_ledger) == summary["ticks"] and summary["start_time_unix_s"] == START_UNIX_S
+    with open(run / "positions.csv", newline="") as fh:
+        truth = {(int(r["tick"]), int(r["node"])): (float(r["x_true"]), float(r["y_true"])) for r in csv.DictReader(fh)}
+    uwb, ref, first_ns = {}, {}, None
+    with open(export_mcap(run), "rb") as fh:
+        for schema, channel, message, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            first_ns = message.log_time if first_ns is None else min(first_ns, message.log_time)
+            if channel.topic == "/uwbledger/roles":
+                uwb[m.tick] = m
+            elif channel.topic == "/uwbledger/roles_reference":
+                ref[m.tick] = m
+    # stamps start at the scenario's start time (+ the first tick at 0.2 s), not at 1970
+    assert first_ns == int(round((START_UNIX_S + 0.2) * 1e9))
+    assert uwb[0].header.stamp.sec == int(START_UNIX_S)
+    for tick, (cost, tx) in on_ledger.items():
+        assert uwb[tick].cost == cost and uwb[tick].ledger_tx == tx and len(tx) == 64
+    assert len({m.ledger_tx for m in uwb.values()}) == len(uwb)  # one transaction per tick
+    # the reference allocation is not on the ledger; its cost is the authors' cost on the reference positions
+    m = ref[7]
+    p2 = np.array([truth[(7, int(i))] for i in m.node_ids])
+    active = tuple(j for j, r in enumerate(m.roles) if r == 1)
+    assert m.cost == pytest.approx(set_cost(p2, active, "tiers-triangles")) and m.cost > 0 and m.ledger_tx == ""

@@ -270,12 +270,12 @@ def _tick_columns(run: RunData) -> tuple[list[int], list[str], list[int]]:
     return ticks, [ts[s] for s in ticks], list(run.node_ids) * run.ticks
 
 
-def write_positions_csv(path: Path, run: RunData) -> None:
-    """``positions.csv``: one row per (tick, node) of the primary chain; role = role while measuring.
+def write_positions_csv(path: Path, run: RunData, chain: ChainData | None = None) -> None:
+    """``positions.csv``: one row per (tick, node) of the primary chain (or ``chain``); role = role while measuring.
 
     True positions with 0.1 mm resolution; estimates exactly as published on the ledger (whole mm).
     """
-    ch = run.primary
+    ch = run.primary if chain is None else chain
     n = len(run.node_ids)
     tick, ts, node = _tick_columns(run)
     role = [ROLE_NAMES[u] for u in np.asarray(ch.used, bool).reshape(-1).tolist()]
@@ -284,6 +284,17 @@ def write_positions_csv(path: Path, run: RunData) -> None:
     assert len(tr) == len(es) == run.ticks * n
     cols = [tick, ts, node, role] + [tr[:, c].tolist() for c in range(3)] + [es[:, c].tolist() for c in range(3)]
     _write_rows(path, POSITIONS_HEADER, "%d,%s,%d,%s,%.4f,%.4f,%.4f,%.3f,%.3f,%.3f", cols)
+
+
+def secondary_positions_name(chain: str) -> str:
+    """File name of a secondary chain's positions (same columns as ``positions.csv``)."""
+    return f"positions.{chain}.csv"
+
+
+def write_secondary_positions(out_dir: Path, run: RunData) -> None:
+    """``positions.<chain>.csv`` for every chain but the primary (whose rows are ``positions.csv``)."""
+    for ch in run.chains[1:]:
+        write_positions_csv(out_dir / secondary_positions_name(ch.name), run, ch)
 
 
 def write_roles_csv(path: Path, run: RunData) -> None:

@@ -19,8 +19,18 @@ Foxglove and ``mcap-ros2-support`` decode them):
 
 ``header.frame_id`` is ``"mocap"`` for a replay (positions after the rigid
 alignment) and ``"uwb"`` for a simulated run (relative UWB frame: node 1 at the
-origin, node 2 on +x). Stamps: seconds since the run's start plus, for a
-replay, the recording's clock origin, so exported ranges and poses line up.
+origin, node 2 on +x). Stamps: seconds since the run's start plus the run's
+start epoch: for a replay the recording's own clock origin (so exported ranges
+and poses line up with the recording), for a simulated run the scenario's
+``start_time`` (``summary.json`` ``start_time_unix_s``; runs written before it
+existed get :data:`uwbledger.scenario.DEFAULT_START_TIME`).
+
+``Roles.cost`` is the allocation's cost on the positions it was computed from:
+for the UWB allocation the value the ``roleallocation`` contract stored with
+it when the run has an embedded ledger (and ``ledger_tx`` its transaction id),
+else recomputed from the estimates in ``positions.csv``; for the reference the
+authors' ``tiers-triangles`` cost on the reference positions (never recorded on
+a ledger: ``ledger_tx`` is empty).
 CDR serialization is rosbags' (the same bytes the DDS bridge sends).
 """
 
@@ -61,8 +71,9 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
     summary, pos, roles = _read_run(run_dir)
     rp = summary.get("replay")
     frame = "mocap" if rp else "uwb"
-    t0 = float(rp["t_origin_s"]) if rp else 0.0
-    tx = summary.get("ledger_tx", {}) if isinstance(summary.get("ledger_tx"), dict) else {}
+    t0 = start_epoch_s(summary)
+    on_ledger = ledger_assignments(run_dir / "ledger")
+    uwb_cost = _uwb_cost_name(summary)
     out: list[tuple[str, str, int, Any]] = []
     for row in pos:
         t = t0 + float(row["t"])
@@ -73,6 +84,11 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
         out.append((f"/uwbledger/n_{nid}/pose", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, est)))
         if all(v == v for v in ref):  # no reference for a node -> no message (never NaN)
             out.append((f"/uwbledger/n_{nid}/reference", msgs.POSE_STAMPED, ns, msgs.pose_stamped(t, frame, ref)))
+    xy_est: dict[int, dict[int, tuple[float, float]]] = {}
+    xy_true: dict[int, dict[int, tuple[float, float]]] = {}
+    for row in pos:
+        xy_est.setdefault(int(row["tick"]), {})[int(row["node"])] = (float(row["x_est"]), float(row["y_est"]))
+        xy_true.setdefault(int(row["tick"]), {})[int(row["node"])] = (float(row["x_true"]), float(row["y_true"]))
     est_by_tick: dict[int, dict[int, tuple[float, float, float]]] = {}
     role_by_tick: dict[int, dict[int, bool]] = {}  # role while measuring (positions.csv), as the live view
     for row in pos:
@@ -88,9 +104,13 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
         ids = [int(r["node"]) for r in rows]
         for topic, col, src in ((ROLES_TOPIC, "role_uwb", "uwb"), (ROLES_REFERENCE_TOPIC, "role_reference", "mocap")):
             act = [r[col] == "active" for r in rows]
-            # roles.csv does not keep the allocation's cost: exported as 0.0 (documented in docs/ecosystem.md)
-            out.append((topic, msgs.ROLES_TYPE, ns, msgs.roles_msg(t, frame, tick, ids, act, 0.0, src,
-                                                                  str(tx.get(str(tick), "")))))
+            if src == "uwb" and tick in on_ledger:
+                cost, tx_id = on_ledger[tick]
+            else:
+                xy = xy_true[tick] if src == "mocap" else xy_est[tick]
+                cost = _cost(xy, ids, act, "tiers-triangles" if src == "mocap" else uwb_cost)
+                tx_id = ""
+            out.append((topic, msgs.ROLES_TYPE, ns, msgs.roles_msg(t, frame, tick, ids, act, cost, src, tx_id)))
         if tick in est_by_tick:  # 3-D view: estimates coloured by the role each node measured with
             out.append((MARKERS_TOPIC, msgs.MARKER_ARRAY, ns, msgs.role_markers(
                 t, frame, est_by_tick[tick], role_by_tick[tick], lifetime_s=0.0)))
@@ -102,6 +122,55 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
                 out.append((topic, msgs.RANGE, int(round(t * 1e9)), msgs.range_msg(t, f"n_{i}", float(r))))
     out.sort(key=lambda m: m[2])
     yield from out
+
+
+def start_epoch_s(summary: dict[str, Any]) -> float:
+    """Unix time (s) of run time 0: a replay's recording clock origin, else the run's start time."""
+    rp = summary.get("replay")
+    if rp:
+        return float(rp["t_origin_s"])
+    from uwbledger.scenario import DEFAULT_START_TIME, parse_start_time
+
+    v = summary.get("start_time_unix_s")
+    return float(v) if isinstance(v, (int, float)) else parse_start_time(DEFAULT_START_TIME)
+
+
+def ledger_assignments(ledger_dir: Path) -> dict[int, tuple[float, str]]:
+    """tick -> (cost, transaction id) of every role assignment on an embedded ledger (read-only); {} if none."""
+    from uwbledger.ledger.api import ROLE_ALLOCATION
+    from uwbledger.ledger.embedded.store import DB_NAME, Store
+
+    if not (ledger_dir / DB_NAME).is_file():
+        return {}
+    store = Store(ledger_dir / DB_NAME, readonly=True)
+    try:
+        rows = store.range(ROLE_ALLOCATION, "assign/0", "assign/:")  # zero-padded ticks; not assign/latest
+        out = {}
+        for _, value, _ in rows:
+            a = json.loads(value)
+            out[int(a["tick"])] = (float(a["cost"]), str(a["tx_id"]))
+        return out
+    finally:
+        store.close()
+
+
+def _uwb_cost_name(summary: dict[str, Any]) -> str:
+    """The primary chain's allocation cost function, as the run recorded it."""
+    cfg = (summary.get("ledger_check") or {}).get("config_on_ledger") or {}
+    rp_roles = (summary.get("replay") or {}).get("roles") or {}
+    return str(summary.get("role_cost") or cfg.get("cost") or rp_roles.get("cost") or "tiers-triangles")
+
+
+def _cost(xy: dict[int, tuple[float, float]], ids: list[int], active: list[bool], cost: str) -> float:
+    """The allocation's cost (:func:`uwbledger.roles.costs.set_cost`) on the given planar positions."""
+    import numpy as np
+
+    from uwbledger.roles.costs import set_cost
+
+    p2 = np.array([xy[i] for i in ids], dtype=float)
+    if not np.isfinite(p2).all():
+        return 0.0  # a node without a position: no cost can be computed (never NaN in a message)
+    return float(set_cost(p2, tuple(int(j) for j, a in enumerate(active) if a), cost))
 
 
 def export_mcap(run_dir: str | Path, *, ranges_from: Any = None, path: str | Path | None = None) -> Path:

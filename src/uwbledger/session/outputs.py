@@ -18,7 +18,8 @@ from uwbledger.ledger.client import LedgerClient
 from uwbledger.pipeline.ledger_link import LedgerLink
 from uwbledger.pipeline.loop import EstimatorConfig
 from uwbledger.report.html import ReportSection, render_report
-from uwbledger.report.summary import RunData, build_summary, write_positions_csv, write_roles_csv
+from uwbledger.report.summary import (RunData, build_summary, write_positions_csv, write_roles_csv,
+                                      write_secondary_positions)
 from uwbledger.scenario import Scenario
 
 OUTPUT_NAMES = ("summary.json", "positions.csv", "roles.csv", "report.html", "ledger")
@@ -90,13 +91,15 @@ def verify_ledger_roles(link: LedgerLink, node_ids: Sequence[int], alloc: np.nda
 def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[float, float]]] | None = None,
                   command: str = "", sections: Sequence[ReportSection] = (),
                   duration_label: str = "simulated") -> dict:
-    """Write ``summary.json``, ``positions.csv``, ``roles.csv`` and ``report.html``; returns the summary."""
+    """Write ``summary.json``, ``positions.csv`` (and ``positions.<chain>.csv`` per secondary chain),
+    ``roles.csv`` and ``report.html``; returns the summary."""
     summary = build_summary(run)
     from uwbledger.evaluation.summary import relative_section, relative_summary
 
     summary["relative"] = relative_summary(run)
     sections = [*sections, relative_section(summary["relative"])]
     write_positions_csv(out_dir / "positions.csv", run)
+    write_secondary_positions(out_dir, run)
     write_roles_csv(out_dir / "roles.csv", run)
     html = render_report(run, summary, planned=planned, command=command, sections=sections,
                          duration_label=duration_label)

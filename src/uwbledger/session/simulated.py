@@ -252,7 +252,9 @@ def _run_data(scenario: Scenario, opt: _Settings, ledger: str, cfgs: Sequence[Es
         localization_rate_hz={"active": rates.active_hz, "passive": rates.passive_hz,
                               "all_active": rates.all_active_hz},
         wall_s=wall,
-        extra={"radio": {k: getattr(radio, k) for k in radio.__dataclass_fields__},
+        extra={"start_time_unix_s": scenario.start_time_unix_s,  # wall clock of tick time 0 (exports stamp from it)
+               "role_cost": cfgs[0].cost,  # the primary chain's allocation cost function
+               "radio": {k: getattr(radio, k) for k in radio.__dataclass_fields__},
                "node_biases_m": {str(k): round(v, 6) for k, v in world.biases.items()},
                "mocap_hz": scenario.mocap_hz, "mocap_noise_m": DEFAULT_MOCAP_NOISE_M,
                "waypoint_rounds": int(np.count_nonzero(np.diff(world.traj.target_index))),
