@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from uwbledger.scenario import DEFAULT_START_TIME, ScenarioError, load_scenario, parse_start_time
+from uwbledger.scenario import DEFAULT_START_TIME, ScenarioError, load_scenario, parse_start_time, scenario_dir
 
 
 def test_default_start_time_is_fixed_and_documented():
@@ -41,3 +41,15 @@ def test_anything_else_is_one_clear_error(value):
 def test_naive_unparsable_or_out_of_range_times_are_refused(bad):
     with pytest.raises(ScenarioError, match="start_time"):
         parse_start_time(bad)
+
+
+def test_a_scenario_file_sets_its_start_time(tmp_path):
+    text = (scenario_dir() / "paper.toml").read_text()
+    for line, want in (("start_time = 2025-06-01T09:30:00+02:00", 1748763000.0),
+                       ('start_time = "2025-06-01T07:30:00Z"', 1748763000.0)):
+        p = tmp_path / "s.toml"
+        p.write_text(line + "\n" + text)
+        assert load_scenario(p).start_time_unix_s == want
+    p.write_text("start_time = 2025-06-01T09:30:00\n" + text)  # a local date-time: no offset
+    with pytest.raises(ScenarioError, match="start_time: .* has no UTC offset"):
+        load_scenario(p)
