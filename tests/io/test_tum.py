@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.io.conftest import START_UNIX_S
+from tests.conftest import START_UNIX_S
 from uwbledger.io.mcap_export import ExportError, export_mcap, export_rosbag2
 from uwbledger.io.tum import export_tum
 

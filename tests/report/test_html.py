@@ -76,16 +76,19 @@ def test_scaling_section_without_rates_says_so():
 
 
 def test_report_states_its_encodings_and_links_the_summary_instead_of_dumping_it():
-    from uwbledger.report.html import OVERLAP_GOOD, Section
+    from uwbledger.report.html import OVERLAP_GOOD, ReportSection
 
     run = _run(40)
     s = build_summary(run)
-    html = render_report(run, s, sections=[Section("Extra <checks>", "<p id=extra>body</p>")])
+    html = render_report(run, s, sections=[ReportSection("Extra <checks>", "<p id=extra>body</p>")],
+                         duration_label="of recording replayed")
+    assert "(8 s of recording replayed)" in html
     assert "<title>uwbledger — short, seed 1, none ledger</title>" in html
     assert f"≥ {100 * OVERLAP_GOOD:g} %" in html  # the overlap colour threshold is stated
     assert '<a href="summary.json">summary.json</a>' in html
     assert '"rmse_active_m"' not in html and "<pre>" not in html  # no raw JSON
-    assert html.index("<h2>Extra &lt;checks&gt;</h2><p id=extra>body</p>") > html.index("Range-offset calibration")
+    assert html.index("</h1>") < html.index("<h2>Extra &lt;checks&gt;</h2><p id=extra>body</p>") < html.index(
+        "Role agreement")
     assert "issue" not in html.lower()
     # every chart is labelled on both axes
     assert html.count("<svg") == html.count('class="xlabel"') == html.count('class="ylabel"')

@@ -106,7 +106,7 @@ def test_export_needs_a_run_folder(tmp_path: Path) -> None:
 def test_a_run_exports_with_its_start_time_and_the_ledgers_cost_and_tx(short_run, tmp_path: Path) -> None:
     import shutil
 
-    from tests.io.conftest import START_UNIX_S
+    from tests.conftest import START_UNIX_S
     from uwbledger.io.mcap_export import ledger_assignments
     from uwbledger.roles.costs import set_cost
 
