@@ -13,7 +13,7 @@ START_UNIX_S = 1741064767.0
 
 @pytest.fixture(scope="session")
 def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     scen = dataclasses.replace(load_scenario("paper"), start_time_unix_s=START_UNIX_S)

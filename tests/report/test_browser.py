@@ -30,7 +30,7 @@ def _check(found: dict, png: Path) -> None:
 
 @pytest.mark.slow
 def test_report_of_a_real_run_renders_in_chromium(tmp_path):
-    from uwbledger.pipeline.run import run_experiment
+    from uwbledger.session.simulated import run_experiment
     from uwbledger.scenario import load_scenario
 
     out = tmp_path / "run"

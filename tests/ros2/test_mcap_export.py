@@ -107,7 +107,7 @@ def test_a_run_exports_with_its_start_time_and_the_ledgers_cost_and_tx(short_run
     import shutil
 
     from tests.conftest import START_UNIX_S
-    from uwbledger.io.mcap_export import ledger_assignments
+    from uwbledger.ros2.mcap_export import ledger_assignments
     from uwbledger.roles.costs import set_cost
 
     run = tmp_path / "run"

@@ -304,3 +304,14 @@ def write_roles_csv(path: Path, run: RunData) -> None:
     ref = [ROLE_NAMES[u] for u in np.asarray(run.reference_alloc, bool).reshape(-1).tolist()]
     uwb = [ROLE_NAMES[u] for u in np.asarray(ch.alloc, bool).reshape(-1).tolist()]
     _write_rows(path, ROLES_HEADER, "%d,%s,%d,%s,%s", [tick, ts, node, ref, uwb])
+
+
+def start_epoch_s(summary: dict[str, Any]) -> float:
+    """Unix time (s) of run time 0: a replay's recording clock origin, else the run's start time."""
+    rp = summary.get("replay")
+    if rp:
+        return float(rp["t_origin_s"])
+    from uwbledger.scenario import DEFAULT_START_TIME, parse_start_time
+
+    v = summary.get("start_time_unix_s")
+    return float(v) if isinstance(v, (int, float)) else parse_start_time(DEFAULT_START_TIME)

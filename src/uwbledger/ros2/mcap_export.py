@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from uwbledger.errors import UwbledgerError
+from uwbledger.report.summary import start_epoch_s
 from uwbledger.ros2 import msgs
 
 ROLES_REFERENCE_TOPIC = "/uwbledger/roles_reference"
@@ -71,7 +72,7 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
     summary, pos, roles = _read_run(run_dir)
     rp = summary.get("replay")
     frame = "mocap" if rp else "uwb"
-    t0 = start_epoch_s(summary)
+    t0 = start_epoch_s(summary)  # Unix time of run time 0
     on_ledger = ledger_assignments(run_dir / "ledger")
     uwb_cost = _uwb_cost_name(summary)
     out: list[tuple[str, str, int, Any]] = []
@@ -122,17 +123,6 @@ def run_messages(run_dir: str | Path, ranges_from: Any = None) -> Iterator[tuple
                 out.append((topic, msgs.RANGE, int(round(t * 1e9)), msgs.range_msg(t, f"n_{i}", float(r))))
     out.sort(key=lambda m: m[2])
     yield from out
-
-
-def start_epoch_s(summary: dict[str, Any]) -> float:
-    """Unix time (s) of run time 0: a replay's recording clock origin, else the run's start time."""
-    rp = summary.get("replay")
-    if rp:
-        return float(rp["t_origin_s"])
-    from uwbledger.scenario import DEFAULT_START_TIME, parse_start_time
-
-    v = summary.get("start_time_unix_s")
-    return float(v) if isinstance(v, (int, float)) else parse_start_time(DEFAULT_START_TIME)
 
 
 def ledger_assignments(ledger_dir: Path) -> dict[int, tuple[float, str]]:

@@ -23,8 +23,12 @@ import json
 import math
 from pathlib import Path
 
-from uwbledger.io.mcap_export import ExportError, start_epoch_s
-from uwbledger.report.summary import secondary_positions_name
+from uwbledger.errors import UwbledgerError
+from uwbledger.report.summary import secondary_positions_name, start_epoch_s
+
+
+class ExportError(UwbledgerError, ValueError):
+    """The run folder cannot be exported as TUM (the message names the file and the problem)."""
 
 
 def _rows(path: Path) -> list[dict[str, str]]:

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import START_UNIX_S
-from uwbledger.io.mcap_export import ExportError, export_mcap, export_rosbag2
-from uwbledger.io.tum import export_tum
+from uwbledger.report.tum import ExportError, export_tum
+from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
 
 #: positions.csv keeps the reference at 0.1 mm and estimates at 1 mm: evo's RMSE on the exported files
 #: differs from summary.json's (computed in memory) by less than this (m)
