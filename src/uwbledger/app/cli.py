@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ledger": ("uwbledger.app.ledger", "embedded ledger: init, verify, show, history, invoke"),
     "fabric": ("uwbledger.app.fabric", "Hyperledger Fabric network: install, up, down, status"),
     "dwm1001": ("uwbledger.app.dwm1001", "read a Decawave DWM1001 module over its serial port"),
+    "export": ("uwbledger.app.export", "write a finished run folder as TUM files (for evo), MCAP or a ROS 2 bag"),
     "demo": ("uwbledger.app.demo", "small core demo: localize a static layout and allocate roles"),
     "ros2": ("uwbledger.app.ros2", "ROS 2 over DDS: run the 5 Hz loop on live ranges, publish positions and roles"),
 }
@@ -62,8 +63,19 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("uwbledger")
+    except PackageNotFoundError:  # pragma: no cover - running from a tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="uwbledger", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"uwbledger {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
