@@ -63,12 +63,6 @@ def _sinks(args: argparse.Namespace, scenario, ticks: int, stack: contextlib.Exi
     from uwbledger.session.sinks import CallbackSink, RangeCapture
 
     sinks: list = []
-    if not args.quiet and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = stack.enter_context(tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})",
-                                       file=sys.stderr))
-        sinks.append(CallbackSink(lambda tick: bar.update(1)))
     pace = args.live_speed if args.live is not None else (1.0 if args.realtime else None)
     sinks += viewer_sinks(stack, scenario.node_ids, live_port=args.live, ros2_domain=args.ros2,
                           pace=pace, ros2_wait_s=1.0, warn=_warn)
@@ -76,11 +70,19 @@ def _sinks(args: argparse.Namespace, scenario, ticks: int, stack: contextlib.Exi
     if args.mcap or args.bag_out:  # keep the ranges for the export
         capture = RangeCapture()
         sinks.append(capture)
+    if not args.quiet and sys.stderr.isatty():  # last, so that no set-up line lands inside the bar
+        from tqdm import tqdm
+
+        bar = stack.enter_context(tqdm(total=ticks, unit="tick", desc=f"{scenario.name} ({args.ledger})",
+                                       file=sys.stderr))
+        sinks.append(CallbackSink(lambda tick: bar.update(1)))
     return sinks, capture
 
 
 def _warn(line: str) -> None:
-    print(f"uwbledger run: {line}", file=sys.stderr, flush=True)
+    from tqdm import tqdm
+
+    tqdm.write(f"uwbledger run: {line}", file=sys.stderr)  # above a progress bar, never inside it
 
 
 def _print_summary(s: dict, scenario) -> None:
@@ -102,13 +104,10 @@ def _print_summary(s: dict, scenario) -> None:
         print(f"  tick time p50 {tt['wall_p50_ms']:.1f} ms, p99 {tt['wall_p99_ms']:.1f} ms wall (CPU p50 "
               f"{tt['cpu_p50_ms']:.1f}, p99 {tt['cpu_p99_ms']:.1f} ms); {tt['over_period']} of {tt['ticks']} ticks "
               f"over {tt['period_ms']:.0f} ms{pace}")
-    for name, v in s["variants"].items():
-        per = [100 * v["nodes"][nid]["overlap"] for nid in robots]
-        ov = (" ".join(f"{nid}:{x:.1f}" for nid, x in zip(robots, per)) if len(robots) <= 24 else
-              f"min {min(per):.1f} median {sorted(per)[len(per) // 2]:.1f} ({len(per)} robots)")
-        oh, ra, rp = v["passive_outside_hull"], v["rmse_active_m"], v["rmse_passive_m"]
-        print(f"  {name:9s} overlap % per node {ov} | outside hull {'-' if oh is None else f'{100 * oh:.2f}'} % | "
-              f"RMSE active {'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
+    from uwbledger.report.console import chain_lines
+
+    for line in chain_lines(s, robots):  # robots listed up to 12, aggregated past that
+        print(line)
     from uwbledger.evaluation.summary import relative_lines
 
     for line in relative_lines(s.get("relative", {})):
@@ -134,13 +133,21 @@ def main(args: argparse.Namespace) -> int:
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     duration = scenario.duration_s if args.duration is None else args.duration
     command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
+    from uwbledger.app.stopping import exit_code, stop_on_signals
+    from uwbledger.session.loop import StopRequest
+    from uwbledger.session.simulated import StoppedError
+
+    stop = StopRequest()
     try:
-        with contextlib.ExitStack() as stack:
+        with stop_on_signals(stop), contextlib.ExitStack() as stack:
             sinks, capture = _sinks(args, scenario, int(round(duration * scenario.loop_hz)), stack)
             outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
                                      variants=variants, hysteresis=args.hysteresis,
                                      calibration_s=args.calibration_s, motion_prior_m=args.motion_prior,
-                                     sinks=sinks, command=command.strip())
+                                     sinks=sinks, command=command.strip(), stop=stop)
+    except StoppedError as exc:
+        print(f"uwbledger run: {exc}", file=sys.stderr)
+        return exit_code(stop)
     except (ValueError, FileExistsError) as exc:
         print(f"uwbledger run: {exc}", file=sys.stderr)
         return 2
@@ -151,10 +158,15 @@ def main(args: argparse.Namespace) -> int:
         from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
 
         rec = capture.recording()
-        if args.mcap:
-            print(f"wrote {export_mcap(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
-        if args.bag_out:
-            print(f"wrote {export_rosbag2(outcome.out_dir, ranges_from=rec)}", file=sys.stderr)
-    _print_summary(outcome.summary, scenario)
+        written = ([export_mcap(outcome.out_dir, ranges_from=rec)] if args.mcap else []) + \
+                  ([export_rosbag2(outcome.out_dir, ranges_from=rec)] if args.bag_out else [])
+        for path in written if not stop else []:
+            print(f"wrote {path}", file=sys.stderr)
+    s = outcome.summary
+    if stop:  # one line: what stopped it, how far it got, where everything is
+        print(f"uwbledger run: stopped by {stop.reason} after {s['ticks']} of {s['ticks_planned']} ticks; "
+              f"every output for those ticks is in {outcome.out_dir}", file=sys.stderr)
+        return exit_code(stop)
+    _print_summary(s, scenario)
     print(outcome.out_dir)
     return 0

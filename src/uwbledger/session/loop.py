@@ -147,15 +147,39 @@ class Session:
         self.stats.solver_stats = {c.cfg.name: dict(vars(c.stats)) for c in self.chains}
 
 
+class StopRequest:
+    """Asks a running session to end at the next tick boundary (set from a signal handler, a UI, a test).
+
+    The tick under way is finished (every chain, the ledger, the sinks); no further tick starts.
+    """
+
+    def __init__(self) -> None:
+        self.reason: str | None = None  #: why, e.g. "SIGINT"; None while not requested
+        self.signum: int | None = None  #: the signal number when a signal asked
+
+    def request(self, reason: str, signum: int | None = None) -> None:
+        """Ask to stop (the first request's reason is kept)."""
+        if self.reason is None:
+            self.reason, self.signum = reason, signum
+
+    def __bool__(self) -> bool:
+        return self.reason is not None
+
+
 def run_session(source: Source, sinks: Sequence[Sink], ledger: LedgerLink | None, *, scenario: Scenario,
                 estimators: Sequence[EstimatorConfig], executor: Executor | None = None, reference: bool = True,
-                start: np.ndarray | None = None) -> Session:
+                start: np.ndarray | None = None, stop: StopRequest | None = None) -> Session:
     """Run every tick of ``source`` through the chains of ``estimators`` (primary first, on ``ledger``)
-    and hand each tick to ``sinks``; returns the finished :class:`Session` (its stats and chains)."""
+    and hand each tick to ``sinks``; returns the finished :class:`Session` (its stats and chains).
+
+    ``stop``: once requested, the loop ends after the tick under way; the session is finished as after
+    a last tick (ledger durable, sinks told), and ``session.stats.ticks`` says how many ran."""
     session = Session(scenario, estimators, ledger=ledger, sinks=sinks, executor=executor, reference=reference,
                       start=start)
     c0 = time.thread_time()
     for tick in source.ticks():
+        if stop:
+            break
         session.step(source, tick)
     session.stats.loop_s = time.thread_time() - c0
     session.finish()

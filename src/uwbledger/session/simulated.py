@@ -13,6 +13,7 @@ seconds and the ground truth of the tick is the latest mocap sample at ``t``.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -31,7 +32,7 @@ from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import SEED_MAX, Scenario
-from uwbledger.session.loop import Session, SessionStats, Sink, Tick, run_session
+from uwbledger.session.loop import Session, SessionStats, Sink, StopRequest, Tick, run_session
 from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, verify_ledger_roles,
                                       write_outputs)
 from uwbledger.session.sinks import RealtimePacer, ResultCollector
@@ -98,6 +99,10 @@ def _run_chain_alone(scenario: Scenario, traj: Trajectory, radio: RadioParams, c
     session = run_session(source, [collector], None, scenario=scenario, estimators=[cfg], reference=False,
                           start=traj.pos[0])
     return {**collector.chain(cfg.name).as_dict(), "stats": session.stats.solver_stats[cfg.name]}
+
+
+class StoppedError(UwbledgerError, RuntimeError):
+    """The run was asked to stop before it had two ticks to write (only the ledger's set-up exists)."""
 
 
 class _ChainWorker:
@@ -280,9 +285,13 @@ class _Loop:
 
 def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, traj: Trajectory,
                 radio: RadioParams, biases: dict[int, float], mocap: MocapStream, cfgs: Sequence[EstimatorConfig],
-                sinks: Sequence[Sink], latency: dict[str, list[float]], cpu_start: float) -> _Loop:
+                sinks: Sequence[Sink], latency: dict[str, list[float]], cpu_start: float,
+                stop: StopRequest | None = None) -> _Loop:
     """The chains over every tick: the session in this process (primary chain on the ledger, the
-    reference), the last ``opt.workers`` secondary chains in child processes."""
+    reference), the last ``opt.workers`` secondary chains in child processes.
+
+    Stopped early (``stop``): the child processes are ended and their chains run here for the ticks
+    the session did (same bytes: a secondary chain depends on nothing but its own stream)."""
     dt_tick = 1.0 / scenario.loop_hz
     # secondary chains (no ledger, independent of everything else) in child processes, the last
     # ``workers`` of them; the others run in line. Started first, so their start-up (imports) overlaps
@@ -310,12 +319,21 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
     cpu_setup = time.thread_time() - cpu_start
     try:
         session = run_session(source, [collector, *sinks], link, scenario=scenario, estimators=inline,
-                              executor=executor, start=traj.pos[0])
+                              executor=executor, start=traj.pos[0], stop=stop)
+        done = session.stats.ticks
+        if done < 2:
+            raise StoppedError(f"stopped ({stop.reason if stop else 'source ended'}) after {done} tick(s), "
+                               "before there was a run to write")
         results = {c.name: collector.chain(c.name).as_dict() for c in inline}
         solver_stats: dict[str, dict] = dict(session.stats.solver_stats)
         wait0 = time.perf_counter()
         for name, fut in offload.items():
-            got = fut.result()  # a worker's failure surfaces here
+            if done < opt.ticks:  # stopped early: this chain for the ticks done, here
+                fut.kill()
+                i = next(j for j, c in enumerate(cfgs) if c.name == name)
+                got = _run_chain_alone(scenario, traj, radio, cfgs[i], opt.seed, i, biases, done, dt_tick)
+            else:
+                got = fut.result()  # a worker's failure surfaces here
             solver_stats[name] = got.pop("stats")
             results[name] = got
         # the only time the main process waits for the child processes: after its last tick
@@ -337,8 +355,12 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                    duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
                    hysteresis: float = 0.0, sinks: Sequence[Sink] = (), command: str = "",
                    calibration_s: float | None = None, motion_prior_m: float | None = 0.1,
-                   workers: int | None = None) -> RunOutcome:
+                   workers: int | None = None, stop: StopRequest | None = None) -> RunOutcome:
     """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
+
+    ``stop``: when requested, the run ends at the next tick boundary and every output (CSVs, summary
+    with ``stopped_early`` and ``stopped_reason``, report, ledger) covers the ticks done; before two
+    ticks have run, :class:`StoppedError`.
 
     ``variants``: UWB chains, the first is primary (on the ledger, in the CSVs
     and the top-level summary fields). ``seed`` overrides the scenario's.
@@ -388,7 +410,11 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
                                           opt.calibration_rule)
     cfgs = _estimators(scenario, radio, variants, hysteresis, offsets, opt.prior)
     latency: dict[str, list[float]] = {}
-    loop = _run_chains(scenario, opt, ledger, out_dir, traj, radio, biases, mocap, cfgs, sinks, latency, cpu_start)
+    loop = _run_chains(scenario, opt, ledger, out_dir, traj, radio, biases, mocap, cfgs, sinks, latency, cpu_start,
+                       stop)
+    planned_ticks = opt.ticks
+    if loop.session.stats.ticks < opt.ticks:  # stopped early: every output covers the ticks done
+        opt = dataclasses.replace(opt, ticks=loop.session.stats.ticks)
     wall = time.perf_counter() - wall0
     cpu = _main_cpu(loop.session.stats, loop.ledger_cpu_s, loop.session.pipeline.reference_cpu_s,
                     loop.cpu_setup_s, opt.ticks)
@@ -404,7 +430,9 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
         "secondary_chains_wait_s": round(loop.child_wait_s, 3),
         "main_process_cpu": cpu,
         "tick_time": {**loop.session.clock.summary(),
-                      **{"paced": p.summary() for p in sinks if isinstance(p, RealtimePacer)}}}, loop.collector)
+                      **{"paced": p.summary() for p in sinks if isinstance(p, RealtimePacer)}},
+        "stopped_early": opt.ticks < planned_ticks, "stopped_reason": stop.reason if stop else None,
+        "ticks_planned": planned_ticks}, loop.collector)
     planned = {nd.id: list(nd.waypoints) for nd in scenario.nodes if not nd.fixed}
     summary = write_outputs(out_dir, run, planned=planned, command=command)
     return RunOutcome(out_dir, summary, run)
