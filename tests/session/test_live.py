@@ -101,3 +101,39 @@ def test_ros2_live_cli_on_ranges_from_another_process(capsys: pytest.CaptureFixt
     assert len(ticks) >= 12, out
     assert [int(ln.split()[1]) for ln in ticks] == list(range(len(ticks)))  # every tick printed once, in order
     assert all("active [1, 2," in ln for ln in ticks)  # frame nodes always active, k = 4
+
+
+def test_ros2_live_serves_foxglove_and_stops_on_sigterm() -> None:
+    import asyncio
+    import json
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    import websockets
+
+    dom = 100 + (os.getpid() + 41) % 100
+    exe = Path(sys.executable).with_name("uwbledger")
+    proc = subprocess.Popen([str(exe), "ros2", "live", "--mapping", str(MAPPING), "--domain", str(dom),
+                             "--range-bias", "0.36", "--foxglove", "0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.readline()
+        m = re.fullmatch(r"Foxglove WebSocket on ws://127\.0\.0\.1:(\d+)\n", first)
+        assert m, first
+        assert proc.stderr.readline().startswith("listening for ranges of nodes [1, 2, 3, 4, 5, 6, 7, 8]")
+
+        async def server_info() -> dict:
+            async with websockets.connect(f"ws://127.0.0.1:{m.group(1)}", subprotocols=["foxglove.sdk.v1"]) as ws:
+                return json.loads(await asyncio.wait_for(ws.recv(), 10))
+
+        info = asyncio.run(server_info())
+        assert info["op"] == "serverInfo" and info["name"] == "uwbledger"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert err.strip() == "uwbledger ros2: stopped by SIGTERM after 0 ticks" and out == ""

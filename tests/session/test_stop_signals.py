@@ -69,3 +69,33 @@ def test_a_signalled_run_writes_every_output_for_the_ticks_done(tmp_path, sig, e
     verify = subprocess.run([str(Path(sys.executable).with_name("uwbledger")), "ledger", "verify", str(out / "ledger")],
                             capture_output=True, text=True, timeout=300)
     assert verify.returncode == 0, verify.stderr
+
+
+ROOT = Path(__file__).resolve().parents[2]
+BAG = ROOT / ".." / "shared" / "data" / "tiers-shortbag"
+MAPPING = ROOT / "examples" / "tiers-shortbag.toml"
+
+
+@pytest.mark.slow
+def test_a_replay_paced_at_the_recordings_speed_stops_on_sigint(tmp_path):
+    if not BAG.exists():
+        pytest.fail(f"the real recording is missing: expected it at {BAG} (shared/ beside the clone)")
+    out = tmp_path / "replay"
+    exe = Path(sys.executable).with_name("uwbledger")
+    proc = subprocess.Popen([str(exe), "replay", str(BAG), "--mapping", str(MAPPING), "--out", str(out), "--realtime",
+                             "--ledger", "embedded"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while _height(out / "ledger") < 25:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the replay did not get going"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and stdout == ""
+    assert stderr.strip().startswith("uwbledger replay: stopped by SIGINT after ") and stderr.count("\n") == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["stopped_early"] is True and 2 <= s["ticks"] < s["ticks_planned"]
+    verify = subprocess.run([str(exe), "ledger", "verify", str(out / "ledger")], capture_output=True, text=True,
+                            timeout=300)
+    assert verify.returncode == 0, verify.stderr

@@ -54,16 +54,34 @@ def main(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else default_out_dir(mapping.name)
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     command = "uwbledger replay " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    from uwbledger.app.stopping import exit_code, stop_on_signals
+    from uwbledger.session.loop import StopRequest, StoppedError
+
+    stop = StopRequest()
     try:
-        with contextlib.ExitStack() as stack:
+        with stop_on_signals(stop), contextlib.ExitStack() as stack:
             sinks = viewer_sinks(stack, mapping.node_ids, live_port=args.live, ros2_domain=args.ros2,
                                  pace=1.0 if args.realtime else None)
             outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
-                             sinks=sinks, motion_prior_m=args.motion_prior if args.motion_prior else None)
+                             sinks=sinks, motion_prior_m=args.motion_prior if args.motion_prior else None,
+                             stop=stop)
+    except StoppedError as exc:
+        print(f"uwbledger replay: {exc}", file=sys.stderr)
+        return exit_code(stop)
     except (BagError, MappingError, ValueError, FileExistsError, RuntimeError) as exc:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return 2
     s = outcome.summary
+    if stop:  # one line; the exports (if asked) are written for the ticks done
+        if args.mcap or args.bag_out:
+            from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
+
+            for wanted, fn in ((args.mcap, export_mcap), (args.bag_out, export_rosbag2)):
+                if wanted:
+                    fn(out, ranges_from=outcome.recording)
+        print(f"uwbledger replay: stopped by {stop.reason} after {s['ticks']} of {s['ticks_planned']} ticks; "
+              f"every output for those ticks is in {out}", file=sys.stderr)
+        return exit_code(stop)
     print(f"{s['ticks']} ticks at {s['rate_hz']:g} Hz from {args.bag} ({s['replay']['duration_s']:g} s recorded), "
           f"ledger {s['ledger']}")
     print(f"  frame: {s['replay']['alignment']['text']}")

@@ -10,6 +10,7 @@ Loopback only unless ``--lan`` (then ``CYCLONEDDS_URI`` decides).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 
@@ -25,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="constant range bias to subtract, metres (needed when the mapping says \"mocap\")")
     p.add_argument("--variant", choices=("improved", "paper"), default="improved")
     p.add_argument("--lan", action="store_true", help="use CYCLONEDDS_URI instead of the loopback-only config")
+    p.add_argument("--foxglove", type=int, default=None, metavar="PORT",
+                   help="also serve a Foxglove live view on ws://127.0.0.1:PORT (as run --live; 0 = any free port)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -49,26 +52,37 @@ def main(args: argparse.Namespace) -> int:
     if args.duration < 0 or args.ticks < 0:
         print("uwbledger ros2: --duration and --ticks must be >= 0", file=sys.stderr)
         return 2
-    bridge = Ros2Bridge(args.domain, config=None if args.lan else "loopback")
-    try:
-        loop = LiveLoop(mp, bridge, variant=args.variant)
-    except ValueError as exc:
-        print(f"uwbledger ros2: {exc}", file=sys.stderr)
-        bridge.close()
-        return 2
-    print(f"listening for ranges of nodes {list(mp.node_ids)} on DDS domain {args.domain}", file=sys.stderr, flush=True)
-    t_end = time.monotonic() + args.duration if args.duration else None
-    try:
-        while (t_end is None or time.monotonic() < t_end) and not (args.ticks and loop.tick >= args.ticks):
+    from uwbledger.app.stopping import exit_code, stop_on_signals
+    from uwbledger.session.loop import StopRequest
+
+    stop = StopRequest()
+    with stop_on_signals(stop), contextlib.ExitStack() as stack:
+        bridge = stack.enter_context(Ros2Bridge(args.domain, config=None if args.lan else "loopback"))
+        sinks = []
+        if args.foxglove is not None:  # Foxglove live view, as run --live
+            from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
+
+            view = stack.enter_context(LiveView(port=args.foxglove))
+            print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
+            sinks.append(LiveViewSink(view, mp.node_ids))
+        try:
+            loop = LiveLoop(mp, bridge, variant=args.variant, sinks=sinks)
+        except ValueError as exc:
+            print(f"uwbledger ros2: {exc}", file=sys.stderr)
+            return 2
+        print(f"listening for ranges of nodes {list(mp.node_ids)} on DDS domain {args.domain}", file=sys.stderr,
+              flush=True)
+        t_end = time.monotonic() + args.duration if args.duration else None
+        while (t_end is None or time.monotonic() < t_end) and not (args.ticks and loop.tick >= args.ticks) \
+                and not stop:  # a signal ends the loop between ticks
             ran = loop.poll()
             for res in loop.results[len(loop.results) - ran:] if ran else ():
                 ct = res.chains[loop.chain.cfg.name]
                 print(f"tick {res.tick} t={res.t:.2f} active {list(ct.next_active)}", flush=True)
             time.sleep(0.02)
-    except KeyboardInterrupt:
-        pass
-    finally:
         bridge.flush()
-        bridge.close()
+    if stop:
+        print(f"uwbledger ros2: stopped by {stop.reason} after {loop.tick} ticks", file=sys.stderr)
+        return exit_code(stop)
     print(f"{loop.tick} ticks", file=sys.stderr)
     return 0

@@ -24,6 +24,7 @@ from typing import Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.pipeline.ledger_link import LedgerLink
 from uwbledger.pipeline.loop import ChainTick, EstimatorConfig, Pipeline, UwbChain
 from uwbledger.radio.measurements import TickMeasurements
@@ -145,6 +146,10 @@ class Session:
         for sink in self.sinks:
             sink.finish()
         self.stats.solver_stats = {c.cfg.name: dict(vars(c.stats)) for c in self.chains}
+
+
+class StoppedError(UwbledgerError, RuntimeError):
+    """A session was asked to stop before it had two ticks to write (nothing but its set-up exists)."""
 
 
 class StopRequest:

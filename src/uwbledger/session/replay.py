@@ -61,7 +61,7 @@ from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.html import ReportSection
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import Scenario, parse_scenario
-from uwbledger.session.loop import Sink, Tick, run_session
+from uwbledger.session.loop import Sink, StopRequest, StoppedError, Tick, run_session
 from uwbledger.session.outputs import check_out_dir, claim_out_dir, open_ledger_link, write_outputs
 from uwbledger.session.sinks import ResultCollector
 
@@ -369,7 +369,8 @@ def _report_section(bag: str | Path, mapping: Mapping, info: dict[str, Any]) -> 
 
 def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "none",
            variants: Sequence[str] = ("improved", "paper"), command: str = "", sinks: Sequence[Sink] = (),
-           recording: Recording | None = None, motion_prior_m: float | None = 0.1) -> ReplayOutcome:
+           recording: Recording | None = None, motion_prior_m: float | None = 0.1,
+           stop: StopRequest | None = None) -> ReplayOutcome:
     """Replay ``bag`` with ``mapping``; write ``summary.json``, CSVs and ``report.html`` into ``out_dir``.
 
     ``variants``: "improved" (median of the tick's ranges, configured bias,
@@ -383,6 +384,8 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     ``motion_prior_m``: the improved chains' constant-position prior per tick (m), as ``run``'s
     default; None turns it off. Unlike ``run``, no per-node offset calibration: the fixed nodes
     have no surveyed positions, so the improved chains subtract one constant bias.
+    ``stop``: when requested, the replay ends at the next tick boundary and every output covers
+    the ticks done (summary ``stopped_early``, ``stopped_reason``, ``ticks_planned``).
     """
     out_dir = Path(out_dir)
     check_out_dir(out_dir)
@@ -409,26 +412,33 @@ def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mappi
     client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency)
     collector = ResultCollector(ids)
     try:
-        run_session(source, [collector, *sinks], link, scenario=scenario, estimators=cfgs)
+        session = run_session(source, [collector, *sinks], link, scenario=scenario, estimators=cfgs, stop=stop)
     finally:
         if client is not None:
             client.close()
+    done = session.stats.ticks
+    if done < 2:
+        raise StoppedError(f"stopped ({stop.reason if stop else 'source ended'}) after {done} tick(s), "
+                           "before there was a replay to write")
+    t = source.t[:done]
     chains = {c.name: collector.chain(c.name) for c in cfgs}
-    al = _align(prep, ids, {name: ch.est for name, ch in chains.items()}, cfgs[0].name, source.t)
+    al = _align(prep, ids, {name: ch.est for name, ch in chains.items()}, cfgs[0].name, t)
     index = {nid: a for a, nid in enumerate(ids)}
-    ref = np.zeros((len(source.t), len(ids)), bool)
-    for s in range(len(source.t)):
+    ref = np.zeros((len(t), len(ids)), bool)
+    for s in range(len(t)):
         for i in reference_allocation(scenario, al.truth[s]):
             ref[s, index[i]] = True
     wall = time.perf_counter() - wall0
     info = _replay_info(bag, prep, al)
     run = RunData(
         scenario=mapping.name, seed=0, ledger=ledger, k=mapping.k, rate_hz=mapping.loop_hz,
-        node_ids=tuple(ids), robot_mask=np.array([nid in mapping.bodies for nid in ids]), t=source.t,
+        node_ids=tuple(ids), robot_mask=np.array([nid in mapping.bodies for nid in ids]), t=t,
         truth=al.truth, reference_alloc=ref,
         chains=[ChainData(c.name, c.description, al.est[c.name], chains[c.name].ok, chains[c.name].used,
                           chains[c.name].alloc, chains[c.name].alloc_lat) for c in cfgs],
-        latency_s=latency, localization_rate_hz={}, wall_s=wall, extra={"replay": info},
+        latency_s=latency, localization_rate_hz={}, wall_s=wall,
+        extra={"replay": info, "stopped_early": done < len(source.t), "stopped_reason": stop.reason if stop else None,
+               "ticks_planned": len(source.t)},
     )
     summary = write_outputs(out_dir, run, command=command, sections=[_report_section(bag, mapping, info)],
                             duration_label="of recording replayed")

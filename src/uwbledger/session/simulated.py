@@ -32,7 +32,7 @@ from uwbledger.radio import RadioParams, draw_node_biases, localization_rates
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import SEED_MAX, Scenario
-from uwbledger.session.loop import Session, SessionStats, Sink, StopRequest, Tick, run_session
+from uwbledger.session.loop import Session, SessionStats, Sink, StopRequest, StoppedError, Tick, run_session
 from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, verify_ledger_roles,
                                       write_outputs)
 from uwbledger.session.sinks import RealtimePacer, ResultCollector
@@ -99,10 +99,6 @@ def _run_chain_alone(scenario: Scenario, traj: Trajectory, radio: RadioParams, c
     session = run_session(source, [collector], None, scenario=scenario, estimators=[cfg], reference=False,
                           start=traj.pos[0])
     return {**collector.chain(cfg.name).as_dict(), "stats": session.stats.solver_stats[cfg.name]}
-
-
-class StoppedError(UwbledgerError, RuntimeError):
-    """The run was asked to stop before it had two ticks to write (only the ledger's set-up exists)."""
 
 
 class _ChainWorker:
