@@ -45,3 +45,28 @@ def test_ledger_cli_end_to_end(tmp_path, capsys):
     db.close()
     assert main(["ledger", "verify", d]) == 1
     assert "FAILED at block 2" in capsys.readouterr().err
+
+
+def test_ledger_cli_json(tmp_path, capsys):
+    d = str(tmp_path / "l")
+    assert main(["ledger", "init", d]) == 0
+    assert main(["ledger", "invoke", d, "--identity", "Org2/client", "pathtracking", "RecordPositions", REC]) == 0
+    capsys.readouterr()
+    assert main(["ledger", "show", d, "--json"]) == 0
+    show = json.loads(capsys.readouterr().out)
+    assert show["height"] == 4 and len(show["organisations"]) == 6 and show["required_endorsements"] == 4
+    assert show["state"]["role config"]["k"] == 4
+    assert "pathtracking:RecordPositions" in show["latest_blocks"][-1]["functions"]
+    assert main(["ledger", "history", d, "pathtracking:latest/uwb/0000000004", "--json"]) == 0
+    (w,) = json.loads(capsys.readouterr().out)["writes"]
+    assert w["block"] == 3 and w["txnum"] == 0 and len(w["tx_id"]) == 64 and json.loads(w["value"])["x_mm"] == 1
+    assert main(["ledger", "verify", d, "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["ok"] is True and rep["blocks"] == 4 and rep["first_bad_block"] is None
+    db = sqlite3.connect(tmp_path / "l" / "ledger.sqlite")
+    db.execute("UPDATE blocks SET data = data || x'00' WHERE number = 2")
+    db.commit()
+    db.close()
+    assert main(["ledger", "verify", d, "--json"]) == 1
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["ok"] is False and rep["first_bad_block"] == 2

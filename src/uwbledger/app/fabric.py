@@ -99,6 +99,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"uwbledger fabric {cmd}: error: {exc}", file=sys.stderr)
         return 1
     except _net.FabricNetworkError as exc:
+        if cmd == "status" and args.json:  # JSON in every state: no network, a broken one
+            print(json.dumps({"dir": str(directory), "network": False, "error": str(exc)}, indent=2))
+            return 1
         print(f"uwbledger fabric {cmd}: error: {exc}", file=sys.stderr)
         return 1
     return 0

@@ -35,12 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="majority", help="endorsement policy: majority (default), all, any or N")
     p = sub.add_parser("verify", help="re-check hashes, signatures, endorsements and state; exit 0 iff valid")
     p.add_argument("dir", type=Path)
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p = sub.add_parser("show", help="summary of the ledger")
     p.add_argument("dir", type=Path)
     p.add_argument("--blocks", type=int, default=5, help="how many of the latest blocks to list")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p = sub.add_parser("history", help="every committed write of a key")
     p.add_argument("dir", type=Path)
     p.add_argument("key", help="CHAINCODE:KEY (e.g. pathtracking:latest/uwb/0000000003) or KEY")
+    p.add_argument("--json", action="store_true", help="print the writes as one JSON object")
     p = sub.add_parser("invoke", help="submit (or --evaluate) a transaction as an identity")
     p.add_argument("dir", type=Path)
     p.add_argument("--identity", required=True, help="ORG/USER, e.g. Org1/client")
@@ -81,7 +84,12 @@ def _verify(args: argparse.Namespace) -> int:
     from uwbledger.ledger.embedded.verify import verify_ledger
 
     rep = verify_ledger(args.dir)
-    print(rep.summary(), file=sys.stdout if rep.ok else sys.stderr)
+    if args.json:  # on stdout whatever the verdict; the exit status still says it
+        from dataclasses import asdict
+
+        print(json.dumps({"ledger": str(args.dir), **asdict(rep), "summary": rep.summary()}))
+    else:
+        print(rep.summary(), file=sys.stdout if rep.ok else sys.stderr)
     return 0 if rep.ok else 1
 
 
@@ -125,14 +133,9 @@ def _show_store(args: argparse.Namespace, store: Any) -> int:
     height = store.height()
     _, data, _ = store.block(0)
     cfg = B.ChannelConfig.from_json(json.loads(B.unpack_data(data)[0]))
-    print(f"ledger {args.dir}: channel {cfg.channel}, scenario {cfg.scenario!r}, height {height}")
-    print(f"endorsement policy {cfg.policy} ({cfg.required_endorsements()} of {len(cfg.orgs)} organisations); "
-          f"chaincodes {', '.join(cfg.chaincodes)}")
-    print("organisations: " + ", ".join(f"{o.name} ({o.msp_id})" for o in cfg.orgs))
+    latest = []
     for number in range(max(0, height - args.blocks), height):
         header, data, meta = store.block(number)
-        h = json.loads(header)
-        codes = json.loads(meta)["validation"]
         envs = B.unpack_data(data)
         fns = []
         for env in envs:
@@ -142,14 +145,43 @@ def _show_store(args: argparse.Namespace, store: Any) -> int:
                 fns.append(f"{p['chaincode']}:{p['function']}")
             else:
                 fns.append("config")
-        print(f"  block {number}: hash {B.block_hash(header)[:16]} prev {h['previous_hash'][:16]} "
-              f"{len(envs)} tx {sorted(set(codes))} {sorted(set(fns))}")
+        latest.append({"number": number, "hash": B.block_hash(header),
+                       "previous_hash": json.loads(header)["previous_hash"], "transactions": len(envs),
+                       "codes": sorted(set(json.loads(meta)["validation"])), "functions": sorted(set(fns))})
+    state = {}
     for ns, key, label in ((ROLE_ALLOCATION, "config", "role config"),
                            (PATH_TRACKING, "nodes", "node owners"),
                            (ROLE_ALLOCATION, "assign/latest", "latest assignment")):
         got = store.get(ns, key)
-        print(f"{label}: {got[0].decode() if got else '(none)'}")
+        state[label] = got[0].decode() if got else None
+    if args.json:
+        print(json.dumps({"ledger": str(args.dir), "channel": cfg.channel, "scenario": cfg.scenario, "height": height,
+                          "policy": cfg.policy, "required_endorsements": cfg.required_endorsements(),
+                          "chaincodes": list(cfg.chaincodes),
+                          "organisations": [{"name": o.name, "msp_id": o.msp_id} for o in cfg.orgs],
+                          "latest_blocks": latest,
+                          "state": {k: _json_or_text(v) for k, v in state.items()}}))
+        return 0
+    print(f"ledger {args.dir}: channel {cfg.channel}, scenario {cfg.scenario!r}, height {height}")
+    print(f"endorsement policy {cfg.policy} ({cfg.required_endorsements()} of {len(cfg.orgs)} organisations); "
+          f"chaincodes {', '.join(cfg.chaincodes)}")
+    print("organisations: " + ", ".join(f"{o.name} ({o.msp_id})" for o in cfg.orgs))
+    for b in latest:
+        print(f"  block {b['number']}: hash {b['hash'][:16]} prev {b['previous_hash'][:16]} "
+              f"{b['transactions']} tx {b['codes']} {b['functions']}")
+    for label, v in state.items():
+        print(f"{label}: {'(none)' if v is None else v}")
     return 0
+
+
+def _json_or_text(value: str | None) -> Any:
+    """A state value as JSON when it is JSON (the contracts' values are), else the text itself."""
+    if value is None:
+        return None
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value
 
 
 def _history(args: argparse.Namespace) -> int:
@@ -161,15 +193,20 @@ def _history_store(args: argparse.Namespace, store: Any) -> int:
         targets = [tuple(args.key.split(":", 1))]
     else:
         targets = [(PATH_TRACKING, args.key), (ROLE_ALLOCATION, args.key)]
-    found = 0
+    writes = []
     for ns, key in targets:
         rows = store.db.execute("SELECT block, txnum, tx_id, ts_s, ts_ns, value FROM history "
                                 "WHERE ns=? AND key=? ORDER BY block, txnum", (ns, key)).fetchall()
-        for b, t, tx, s, n, v in rows:
-            found += 1
-            print(f"{ns}:{key} block {b} tx {t} {tx[:16]} ts {s}.{n:09d} {bytes(v).decode('utf-8', 'replace')}")
-    if not found:
+        writes += [{"chaincode": ns, "key": key, "block": b, "txnum": t, "tx_id": tx, "ts": f"{s}.{n:09d}",
+                    "value": bytes(v).decode("utf-8", "replace")} for b, t, tx, s, n, v in rows]
+    if not writes:
         return _err(f"key {args.key!r} has no history")
+    if args.json:
+        print(json.dumps({"ledger": str(args.dir), "key": args.key, "writes": writes}))
+        return 0
+    for w in writes:
+        print(f"{w['chaincode']}:{w['key']} block {w['block']} tx {w['txnum']} {w['tx_id'][:16]} ts {w['ts']} "
+              f"{w['value']}")
     return 0
 
 
