@@ -43,6 +43,7 @@ BOUNDS: dict[tuple[str, str], Bound] = {
     ("*", "motion_prior"): Bound(0, 100, False, "metres"),
     ("*", "live_speed"): Bound(0, 1000, True, "x real time"),
     ("*", "live"): Bound(0, 65535, False, "(TCP port; 0 = a free port)"),
+    ("*", "foxglove"): Bound(0, 65535, False, "(TCP port; 0 = a free port)"),
     ("*", "port_base"): Bound(1024, 65000, False, "(TCP port)"),
     ("*", "ros2"): Bound(0, 232, False, "(DDS domain id)"),
     ("*", "domain"): Bound(0, 232, False, "(DDS domain id)"),
