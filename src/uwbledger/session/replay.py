@@ -399,14 +399,14 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     lock = claim_out_dir(out_dir)
     try:
         return _replay_into(out_dir, bag, prep, mapping, ids, scenario, cfgs, source, ledger, sinks, command,
-                            wall0)
+                            wall0, stop)
     finally:
         lock.release()
 
 
 def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mapping, ids: list[int], scenario: Any,
                  cfgs: Sequence[EstimatorConfig], source: RecordedSource, ledger: str, sinks: Sequence[Any],
-                 command: str, wall0: float) -> ReplayOutcome:
+                 command: str, wall0: float, stop: StopRequest | None = None) -> ReplayOutcome:
     """The loop over the recording and the outputs, in the claimed ``out_dir``."""
     latency: dict[str, list[float]] = {}
     client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency)

@@ -383,13 +383,13 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
                            motion_prior_m, workers)
     lock = claim_out_dir(out_dir)
     try:
-        return _run(scenario, out_dir, opt, ledger, variants, hysteresis, sinks, command)
+        return _run(scenario, out_dir, opt, ledger, variants, hysteresis, sinks, command, stop)
     finally:
         lock.release()
 
 
 def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variants: Sequence[str],
-         hysteresis: float, sinks: Sequence[Sink], command: str) -> RunOutcome:
+         hysteresis: float, sinks: Sequence[Sink], command: str, stop: StopRequest | None) -> RunOutcome:
     radio = RadioParams.from_mapping(scenario.radio)
     wall0 = time.perf_counter()
     cpu_start = time.thread_time()
