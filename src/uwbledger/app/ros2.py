@@ -58,13 +58,10 @@ def main(args: argparse.Namespace) -> int:
     stop = StopRequest()
     with stop_on_signals(stop), contextlib.ExitStack() as stack:
         bridge = stack.enter_context(Ros2Bridge(args.domain, config=None if args.lan else "loopback"))
-        sinks = []
-        if args.foxglove is not None:  # Foxglove live view, as run --live
-            from uwbledger.ros2.foxglove_live import LiveView, LiveViewSink
+        from uwbledger.app.viewers import viewer_sinks
 
-            view = stack.enter_context(LiveView(port=args.foxglove))
-            print(f"Foxglove WebSocket on ws://127.0.0.1:{view.port}", file=sys.stderr, flush=True)
-            sinks.append(LiveViewSink(view, mp.node_ids))
+        # Foxglove live view as run --live (the live loop publishes to ROS 2 itself)
+        sinks = viewer_sinks(stack, mp.node_ids, live_port=args.foxglove, ros2_domain=None)
         try:
             loop = LiveLoop(mp, bridge, variant=args.variant, sinks=sinks)
         except ValueError as exc:
