@@ -105,3 +105,11 @@ def test_rmse_axis_is_labelled_at_zero_and_at_its_top(err):
     vals = [float(v) for v in labels]
     assert vals[0] == 0.0 and vals[-1] >= err  # both ends of the y axis carry a tick
     assert vals[-1] <= max(0.05, 2.5 * err * 1.1)  # the axis floor is 5 cm
+
+
+def test_a_replay_is_titled_by_its_recording_not_a_seed():
+    from uwbledger.report.html import report_title
+
+    s = {"scenario": "tiers-shortbag", "seed": 0, "ledger": "embedded", "replay": {"bag": "data/tiers-shortbag"}}
+    assert report_title(s) == "uwbledger — tiers-shortbag, replay of tiers-shortbag, embedded ledger"
+    assert report_title({**s, "replay": None}) == "uwbledger — tiers-shortbag, seed 0, embedded ledger"

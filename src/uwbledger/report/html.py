@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from html import escape
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -475,9 +476,11 @@ def _mm(v: float, true: float | None) -> str:
 
 
 def report_title(summary: dict[str, Any]) -> str:
-    """``uwbledger — SCENARIO, seed N, LEDGER ledger``: the page title and heading."""
-    return (f"uwbledger — {summary['scenario']}, seed {summary['seed']}, "
-            f"{summary['ledger']} ledger")
+    """``uwbledger — SCENARIO, seed N, LEDGER ledger`` (a replay: ``replay of RECORDING`` for the seed)."""
+    rp = summary.get("replay")
+    what = (f"replay of {Path(str(rp['bag'])).name}" if isinstance(rp, dict) and rp.get("bag")
+            else f"seed {summary['seed']}")
+    return f"uwbledger — {summary['scenario']}, {what}, {summary['ledger']} ledger"
 
 
 def _header(s: dict[str, Any], command: str, duration_label: str) -> str:
