@@ -19,9 +19,11 @@ def test_pipeline_with_executor_gives_the_same_roles():
     class FakeLedger:
         def __init__(self):
             self.calls = []
+            self.last_tx_id = ""
 
         def publish(self, tick, t, est, ok, sigma):
             self.calls.append(tick)
+            self.last_tx_id = f"tx{tick}"
             a = allocate(est[:, :2], sc.k, always_active=(0, 1))
             return tuple(sc.node_ids[i] for i in a.active), {"fake": 0.0}
 
@@ -37,6 +39,9 @@ def test_pipeline_with_executor_gives_the_same_roles():
             meas = {c.cfg.name: sim.measure(s, 0.2 * s, 0.2 * s + 0.2, c.next_active) for c, sim in zip(chains, sims)}
             r = pipe.step(s, 0.2 * s + 0.2, meas, tr.pos[10 * s])
             seq.append((r.chains["improved"].next_active, r.chains["paper"].next_active, r.reference_active))
+            # the published roles carry their transaction and the allocation's cost
+            assert r.chains["improved"].ledger_tx == f"tx{s}" and r.chains["paper"].ledger_tx == ""
+            assert r.chains["improved"].cost > 0 and np.isfinite(r.chains["paper"].cost)
         assert fake.calls == list(range(25))
         results.append(seq)
         if ex is not None:

@@ -77,6 +77,7 @@ class LedgerLink:
         except RuntimeError as exc:
             raise LedgerLinkError(str(exc)) from exc
         self.ticks = 0
+        self.last_tx_id = ""  #: transaction id of the last published assignment
         self.cpu_s = 0.0  #: CPU time of the calling thread in the ledger calls of :meth:`publish`, seconds
 
     def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray,
@@ -118,6 +119,7 @@ class LedgerLink:
         for k, v in lat.items():
             self.latency[k].append(v)
         self.ticks += 1
+        self.last_tx_id = a.tx_id
         return tuple(int(x) for x in a.active), lat
 
     def read_assignments(self, t0: int, t1: int) -> dict[int, tuple[int, ...]]:

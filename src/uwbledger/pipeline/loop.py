@@ -137,6 +137,8 @@ class ChainTick:
     next_active: tuple[int, ...]  #: ids allocated for the next tick
     alloc_latency_s: float
     ledger_latency_s: dict[str, float] = field(default_factory=dict)
+    cost: float = 0.0  #: cost of ``next_active`` under the chain's cost function
+    ledger_tx: str = ""  #: id of the ledger transaction that published ``next_active`` ("" without a ledger)
 
 
 class UwbChain:
@@ -210,8 +212,10 @@ class UwbChain:
 
         def finish() -> ChainTick:
             lat: dict[str, float] = {}
+            tx = ""
             if self.ledger is not None:
                 chosen, lat = fut.result() if fut is not None else res
+                tx = self.ledger.last_tx_id
                 if tuple(sorted(chosen)) != local:
                     raise PipelineError(f"tick {tick}: roles read back from the ledger {sorted(chosen)} differ from "
                                         f"the in-process allocation {list(local)} of the same positions")
@@ -223,7 +227,7 @@ class UwbChain:
             self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
             self.next_active = nxt
             return ChainTick(est=est, ok=ok, sigma=sig, used_active=used, next_active=nxt,
-                             alloc_latency_s=dt_alloc, ledger_latency_s=lat)
+                             alloc_latency_s=dt_alloc, ledger_latency_s=lat, cost=float(alloc.cost), ledger_tx=tx)
 
         return finish
 
@@ -234,6 +238,11 @@ class LedgerPort(Protocol):
     def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray,
                 sigma: np.ndarray) -> tuple[tuple[int, ...], dict[str, float]]:
         """Record positions, allocate on the ledger, read the roles back; returns (active ids, latencies s)."""
+        ...
+
+    @property
+    def last_tx_id(self) -> str:
+        """Id of the transaction that published the roles returned by the last :meth:`publish`."""
         ...
 
 

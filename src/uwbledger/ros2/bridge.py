@@ -284,7 +284,8 @@ class BridgeSink:
                    if all(_finite(float(v)) for v in tick.truth[a])}
             self.bridge.publish_positions(t, ref, kind="reference")
         nxt = set(ct.next_active)
-        self.bridge.publish_roles(t, int(tick.tick), {nid: nid in nxt for nid in ids}, 0.0, "uwb")
+        self.bridge.publish_roles(t, int(tick.tick), {nid: nid in nxt for nid in ids}, ct.cost, "uwb",
+                                 ct.ledger_tx)
 
     def finish(self) -> None:
         pass
