@@ -35,8 +35,10 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterator, Protocol
 
+from uwbledger.errors import UwbledgerError
 
-class Dwm1001Error(RuntimeError):
+
+class Dwm1001Error(UwbledgerError, RuntimeError):
     """The module did not answer as the PANS API specifies (message says how)."""
 
 

@@ -21,11 +21,13 @@ from typing import Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
+from uwbledger.errors import UwbledgerError
+
 #: a node declared fixed may wander this much (m, max distance from its median) in the reference
 FIXED_TOLERANCE_M = 0.05
 
 
-class FrameError(ValueError):
+class FrameError(UwbledgerError, ValueError):
     """The frame nodes are missing, not always active, or a node declared fixed moves."""
 
 

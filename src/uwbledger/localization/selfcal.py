@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
+from uwbledger.errors import UwbledgerError
 from uwbledger.localization.mds import classical_mds
 
 MODELS = ("common", "node", "pair")
@@ -49,7 +50,7 @@ COND_MAX = 1e8
 POOL_TOL_M = 0.1
 
 
-class SelfCalibrationError(ValueError):
+class SelfCalibrationError(UwbledgerError, ValueError):
     """The snapshots cannot be used at all (shape, too few nodes or complete snapshots)."""
 
 
