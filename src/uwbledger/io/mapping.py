@@ -98,64 +98,62 @@ def _str(v: Any, where: str) -> str:
     return v
 
 
-def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
-    """Validate a mapping dictionary (as read from TOML); raises :class:`MappingError` naming the field."""
-    if not isinstance(data, dict):
-        raise MappingError("a mapping must be a TOML table")
-    from uwbledger.io.mapping_schema import check_mapping as check_mapping_schema
-    from uwbledger.schema import SchemaError
-
-    try:
-        check_mapping_schema(data)
-    except SchemaError as exc:
-        raise MappingError(str(exc)) from None
-    rec = _table(data, "recording")
-    roles = _table(data, "roles")
-    est = _table(data, "estimation")
-    rates = _table(data, "rates")
+def _orgs(data: dict[str, Any]) -> tuple[str, ...]:
+    """The organisation names of ``[[orgs]]``; ``("Org1",)`` when none are given."""
     org_list = data.get("orgs", [])
     if not isinstance(org_list, list) or not all(isinstance(o, dict) for o in org_list):
         raise MappingError("[[orgs]] must be a list of tables with a 'name'")
-    orgs = tuple(_str(o.get("name"), f"orgs[{i}].name") for i, o in enumerate(org_list)) or ("Org1",)
+    return tuple(_str(o.get("name"), f"orgs[{i}].name") for i, o in enumerate(org_list)) or ("Org1",)
+
+
+def _node(nd: dict[str, Any], where: str, orgs: tuple[str, ...], seen: set[int], bodies: set[str]) -> NodeMap:
+    """One ``[[nodes]]`` table; ``seen`` and ``bodies`` collect the ids and bodies taken so far."""
+    if "id" not in nd:
+        raise MappingError(f"{where}: missing 'id'")
+    nid = _int(nd["id"], f"{where}.id")
+    if nid < 1 or nid in seen:
+        raise MappingError(f"{where}: node id {nid} is duplicated or not positive")
+    seen.add(nid)
+    body = None if nd.get("body") is None else _str(nd["body"], f"{where}.body")
+    fixed = _bool(nd.get("fixed", body is None), f"{where}.fixed")
+    if body is not None:
+        if body in bodies:
+            raise MappingError(f"{where}: body {body!r} is mapped to two nodes")
+        bodies.add(body)
+    if body is None and not fixed:
+        raise MappingError(f"{where}: node {nid} has no mocap body, so it must be fixed (located from ranges)")
+    owner = _str(nd.get("owner", orgs[0]), f"{where}.owner")
+    if owner not in orgs:
+        raise MappingError(f"{where}: owner {owner!r} is not one of the orgs {list(orgs)}")
+    h = _num(nd.get("height_m", 0.0), f"{where}.height_m")
+    return NodeMap(nid, owner, body, fixed, h)
+
+
+def _nodes(data: dict[str, Any], orgs: tuple[str, ...]) -> list[NodeMap]:
+    """The ``[[nodes]]`` list, sorted by id: at least 3 nodes, at least one on a mocap body."""
     node_list = data.get("nodes", [])
     if not isinstance(node_list, list) or not all(isinstance(nd, dict) for nd in node_list):
         raise MappingError("[[nodes]] must be a list of tables")
-    nodes = []
     seen: set[int] = set()
     bodies: set[str] = set()
-    for k, nd in enumerate(node_list):
-        where = f"nodes[{k}]"
-        if "id" not in nd:
-            raise MappingError(f"{where}: missing 'id'")
-        nid = _int(nd["id"], f"{where}.id")
-        if nid < 1 or nid in seen:
-            raise MappingError(f"{where}: node id {nid} is duplicated or not positive")
-        seen.add(nid)
-        body = None if nd.get("body") is None else _str(nd["body"], f"{where}.body")
-        fixed = _bool(nd.get("fixed", body is None), f"{where}.fixed")
-        if body is not None:
-            if body in bodies:
-                raise MappingError(f"{where}: body {body!r} is mapped to two nodes")
-            bodies.add(body)
-        if body is None and not fixed:
-            raise MappingError(f"{where}: node {nid} has no mocap body, so it must be fixed (located from ranges)")
-        owner = _str(nd.get("owner", orgs[0]), f"{where}.owner")
-        if owner not in orgs:
-            raise MappingError(f"{where}: owner {owner!r} is not one of the orgs {list(orgs)}")
-        h = _num(nd.get("height_m", 0.0), f"{where}.height_m")
-        nodes.append(NodeMap(nid, owner, body, fixed, h))
+    nodes = [_node(nd, f"nodes[{k}]", orgs, seen, bodies) for k, nd in enumerate(node_list)]
     if len(nodes) < 3:
         raise MappingError("nodes: need at least 3 nodes")
     nodes.sort(key=lambda n: n.id)
     if not any(n.body for n in nodes):
         raise MappingError("nodes: no node carries a mocap body; errors could not be measured")
+    return nodes
+
+
+def _roles(roles: dict[str, Any], nodes: list[NodeMap]) -> dict[str, Any]:
+    """The ``[roles]`` table as :class:`Mapping` fields (always_active, k, cost, solver, hysteresis)."""
     ids = [n.id for n in nodes]
     always_raw = roles.get("always_active", ids[:2])
     if not isinstance(always_raw, list):
         raise MappingError(f"roles.always_active must be a list of node ids, got {always_raw!r}")
     always = tuple(_int(a, "roles.always_active[]") for a in always_raw)
     for a in always:
-        if a not in seen:
+        if a not in ids:
             raise MappingError(f"roles.always_active: node {a} is not in nodes")
     if len(set(always)) != len(always):
         raise MappingError(f"roles.always_active has duplicates: {list(always)}")
@@ -173,6 +171,11 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
     hyst = _num(roles.get("hysteresis", 0.05), "roles.hysteresis")
     if not 0 <= hyst < 1:
         raise MappingError(f"roles.hysteresis must be in [0, 1), got {hyst}")
+    return {"always_active": always, "k": k, "cost": cost, "solver": solver, "hysteresis": hyst}
+
+
+def _timing(rec: dict[str, Any], rates: dict[str, Any]) -> dict[str, Any]:
+    """Loop rate (Hz), range age limit (s) and mocap lag (s, None = estimate it) as :class:`Mapping` fields."""
     loop_hz = _num(rates.get("loop_hz", 5.0), "rates.loop_hz")
     age = _num(rec.get("max_range_age_s", 0.3), "recording.max_range_age_s")
     for name, v in (("rates.loop_hz", loop_hz), ("recording.max_range_age_s", age)):
@@ -187,6 +190,11 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         lag = float(lag_raw)
         if not (math.isfinite(lag) and abs(lag) <= 2.0):
             raise MappingError(f"recording.mocap_lag_s must be finite and within +-2 s, got {lag_raw!r}")
+    return {"loop_hz": loop_hz, "max_range_age_s": age, "mocap_lag_s": lag}
+
+
+def _range_bias(est: dict[str, Any]) -> dict[str, Any]:
+    """``estimation.range_bias_m`` (metres, or "uwb" / "mocap": calibrated at replay time) as Mapping fields."""
     bias_raw = est.get("range_bias_m", "uwb")
     bias_auto = bias_raw == "mocap"
     bias_uwb = bias_raw == "uwb"
@@ -195,6 +203,12 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         raise MappingError(f"estimation.range_bias_m must be a finite number (metres), \"uwb\" or \"mocap\", "
                            f"got {bias_raw!r}")
     bias = 0.0 if (bias_auto or bias_uwb) else float(bias_raw)
+    return {"range_bias_m": bias, "range_bias_note": str(est.get("range_bias_note", "")),
+            "range_bias_from_mocap": bias_auto, "range_bias_from_uwb": bias_uwb}
+
+
+def _topics(rec: dict[str, Any]) -> dict[str, Any]:
+    """The recording's time source and topic patterns as :class:`Mapping` fields."""
     time_source = rec.get("time_source", "header")
     if time_source not in ("header", "receive"):
         raise MappingError(f"recording.time_source must be 'header' or 'receive', got {time_source!r}")
@@ -206,13 +220,30 @@ def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
         topics = TopicPatterns(**pats)
     except BagError as exc:
         raise MappingError(f"recording: {exc}") from exc
+    return {"time_source": time_source, "topics": topics}
+
+
+def parse_mapping(data: dict[str, Any], source: str = "") -> Mapping:
+    """Validate a mapping dictionary (as read from TOML); raises :class:`MappingError` naming the field."""
+    if not isinstance(data, dict):
+        raise MappingError("a mapping must be a TOML table")
+    from uwbledger.io.mapping_schema import check_mapping as check_mapping_schema
+    from uwbledger.schema import SchemaError
+
+    try:
+        check_mapping_schema(data)
+    except SchemaError as exc:
+        raise MappingError(str(exc)) from None
+    rec = _table(data, "recording")
+    roles = _table(data, "roles")
+    est = _table(data, "estimation")
+    rates = _table(data, "rates")
+    orgs = _orgs(data)
+    nodes = _nodes(data, orgs)
+    fields = {**_roles(roles, nodes), **_timing(rec, rates), **_range_bias(est), **_topics(rec)}
     return Mapping(
         name=str(data.get("name", Path(source).stem if source else "replay")),
-        description=str(data.get("description", "")), nodes=tuple(nodes), orgs=orgs, topics=topics,
-        time_source=time_source, max_range_age_s=age, loop_hz=loop_hz, k=k,
-        always_active=always, cost=cost, solver=solver, hysteresis=hyst,
-        range_bias_m=bias, range_bias_note=str(est.get("range_bias_note", "")), range_bias_from_mocap=bias_auto,
-        range_bias_from_uwb=bias_uwb, mocap_lag_s=lag, source=source,
+        description=str(data.get("description", "")), nodes=tuple(nodes), orgs=orgs, source=source, **fields,
     )
 
 
