@@ -4,8 +4,8 @@
 * :mod:`~uwbledger.bench.roles_bounds`: lower bounds and exact enumeration that certify it;
 * :mod:`~uwbledger.bench.localization`: solver latency and accuracy;
 * :mod:`~uwbledger.bench.pipeline`: ``uwbledger run`` speed, in-process vs on the embedded ledger;
-* :mod:`~uwbledger.bench.ledger`: submit->commit latency of the ledger backends (``bench_session``
-  runs on any backend's session);
+* :mod:`~uwbledger.bench.ledger`: submit->commit latency of the ledger backends;
+* :mod:`~uwbledger.bench.ledger_session`: its paced tick loop, ``bench_session``, on any backend's session;
 * :mod:`~uwbledger.bench.fabric`: the Fabric rows of it, on a fresh network.
 
 Nothing in the library imports this package.

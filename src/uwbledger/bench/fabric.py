@@ -36,7 +36,7 @@ BENCH_PORT_BASE = int(os.environ.get("UWBLEDGER_BENCH_FABRIC_PORT_BASE", "24000"
 
 def _phase_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float) -> list[dict[str, Any]]:
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING
-    from uwbledger.bench.ledger import latency_row, paced, tick_positions
+    from uwbledger.bench.ledger_session import latency_row, paced, tick_positions
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -70,7 +70,7 @@ def _batch_rows(session: Any, scenario: Any, first_tick: int, n: int, hz: float)
     """A tick's record transactions through :meth:`FabricLedgerSession.submit_batch` (endorsed
     concurrently, submitted together: one block), then role allocation, like ``bench_session``."""
     from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, ROLE_ALLOCATION
-    from uwbledger.bench.ledger import latency_row, paced, tick_positions
+    from uwbledger.bench.ledger_session import latency_row, paced, tick_positions
     from uwbledger.ledger.client import encode_positions
 
     owner = {nd.id: nd.owner for nd in scenario.nodes}
@@ -104,7 +104,7 @@ def _sequential_rows(network_dir: Any, scenario: Any, first_tick: int, n: int, h
     """``record_tick`` / ``allocate_roles`` again with ``pipelined=False`` (each ``submit_async``
     returns after Gateway.Submit, so a tick's 6 record transactions are endorsed one after
     another): the baseline of the session's concurrent endorsement, same network, same run."""
-    from uwbledger.bench.ledger import bench_session
+    from uwbledger.bench.ledger_session import bench_session
     from uwbledger.ledger.fabric.backend import open_fabric_ledger
 
     session = open_fabric_ledger(network_dir, scenario, require_fresh=False, pipelined=False)
@@ -123,7 +123,7 @@ def _sequential_rows(network_dir: Any, scenario: Any, first_tick: int, n: int, h
 def bench_fabric(*, ticks: int = 150, hz: float = 5.0, scenario: Any = None, network_dir: str | os.PathLike[str] | None = None,
                  port_base: int = BENCH_PORT_BASE, **_: Any) -> list[dict[str, Any]]:
     """Latency rows of the Fabric backend for ``scenario`` (default: paper, 6 organisations)."""
-    from uwbledger.bench.ledger import bench_session
+    from uwbledger.bench.ledger_session import bench_session
     from uwbledger.ledger.fabric import network as fabnet
     from uwbledger.ledger.fabric.backend import open_fabric_ledger
     from uwbledger.scenario import load_scenario
