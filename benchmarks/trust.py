@@ -1,13 +1,15 @@
 """Trust between owners: does the ledger's consistency check catch a lying robot, and only it?
 
-Drives the simulated team tick by tick at 5 Hz: radio (with the scenario's
-adversary) -> localization (listeners' TDoA anchors = the active nodes'
-positions *as their owners record them*) -> each organisation's RecordTick
-(positions + the ranges its nodes measured) -> ``roleallocation:AllocateRoles``
-with trust on (runs ``trust:Assess``) -> the roles for the next tick, read
-from the contract. The contracts run unchanged on an in-memory world state
-(the embedded ledger's simulation; no signatures or blocks: this measures the
-check, not the ledger; ``--ledger-cost`` times both paths on the embedded ledger).
+Every run is ``uwbledger run`` (:func:`uwbledger.session.simulated.run_experiment`,
+embedded ledger, the improved chain alone, the default calibration session):
+radio (with the scenario's adversary) -> localization (listeners' TDoA anchors
+= the active nodes' positions *as their owners record them*, a suspect's
+record not used) -> each organisation's ``trust:RecordTick`` (positions + the
+ranges its nodes measured) -> ``roleallocation:AllocateRoles`` with trust on
+(runs ``trust:Assess``) -> the roles for the next tick, read back from the
+ledger; ``--no-trust`` for the runs without the defence (same seed). Scores
+are the runs' summary.json ``trust`` sections. ``--ledger-cost`` times the
+record + allocate tick alone on the embedded ledger, trust off and on.
 
 Prints, for honest paper runs (seeds, default radio and RadioParams.conservative())
 the nodes ever flagged suspect; for each byzantine scenario the time from the
@@ -26,165 +28,39 @@ import os
 import sys
 import time
 from dataclasses import replace
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from uwbledger.evaluation.relative import relative_errors
-from uwbledger.ledger.api import CHANNEL, Creator
-from uwbledger.ledger.client import encode_positions, encode_ranges
-from uwbledger.ledger.contracts import all_contracts, canonical_json
-from uwbledger.ledger.embedded.stub import MemoryState, simulate
-from uwbledger.ledger.identity import create_ca, issue_identity
-from uwbledger.pipeline.ledger_link import quality_ppm
-from uwbledger.localization import localize_tick
-from uwbledger.pipeline.loop import improved_estimator, reference_allocation
-from uwbledger.radio import RadioParams, draw_node_biases
+from uwbledger.radio import RadioParams
 from uwbledger.scenario import Scenario, load_scenario
-from uwbledger.sim.adversary import Adversary
-from uwbledger.sim.measurements import MeasurementSimulator
-from uwbledger.session.simulated import SIM_DT_S
+from uwbledger.session.simulated import SIM_DT_S, run_experiment
 from uwbledger.sim.robots import RobotLimits, simulate_trajectories
-from uwbledger.trust import check_config, tick_ranges
+from uwbledger.trust import check_config
 
 ROOT = Path(__file__).resolve().parents[1]
 BYZANTINE = ("byzantine-offset", "byzantine-ranges", "byzantine-replay", "byzantine-collude")
 
 
-class World:
-    """The three contracts on one in-memory world state, called as each organisation's client."""
-
-    def __init__(self, scenario: Scenario, trust: bool, radio: RadioParams):
-        self.state, self.contracts, self.n = MemoryState(), all_contracts(), 0
-        self.ids = {}
-        for o in scenario.orgs:
-            ca = create_ca(o.name, o.msp_id)
-            for user in ("admin", "client"):
-                self.ids[f"{o.name}/{user}"] = issue_identity(ca, user, user)
-        first = scenario.orgs[0].name
-        self.call(f"{first}/admin", "pathtracking", "SetNodes", canonical_json(
-            {"nodes": {str(nd.id): scenario.owner_of(nd.id).msp_id for nd in scenario.nodes}}))
-        self.call(f"{first}/admin", "roleallocation", "SetConfig", canonical_json(
-            {"k": scenario.k, "always_active": list(scenario.always_active), "cost": scenario.cost,
-             "solver": scenario.solver, "hysteresis": scenario.hysteresis, "source": "uwb", "trust": trust}))
-        # the check's parameters for this radio: a team decision (proposed by one admin, approved by a majority)
-        prop = json.loads(self.call(f"{first}/admin", "trust", "Propose", "SetConfig",
-                                    canonical_json(check_config(radio))))
-        for o in scenario.orgs[1:]:
-            if prop["status"] == "applied":
-                break
-            prop = json.loads(self.call(f"{o.name}/admin", "trust", "Approve", prop["id"]))
-
-    def call(self, label: str, cc: str, fn: str, *args: bytes | str) -> bytes:
-        ident = self.ids[label]
-        self.n += 1
-        tx, ts = f"tx{self.n}", (1_800_000_000 + self.n, 0)
-        raw = [a if isinstance(a, bytes) else a.encode() for a in args]
-        out, rw = simulate(self.state, self.contracts, cc, fn, raw, Creator(ident.msp_id, ident.cert_pem), tx, ts,
-                           CHANNEL)
-        if rw.writes:
-            self.state.apply(rw, (self.n, 0), tx, ts)
-        return out
-
-
-def run(scenario: Scenario, radio: RadioParams, seed: int, duration_s: float, defence: bool) -> dict[str, Any]:
-    """One run; returns what the trust section of a summary holds (times in s, errors in m)."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 14]))
-    ticks = int(round(duration_s * scenario.loop_hz))
-    dt = 1.0 / scenario.loop_hz
-    traj = simulate_trajectories(scenario, ticks * dt, SIM_DT_S, RobotLimits.from_scenario(scenario))
-    biases = draw_node_biases(scenario.node_ids, np.random.default_rng([seed, 2]), radio)
-    sim = MeasurementSimulator(traj, radio, rng, scenario.f_uwb_max_hz, biases)
-    cfg = improved_estimator(scenario, radio, motion_prior_m=0.1)
-    adv = Adversary(scenario.adversary, scenario.node_ids, scenario.loop_hz) if scenario.adversary else None
-    world = World(scenario, defence, radio)
-    ids = list(scenario.node_ids)
-    owner = {nd.id: nd.owner for nd in scenario.nodes}
-    orgs = sorted({o for o in owner.values()})
-    heights = np.array([nd.height_m for nd in scenario.nodes])
-    prev = traj.pos[0].copy()  # the surveyed start layout, as uwbledger run starts
-    prev_ok = np.ones(len(ids), bool)
-    active = tuple(ids)
-    suspects: set[int] = set()
-    est_all, truth_all, act_all, ref_all, cpu = [], [], [], [], 0.0
-    for tick in range(ticks):
-        t0, t1 = tick * dt, (tick + 1) * dt
-        meas = sim.measure(tick, t0, t1, active)
-        if adv is not None:
-            meas = adv.measurements(meas)
-
-        def anchors_of(e: np.ndarray) -> np.ndarray:
-            rec = adv.apply(t1, e) if adv is not None else e
-            if defence and suspects:  # a suspect's record is not an anchor: the loop's own estimate instead
-                rows = [ids.index(s) for s in suspects]
-                rec = rec.copy()
-                rec[rows] = e[rows]
-            return rec
-
-        est, ok, sig = localize_tick(meas, ids, heights, prev, cfg, prev_ok=prev_ok, anchors_of=anchors_of)
-        rec = adv.apply(t1, est) if adv is not None else est
-        if adv is not None:
-            adv.remember(est)
-        c0 = time.thread_time()
-        q = quality_ppm(ok, sig) / 1e6
-        ranges = tick_ranges(meas) if adv is None else adv.evidence(t1, tick_ranges(meas))
-        for org in orgs:
-            pos = {n: (*rec[a].tolist(), float(q[a])) for a, n in enumerate(ids) if owner[n] == org}
-            body = encode_positions(tick, t1, "uwb", pos)
-            if defence:
-                world.call(f"{org}/client", "trust", "RecordTick", body,
-                           encode_ranges(tick, t1, [r for r in ranges if owner[r[0]] == org]))
-            else:
-                world.call(f"{org}/client", "pathtracking", "RecordPositions", body)
-        a = json.loads(world.call(f"{orgs[0]}/client", "roleallocation", "AllocateRoles", str(tick)))
-        if defence:
-            suspects = {int(s) for s in json.loads(world.call(f"{orgs[0]}/client", "trust", "GetSuspects"))["suspects"]}
-        cpu += time.thread_time() - c0
-        truth = traj.at(np.array([t1]))[0]
-        est_all.append(est.copy())
-        truth_all.append(truth)
-        act_all.append([n in active for n in ids])
-        ref_all.append(set(reference_allocation(scenario, truth)))
-        active = tuple(a["active"])
-        prev, prev_ok = est, ok
-    return score(scenario, world, adv, defence, ids, np.array(est_all), np.array(truth_all), np.array(act_all),
-                 ref_all, ticks, cpu)
-
-
-def score(scenario: Scenario, world: World, adv: Adversary | None, defence: bool, ids: list[int], est: np.ndarray,
-          truth: np.ndarray, act: np.ndarray, ref: list[set[int]], ticks: int, cpu: float) -> dict[str, Any]:
-    dt = 1.0 / scenario.loop_hz
-    liars = set(adv.spec.nodes) if adv else set()
-    honest = [a for a, n in enumerate(ids) if n not in liars]
-    rel = relative_errors(est[:, honest], truth[:, honest], [ids[a] for a in honest])
-    agree = np.mean([[(ids[a] in ref[t]) == act[t, a] for a in honest] for t in range(ticks)])
-    since: dict[str, float] = {}
-    flagged: dict[str, int] = {}
-    org1 = scenario.orgs[0].name
-    if defence:
-        hist = json.loads(world.call(f"{org1}/client", "trust", "GetSuspectHistory"))
-        for entry in hist["log"]:
-            for e in entry["value"]["events"]:
-                if e["event"] == "suspect" and str(e["node"]) not in since:
-                    since[str(e["node"])] = round((e["tick"] + 1) * dt, 3)
-        for n in ids:
-            flags = json.loads(world.call(f"{org1}/client", "trust", "GetFlags", str(n), "0",
-                                          str(min(ticks - 1, 9999))))["flags"]
-            if flags:
-                flagged[str(n)] = len(flags)
-    return {"defence": defence, "adversaries": {str(n): adv.spec.start_s for n in sorted(liars)} if adv else {},
-            "suspect_since_s": since, "flagged_ticks": flagged,
-            "honest_relative_rmse_m": round(rel.overall, 4), "honest_role_agreement": round(float(agree), 4),
-            "contract_cpu_ms_per_tick": round(1000 * cpu / ticks, 3)}
+def run(scenario: Scenario, radio: dict[str, float] | None, seed: int, duration_s: float,
+        defence: bool) -> dict[str, Any]:
+    """One ``uwbledger run`` (embedded ledger, the improved chain alone) with the defence on or off
+    (``--trust`` / ``--no-trust``); returns its summary.json ``trust`` section plus the ledger calls'
+    main-thread CPU per tick (ms). ``radio``: overrides of the scenario's [radio] table (None: as it is)."""
+    sc = scenario if radio is None else replace(scenario, radio={**scenario.radio, **radio})
+    with tempfile.TemporaryDirectory() as d:
+        o = run_experiment(sc, Path(d) / "run", seed=seed, duration_s=duration_s, variants=("improved",),
+                           trust=defence)
+    ledger_ms = o.summary["main_process_cpu"]["per_tick_ms"]["ledger_calls"]
+    return {**o.summary["trust"], "ledger_cpu_ms_per_tick": round(ledger_ms, 3)}
 
 
 def ledger_cost(ticks: int) -> dict[str, Any]:
     """The paper team's record + allocate tick on the embedded ledger (signed, endorsed by 4 of 6
     peers, blocks, fsync), trust off (RecordPositions) and on (RecordTick with ranges, Assess),
     same run: p50 latency per tick and ledger bytes per tick."""
-    import tempfile
-
     from uwbledger.ledger import open_ledger
     from uwbledger.ledger.api import ROLE_ALLOCATION, TRUST
     from uwbledger.ledger.client import LedgerClient, config_body, team_decision
@@ -248,19 +124,21 @@ def main(argv: list[str] | None = None) -> int:
               f"B/tick; with trust evidence + check p50 {c['trust']['p50_ms']} ms (p90 {c['trust']['p90_ms']}), "
               f"{c['trust']['bytes_per_tick']} B/tick", flush=True)
     if not args.skip_honest:
-        for name, radio in (("default", RadioParams()), ("conservative", RadioParams.conservative())):
+        c = RadioParams.conservative()
+        for name, radio in (("default", None), ("conservative", {"tof_bias_m": c.tof_bias_m,
+                                                                 "tof_sigma_m": c.tof_sigma_m})):
             for seed in args.seeds:
                 r = run(paper, radio, seed, args.duration, True)
                 out.setdefault("honest", []).append({"radio": name, "seed": seed, **r})
                 print(f"honest {name:12s} seed {seed}: suspects {sorted(r['suspect_since_s']) or 'none'}, "
                       f"flagged {r['flagged_ticks'] or 'none'}, relative RMSE {r['honest_relative_rmse_m']} m, "
-                      f"role agreement {r['honest_role_agreement']}, contracts {r['contract_cpu_ms_per_tick']} "
+                      f"role agreement {r['honest_role_agreement']}, ledger calls {r['ledger_cpu_ms_per_tick']} "
                       f"ms CPU/tick", flush=True)
     for name in args.only:
         sc = load_scenario(ROOT / "scenarios" / f"{name}.toml")
-        base = run(replace(sc, adversary=None), RadioParams.from_mapping(sc.radio), args.byzantine_seed,
+        base = run(replace(sc, adversary=None), None, args.byzantine_seed,
                    sc.duration_s, True)
-        rows = {d: run(sc, RadioParams.from_mapping(sc.radio), args.byzantine_seed, sc.duration_s, d)
+        rows = {d: run(sc, None, args.byzantine_seed, sc.duration_s, d)
                 for d in (True, False)}
         on, off = rows[True], rows[False]
         start = min(on["adversaries"].values())
@@ -281,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         # the same liar lying only in its records of the ranges (the radio honest)
         sc = load_scenario(ROOT / "scenarios" / "byzantine-ranges.toml")
         sc = replace(sc, adversary=replace(sc.adversary, kind="recorded-ranges"))
-        rows = {d: run(sc, RadioParams.from_mapping(sc.radio), args.byzantine_seed, sc.duration_s, d)
+        rows = {d: run(sc, None, args.byzantine_seed, sc.duration_s, d)
                 for d in (True, False)}
         on, liar = rows[True], str(sc.adversary.nodes[0])
         since = on["suspect_since_s"].get(liar)
@@ -298,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         for deg in range(0, 360, 45):
             adv = replace(sc.adversary, direction=(round(math.cos(math.radians(deg)), 6),
                                                    round(math.sin(math.radians(deg)), 6)))
-            r = run(replace(sc, adversary=adv), RadioParams.from_mapping(sc.radio), args.byzantine_seed, 60.0, True)
+            r = run(replace(sc, adversary=adv), None, args.byzantine_seed, 60.0, True)
             since = r["suspect_since_s"].get(str(adv.nodes[0]))
             ttd = None if since is None else round(since - adv.start_s, 3)
             false = sorted(n for n in r["flagged_ticks"] if int(n) not in adv.nodes)

@@ -108,9 +108,9 @@ def test_shipped_byzantine_scenarios_are_the_paper_with_a_liar():
     assert replace(paper, adversary=None) == paper
 
 
-def test_uwbledger_run_refuses_a_scenario_with_liars(tmp_path):
+def test_uwbledger_run_without_a_ledger_simulates_the_liar_undefended(tmp_path):
     from uwbledger.session.simulated import run_experiment
 
-    with pytest.raises(ValueError, match=r"has an \[adversary\]"):
-        run_experiment(load_scenario("byzantine-offset"), tmp_path / "out", ledger="none", duration_s=1.0)
-    assert not (tmp_path / "out").exists()
+    o = run_experiment(load_scenario("byzantine-offset"), tmp_path / "out", ledger="none", duration_s=1.0,
+                       variants=("improved",), calibration_s=0)
+    assert o.summary["trust"]["defence"] is False and o.summary["trust"]["adversaries"] == {"6": 30.0}

@@ -39,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "2 s: 2 s at n = 8, 18.4 s at n = 50; 0: subtract the radio's constant bias)")
     parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
                         help="improved chains: constant-position prior per tick, metres (default 0.1; 0: none)")
+    parser.add_argument("--trust", action=argparse.BooleanOptionalAction, default=None,
+                        help="the ledger's consistency check between owners (ranges recorded with positions, "
+                             "suspects never active nor used as anchors; docs/trust.md); default: on for a "
+                             "scenario with an [adversary], off otherwise; --no-trust turns it off")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--realtime", action="store_true",
                         help="pace the loop to the scenario's loop_hz of wall time, as a live team runs, and say so "
@@ -104,6 +108,10 @@ def _print_summary(s: dict, scenario) -> None:
         print(f"  tick time p50 {tt['wall_p50_ms']:.1f} ms, p99 {tt['wall_p99_ms']:.1f} ms wall (CPU p50 "
               f"{tt['cpu_p50_ms']:.1f}, p99 {tt['cpu_p99_ms']:.1f} ms); {tt['over_period']} of {tt['ticks']} ticks "
               f"over {tt['period_ms']:.0f} ms{pace}")
+    if "trust" in s:
+        from uwbledger.report.trust import trust_line
+
+        print(trust_line(s["trust"]))
     from uwbledger.report.console import chain_lines
 
     for line in chain_lines(s, robots):  # robots listed up to 12, aggregated past that
@@ -144,7 +152,8 @@ def main(args: argparse.Namespace) -> int:
             outcome = run_experiment(scenario, out, ledger=args.ledger, seed=args.seed, duration_s=args.duration,
                                      variants=variants, hysteresis=args.hysteresis,
                                      calibration_s=args.calibration_s, motion_prior_m=args.motion_prior,
-                                     sinks=sinks, command=command.strip(), stop=stop)
+                                     sinks=sinks, command=command.strip(), stop=stop,
+                                     trust=args.trust)
     except StoppedError as exc:
         print(f"uwbledger run: {exc}", file=sys.stderr)
         return exit_code(stop)

@@ -357,6 +357,30 @@ class LedgerClient:
                 out[int(x["tick"])] = tuple(int(v) for v in x["active"])
         return out
 
+    def role_config(self) -> dict[str, Any]:
+        """The role-allocation configuration on the ledger (``roleallocation:GetConfig``)."""
+        return json.loads(self._roles[self.allocator_org].evaluate_transaction("GetConfig"))
+
+    def trust_query(self, function: str, *args: str) -> dict[str, Any]:
+        """A read of the trust contract (``GetSuspects``, ``GetSuspectHistory``, ``GetFlags``...), decoded."""
+        return json.loads(self._trust[self.allocator_org].evaluate_transaction(function, *args))
+
+    def get_suspects(self) -> tuple[int, ...]:
+        """The node ids the trust contract holds suspect now, sorted."""
+        return tuple(sorted(int(n) for n in self.trust_query("GetSuspects")["suspects"]))
+
+    def ensure_trust_config(self, want: Mapping[str, int]) -> dict[str, Any]:
+        """Make the consistency check's parameters ``want`` (``trust:SetConfig`` keys) where they differ:
+        a :func:`team_decision` of the node-owning organisations. Returns the parameters as stored."""
+        have = self.trust_query("GetConfig")
+        if any(have.get(k) != v for k, v in want.items()):
+            owners = set(self.owner.values())
+            team_decision(self.session, [o for o in self._org_order if o in owners], TRUST, "SetConfig", want)
+            have = self.trust_query("GetConfig")
+            if any(have.get(k) != v for k, v in want.items()):
+                raise LedgerStateError(f"ledger trust configuration {have} does not match the wanted {dict(want)}")
+        return have
+
     def ensure_config(self, want: Mapping[str, Any]) -> dict[str, Any]:
         """Make the on-ledger role configuration ``want`` (keys of :func:`set_config`), only where it
         differs: the first configuration is an admin transaction of the first organisation, a change

@@ -26,7 +26,7 @@ which declares what its backend can do (e.g. the embedded ledger's background fs
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -41,6 +41,7 @@ LABEL_READ = "ledger: read back roles (evaluate)"
 #: background-sync backends (embedded): the tick's blocks are fsynced on a helper thread while
 #: the loop goes on; this is the time the next tick's publish (or finish) still waited for that fsync
 LABEL_DURABLE = "ledger: durable ack of the tick (fsync wait)"
+LABEL_SUSPECTS = "ledger: read suspects (evaluate)"
 LABELS = (LABEL_RECORD, LABEL_ALLOCATE, LABEL_READ)
 QUALITY_SCALE_M = 0.1
 
@@ -59,32 +60,41 @@ class LedgerLink:
     """Connects one UWB chain to a ledger through its :class:`LedgerClient` (the chain's :class:`LedgerPort`)."""
 
     def __init__(self, client: LedgerClient, scenario: Scenario, cfg: Any, latency: dict[str, list[float]],
-                 source: str = "uwb"):
+                 source: str = "uwb", trust: Mapping[str, int] | None = None):
+        """``trust``: the consistency check's parameters (:func:`uwbledger.trust.check_config`): the
+        role configuration gets ``"trust": true``, each tick's ranges are recorded with its positions
+        (``trust:RecordTick``) and the suspects read back after the allocation. None: no defence."""
         self.client = client
+        self.trust = trust is not None
+        self.suspects: tuple[int, ...] = ()  #: the trust contract's suspects after the last tick (ids)
         self.scenario = scenario
         self.cfg = cfg
         self.latency = latency
         self._background_sync = client.capabilities.background_sync
-        for lab in LABELS + ((LABEL_DURABLE,) if self._background_sync else ()):
+        for lab in LABELS + ((LABEL_DURABLE,) if self._background_sync else ()) + \
+                ((LABEL_SUSPECTS,) if self.trust else ()):
             latency.setdefault(lab, [])
         self.source = source
         self.node_ids = scenario.node_ids
         want = {"k": self.scenario.k, "always_active": sorted(self.scenario.always_active),
                 "cost": self.cfg.cost, "solver": self.cfg.solver, "hysteresis": float(self.cfg.hysteresis),
-                "source": self.source}
+                "source": self.source, **({"trust": True} if self.trust else {})}
         try:  # the on-ledger role configuration becomes the chain's (an admin transaction, on the record)
             self.config = client.ensure_config(want)
+            if trust is not None:  # the check's parameters: a team decision, on the record
+                self.trust_config = client.ensure_trust_config(trust)
         except RuntimeError as exc:
             raise LedgerLinkError(str(exc)) from exc
         self.ticks = 0
         self.last_tx_id = ""  #: transaction id of the last published assignment
         self.cpu_s = 0.0  #: CPU time of the calling thread in the ledger calls of :meth:`publish`, seconds
 
-    def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray,
-                sigma: np.ndarray) -> tuple[tuple[int, ...], dict[str, float]]:
+    def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray, sigma: np.ndarray, *,
+                ranges: Sequence[tuple[int, int, float]] | None = None) -> tuple[tuple[int, ...], dict[str, float]]:
         """Record positions, allocate on the ledger, read the roles back.
 
-        ``est`` (n, 3) metres (finite), ``ok`` (n,) fresh estimate, ``sigma`` (n,) m.
+        ``est`` (n, 3) metres (finite), ``ok`` (n,) fresh estimate, ``sigma`` (n,) m; ``ranges``
+        ``(from, to, m)``: the tick's evidence (with trust on; then :attr:`suspects` is read back too).
         Returns (active node ids for the next tick, {label: seconds}).
         """
         if not np.all(np.isfinite(est)):
@@ -102,12 +112,16 @@ class LedgerLink:
             # runs on a helper thread while the loop measures and localizes the next tick, and
             # the next publish (or finish) waits for it before any further ledger call. Other
             # backends wait for their own commit in each call.
-            self.client.record_tick(int(tick), float(t), {self.source: positions}, durable=False)
+            self.client.record_tick(int(tick), float(t), {self.source: positions}, durable=False,
+                                    ranges=(list(ranges) if ranges is not None else []) if self.trust else None)
             t1 = time.perf_counter()
             self.client.allocate_roles(int(tick), durable=not self._background_sync)
             t2 = time.perf_counter()
             a = self.client.get_assignment(int(tick))
             t3 = time.perf_counter()
+            if self.trust:
+                self.suspects = self.client.get_suspects()
+                self.latency[LABEL_SUSPECTS].append(time.perf_counter() - t3)
             self.client.sync_in_background()
         except (GatewayError, ValueError) as exc:
             raise LedgerLinkError(f"tick {tick}: ledger call failed: {exc}") from exc

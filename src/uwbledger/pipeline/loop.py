@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from concurrent.futures import Executor
-from typing import Callable, Mapping, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from uwbledger.radio import RadioParams
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.roles import allocate
 from uwbledger.scenario import Scenario
+
+if TYPE_CHECKING:
+    from uwbledger.trust.owners import Owners
 
 
 class PipelineError(UwbledgerError, RuntimeError):
@@ -148,8 +151,12 @@ class UwbChain:
     (all nodes before the first tick: Algorithm 1's initialisation).
     """
 
-    def __init__(self, scenario: Scenario, cfg: EstimatorConfig, ledger: "LedgerPort | None" = None):
+    def __init__(self, scenario: Scenario, cfg: EstimatorConfig, ledger: "LedgerPort | None" = None,
+                 owners: "Owners | None" = None):
+        """``owners``: what the organisations record (lies, evidence, suspects' anchors); None: the
+        estimates themselves, no evidence (:class:`uwbledger.trust.owners.Owners`)."""
         self.scenario = scenario
+        self.owners = owners
         self.cfg = cfg
         self.ledger = ledger
         self.node_ids = scenario.node_ids
@@ -188,40 +195,54 @@ class UwbChain:
         if tuple(sorted(meas.active_ids)) != tuple(sorted(self.next_active)):
             raise PipelineError(f"tick {tick}: measurements were taken with active set {meas.active_ids}, "
                                 f"but chain {self.cfg.name!r} allocated {self.next_active}")
+        owners = self.owners
         if self.team is not None:
             tk = self.team.step(meas, float(t))
             est, ok, sig = tk.est, tk.ok, tk.sigma
         else:
             est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats,
-                                         self.prev_ok)
+                                         self.prev_ok, anchors_of=None if owners is None else owners.anchors_of(t))
         used = tuple(meas.active_ids)
         # published positions are what the ledger holds: integer millimetres
         est = quantize_m(est)
+        # what the owners record (a liar's lie applied): the ledger allocates on these
+        rec = est if owners is None else quantize_m(owners.recorded(t, est))
+        ranges = None if owners is None else owners.evidence(t, meas)
         t0 = time.perf_counter()
-        alloc = allocate(est[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
+        alloc = allocate(rec[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
                          solver=self.cfg.solver, previous=self._prev_alloc, hysteresis=self.cfg.hysteresis)
         dt_alloc = time.perf_counter() - t0
         local = tuple(sorted(self.node_ids[a] for a in alloc.active))
         fut = None
         if self.ledger is not None:
             ledger = self.ledger
+            extra = {} if ranges is None else {"ranges": ranges}
             if executor is not None:
-                fut = executor.submit(ledger.publish, tick, t, est, ok, sig)
+                fut = executor.submit(ledger.publish, tick, t, rec, ok, sig, **extra)
             else:
-                res = ledger.publish(tick, t, est, ok, sig)
+                res = ledger.publish(tick, t, rec, ok, sig, **extra)
 
         def finish() -> ChainTick:
             lat: dict[str, float] = {}
             tx = ""
+            suspects: tuple[int, ...] = ()
             if self.ledger is not None:
                 chosen, lat = fut.result() if fut is not None else res
                 tx = self.ledger.last_tx_id
-                if tuple(sorted(chosen)) != local:
+                suspects = tuple(getattr(self.ledger, "suspects", ()))
+                barred = set(suspects) - set(self.scenario.always_active)
+                if barred:  # the contract allocated among the others: so does the cross-check
+                    local_now = self._allocate_without(rec, barred)
+                else:
+                    local_now = local
+                if tuple(sorted(chosen)) != local_now:
                     raise PipelineError(f"tick {tick}: roles read back from the ledger {sorted(chosen)} differ from "
-                                        f"the in-process allocation {list(local)} of the same positions")
+                                        f"the in-process allocation {list(local_now)} of the same positions")
                 nxt = tuple(sorted(chosen))
             else:
                 nxt = local
+            if owners is not None:
+                owners.end_tick(est, suspects)
             self.prev = est
             self.prev_ok = ok
             self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
@@ -230,6 +251,18 @@ class UwbChain:
                              alloc_latency_s=dt_alloc, ledger_latency_s=lat, cost=float(alloc.cost), ledger_tx=tx)
 
         return finish
+
+    def _allocate_without(self, rec: np.ndarray, barred: set[int]) -> tuple[int, ...]:
+        """The allocation on the records ``rec`` (n, 3) m among the nodes not in ``barred`` (ids), as the
+        role-allocation contract makes it when trust bars suspects; returns the active ids, sorted."""
+        keep = [a for a, nid in enumerate(self.node_ids) if nid not in barred]
+        sub = {a: s for s, a in enumerate(keep)}
+        prev = self._prev_alloc
+        prev = tuple(sub[a] for a in prev) if prev and set(prev) <= sub.keys() else None
+        alloc = allocate(rec[keep, :2], self.scenario.k, cost=self.cfg.cost,
+                         always_active=tuple(sub[a] for a in self.always), solver=self.cfg.solver, previous=prev,
+                         hysteresis=self.cfg.hysteresis)
+        return tuple(sorted(self.node_ids[keep[int(a)]] for a in alloc.active))
 
 
 class LedgerPort(Protocol):

@@ -30,6 +30,7 @@ from uwbledger.pipeline.loop import ChainTick, EstimatorConfig, Pipeline, UwbCha
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.scenario import Scenario
 from uwbledger.session.ticks import TickClock
+from uwbledger.trust.owners import Owners
 
 
 @dataclass(frozen=True)
@@ -105,11 +106,13 @@ class Session:
 
     def __init__(self, scenario: Scenario, estimators: Sequence[EstimatorConfig], *, ledger: LedgerLink | None = None,
                  sinks: Sequence[Sink] = (), executor: Executor | None = None, reference: bool = True,
-                 start: np.ndarray | None = None) -> None:
+                 start: np.ndarray | None = None, owners: Owners | None = None) -> None:
         """``reference``: compute the ground-truth reference allocation when the source gives truth.
-        ``start`` (n, 3) m: every chain's prior for tick 0 (e.g. the surveyed start layout)."""
+        ``start`` (n, 3) m: every chain's prior for tick 0 (e.g. the surveyed start layout).
+        ``owners``: what the organisations record for the primary chain (lies, evidence, suspects)."""
         self.scenario = scenario
-        self.chains = [UwbChain(scenario, c, ledger if i == 0 else None) for i, c in enumerate(estimators)]
+        self.chains = [UwbChain(scenario, c, ledger if i == 0 else None, owners if i == 0 else None)
+                       for i, c in enumerate(estimators)]
         if start is not None:
             for c in self.chains:
                 c.prev = np.array(start, dtype=float, copy=True)
@@ -173,14 +176,16 @@ class StopRequest:
 
 def run_session(source: Source, sinks: Sequence[Sink], ledger: LedgerLink | None, *, scenario: Scenario,
                 estimators: Sequence[EstimatorConfig], executor: Executor | None = None, reference: bool = True,
-                start: np.ndarray | None = None, stop: StopRequest | None = None) -> Session:
-    """Run every tick of ``source`` through the chains of ``estimators`` (primary first, on ``ledger``)
-    and hand each tick to ``sinks``; returns the finished :class:`Session` (its stats and chains).
+                start: np.ndarray | None = None, stop: StopRequest | None = None,
+                owners: Owners | None = None) -> Session:
+    """Run every tick of ``source`` through the chains of ``estimators`` (primary first, on ``ledger``,
+    its records made by ``owners``) and hand each tick to ``sinks``; returns the finished :class:`Session`
+    (its stats and chains).
 
     ``stop``: once requested, the loop ends after the tick under way; the session is finished as after
     a last tick (ledger durable, sinks told), and ``session.stats.ticks`` says how many ran."""
     session = Session(scenario, estimators, ledger=ledger, sinks=sinks, executor=executor, reference=reference,
-                      start=start)
+                      start=start, owners=owners)
     c0 = time.thread_time()
     for tick in source.ticks():
         if stop:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -62,16 +62,18 @@ def claim_out_dir(out_dir: Path) -> FolderLock:
 
 
 def open_ledger_link(ledger: str, out_dir: Path, scenario: Scenario, primary: EstimatorConfig,
-                     latency: dict[str, list[float]]) -> tuple[LedgerClient | None, LedgerLink | None]:
+                     latency: dict[str, list[float]], *, trust: Mapping[str, int] | None = None
+                     ) -> tuple[LedgerClient | None, LedgerLink | None]:
     """The ledger ``ledger`` ("embedded", "fabric" or "none") at ``out_dir/ledger`` and the primary
-    chain's link to it; (None, None) for "none". The caller closes the client."""
+    chain's link to it; (None, None) for "none". ``trust``: the consistency check's parameters (the
+    defence on, :class:`LedgerLink`). The caller closes the client."""
     if ledger == "none":
         return None, None
     from uwbledger.ledger import open_client
 
     client = open_client(ledger, out_dir / "ledger", scenario)
     try:
-        return client, LedgerLink(client, scenario, primary, latency)
+        return client, LedgerLink(client, scenario, primary, latency, trust=trust)
     except BaseException:
         client.close()
         raise
@@ -86,6 +88,21 @@ def verify_ledger_roles(link: LedgerLink, node_ids: Sequence[int], alloc: np.nda
     if mismatch:
         raise LedgerMismatchError(f"ledger assignments differ from the run's roles at ticks {mismatch[:10]}")
     return {"assignments_on_ledger": len(stored), "roles_match_ledger": True, "config_on_ledger": link.config}
+
+
+def read_trust_ledger(client: LedgerClient, node_ids: Sequence[int], ticks: int) -> dict:
+    """What the trust contract holds after ``ticks`` ticks: its suspect log (``GetSuspectHistory``) and
+    each node's flagged ticks (``GetFlags``, in chunks the contract accepts): ``{"log", "flags"}``."""
+    from uwbledger.ledger.contracts.trust import MAX_FLAG_RANGE
+
+    flags: dict[str, list[int]] = {}
+    for n in node_ids:
+        got: list[int] = []
+        for a in range(0, ticks, MAX_FLAG_RANGE):
+            b = min(ticks - 1, a + MAX_FLAG_RANGE - 1)
+            got += [int(f["tick"]) for f in client.trust_query("GetFlags", str(n), str(a), str(b))["flags"]]
+        flags[str(n)] = got
+    return {"log": client.trust_query("GetSuspectHistory")["log"], "flags": flags}
 
 
 def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[float, float]]] | None = None,

@@ -33,12 +33,16 @@ from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import SEED_MAX, Scenario
 from uwbledger.session.loop import Session, SessionStats, Sink, StopRequest, StoppedError, Tick, run_session
-from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, verify_ledger_roles,
-                                      write_outputs)
+from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, read_trust_ledger,
+                                      verify_ledger_roles, write_outputs)
 from uwbledger.session.sinks import RealtimePacer, ResultCollector
 from uwbledger.sim.measurements import MeasurementSimulator
 from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, MocapStream, sample_mocap
+from uwbledger.sim.adversary import Adversary
 from uwbledger.sim.robots import RobotLimits, Trajectory, simulate_trajectories
+from uwbledger.trust import check_config
+from uwbledger.trust.owners import Owners
+from uwbledger.report.trust import trust_section, trust_summary
 
 LEDGERS = ("embedded", "fabric", "none")
 VARIANTS = ("improved", "paper", "improved-crlb", "team")
@@ -69,7 +73,10 @@ class SimulatedSource:
 
     def __init__(self, traj: Trajectory, radio: RadioParams, seed: int, f_uwb_max_hz: float,
                  biases: Mapping[int, float], labels: Mapping[str, int], ticks: int, dt_tick: float,
-                 mocap: MocapStream | None = None) -> None:
+                 mocap: MocapStream | None = None, lie: Adversary | None = None) -> None:
+        """``lie``: a byzantine robot's radio-level lie applied to every chain's measurements
+        (:meth:`Adversary.measurements`, kind ``ranges``; the other kinds leave the radio honest)."""
+        self.lie = lie
         self.sims = {name: MeasurementSimulator(traj, radio, _child_rng(seed, 3, i), f_uwb_max_hz, dict(biases))
                      for name, i in labels.items()}
         self.n_ticks, self.dt_tick, self.mocap = int(ticks), float(dt_tick), mocap
@@ -79,7 +86,8 @@ class SimulatedSource:
             yield Tick(s, s * self.dt_tick, (s + 1) * self.dt_tick)
 
     def measure(self, tick: Tick, chain: str, active_ids: tuple[int, ...]) -> TickMeasurements:
-        return self.sims[chain].measure(tick.index, tick.t0, tick.t1, active_ids)
+        meas = self.sims[chain].measure(tick.index, tick.t0, tick.t1, active_ids)
+        return meas if self.lie is None else self.lie.measurements(meas)
 
     def truth(self, tick: Tick) -> np.ndarray | None:
         return None if self.mocap is None else self.mocap.nearest(tick.t1)
@@ -94,11 +102,16 @@ def _run_chain_alone(scenario: Scenario, traj: Trajectory, radio: RadioParams, c
     worker process, gives the same bytes as in line. Returns the per-tick
     arrays (ticks, n, ...) and the solver statistics.
     """
-    source = SimulatedSource(traj, radio, seed, scenario.f_uwb_max_hz, biases, {cfg.name: label}, ticks, dt_tick)
+    source = SimulatedSource(traj, radio, seed, scenario.f_uwb_max_hz, biases, {cfg.name: label}, ticks, dt_tick,
+                             lie=_adversary(scenario))
     collector = ResultCollector(scenario.node_ids)
     session = run_session(source, [collector], None, scenario=scenario, estimators=[cfg], reference=False,
                           start=traj.pos[0])
     return {**collector.chain(cfg.name).as_dict(), "stats": session.stats.solver_stats[cfg.name]}
+
+
+def _adversary(scenario: Scenario) -> Adversary | None:
+    return None if scenario.adversary is None else Adversary(scenario.adversary, scenario.node_ids, scenario.loop_hz)
 
 
 class _ChainWorker:
@@ -128,11 +141,12 @@ class _Settings:
     calibration_rule: str
     prior: float | None
     workers: int
+    defence: bool  #: the consistency check on the ledger (trust:RecordTick, AllocateRoles with trust)
 
 
 def _check_arguments(scenario: Scenario, out_dir: Path, ledger: str, seed: int | None, duration_s: float | None,
                      variants: Sequence[str], hysteresis: float, calibration_s: float | None,
-                     motion_prior_m: float | None, workers: int | None) -> _Settings:
+                     motion_prior_m: float | None, workers: int | None, trust: bool | None = None) -> _Settings:
     """Every argument checked before anything is written (ValueError / FileExistsError naming it)."""
     if ledger not in LEDGERS:
         raise ValueError(f"ledger must be one of {LEDGERS}, got {ledger!r}")
@@ -171,7 +185,11 @@ def _check_arguments(scenario: Scenario, out_dir: Path, ledger: str, seed: int |
         workers = 1 if len(variants) > 1 and (os.cpu_count() or 1) >= 2 else 0
     if isinstance(workers, bool) or not (isinstance(workers, int) and workers >= 0):
         raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
-    return _Settings(seed, ticks, float(calibration_s), cal_rule, prior, workers)
+    if trust and ledger == "none":
+        raise ValueError("the trust defence needs a ledger (the consistency check runs in its contracts); "
+                         "use --ledger embedded or fabric, or --no-trust")
+    defence = (scenario.adversary is not None and ledger != "none") if trust is None else bool(trust)
+    return _Settings(seed, ticks, float(calibration_s), cal_rule, prior, workers, defence)
 
 
 def _calibrate(scenario: Scenario, traj: Trajectory, radio: RadioParams, seed: int, biases: dict[int, float],
@@ -277,6 +295,7 @@ class _Loop:
     ledger_check: dict
     ledger_cpu_s: float
     cpu_setup_s: float
+    trust_ledger: dict | None  #: the trust contract's history and flags (defence on), read before closing
 
 
 def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, traj: Trajectory,
@@ -300,13 +319,18 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
         for i in range(len(inline), len(cfgs)):
             offload[cfgs[i].name] = _ChainWorker(scenario, traj, radio, cfgs[i], opt.seed, i, biases, opt.ticks,
                                                  dt_tick)
-        client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency)
+        client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency,
+                                        trust=check_config(radio) if opt.defence else None)
     except BaseException:
         for w in offload.values():
             w.kill()
         raise
     source = SimulatedSource(traj, radio, opt.seed, scenario.f_uwb_max_hz, biases,
-                             {c.name: i for i, c in enumerate(inline)}, opt.ticks, dt_tick, mocap)
+                             {c.name: i for i, c in enumerate(inline)}, opt.ticks, dt_tick, mocap,
+                             lie=_adversary(scenario))
+    # the organisations' records of the primary chain: a liar's lie, the defence's evidence and anchors
+    owners = Owners(scenario.node_ids, _adversary(scenario), opt.defence) \
+        if scenario.adversary is not None or opt.defence else None
     collector = ResultCollector(scenario.node_ids)
     # Fabric: the primary chain's ledger round trip (network waits) overlaps the other chains' work and
     # the reference. Not for the embedded ledger: its many short GIL releases (SQLite) made a worker
@@ -315,7 +339,8 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
     cpu_setup = time.thread_time() - cpu_start
     try:
         session = run_session(source, [collector, *sinks], link, scenario=scenario, estimators=inline,
-                              executor=executor, start=traj.pos[0], stop=stop)
+                              executor=executor, start=traj.pos[0], stop=stop,
+                              owners=owners)
         done = session.stats.ticks
         if done < 2:
             raise StoppedError(f"stopped ({stop.reason if stop else 'source ended'}) after {done} tick(s), "
@@ -336,6 +361,7 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
         child_wait_s = time.perf_counter() - wait0
         ledger_check = {} if link is None else verify_ledger_roles(link, scenario.node_ids,
                                                                    results[cfgs[0].name]["alloc"])
+        trust_ledger = read_trust_ledger(client, scenario.node_ids, done) if opt.defence else None
     finally:
         for w in offload.values():
             w.kill()  # no-op when its result was collected
@@ -344,14 +370,15 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
         if client is not None:
             client.close()
     return _Loop(session, collector, results, solver_stats, n_off, child_wait_s, ledger_check,
-                 link.cpu_s if link is not None else 0.0, cpu_setup)
+                 link.cpu_s if link is not None else 0.0, cpu_setup, trust_ledger)
 
 
 def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
                    duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
                    hysteresis: float = 0.0, sinks: Sequence[Sink] = (), command: str = "",
                    calibration_s: float | None = None, motion_prior_m: float | None = 0.1,
-                   workers: int | None = None, stop: StopRequest | None = None) -> RunOutcome:
+                   workers: int | None = None, stop: StopRequest | None = None,
+                   trust: bool | None = None) -> RunOutcome:
     """Run the scenario and write every output file into ``out_dir`` (created; must not hold a previous run).
 
     ``stop``: when requested, the run ends at the next tick boundary and every output (CSVs, summary
@@ -373,14 +400,14 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     (m), None or 0 for none. ``workers``: how many of the secondary chains run
     in child processes (they are independent of the primary chain, the ledger
     and the reference, so they run concurrently with byte-identical results);
-    None = 1 if the machine has >= 2 CPUs, 0 = all in line.
+    None = 1 if the machine has >= 2 CPUs, 0 = all in line. ``trust``: the ledger's consistency
+    check between owners (docs/trust.md); None = on for a scenario with an ``[adversary]``, off for
+    the others (its ledger cost is not settled); it needs a ledger. A scenario's ``[adversary]`` is
+    simulated either way (the liar's records, and its radio-level lie on every chain).
     """
     out_dir = Path(out_dir)
-    if scenario.adversary is not None:  # the session does not simulate liars: refuse rather than run honestly
-        raise ValueError(f"scenario {scenario.name!r} has an [adversary]; uwbledger run does not simulate "
-                         f"liars yet (benchmarks/trust.py runs the byzantine scenarios, docs/trust.md)")
     opt = _check_arguments(scenario, out_dir, ledger, seed, duration_s, variants, hysteresis, calibration_s,
-                           motion_prior_m, workers)
+                           motion_prior_m, workers, trust)
     lock = claim_out_dir(out_dir)
     try:
         return _run(scenario, out_dir, opt, ledger, variants, hysteresis, sinks, command, stop)
@@ -429,6 +456,14 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
                       **{"paced": p.summary() for p in sinks if isinstance(p, RealtimePacer)}},
         "stopped_early": opt.ticks < planned_ticks, "stopped_reason": stop.reason if stop else None,
         "ticks_planned": planned_ticks}, loop.collector)
+    sections = []
+    if scenario.adversary is not None or opt.defence:  # honest runs without the defence keep their bytes
+        primary = loop.results[cfgs[0].name]
+        trust = trust_summary(scenario, opt.defence, loop.trust_ledger, primary["est"], run.truth, primary["used"],
+                              run.reference_alloc)
+        run.extra["trust"] = trust
+        flags = {} if loop.trust_ledger is None else loop.trust_ledger["flags"]
+        sections.append(trust_section(scenario, trust, flags, opt.ticks * dt_tick))
     planned = {nd.id: list(nd.waypoints) for nd in scenario.nodes if not nd.fixed}
-    summary = write_outputs(out_dir, run, planned=planned, command=command)
+    summary = write_outputs(out_dir, run, planned=planned, command=command, sections=sections)
     return RunOutcome(out_dir, summary, run)
