@@ -47,10 +47,10 @@ def compare_run(a: Path, b: Path) -> list[str]:
     for name in ("positions.csv", "roles.csv"):
         if (a / name).read_bytes() != (b / name).read_bytes():
             bad.append(f"{name} differs")
-    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
-    ja, jb = (json.dumps(strip_timing(s), indent=2).encode() for s in (sa, sb))
+    sa, sb = (strip_timing(json.loads((d / "summary.json").read_text())) for d in (a, b))
+    ja, jb = (json.dumps(s, indent=2).encode() for s in (sa, sb))
     if ja != jb:
-        keys = sorted(k for k in set(sa) | set(sb) if k not in TIMING_KEYS and sa.get(k) != sb.get(k))
+        keys = sorted(k for k in set(sa) | set(sb) if sa.get(k) != sb.get(k))
         bad.append(f"summary.json (timing removed) differs: keys {keys}")
     return bad
 
