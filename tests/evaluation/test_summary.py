@@ -4,7 +4,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from uwbledger.evaluation.summary import relative_lines, relative_section, relative_summary
+from uwbledger.evaluation.summary import relative_lines, relative_summary
+from uwbledger.report.relative import relative_section
 
 
 def test_relative_summary_scores_mobile_nodes_per_chain_and_role() -> None:

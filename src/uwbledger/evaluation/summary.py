@@ -1,16 +1,15 @@
-"""Relative (frame-free) errors of a run's chains for ``summary.json``, the console and the report.
+"""Relative (frame-free) errors of a run's chains for ``summary.json`` and the console.
 
 Computed from the run's arrays (:class:`uwbledger.report.summary.RunData`):
 per chain, :func:`~uwbledger.evaluation.relative.relative_errors` over the
 mobile nodes (``robot_mask``) at every tick -- the published positions, held
 ones included (what a user of the positions gets) -- roles as while measuring;
 ``fresh_share`` says how many of them were fresh fixes.
-The report section is passed as data (:class:`uwbledger.report.html.ReportSection`).
+The report's section of them is :func:`uwbledger.report.relative.relative_section`.
 """
 
 from __future__ import annotations
 
-import html
 from typing import Any
 
 import numpy as np
@@ -42,21 +41,3 @@ def relative_lines(rel: dict[str, Any]) -> list[str]:
         lines.append(f"  {name:9s} relative RMSE (per-tick rigid fit, m) per node {per} | {role}"
                      f"{' | mirrored' if c['mirrored'] else ''}")
     return lines
-
-
-def relative_section(rel: dict[str, Any]):
-    """The report section: one row per chain and node."""
-    from uwbledger.report.html import ReportSection
-
-    rows = []
-    for name, c in rel.get("chains", {}).items():
-        for k, v in c["per_node_m"].items():
-            rows.append(f"<tr><td>{html.escape(name)}</td><td>{html.escape(k)}</td>"
-                        f"<td>{'' if v is None else f'{v:.3f}'}</td></tr>")
-        for k, v in c["per_role_m"].items():
-            rows.append(f"<tr><td>{html.escape(name)}</td><td>{html.escape(k)}</td>"
-                        f"<td>{'' if v is None else f'{v:.3f}'}</td></tr>")
-    body = (f"<p>{html.escape(rel.get('measures', ''))}. Mobile nodes only.</p>"
-            "<table><tr><th>chain</th><th>node / role</th><th>relative RMSE (m)</th></tr>" + "".join(rows)
-            + "</table>")
-    return ReportSection("Relative (frame-free) errors", body)

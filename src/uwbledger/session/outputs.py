@@ -111,7 +111,8 @@ def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[
     """Write ``summary.json``, ``positions.csv`` (and ``positions.<chain>.csv`` per secondary chain),
     ``roles.csv`` and ``report.html``; returns the summary."""
     summary = build_summary(run)
-    from uwbledger.evaluation.summary import relative_section, relative_summary
+    from uwbledger.evaluation.summary import relative_summary
+    from uwbledger.report.relative import relative_section
 
     summary["relative"] = relative_summary(run)
     sections = [*sections, relative_section(summary["relative"])]
