@@ -50,7 +50,7 @@ def compare_run(a: Path, b: Path) -> list[str]:
     sa, sb = (strip_timing(json.loads((d / "summary.json").read_text())) for d in (a, b))
     ja, jb = (json.dumps(s, indent=2).encode() for s in (sa, sb))
     if ja != jb:
-        keys = sorted(k for k in set(sa) | set(sb) if sa.get(k) != sb.get(k))
+        keys = sorted(k for k in set(sa) | set(sb) if k not in sa or k not in sb or sa[k] != sb[k])
         bad.append(f"summary.json (timing removed) differs: keys {keys}")
     return bad
 
