@@ -4,7 +4,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from uwbledger.evaluation.summary import relative_lines, relative_summary
+from uwbledger.evaluation.summary import relative_summary
+from uwbledger.report.console import relative_lines
 from uwbledger.report.relative import relative_section
 
 

@@ -7,7 +7,7 @@ import re
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uwbledger.report.console import MAX_LISTED, WORST_NAMED, chain_lines, overlap_text
+from uwbledger.report.console import MAX_LISTED, WORST_NAMED, chain_lines, overlap_text, relative_lines
 
 
 def _summary(overlaps: list[float]) -> dict:
@@ -40,3 +40,17 @@ def test_the_line_length_does_not_grow_with_the_team(overlaps):
     listed = min(len(overlaps), MAX_LISTED) if len(overlaps) <= MAX_LISTED else WORST_NAMED
     assert len(line) <= 160 + 12 * listed
     assert len(re.findall(r"\b\d+:\d", line)) == (len(overlaps) if len(overlaps) <= MAX_LISTED else WORST_NAMED)
+
+
+def test_relative_lines_list_few_robots_and_aggregate_many() -> None:
+    def rel(n: int) -> dict:
+        per = {str(i): 0.01 * i for i in range(3, 3 + n)}
+        return {"chains": {"improved": {"per_node_m": per, "per_role_m": {"active": 0.03, "passive": 0.02},
+                                        "mirrored": False}}}
+
+    few = relative_lines(rel(6))[0]
+    assert "per node 3:0.030" in few and "8:0.080" in few and "active 0.030" in few
+    many = relative_lines(rel(200))[0]
+    # 200 robots: the distribution and the three largest, not 200 entries
+    assert "over 200 robots min 0.030" in many and "largest: 202:2.020 201:2.010 200:2.000" in many
+    assert len(many) < 200 and many.count(":") == 4  # "largest:" and three entries

@@ -91,7 +91,7 @@ def main(args: argparse.Namespace) -> int:
         ra, rp = v["rmse_active_m"], v["rmse_passive_m"]
         print(f"  {name:9s} overlap % (mocap nodes) {ov} | RMSE active "
               f"{'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
-    from uwbledger.evaluation.summary import relative_lines
+    from uwbledger.report.console import relative_lines
 
     for line in relative_lines(s.get("relative", {})):
         print(line)

@@ -116,7 +116,7 @@ def _print_summary(s: dict, scenario) -> None:
 
     for line in chain_lines(s, robots):  # robots listed up to 12, aggregated past that
         print(line)
-    from uwbledger.evaluation.summary import relative_lines
+    from uwbledger.report.console import relative_lines
 
     for line in relative_lines(s.get("relative", {})):
         print(line)

@@ -5,7 +5,8 @@ per chain, :func:`~uwbledger.evaluation.relative.relative_errors` over the
 mobile nodes (``robot_mask``) at every tick -- the published positions, held
 ones included (what a user of the positions gets) -- roles as while measuring;
 ``fresh_share`` says how many of them were fresh fixes.
-The report's section of them is :func:`uwbledger.report.relative.relative_section`.
+The report's section of them is :func:`uwbledger.report.relative.relative_section`, their
+console lines :func:`uwbledger.report.console.relative_lines`.
 """
 
 from __future__ import annotations
@@ -31,13 +32,3 @@ def relative_summary(run: Any) -> dict[str, Any]:
         out["chains"][ch.name] = err
     return out
 
-
-def relative_lines(rel: dict[str, Any]) -> list[str]:
-    """Console lines: per chain, relative RMSE per node and per role (metres)."""
-    lines = []
-    for name, c in rel.get("chains", {}).items():
-        per = " ".join(f"{k}:{v:.3f}" for k, v in c["per_node_m"].items() if v is not None)
-        role = " ".join(f"{k} {v:.3f}" for k, v in c["per_role_m"].items() if v is not None)
-        lines.append(f"  {name:9s} relative RMSE (per-tick rigid fit, m) per node {per} | {role}"
-                     f"{' | mirrored' if c['mirrored'] else ''}")
-    return lines

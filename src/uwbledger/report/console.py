@@ -52,3 +52,22 @@ def chain_lines(summary: dict[str, Any], robots: Sequence[str]) -> list[str]:
                    f"{_pct(v.get('passive_outside_hull'))} % | RMSE active {_m(v.get('rmse_active_m'))} m "
                    f"passive {_m(v.get('rmse_passive_m'))} m")
     return out
+
+
+def relative_lines(rel: dict[str, Any]) -> list[str]:
+    """Console lines: per chain, relative RMSE (per-tick rigid fit, metres) per node and per role;
+    past :data:`MAX_LISTED` robots the distribution and the :data:`WORST_NAMED` largest."""
+    lines = []
+    for name, c in rel.get("chains", {}).items():
+        per_node = {k: v for k, v in c["per_node_m"].items() if v is not None}
+        if len(per_node) <= MAX_LISTED:
+            per = "per node " + " ".join(f"{k}:{v:.3f}" for k, v in per_node.items())
+        else:
+            vals = np.array(list(per_node.values()))
+            worst = sorted(per_node, key=lambda k: -per_node[k])[:WORST_NAMED]
+            per = (f"over {len(per_node)} robots min {vals.min():.3f} median {np.median(vals):.3f} "
+                   f"max {vals.max():.3f}, largest: " + " ".join(f"{k}:{per_node[k]:.3f}" for k in worst))
+        role = " ".join(f"{k} {v:.3f}" for k, v in c["per_role_m"].items() if v is not None)
+        lines.append(f"  {name:9s} relative RMSE (per-tick rigid fit, m) {per} | {role}"
+                     f"{' | mirrored' if c['mirrored'] else ''}")
+    return lines
