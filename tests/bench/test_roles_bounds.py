@@ -155,7 +155,7 @@ def test_global_bounds_below_exhaustive_optimum():
 
 
 def test_spread_bound_proves_one_percent_at_n200():
-    """Issue 6: the heuristic's set on the n = 200 swarm layout is within 1 % of a proven bound."""
+    """Scale: the heuristic's set on the n = 200 swarm layout is within 1 % of a proven bound."""
     pos = swarm_positions(200, seed=200)
     h = allocate(pos, 8, always_active=(0, 1), solver="heuristic")
     lb = spread_lower_bound(pos, 8, (0, 1))

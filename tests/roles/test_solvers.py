@@ -259,7 +259,7 @@ def test_screened_scan_finds_the_exact_best_swap():
 
 @pytest.mark.parametrize("n, before", [(50, 10755.433), (100, 31673.691), (200, 91770.161), (500, 367580.916)])
 def test_cold_heuristic_no_worse_than_the_previous_version_on_the_bench_layouts(n, before):
-    """Quality guard of issue 6: the cold heuristic on `bench roles` layouts (swarm, seed = n, k = 8,
+    """Quality guard at scale: the cold heuristic on `bench roles` layouts (swarm, seed = n, k = 8,
     nodes 0 and 1 always active) is no worse than the greedy-start version it replaced (costs in m
     as recorded in docs/roles.md before the change)."""
     from uwbledger.roles.swarm import swarm_positions

@@ -2,7 +2,7 @@
 
 Rows (one JSON object each): ``{"n", "k", "impl", "median_us", "cost", "gap", ...}``.
 
-* Issue 2 rows, n = 6 and 8, k = 4, no always-active nodes (the released code's
+* Baseline rows, n = 6 and 8, k = 4, no always-active nodes (the released code's
   setting), on the paper's start layout: ``impl = "baseline"`` (the straight port
   of the released loop) and ``impl = "exhaustive"`` (vectorised), measured in
   the same run; ``speedup`` = baseline median / exhaustive median.
