@@ -7,6 +7,7 @@ def test_pipeline_with_executor_gives_the_same_roles():
     """Running the ledger round trip on a worker thread must not change anything (fake in-memory ledger)."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from uwbledger.ledger.client import Assignment
     from uwbledger.pipeline.loop import Pipeline, UwbChain, improved_estimator, paper_estimator
     from uwbledger.radio import RadioParams
     from uwbledger.roles import allocate
@@ -19,12 +20,14 @@ def test_pipeline_with_executor_gives_the_same_roles():
     class FakeLedger:
         def __init__(self):
             self.calls = []
-            self.last_tx_id = ""
+            self.suspects = ()
+            self.last_assignment = None
 
         def publish(self, tick, t, est, ok, sigma):
             self.calls.append(tick)
-            self.last_tx_id = f"tx{tick}"
             a = allocate(est[:, :2], sc.k, always_active=(0, 1))
+            self.last_assignment = Assignment(tick, tuple(sc.node_ids[i] for i in a.active), (), a.cost, "h",
+                                              f"tx{tick}")
             return tuple(sc.node_ids[i] for i in a.active), {"fake": 0.0}
 
     tr = simulate_trajectories(sc, 6.0, 0.02)
@@ -41,7 +44,7 @@ def test_pipeline_with_executor_gives_the_same_roles():
             seq.append((r.chains["improved"].next_active, r.chains["paper"].next_active, r.reference_active))
             # the published roles carry their transaction and the allocation's cost
             assert r.chains["improved"].ledger_tx == f"tx{s}" and r.chains["paper"].ledger_tx == ""
-            assert r.chains["improved"].cost > 0 and np.isfinite(r.chains["paper"].cost)
+            assert r.chains["improved"].cost == fake.last_assignment.cost > 0 and np.isfinite(r.chains["paper"].cost)
         assert fake.calls == list(range(25))
         results.append(seq)
         if ex is not None:

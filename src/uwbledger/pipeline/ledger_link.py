@@ -32,7 +32,7 @@ import numpy as np
 
 from uwbledger.errors import UwbledgerError
 from uwbledger.ledger.api import GatewayError
-from uwbledger.ledger.client import LedgerClient
+from uwbledger.ledger.client import Assignment, LedgerClient
 from uwbledger.scenario import Scenario
 
 LABEL_RECORD = "ledger: record positions (submit→commit)"
@@ -86,7 +86,7 @@ class LedgerLink:
         except RuntimeError as exc:
             raise LedgerLinkError(str(exc)) from exc
         self.ticks = 0
-        self.last_tx_id = ""  #: transaction id of the last published assignment
+        self.last_assignment: Assignment  #: set by each publish: the assignment read back (roles, cost, tx id)
         self.cpu_s = 0.0  #: CPU time of the calling thread in the ledger calls of :meth:`publish`, seconds
 
     def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray, sigma: np.ndarray, *,
@@ -133,7 +133,7 @@ class LedgerLink:
         for k, v in lat.items():
             self.latency[k].append(v)
         self.ticks += 1
-        self.last_tx_id = a.tx_id
+        self.last_assignment = a
         return tuple(int(x) for x in a.active), lat
 
     def read_assignments(self, t0: int, t1: int) -> dict[int, tuple[int, ...]]:

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from uwbledger.errors import UwbledgerError
-from uwbledger.ledger.client import quantize_m
+from uwbledger.ledger.client import Assignment, quantize_m
 from uwbledger.localization import SolveStats, localize_tick
 from uwbledger.radio import RadioParams
 from uwbledger.radio.measurements import TickMeasurements
@@ -140,7 +140,7 @@ class ChainTick:
     next_active: tuple[int, ...]  #: ids allocated for the next tick
     alloc_latency_s: float
     ledger_latency_s: dict[str, float] = field(default_factory=dict)
-    cost: float = 0.0  #: cost of ``next_active`` under the chain's cost function
+    cost: float = 0.0  #: cost of ``next_active`` under the chain's cost function (the ledger's, with one)
     ledger_tx: str = ""  #: id of the ledger transaction that published ``next_active`` ("" without a ledger)
 
 
@@ -224,12 +224,13 @@ class UwbChain:
 
         def finish() -> ChainTick:
             lat: dict[str, float] = {}
-            tx = ""
+            tx, cost = "", float(alloc.cost)
             suspects: tuple[int, ...] = ()
             if self.ledger is not None:
                 chosen, lat = fut.result() if fut is not None else res
-                tx = self.ledger.last_tx_id
-                suspects = tuple(getattr(self.ledger, "suspects", ()))
+                published = self.ledger.last_assignment
+                tx, cost = published.tx_id, float(published.cost)
+                suspects = tuple(self.ledger.suspects)
                 barred = set(suspects) - set(self.scenario.always_active)
                 if barred:  # the contract allocated among the others: so does the cross-check
                     local_now = self._allocate_without(rec, barred)
@@ -248,7 +249,7 @@ class UwbChain:
             self._prev_alloc = tuple(sorted(self.index[i] for i in nxt))
             self.next_active = nxt
             return ChainTick(est=est, ok=ok, sigma=sig, used_active=used, next_active=nxt,
-                             alloc_latency_s=dt_alloc, ledger_latency_s=lat, cost=float(alloc.cost), ledger_tx=tx)
+                             alloc_latency_s=dt_alloc, ledger_latency_s=lat, cost=cost, ledger_tx=tx)
 
         return finish
 
@@ -268,14 +269,14 @@ class UwbChain:
 class LedgerPort(Protocol):
     """What a chain asks of the ledger each tick (:class:`uwbledger.pipeline.ledger_link.LedgerLink`)."""
 
-    def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray,
-                sigma: np.ndarray) -> tuple[tuple[int, ...], dict[str, float]]:
-        """Record positions, allocate on the ledger, read the roles back; returns (active ids, latencies s)."""
-        ...
+    #: the trust contract's suspects after the last :meth:`publish` (ids; empty without the defence)
+    suspects: tuple[int, ...]
+    #: the assignment (roles, cost, transaction id) the last :meth:`publish` read back
+    last_assignment: Assignment
 
-    @property
-    def last_tx_id(self) -> str:
-        """Id of the transaction that published the roles returned by the last :meth:`publish`."""
+    def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray, sigma: np.ndarray, *,
+                ranges: Sequence[tuple[int, int, float]] | None = None) -> tuple[tuple[int, ...], dict[str, float]]:
+        """Record positions, allocate on the ledger, read the roles back; returns (active ids, latencies s)."""
         ...
 
 
