@@ -265,14 +265,19 @@ def test_property_record_tick_accepts_or_rejects_cleanly(ids, raw):
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(noise=st.lists(st.integers(-900, 900), min_size=20, max_size=20),
-       lie=st.sampled_from([None, 3, 4, 5]), perm=st.permutations(ORGS))
-def test_property_check_is_the_same_on_every_endorser(ids, noise, lie, perm):
+       lie=st.sampled_from([None, 3, 4, 5]), perm=st.permutations(ORGS),
+       offsets=st.none() | st.dictionaries(st.sampled_from([str(n) for n in OWNERS]), st.integers(-300, 500)))
+def test_property_check_is_the_same_on_every_endorser(ids, noise, lie, perm, offsets):
     """Two endorsers: same evidence committed in different orders, each assesses independently;
-    their write sets are identical bytes (and so is a second run on the same state)."""
+    their write sets are identical bytes (and so is a second run on the same state). With or
+    without per-node offsets in the configuration."""
     pairs = [(a, b) for a in ACTIVE for b in ACTIVE if a != b]
     noise_m = {p: noise[i] / 1000.0 for i, p in enumerate(pairs)}
     lies = {lie: (0.7, -0.4)} if lie else None
     peers = [setup(ids), setup(ids)]
+    if offsets is not None:
+        for h in peers:
+            team_decision(h, "trust", "SetConfig", {"offsets_mm": offsets})
     for tick in range(6):
         for h, order in zip(peers, (ORGS, perm)):
             for label, pos, rng in tick_calls(tick, lies=lies, noise=noise_m, order=order):
@@ -299,3 +304,47 @@ def test_residuals_and_judge_are_integer_exact():
     v = judge(window, owners, cfg)
     assert v[1]["contra"] == ["B", "C"] and v[2]["contra"] == ["A"] and v[3]["contra"] == ["A"]
     assert judge(window[:2], owners, cfg) == {}  # fewer than min_ticks ticks of evidence: untested
+
+
+def test_per_node_offsets_of_the_calibration_are_the_check_bias(ids):
+    """A node whose antenna delay is 0.2 m short (every range of it reads 0.2 m short) contradicts all its
+    peers under one constant bias; with the calibration's per-node offsets (a team decision) it does not,
+    and a lie is still caught."""
+    half = DEFAULTS["bias_mm"] // 2
+    plain = setup(ids)
+    for tick in range(12):
+        run_tick(plain, tick, inflate={1: -0.2}, noise={(a, 1): -0.2 for a in ACTIVE})
+    assert list(suspects(plain)["suspects"]) == ["1"]
+    h = setup(ids)
+    offsets = {str(n): half for n in OWNERS}
+    offsets["1"] = half - 200
+    team_decision(h, "trust", "SetConfig", {"offsets_mm": offsets})
+    assert json.loads(h.call("Org3/client", "trust", "GetConfig"))["offsets_mm"] == offsets
+    for tick in range(12):
+        run_tick(h, tick, inflate={1: -0.2}, noise={(a, 1): -0.2 for a in ACTIVE})
+    assert suspects(h) == {"status": {}, "suspects": {}}
+    for tick in range(12, 24):
+        run_tick(h, tick, inflate={1: -0.2}, noise={(a, 1): -0.2 for a in ACTIVE}, lies={3: (0.0, 1.0)})
+    assert list(suspects(h)["suspects"]) == ["3"]
+
+
+@pytest.mark.parametrize("offsets, msg", [
+    ([1, 2], "'offsets_mm' must be an object"),
+    ({"9": 10}, "'9' is not a registered node id"),
+    ({"01": 10}, "'01' is not a registered node id"),
+    ({"x": 10}, "'x' is not a registered node id"),
+    ({"1": 10.5}, r"offsets_mm\[1\] must be an integer"),
+    ({"1": 10**6}, r"offsets_mm\[1\] = 1000000 is outside"),
+])
+def test_malformed_offsets_rejected_and_nothing_written(ids, offsets, msg):
+    h = setup(ids)
+    before = h.snapshot()
+    with pytest.raises(ContractError, match=msg):
+        h.call("Org1/admin", "trust", "Propose", "SetConfig", json.dumps({"offsets_mm": offsets}))
+    assert h.snapshot() == before
+
+
+def test_residuals_use_both_ends_offsets_or_the_constant_bias():
+    pos = {1: (0, 0, 0), 2: (3400, 0, 0), 3: (0, 1000, 0)}
+    rows = tick_residuals([[1, 2, 3777], [1, 3, 1377]], pos, 377, {"1": 100, "2": 250})
+    assert rows == [[1, 2, 27, None], [1, 3, 0, None]]  # 3 has no offset: the constant bias

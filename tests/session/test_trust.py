@@ -82,11 +82,19 @@ def test_no_trust_gives_defence_off_and_no_suspects(offset_runs: dict) -> None:
 
 
 def test_honest_run_with_defence_has_no_suspects(tmp_path: Path) -> None:
+    """Seed 4 draws node 1 an antenna delay 0.14 m short (2.6 sigma): under one constant bias it
+    contradicted every peer and was suspect at 2 s; the check subtracts the calibration's offsets."""
     sc = load_scenario("paper")
-    o = run_experiment(sc, tmp_path / "run", duration_s=20.0, variants=("improved",), trust=True, seed=3)
+    o = run_experiment(sc, tmp_path / "run", duration_s=20.0, variants=("improved",), trust=True, seed=4)
     t = o.summary["trust"]
     assert t["defence"] is True and t["adversaries"] == {}
     assert t["suspect_since_s"] == {} and t["flagged_ticks"] == {} and t["honest_flagged"] == []
+    client = open_client("embedded", o.out_dir / "ledger", sc)
+    try:
+        offsets = client.trust_query("GetConfig")["offsets_mm"]
+    finally:
+        client.close()
+    assert offsets == {k: round(1000 * v) for k, v in o.summary["calibration"]["offsets_m"].items()}
 
 
 def test_honest_default_run_has_no_trust_section(tmp_path: Path) -> None:

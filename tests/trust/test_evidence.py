@@ -43,6 +43,8 @@ def test_tick_ranges_equal_a_plain_median(rows):
 def test_check_config_follows_the_radio():
     assert check_config(RadioParams()) == {"bias_mm": 377, "pos_tol_mm": 150}
     assert check_config(RadioParams.conservative()) == {"bias_mm": 300, "pos_tol_mm": 300}
+    assert check_config(RadioParams(), {2: 0.2004, 1: -0.0126}) == {
+        "bias_mm": 377, "pos_tol_mm": 150, "offsets_mm": {"1": -13, "2": 200}}
 
 
 def test_listeners_take_the_recorded_anchors():

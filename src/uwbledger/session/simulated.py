@@ -319,8 +319,9 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
         for i in range(len(inline), len(cfgs)):
             offload[cfgs[i].name] = _ChainWorker(scenario, traj, radio, cfgs[i], opt.seed, i, biases, opt.ticks,
                                                  dt_tick)
+        # the check subtracts the biases the primary chain does (the calibration's per-node offsets)
         client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency,
-                                        trust=check_config(radio) if opt.defence else None)
+                                        trust=check_config(radio, cfgs[0].node_offsets_m) if opt.defence else None)
     except BaseException:
         for w in offload.values():
             w.kill()

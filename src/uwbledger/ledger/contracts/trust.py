@@ -18,7 +18,9 @@ model and the reasons for the thresholds.
 
 State (keys plain ASCII, fixed-width numbers, values canonical JSON):
 
-- ``config`` -> the check's parameters (``SetConfig``; defaults :data:`DEFAULTS`).
+- ``config`` -> the check's parameters (``SetConfig``; defaults :data:`DEFAULTS`), optionally
+  ``offsets_mm`` ``{"<id>": c_i}``: the per-node range offsets of the team's calibration session
+  (antenna delay plus half the common bias), used for a pair whose both ends have one.
 - ``rng/<tick:15>/<msp>`` -> ``{"msp", "ranges": [[from, to, range_mm], ...], "t_ms", "tick"}``:
   the raw (not bias-corrected) range each listed ``from`` node (owned by ``msp``)
   measured to ``to`` during the tick, integer millimetres. Written once.
@@ -72,6 +74,8 @@ LOG_KEY = "log"
 MAX_RANGE_MM = 10**6
 MAX_RANGES_PER_TX = 2048
 MAX_FLAG_RANGE = 10000
+#: Largest accepted per-node range offset, mm (antenna delays are centimetres; 100 m is a unit error).
+MAX_OFFSET_MM = 10**5
 
 #: Parameters of the check (integers; mm and ticks), for the default radio model;
 #: :func:`uwbledger.trust.check_config` derives them from a radio model. Reasons in
@@ -122,6 +126,18 @@ def _config(stub: ChaincodeStub) -> dict[str, int]:
     return dict(DEFAULTS) if raw is None else json.loads(raw)
 
 
+def _parse_offsets(fn: str, raw: Any, owners: Mapping[int, str]) -> dict[str, int]:
+    """``offsets_mm`` of SetConfig: ``{"<node id>": c_i mm}``, every key a registered node, canonical order."""
+    if not isinstance(raw, dict):
+        raise ContractError(f"{fn}: 'offsets_mm' must be an object {{node id: offset mm}}, got {raw!r}")
+    out = {}
+    for key in raw:
+        if not (isinstance(key, str) and key.isdigit() and key == str(int(key)) and int(key) in owners):
+            raise ContractError(f"{fn}: offsets_mm: {key!r} is not a registered node id")
+        out[int(key)] = check_int(fn, f"offsets_mm[{key}]", raw[key], -MAX_OFFSET_MM, MAX_OFFSET_MM)
+    return {str(k): out[k] for k in sorted(out)}
+
+
 def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str]) -> tuple[int, int, list[list[int]]]:
     """``(tick, t_ms, sorted [[from, to, mm], ...])`` of a RecordTick ranges argument, checked."""
     body = check_keys(fn, "ranges argument", parse_json(fn, "ranges argument", raw), {"tick", "t_ms", "ranges"})
@@ -166,13 +182,16 @@ def _positions_at(stub: ChaincodeStub, tick: int) -> dict[int, tuple[int, int, i
 
 
 def tick_residuals(ranges: Sequence[Sequence[int]], positions: Mapping[int, tuple[int, int, int]],
-                   bias_mm: int) -> list[list[Any]]:
+                   bias_mm: int, offsets_mm: Mapping[str, int] | None = None) -> list[list[Any]]:
     """``[[lo, hi, e_lo, e_hi], ...]`` sorted: residual (mm) of each directed range against the positions.
 
     ``ranges``: ``[from, to, range_mm]`` (all organisations of the tick); pairs
-    without both positions are left out. Integer-exact: ``isqrt`` of the integer
-    squared distance.
+    without both positions are left out. The range's bias is ``c_a + c_b`` when
+    ``offsets_mm`` (the calibration's per-node offsets, ``{"<id>": mm}``) holds
+    both ends, else the constant ``bias_mm``. Integer-exact: ``isqrt`` of the
+    integer squared distance.
     """
+    offsets_mm = offsets_mm or {}
     pairs: dict[tuple[int, int], list[Any]] = {}
     for a, b, mm in ranges:
         pa, pb = positions.get(a), positions.get(b)
@@ -181,7 +200,8 @@ def tick_residuals(ranges: Sequence[Sequence[int]], positions: Mapping[int, tupl
         d = math.isqrt((pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2)
         lo, hi = (a, b) if a < b else (b, a)
         row = pairs.setdefault((lo, hi), [lo, hi, None, None])
-        row[2 if a == lo else 3] = mm - bias_mm - d
+        ca, cb = offsets_mm.get(str(a)), offsets_mm.get(str(b))
+        row[2 if a == lo else 3] = mm - (bias_mm if ca is None or cb is None else ca + cb) - d
     return [pairs[k] for k in sorted(pairs)]
 
 
@@ -242,9 +262,12 @@ class TrustContract(GovernedContract):
         return True  # the defaults apply from the start: every change is a team decision
 
     def _apply_SetConfig(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
-        body = check_keys(fn, "argument", parse_json(fn, "argument", raw), set(), set(DEFAULTS))
+        body = check_keys(fn, "argument", parse_json(fn, "argument", raw), set(), {*DEFAULTS, "offsets_mm"})
         cfg = _config(stub)
         for key in sorted(body):
+            if key == "offsets_mm":
+                cfg[key] = _parse_offsets(fn, body[key], _registry(stub))
+                continue
             lo, hi = _LIMITS[key]
             cfg[key] = check_int(fn, key, body[key], lo, hi)
         if cfg["min_ticks"] > cfg["window"]:
@@ -311,7 +334,7 @@ class TrustContract(GovernedContract):
         if not ranges:
             return self._suspects(stub)  # no evidence this tick: nothing to test, nothing written
         cfg = _config(stub)
-        rows = tick_residuals(ranges, _positions_at(stub, tick), cfg["bias_mm"])
+        rows = tick_residuals(ranges, _positions_at(stub, tick), cfg["bias_mm"], cfg.get("offsets_mm"))
         stub.put_state(ev_key(tick), canonical_json({"pairs": rows, "tick": tick}))
         window = []
         for t in range(max(0, tick - cfg["window"] + 1), tick):
