@@ -241,6 +241,41 @@ def test_cache_is_rebuilt_when_stale_half_built_or_tampered(tmp_path: Path, fake
     assert not list(home.glob(".install.json.*.tmp"))
 
 
+def test_cache_without_configtxlator_gets_it_and_keeps_the_rest(tmp_path: Path, fake_go: dict[str, str]) -> None:
+    """A cache built before configtxlator was one of the binaries: only configtxlator is built."""
+    tree = source.unpack(source.verify(_release_archive()), tmp_path / "unpacked")
+    home = Path(fake_go["UWBLEDGER_FABRIC_HOME"])
+    builds = lambda: [c for c in _calls(fake_go) if c.startswith("build ")]  # noqa: E731
+    assert "configtxlator" in install.BINARIES
+    assert _run_install(fake_go, "--source", str(tree)).returncode == 0
+    n = len(install.BINARIES)
+    manifest = json.loads((home / "install.json").read_text())  # make it the older cache
+    del manifest["files"]["bin/configtxlator"]
+    manifest["binaries"].remove("configtxlator")
+    (home / "install.json").write_text(json.dumps(manifest))
+    (home / "bin" / "configtxlator").unlink()
+    kept = {b: (home / "bin" / b).stat().st_mtime_ns for b in install.BINARIES if b != "configtxlator"}
+    with pytest.raises(install.InstallError, match="bin/configtxlator is missing"):
+        install.installed(home)
+
+    again = _run_install(fake_go, "--source", str(tree))
+    assert again.returncode == 0, again.stderr
+    assert "the cache has no configtxlator" in again.stdout
+    assert len(builds()) == n + 1 and "cmd/configtxlator" in builds()[-1]
+    assert {b: (home / "bin" / b).stat().st_mtime_ns for b in kept} == kept  # not rebuilt
+    manifest = json.loads((home / "install.json").read_text())
+    assert "bin/configtxlator" in manifest["files"] and "configtxlator" in manifest["binaries"]
+    assert install.installed(home).binary("configtxlator").is_file()
+    assert "cached: Fabric 2.5.16" in _run_install(fake_go, "--source", str(tree)).stdout
+
+    # missing configtxlator and built with another Go: everything is rebuilt
+    manifest["files"].pop("bin/configtxlator")
+    (home / "install.json").write_text(json.dumps(manifest))
+    fake_go["FAKE_GO_VERSION"] = "go1.0.2-fake"
+    stale = _run_install(fake_go, "--source", str(tree))
+    assert "the Go here is" in stale.stdout and len(builds()) == 2 * n + 1
+
+
 def test_manifest_is_replaced_atomically(tmp_path: Path) -> None:
     inst = install._installation(tmp_path)
     tmp_path.mkdir(exist_ok=True)

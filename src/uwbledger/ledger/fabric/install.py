@@ -4,7 +4,7 @@ What it produces, all outside the checkout, under :func:`fabric_home`
 (default ``~/.cache/uwbledger/fabric/2.5.16``, override with the environment
 variable ``UWBLEDGER_FABRIC_HOME``)::
 
-    bin/peer, bin/orderer, bin/configtxgen, bin/osnadmin, bin/cryptogen
+    bin/peer, bin/orderer, bin/configtxgen, bin/osnadmin, bin/cryptogen, bin/configtxlator
     bin/fabric-ca-server, bin/fabric-ca-client   (fabric-ca v1.5.21, cgo; if it builds)
     config/           Fabric's sampleconfig (core.yaml, orderer.yaml, configtx.yaml)
     builders/ccaas/   the chaincode-as-a-service external builder (detect/build/release)
@@ -47,6 +47,7 @@ BINARIES: dict[str, str] = {
     "configtxgen": "./cmd/configtxgen",
     "osnadmin": "./cmd/osnadmin",
     "cryptogen": "./cmd/cryptogen",
+    "configtxlator": "./cmd/configtxlator",  # decodes/encodes configs, computes a channel config update
 }
 SAMPLECONFIG_FILES = ("core.yaml", "orderer.yaml", "configtx.yaml")
 FABRIC_CA_MODULE = "github.com/hyperledger/fabric-ca"
@@ -207,17 +208,18 @@ def _run_with_progress(cmd: list[str], cwd: Path | str, env: dict[str, str], wha
         raise InstallError(f"'go build' of {what} failed (exit {rc}); see the compiler output above")
 
 
-def _build_fabric(go: str, src_dir: Path, inst: Installation, source: Source) -> None:
-    """Build :data:`BINARIES` one by one (progress: which, i of n, elapsed)."""
+def _build_fabric(go: str, src_dir: Path, inst: Installation, source: Source,
+                  names: tuple[str, ...] = tuple(BINARIES)) -> None:
+    """Build ``names`` (default: all :data:`BINARIES`) one by one (progress: which, i of n, elapsed)."""
     if source.offline:
         env = _go_env("-mod=vendor", offline=True)
     else:
         env = _go_env("-mod=mod")
-    n = len(BINARIES)
+    n = len(names)
     t_start = time.monotonic()
     mode = "offline from vendor/" if source.offline else "from the Go module (-mod=mod)"
     _log(f"building {n} Fabric binaries {mode}; minutes on 2 cores from a cold Go build cache")
-    for i, (name, pkg) in enumerate(BINARIES.items(), start=1):
+    for i, (name, pkg) in enumerate(((b, BINARIES[b]) for b in names), start=1):
         _log(f"[{i}/{n}] {name} ({time.monotonic() - t_start:.0f} s elapsed)")
         t0 = time.monotonic()
         cmd = [go, "build", "-trimpath", "-ldflags", LDFLAGS, "-o", str(inst.binary(name)), pkg]
@@ -322,7 +324,7 @@ def _write_manifest(inst: Installation, data: dict) -> None:
 
 
 def _cache_problem(inst: Installation, manifest: dict, *, go_version: str | None,
-                   source: Source | None, full: bool) -> str | None:
+                   source: Source | None, full: bool, binaries: tuple[str, ...] = tuple(BINARIES)) -> str | None:
     """Why the cache cannot be trusted, or None if it can.
 
     ``go_version`` / ``source`` None: not compared (a cache built from any verified
@@ -337,7 +339,7 @@ def _cache_problem(inst: Installation, manifest: dict, *, go_version: str | None
     if source is not None and manifest.get("source", {}).get("checksum") != source.checksum:
         return f"built from another source ({manifest.get('source', {}).get('checksum', '?')[:19]}...)"
     files = manifest.get("files", {})
-    expected = [f"bin/{b}" for b in BINARIES] + [f"config/{c}" for c in SAMPLECONFIG_FILES]
+    expected = [f"bin/{b}" for b in binaries] + [f"config/{c}" for c in SAMPLECONFIG_FILES]
     for rel in expected:
         if not _file_matches(inst.home / rel, files.get(rel), full=full):
             return f"{rel} is missing or differs from what was built"
@@ -410,6 +412,9 @@ def _install_locked(inst: Installation, go: str, go_version: str, source: Source
              f"{', '.join(BINARIES)}")
         _ensure_ca(inst, go, manifest)
         return inst
+    added = () if force else _added_binaries(inst, manifest, go_version, source)
+    if added:
+        return _build_added(inst, go, manifest, source, added)
     _log(f"building: {problem}")
     (inst.home / MANIFEST).unlink(missing_ok=True)  # a build that does not finish leaves no manifest
     with tempfile.TemporaryDirectory(prefix="uwbledger-fabric-src-") as tmp:
@@ -427,6 +432,34 @@ def _install_locked(inst: Installation, go: str, go_version: str, source: Source
     ca = _install_ca(inst, go)
     _write_manifest(inst, _record(source, go_version, inst, ca))
     _log(f"installed Fabric {FABRIC_VERSION} in {inst.bin_dir}")
+    return inst
+
+
+def _added_binaries(inst: Installation, manifest: dict, go_version: str, source: Source | None) -> tuple[str, ...]:
+    """Binaries of :data:`BINARIES` that an otherwise intact cache was built without (a tool added
+    since), or ``()`` if the cache has another problem (then everything is rebuilt)."""
+    have = manifest.get("files", {})
+    added = tuple(b for b in BINARIES if f"bin/{b}" not in have)
+    if not added or len(added) == len(BINARIES) or (source is None and manifest.get("source", {}).get("kind") != "module"):
+        return ()
+    kept = tuple(b for b in BINARIES if b not in added)
+    ok = _cache_problem(inst, manifest, go_version=go_version, source=source, full=True, binaries=kept) is None
+    return added if ok else ()
+
+
+def _build_added(inst: Installation, go: str, manifest: dict, source: Source | None,
+                 added: tuple[str, ...]) -> Installation:
+    """Build only ``added`` from the cache's own source; the manifest (still true of the binaries it
+    lists meanwhile) is replaced, atomically, once they are built."""
+    _log(f"building: the cache has no {', '.join(added)} (the other binaries are intact and kept)")
+    with tempfile.TemporaryDirectory(prefix="uwbledger-fabric-src-") as tmp:
+        src_dir, source = _prepare(go, source, Path(tmp))
+        _build_fabric(go, src_dir, inst, source, added)
+    manifest = dict(manifest, binaries=list(BINARIES))
+    manifest["files"] = dict(manifest.get("files", {}), **{f"bin/{b}": _sha256(inst.binary(b)) for b in added})
+    _write_manifest(inst, manifest)
+    _write_builder(inst.builder_dir)
+    _log(f"installed {', '.join(added)} in {inst.bin_dir}")
     return inst
 
 
