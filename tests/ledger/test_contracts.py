@@ -707,3 +707,19 @@ def test_allocation_engine_result_is_checked(ids, monkeypatch, active, cost, msg
     with pytest.raises(ContractError, match=msg):
         h.call("Org1/client", "roleallocation", "AllocateRoles", "0")
     assert h.snapshot() == before
+
+
+def test_state_digest_covers_every_key_and_value_of_the_contract(ids):
+    h = setup_ledger(ids)
+    digest = lambda cc: json.loads(h.call("Org2/client", cc, "StateDigest", commit=False))  # noqa: E731
+    before = {cc: digest(cc) for cc in ("pathtracking", "roleallocation", "trust")}
+    keys = [k for (ns, k) in h.snapshot() if ns == "pathtracking"]
+    assert before["pathtracking"]["keys"] == len(keys) > 0
+    twin = setup_ledger(ids)  # same transactions in another state: same digest
+    assert json.loads(twin.call("Org3/client", "pathtracking", "StateDigest", commit=False)) == before["pathtracking"]
+    record_tick(h, 1, 1200, dx=10)
+    after = digest("pathtracking")
+    assert after["keys"] > before["pathtracking"]["keys"] and after["sha256"] != before["pathtracking"]["sha256"]
+    assert digest("roleallocation") == before["roleallocation"]  # another namespace is untouched
+    with pytest.raises(ContractError, match="expected 0 argument"):
+        h.call("Org1/client", "pathtracking", "StateDigest", "x")

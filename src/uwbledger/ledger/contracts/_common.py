@@ -9,6 +9,7 @@ reach the ledger).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from functools import lru_cache
@@ -30,6 +31,11 @@ MAX_INT = 10**15 - 1
 
 _INT_RE = re.compile(rb"-?[0-9]{1,16}")
 _MSP_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+#: Every key the contracts write lies in [STATE_FIRST_KEY, STATE_END_KEY): printable ASCII
+#: (an explicit end, since an empty end key means "open" on Fabric and "nothing" elsewhere).
+STATE_FIRST_KEY = ""
+STATE_END_KEY = "\x7f"
 
 ROLE_ADMIN = "admin"
 ROLE_CLIENT = "client"
@@ -227,3 +233,15 @@ class ContractBase:
         if handler is None:
             raise ContractError(f"{self.name}: unknown function {function!r}")
         return handler(stub, function, args)
+
+    def _fn_StateDigest(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
+        """Read-only: ``{"keys": n, "sha256": hex}`` over every key and value of this contract's
+        state, in key order, so two peers' states can be compared (evaluated on each peer)."""
+        check_args(fn, args, 0)
+        h = hashlib.sha256()
+        n = 0
+        for key, value in stub.get_state_by_range(STATE_FIRST_KEY, STATE_END_KEY):
+            k = key.encode("utf-8")
+            h.update(b"%d:%s%d:%s" % (len(k), k, len(value), value))
+            n += 1
+        return canonical_json({"keys": n, "sha256": h.hexdigest()})

@@ -1,0 +1,92 @@
+"""Faults under a 5 Hz record + allocate load on the one-machine network (its own, fresh).
+
+Each test asserts that no acknowledged transaction is lost (every acknowledged id is VALID in
+the blocks of every surviving peer) and that every peer ends at one height, one last-block
+hash and one state digest. Figures are printed (``-s``), never asserted as timings.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+
+from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, run_fault
+from tests.ledger.fabric import conftest as fabric_conftest
+from uwbledger.ledger.fabric import digest
+from uwbledger.ledger.fabric.load import Ack, LoadReport, load_scenario
+
+pytestmark = [pytest.mark.fabric, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def fault_net(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    from uwbledger.ledger.fabric import install, network
+
+    d = tmp_path_factory.mktemp("faults") / "net"
+    try:
+        install.install()
+        network.up(d, port_base=fabric_conftest.test_port_base(skip=1))
+    except Exception as exc:  # noqa: BLE001 - the tests fail loudly, never skip
+        tails = fabric_conftest._log_tails(d)
+        network.down(d, wipe=False)
+        pytest.fail(f"the fault-test network could not be brought up: {exc}\n{tails}", pytrace=False)
+    yield d
+    network.down(d, wipe=True)
+
+
+@pytest.fixture(scope="module")
+def load_session(fault_net: Path):
+    from uwbledger.ledger.fabric.backend import open_fabric_ledger
+
+    orgs = [f"Org{i}" for i in range(1, 7)]
+    scenario = load_scenario(orgs)
+    s = open_fabric_ledger(fault_net, scenario, timeouts=FAULT_TIMEOUTS)
+    yield s, scenario
+    s.close()
+
+
+def test_restart_every_process_of_one_organisation_from_its_files(fault_net: Path, load_session, tmp_path: Path) -> None:
+    """SIGKILL Org3's CA and peer under load, start both again from processes.json and their files."""
+    from uwbledger.ledger.fabric import network
+
+    session, scenario = load_session
+    org, procs = "Org3", ("ca-org3", "peer3")
+    figures: dict[str, float] = {}
+
+    def fault(gen) -> dict[str, float]:
+        gen.mark("kill")
+        for p in procs:
+            network.stop_process(fault_net, p, kill=True)
+        time.sleep(5.0)
+        gen.mark("start")
+        for p in procs:
+            network.start_process(fault_net, p)
+        figures["catch_up_s"] = digest.catch_up_time(session, org, "Org1")
+        gen.mark("caught_up")
+        return figures
+
+    report, figures, first = run_fault(session, scenario, fault, log_path=tmp_path / "acks.jsonl")
+    print(f"restart {org}: {report.summary()} figures {figures}")
+    assert figures["catch_up_s"] < 120, f"{org}'s peer did not catch up: {figures}"
+    kill, start = report.marks["kill"], report.marks["start"]
+    others = [a for a in report.acks if a.org != org and kill + 1 < a.t_ack < start]
+    assert others, "the other organisations must keep committing while Org3 is down"
+    down = [f for f in report.failures if f.org == org and kill < f.t < start + 5]
+    assert down, "Org3's client must get errors while its peer is down"
+    assert any(a.org == org and a.t_ack > report.marks["caught_up"] for a in report.acks), "Org3 did not recover"
+    assert (tmp_path / "acks.jsonl").read_text().count("\n") == len(report.acks)
+    assert_nothing_lost(session, report, first, session.organisations)
+
+
+def test_report_gap_and_latency_figures() -> None:
+    acks = [Ack(f"t{i}", "record", "Org1", i, t - 0.1, t, 0.0) for i, t in enumerate([0.5, 1.0, 4.0, 4.2])]
+    r = LoadReport(acks, [], 4, 5.0, {"kill": 1.2})
+    assert r.longest_gap() == (3.0, 1.0)
+    assert r.longest_gap(after=1.2) == (pytest.approx(2.8), 1.2)  # counted from the fault
+    assert r.longest_gap(after=4.3) == (pytest.approx(0.7), 4.3)  # nothing after: to the end
+    assert np.allclose(r.latencies(after=3.0), [0.1, 0.1])
+    assert r.rate_hz() == 0.0 and r.summary()["acked"] == 4
