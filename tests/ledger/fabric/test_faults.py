@@ -40,13 +40,60 @@ def fault_net(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 @pytest.fixture(scope="module")
 def load_session(fault_net: Path):
+    """A session of every organisation the network has now (seven once the join test ran)."""
     from uwbledger.ledger.fabric.backend import open_fabric_ledger
+    from uwbledger.ledger.fabric.network import load_network
 
-    orgs = [f"Org{i}" for i in range(1, 7)]
-    scenario = load_scenario(orgs)
-    s = open_fabric_ledger(fault_net, scenario, timeouts=FAULT_TIMEOUTS)
+    scenario = load_scenario(sorted(load_network(fault_net).orgs, key=lambda o: int(o[3:])))
+    s = open_fabric_ledger(fault_net, scenario, timeouts=FAULT_TIMEOUTS, require_fresh=False)
     yield s, scenario
     s.close()
+
+
+def test_seventh_organisation_joins_by_a_majority_signed_update_and_endorses(fault_net: Path) -> None:
+    """Org7's admin makes its CA, identities and definition; 3 of 6 admins' signatures are refused,
+    4 (a majority) accepted; its peer joins, approves the chaincodes and endorses."""
+    import shutil
+
+    from uwbledger.ledger.api import CHANNEL
+    from uwbledger.ledger.client import encode_positions
+    from uwbledger.ledger.fabric import configupdate
+    from uwbledger.ledger.fabric.admin import admin_for
+    from uwbledger.ledger.fabric.backend import open_fabric_ledger
+    from uwbledger.ledger.fabric.network import FabricNetworkError
+
+    admin = admin_for(fault_net)
+    t0 = time.monotonic()
+    envelope = configupdate.propose_org(fault_net, 7)
+    assert (fault_net / "crypto" / "peerOrganizations" / "org7.uwbledger.local" / "users").is_dir()
+    minority = envelope.with_name("minority.pb")
+    shutil.copyfile(envelope, minority)
+    for org in (1, 2):
+        configupdate.sign_update(admin, org, minority)
+    with pytest.raises(FabricNetworkError, match="3 sub-policies were satisfied, but this policy requires 4"):
+        configupdate.submit_update(admin, 3, minority)  # 3 of 6 admins: not a majority
+    for org in (1, 2, 3):
+        configupdate.sign_update(admin, org, envelope)
+    configupdate.submit_update(admin, 4, envelope)  # the 4th signature: a majority of 6
+    t_update = time.monotonic() - t0
+    info = configupdate.join_org(fault_net, 7)
+    config = configupdate.fetch_config(admin, 7, fault_net / "config" / "after-org7")
+    assert configupdate.application_orgs(config) == [f"Org{i}MSP" for i in range(1, 8)]
+    print(f"Org7: update signed and committed in {t_update:.1f} s, joined in {time.monotonic() - t0:.1f} s")
+
+    orgs = [f"Org{i}" for i in range(1, 8)]
+    with open_fabric_ledger(fault_net, load_scenario(orgs), timeouts=FAULT_TIMEOUTS) as s:
+        assert digest.settle(s, orgs)[6].org == "Org7"  # peer7 replayed the whole chain: same height, state
+        c = s.gateway("Org7/client").get_network(CHANNEL).get_contract("pathtracking")  # Org7's own peer
+        codes = {}
+        for k, endorsers in enumerate((["Org7MSP", "Org1MSP", "Org2MSP", "Org3MSP"], ["Org1MSP", "Org2MSP", "Org3MSP"])):
+            body = encode_positions(0, 1.0 + k, "uwb", {9: (1.0, 1.0, 0.0, 0.9)})  # node 9 is Org7's robot
+            tx = c.new_proposal("RecordPositions", body, endorsing_organizations=endorsers).endorse_with_retry()
+            codes[len(endorsers)] = tx.submit().get_status().code
+        # MAJORITY Endorsement of 7 organisations is 4 (7 // 2 + 1), as it was of 6: Org7's
+        # endorsement is one of the 4; three organisations without it are not enough
+        assert codes == {4: "VALID", 3: "ENDORSEMENT_POLICY_FAILURE"}, codes
+        assert c.submit_transaction("RecordPositions", encode_positions(0, 3.0, "uwb", {9: (1.1, 1.0, 0.0, 0.9)}))
 
 
 def test_restart_every_process_of_one_organisation_from_its_files(fault_net: Path, load_session, tmp_path: Path) -> None:

@@ -82,23 +82,25 @@ def ca_orgs(lay: Layout) -> list[CaOrg]:
 
 def ca_specs(inst: Installation, lay: Layout, ports: Ports, bootstrap_secret: str) -> dict[str, ProcessSpec]:
     """One ``fabric-ca-server`` per organisation (TLS on), bootstrapped with the registrar."""
-    specs = {}
-    for org in ca_orgs(lay):
-        home = lay.d / "ca" / org.ca_name
-        home.mkdir(parents=True, exist_ok=True)
-        cn = f"ca.{org.domain}"
-        specs[org.ca_name] = ProcessSpec(
-            argv=(str(inst.binary("fabric-ca-server")), "start", "--home", str(home),
-                  "-b", f"registrar:{bootstrap_secret}", "--address", "127.0.0.1", "--port", str(ports.ca(org.i)),
-                  "--ca.name", org.ca_name, "--csr.cn", cn, "--csr.hosts", f"127.0.0.1,localhost,{cn}",
-                  "--tls.enabled"),
-            cwd=home,
-            env={"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"127.0.0.1:{ports.ca_operations(org.i)}",
-                 "FABRIC_CA_SERVER_METRICS_PROVIDER": "disabled"},
-            log=lay.logs / f"{org.ca_name}.log", ports=(ports.ca(org.i),),
-            marker=str(inst.binary("fabric-ca-server")),
-        )
-    return specs
+    return {org.ca_name: ca_spec(inst, lay, ports, org, bootstrap_secret) for org in ca_orgs(lay)}
+
+
+def ca_spec(inst: Installation, lay: Layout, ports: Ports, org: CaOrg, bootstrap_secret: str) -> ProcessSpec:
+    """The ``fabric-ca-server`` of one organisation (its home made here)."""
+    home = lay.d / "ca" / org.ca_name
+    home.mkdir(parents=True, exist_ok=True)
+    cn = f"ca.{org.domain}"
+    return ProcessSpec(
+        argv=(str(inst.binary("fabric-ca-server")), "start", "--home", str(home),
+              "-b", f"registrar:{bootstrap_secret}", "--address", "127.0.0.1", "--port", str(ports.ca(org.i)),
+              "--ca.name", org.ca_name, "--csr.cn", cn, "--csr.hosts", f"127.0.0.1,localhost,{cn}",
+              "--tls.enabled"),
+        cwd=home,
+        env={"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"127.0.0.1:{ports.ca_operations(org.i)}",
+             "FABRIC_CA_SERVER_METRICS_PROVIDER": "disabled"},
+        log=lay.logs / f"{org.ca_name}.log", ports=(ports.ca(org.i),),
+        marker=str(inst.binary("fabric-ca-server")),
+    )
 
 
 def enroll_org(admin: "Admin", lay: Layout, ports: Ports, org: CaOrg, bootstrap_secret: str) -> None:

@@ -239,7 +239,8 @@ class LoadGenerator:
 
 
 #: tick-0 positions (metres, relative UWB frame) of the load's nodes: two fixed, one robot per organisation
-LAYOUT = ((0.0, 0.0), (3.4, 0.0), (1.7, 1.4), (0.2, 3.1), (3.3, 3.0), (1.6, 3.8), (2.5, 2.0), (0.9, 2.2))
+LAYOUT = ((0.0, 0.0), (3.4, 0.0), (1.7, 1.4), (0.2, 3.1), (3.3, 3.0), (1.6, 3.8), (2.5, 2.0), (0.9, 2.2),
+          (2.8, 0.9), (0.7, 1.0))
 
 
 def load_scenario(orgs: list[str]) -> Any:

@@ -1,0 +1,235 @@
+"""Channel configuration updates with Fabric's own tools, and a new organisation joining a running channel.
+
+A configuration update is made the way Fabric documents it: fetch the channel's latest
+configuration block from the orderer (``peer channel fetch config``), decode it
+(``configtxlator proto_decode``), change the JSON, encode both versions and let
+``configtxlator compute_update`` derive the ``ConfigUpdate`` (only what changed, with the
+read set and versions the orderer checks), wrap it in an envelope, collect the admins'
+signatures (``peer channel signconfigtx``, each as its own organisation's admin) and submit
+it (``peer channel update``, which adds the submitter's signature). configtxlator rather than
+the Python protos: computing an update is configtxlator's job (versions, read set, mod
+policies), and doing it by hand would re-implement it.
+
+:func:`add_organisation` is the whole join of a new organisation (one-machine network):
+its admin starts its CA and enrolls its identities (its key material stays in its own
+folder); its definition (MSP with NodeOUs, policies, anchor peer) comes from
+``configtxgen -printOrg``; the update adding it to the Application group is signed by
+the admins of a majority of the existing organisations (``/Channel/Application/Admins`` is
+``MAJORITY Admins``) and submitted; its peer starts, joins from the genesis block (and
+replays every block since), gets the chaincodes installed and approves them for its
+organisation at the committed sequence; ``network.json`` gains the organisation.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import secrets
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import yaml
+
+from .admin import Admin, admin_for
+from .config import core_yaml
+from .enrollment import CaOrg, ca_spec, enroll_org
+from .info import NetworkInfo, load_network
+from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricNetworkError,
+                     identity_dict, state_dir, write_json)
+from .processes import ProcessSpec, launch, read_specs, write_specs
+
+#: ``common.HeaderType.CONFIG_UPDATE``
+CONFIG_UPDATE = 2
+
+
+def _lator(admin: Admin, *args: str) -> str:
+    return admin.run([str(admin.inst.binary("configtxlator")), *args])
+
+
+def fetch_config(admin: Admin, org: int, work: Path) -> dict[str, Any]:
+    """The channel's current configuration (``common.Config`` as JSON), fetched as ``org``'s admin."""
+    work.mkdir(parents=True, exist_ok=True)
+    block = work / "config_block.pb"
+    admin.peer(org, "channel", "fetch", "config", str(block), "-c", CHANNEL, *admin.orderer_args,
+               retries=10, retry_on=("SERVICE_UNAVAILABLE", "connection refused", "Unavailable"))
+    _lator(admin, "proto_decode", "--input", str(block), "--type", "common.Block", "--output", str(work / "config_block.json"))
+    return json.loads((work / "config_block.json").read_text())["data"]["data"][0]["payload"]["data"]["config"]
+
+
+def update_envelope(admin: Admin, original: dict[str, Any], updated: dict[str, Any], work: Path) -> Path:
+    """``configtxlator compute_update`` of ``original`` -> ``updated``, in a signed-for envelope (file)."""
+    for name, cfg in (("original", original), ("updated", updated)):
+        (work / f"{name}.json").write_text(json.dumps(cfg))
+        _lator(admin, "proto_encode", "--input", str(work / f"{name}.json"), "--type", "common.Config",
+               "--output", str(work / f"{name}.pb"))
+    _lator(admin, "compute_update", "--channel_id", CHANNEL, "--original", str(work / "original.pb"),
+           "--updated", str(work / "updated.pb"), "--output", str(work / "update.pb"))
+    _lator(admin, "proto_decode", "--input", str(work / "update.pb"), "--type", "common.ConfigUpdate",
+           "--output", str(work / "update.json"))
+    envelope = {"payload": {"header": {"channel_header": {"channel_id": CHANNEL, "type": CONFIG_UPDATE}},
+                            "data": {"config_update": json.loads((work / "update.json").read_text())}}}
+    (work / "update_envelope.json").write_text(json.dumps(envelope))
+    out = work / "update_envelope.pb"
+    _lator(admin, "proto_encode", "--input", str(work / "update_envelope.json"), "--type", "common.Envelope",
+           "--output", str(out))
+    return out
+
+
+def sign_update(admin: Admin, org: int, envelope: Path) -> None:
+    """Add ``org``'s admin signature to the update envelope (in place)."""
+    admin.peer(org, "channel", "signconfigtx", "-f", str(envelope))
+
+
+def submit_update(admin: Admin, org: int, envelope: Path) -> None:
+    """Sign as ``org``'s admin and submit the update to the orderer; raises if the channel refuses it."""
+    admin.peer(org, "channel", "update", "-f", str(envelope), "-c", CHANNEL, *admin.orderer_args)
+
+
+def org_definition(admin: Admin, i: int, work: Path) -> dict[str, Any]:
+    """Organisation ``i``'s configuration group (MSP, policies, anchor peer) from ``configtxgen -printOrg``."""
+    lay, ports = admin.lay, admin.ports
+    m = f"Org{i}MSP"
+    sig = lambda rule: {"Type": "Signature", "Rule": rule}  # noqa: E731
+    org = {"Name": m, "ID": m, "MSPDir": str(lay.org_dir(i) / "msp"),
+           "Policies": {"Readers": sig(f"OR('{m}.admin', '{m}.peer', '{m}.client')"),
+                        "Writers": sig(f"OR('{m}.admin', '{m}.client')"),
+                        "Admins": sig(f"OR('{m}.admin')"), "Endorsement": sig(f"OR('{m}.peer')")},
+           "AnchorPeers": [{"Host": "127.0.0.1", "Port": ports.peer(i)}]}
+    ctx = work / f"configtx-org{i}"
+    ctx.mkdir(parents=True, exist_ok=True)
+    (ctx / "configtx.yaml").write_text(yaml.safe_dump({"Organizations": [org]}, sort_keys=False))
+    out = admin.run([str(admin.inst.binary("configtxgen")), "-printOrg", m, "-configPath", str(ctx)])
+    group = json.loads(out[out.index("{"):out.rindex("}") + 1])
+    if "AnchorPeers" not in group.get("values", {}):  # printOrg leaves them out: add the value as Fabric encodes it
+        group.setdefault("values", {})["AnchorPeers"] = {
+            "mod_policy": "Admins", "version": "0",
+            "value": {"anchor_peers": [{"host": "127.0.0.1", "port": ports.peer(i)}]}}
+    return group
+
+
+def with_application_org(config: dict[str, Any], msp_id: str, group: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``config`` whose Application group also holds ``msp_id``'s ``group``."""
+    out = copy.deepcopy(config)
+    orgs = out["channel_group"]["groups"]["Application"]["groups"]
+    if msp_id in orgs:
+        raise FabricNetworkError(f"{msp_id} is already an organisation of {CHANNEL}")
+    orgs[msp_id] = group
+    return out
+
+
+def application_orgs(config: dict[str, Any]) -> list[str]:
+    """MSP ids of the channel's application organisations."""
+    return sorted(config["channel_group"]["groups"]["Application"]["groups"])
+
+
+def propose_org(directory: Path | None, i: int, *, work: Path | None = None) -> Path:
+    """Org ``i``'s admin side: its CA and identities, then the update envelope adding it (no signature yet)."""
+    admin = admin_for(directory)
+    d = admin.lay.d
+    work = work or d / "config" / f"add-org{i}"
+    _start_ca_and_enroll(admin, d, i)
+    config = fetch_config(admin, 1, work)
+    return update_envelope(admin, config, with_application_org(config, f"Org{i}MSP", org_definition(admin, i, work)),
+                           work)
+
+
+def _start_ca_and_enroll(admin: Admin, d: Path, i: int) -> None:
+    lay = admin.lay
+    org = CaOrg(i, f"ca-org{i}", lay.org_domain(i), lay.org_dir(i), "peer", lay.peer_host(i),
+                (("Admin", "admin"), ("User1", "client")))
+    secret = secrets.token_hex(16)
+    specs = read_specs(d)
+    specs[org.ca_name] = ca_spec(admin.inst, lay, admin.ports, org, secret)
+    write_specs(d, specs)
+    launch(d, org.ca_name, specs[org.ca_name])
+    enroll_org(admin, lay, admin.ports, org, secret)
+
+
+def join_org(directory: Path | None, i: int, say: Callable[[str], None] = lambda _m: None) -> NetworkInfo:
+    """After the update is committed: org ``i``'s peer starts, joins, installs and approves the chaincodes."""
+    admin = admin_for(directory)
+    d, lay, inst, ports = admin.lay.d, admin.lay, admin.inst, admin.ports
+    home = lay.peer_home(i)
+    home.mkdir(parents=True, exist_ok=True)
+    (home / "core.yaml").write_text(yaml.safe_dump(core_yaml(inst, lay, ports, i), sort_keys=False))
+    name = f"peer{i}"
+    specs = read_specs(d)
+    specs[name] = ProcessSpec(argv=(str(inst.binary("peer")), "node", "start"), cwd=home,
+                              env={"FABRIC_CFG_PATH": str(home), "FABRIC_LOGGING_SPEC": FABRIC_LOGGING_SPEC},
+                              log=lay.logs / f"{name}.log", ports=(ports.peer(i), ports.peer_operations(i)),
+                              marker=str(inst.binary("peer")))
+    write_specs(d, specs)
+    say(f"starting {name}")
+    launch(d, name, specs[name])
+    genesis = d / "config" / f"add-org{i}" / "genesis.block"
+    admin.peer(i, "channel", "fetch", "0", str(genesis), "-c", CHANNEL, *admin.orderer_args,
+               retries=10, retry_on=("SERVICE_UNAVAILABLE", "FORBIDDEN", "connection refused"))
+    admin.peer(i, "channel", "join", "-b", str(genesis), retries=10, retry_on=("connection refused", "Unavailable"))
+    _wait_caught_up(admin, i)  # its peer must have the block that made it a member before it approves
+    info = load_network(d)
+    for cc in info.chaincodes.values():
+        say(f"{name}: install and approve {cc.label}")
+        admin.peer(i, "lifecycle", "chaincode", "install", str(lay.chaincode / f"{cc.name}.tar.gz"))
+        admin.peer(i, "lifecycle", "chaincode", "approveformyorg", *admin.orderer_args, "--channelID", CHANNEL,
+                   "--name", cc.name, "--version", CHAINCODE_VERSION,
+                   "--sequence", str(CHAINCODE_SEQUENCE), "--package-id", cc.package_id,
+                   "--waitForEventTimeout", "120s", retries=10,
+                   retry_on=("SERVICE_UNAVAILABLE", "connection refused", "Unavailable"), timeout=180.0)
+    _add_to_network_json(d, admin, i)
+    return load_network(d)
+
+
+def _height(admin: Admin, i: int) -> int:
+    out = admin.peer(i, "channel", "getinfo", "-c", CHANNEL, timeout=30.0)
+    return int(json.loads(out[out.index("{"):out.rindex("}") + 1])["height"])
+
+
+def _wait_caught_up(admin: Admin, i: int, timeout_s: float = 120.0) -> None:
+    """Wait until peer ``i`` has every block organisation 1's peer had when this was called."""
+    target = _height(admin, 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if _height(admin, i) >= target:
+                return
+        except FabricNetworkError as exc:  # until it has that block, the peer does not know its own admin
+            if "access denied" not in str(exc):
+                raise
+        if time.monotonic() > deadline:
+            raise FabricNetworkError(f"peer{i} did not reach height {target} within {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def _add_to_network_json(d: Path, admin: Admin, i: int) -> None:
+    lay, ports = admin.lay, admin.ports
+    raw = json.loads((d / "network.json").read_text())
+    m = f"Org{i}MSP"
+    raw["orgs"][f"Org{i}"] = {
+        "msp_id": m,
+        "ca": {"name": f"ca-org{i}", "endpoint": f"127.0.0.1:{ports.ca(i)}",
+               "tls_ca_cert": str(d / "ca" / f"ca-org{i}" / "ca-cert.pem")},
+        "peer": {"name": f"peer{i}", "endpoint": f"127.0.0.1:{ports.peer(i)}",
+                 "tls_ca_cert": str(lay.peer_dir(i) / "tls" / "ca.crt"), "host_override": lay.peer_host(i),
+                 "operations": f"127.0.0.1:{ports.peer_operations(i)}"},
+        "admin": identity_dict(m, lay.user_dir(i, "Admin")),
+        "client": identity_dict(m, lay.user_dir(i, "User1")),
+    }
+    write_json(d / "network.json", raw)
+
+
+def add_organisation(directory: Path | None, i: int, signers: list[int], submitter: int,
+                     say: Callable[[str], None] = lambda _m: None) -> NetworkInfo:
+    """Org ``i`` joins the running channel: proposed by its admin, signed by the admins of
+    ``signers`` and ``submitter`` (together a majority of the existing organisations), submitted
+    by ``submitter``, then its peer joins (:func:`join_org`)."""
+    d = state_dir(directory)
+    admin = admin_for(d)
+    say(f"Org{i}: CA, identities and its definition; the update envelope")
+    envelope = propose_org(d, i)
+    for org in signers:
+        say(f"Org{org}'s admin signs")
+        sign_update(admin, org, envelope)
+    say(f"Org{submitter}'s admin signs and submits")
+    submit_update(admin, submitter, envelope)
+    return join_org(d, i, say)
