@@ -58,26 +58,24 @@ def test_seventh_organisation_joins_by_a_majority_signed_update_and_endorses(fau
     from uwbledger.ledger.api import CHANNEL
     from uwbledger.ledger.client import encode_positions
     from uwbledger.ledger.fabric import configupdate
-    from uwbledger.ledger.fabric.admin import admin_for
     from uwbledger.ledger.fabric.backend import open_fabric_ledger
     from uwbledger.ledger.fabric.network import FabricNetworkError
 
-    admin = admin_for(fault_net)
     t0 = time.monotonic()
     envelope = configupdate.propose_org(fault_net, 7)
     assert (fault_net / "crypto" / "peerOrganizations" / "org7.uwbledger.local" / "users").is_dir()
     minority = envelope.with_name("minority.pb")
     shutil.copyfile(envelope, minority)
     for org in (1, 2):
-        configupdate.sign_update(admin, org, minority)
+        configupdate.sign_update(configupdate.one_machine_cli(fault_net, org), minority)
     with pytest.raises(FabricNetworkError, match="3 sub-policies were satisfied, but this policy requires 4"):
-        configupdate.submit_update(admin, 3, minority)  # 3 of 6 admins: not a majority
+        configupdate.submit_update(configupdate.one_machine_cli(fault_net, 3), minority)  # 3 of 6 admins: not a majority
     for org in (1, 2, 3):
-        configupdate.sign_update(admin, org, envelope)
-    configupdate.submit_update(admin, 4, envelope)  # the 4th signature: a majority of 6
+        configupdate.sign_update(configupdate.one_machine_cli(fault_net, org), envelope)
+    configupdate.submit_update(configupdate.one_machine_cli(fault_net, 4), envelope)  # the 4th signature: a majority of 6
     t_update = time.monotonic() - t0
     info = configupdate.join_org(fault_net, 7)
-    config = configupdate.fetch_config(admin, 7, fault_net / "config" / "after-org7")
+    config = configupdate.fetch_config(configupdate.one_machine_cli(fault_net, 7), fault_net / "config" / "after-org7")
     assert configupdate.application_orgs(config) == [f"Org{i}MSP" for i in range(1, 8)]
     print(f"Org7: update signed and committed in {t_update:.1f} s, joined in {time.monotonic() - t0:.1f} s")
 

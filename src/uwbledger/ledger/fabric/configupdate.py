@@ -26,6 +26,7 @@ import copy
 import json
 import secrets
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -33,7 +34,7 @@ import yaml
 
 from .admin import Admin, admin_for
 from .config import core_yaml
-from .enrollment import CaOrg, ca_spec, enroll_org
+from .enrollment import CaOrg, ca_server_spec, enroll_org
 from .info import NetworkInfo, load_network
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricNetworkError,
                      identity_dict, state_dir, write_json)
@@ -41,71 +42,96 @@ from .processes import ProcessSpec, launch, read_specs, write_specs
 
 #: ``common.HeaderType.CONFIG_UPDATE``
 CONFIG_UPDATE = 2
+_RETRY = ("SERVICE_UNAVAILABLE", "connection refused", "Unavailable", "no Raft leader")
 
 
-def _lator(admin: Admin, *args: str) -> str:
-    return admin.run([str(admin.inst.binary("configtxlator")), *args])
+@dataclass(frozen=True)
+class AdminCLI:
+    """One organisation's admin at the command line: Fabric's tools (logged by ``admin``), the
+    peer CLI's environment of that admin (its MSP, its peer) and the orderer it talks to."""
+
+    admin: Admin
+    env: dict[str, str]
+    orderer_args: tuple[str, ...]
+
+    def peer(self, *args: str, **kw: Any) -> str:
+        return self.admin.run([str(self.admin.inst.binary("peer")), *args], env=self.env, **kw)
+
+    def tool(self, name: str, *args: str) -> str:
+        return self.admin.run([str(self.admin.inst.binary(name)), *args])
 
 
-def fetch_config(admin: Admin, org: int, work: Path) -> dict[str, Any]:
-    """The channel's current configuration (``common.Config`` as JSON), fetched as ``org``'s admin."""
+def one_machine_cli(directory: Path | None, i: int) -> AdminCLI:
+    """Organisation ``i``'s admin on the one-machine network in ``directory``."""
+    admin = admin_for(directory)
+    return AdminCLI(admin, admin.peer_env(i), tuple(admin.orderer_args))
+
+
+def fetch_config(cli: AdminCLI, work: Path) -> dict[str, Any]:
+    """The channel's current configuration (``common.Config`` as JSON), fetched by ``cli``'s admin."""
     work.mkdir(parents=True, exist_ok=True)
     block = work / "config_block.pb"
-    admin.peer(org, "channel", "fetch", "config", str(block), "-c", CHANNEL, *admin.orderer_args,
-               retries=10, retry_on=("SERVICE_UNAVAILABLE", "connection refused", "Unavailable"))
-    _lator(admin, "proto_decode", "--input", str(block), "--type", "common.Block", "--output", str(work / "config_block.json"))
+    cli.peer("channel", "fetch", "config", str(block), "-c", CHANNEL, *cli.orderer_args, retries=10, retry_on=_RETRY)
+    cli.tool("configtxlator", "proto_decode", "--input", str(block), "--type", "common.Block",
+             "--output", str(work / "config_block.json"))
     return json.loads((work / "config_block.json").read_text())["data"]["data"][0]["payload"]["data"]["config"]
 
 
-def update_envelope(admin: Admin, original: dict[str, Any], updated: dict[str, Any], work: Path) -> Path:
-    """``configtxlator compute_update`` of ``original`` -> ``updated``, in a signed-for envelope (file)."""
+def update_envelope(cli: AdminCLI, original: dict[str, Any], updated: dict[str, Any], work: Path) -> Path:
+    """``configtxlator compute_update`` of ``original`` -> ``updated``, in an envelope to sign (file)."""
     for name, cfg in (("original", original), ("updated", updated)):
         (work / f"{name}.json").write_text(json.dumps(cfg))
-        _lator(admin, "proto_encode", "--input", str(work / f"{name}.json"), "--type", "common.Config",
-               "--output", str(work / f"{name}.pb"))
-    _lator(admin, "compute_update", "--channel_id", CHANNEL, "--original", str(work / "original.pb"),
-           "--updated", str(work / "updated.pb"), "--output", str(work / "update.pb"))
-    _lator(admin, "proto_decode", "--input", str(work / "update.pb"), "--type", "common.ConfigUpdate",
-           "--output", str(work / "update.json"))
+        cli.tool("configtxlator", "proto_encode", "--input", str(work / f"{name}.json"), "--type", "common.Config",
+                 "--output", str(work / f"{name}.pb"))
+    cli.tool("configtxlator", "compute_update", "--channel_id", CHANNEL, "--original", str(work / "original.pb"),
+             "--updated", str(work / "updated.pb"), "--output", str(work / "update.pb"))
+    cli.tool("configtxlator", "proto_decode", "--input", str(work / "update.pb"), "--type", "common.ConfigUpdate",
+             "--output", str(work / "update.json"))
     envelope = {"payload": {"header": {"channel_header": {"channel_id": CHANNEL, "type": CONFIG_UPDATE}},
                             "data": {"config_update": json.loads((work / "update.json").read_text())}}}
     (work / "update_envelope.json").write_text(json.dumps(envelope))
     out = work / "update_envelope.pb"
-    _lator(admin, "proto_encode", "--input", str(work / "update_envelope.json"), "--type", "common.Envelope",
-           "--output", str(out))
+    cli.tool("configtxlator", "proto_encode", "--input", str(work / "update_envelope.json"),
+             "--type", "common.Envelope", "--output", str(out))
     return out
 
 
-def sign_update(admin: Admin, org: int, envelope: Path) -> None:
-    """Add ``org``'s admin signature to the update envelope (in place)."""
-    admin.peer(org, "channel", "signconfigtx", "-f", str(envelope))
+def sign_update(cli: AdminCLI, envelope: Path) -> None:
+    """Add ``cli``'s admin signature to the update envelope (in place)."""
+    cli.peer("channel", "signconfigtx", "-f", str(envelope))
 
 
-def submit_update(admin: Admin, org: int, envelope: Path) -> None:
-    """Sign as ``org``'s admin and submit the update to the orderer; raises if the channel refuses it."""
-    admin.peer(org, "channel", "update", "-f", str(envelope), "-c", CHANNEL, *admin.orderer_args)
+def submit_update(cli: AdminCLI, envelope: Path) -> None:
+    """Sign as ``cli``'s admin and submit the update to the orderer; raises if the channel refuses it."""
+    cli.peer("channel", "update", "-f", str(envelope), "-c", CHANNEL, *cli.orderer_args)
 
 
-def org_definition(admin: Admin, i: int, work: Path) -> dict[str, Any]:
-    """Organisation ``i``'s configuration group (MSP, policies, anchor peer) from ``configtxgen -printOrg``."""
-    lay, ports = admin.lay, admin.ports
-    m = f"Org{i}MSP"
+def org_definition(cli: AdminCLI, msp_id: str, msp_dir: Path, anchor: tuple[str, int], work: Path) -> dict[str, Any]:
+    """An organisation's configuration group (MSP with NodeOUs, policies, anchor peer) from
+    ``configtxgen -printOrg``, given its MSP folder (public certificates only) and anchor peer."""
+    m = msp_id
     sig = lambda rule: {"Type": "Signature", "Rule": rule}  # noqa: E731
-    org = {"Name": m, "ID": m, "MSPDir": str(lay.org_dir(i) / "msp"),
+    org = {"Name": m, "ID": m, "MSPDir": str(msp_dir),
            "Policies": {"Readers": sig(f"OR('{m}.admin', '{m}.peer', '{m}.client')"),
                         "Writers": sig(f"OR('{m}.admin', '{m}.client')"),
                         "Admins": sig(f"OR('{m}.admin')"), "Endorsement": sig(f"OR('{m}.peer')")},
-           "AnchorPeers": [{"Host": "127.0.0.1", "Port": ports.peer(i)}]}
-    ctx = work / f"configtx-org{i}"
+           "AnchorPeers": [{"Host": anchor[0], "Port": anchor[1]}]}
+    ctx = work / f"configtx-{m}"
     ctx.mkdir(parents=True, exist_ok=True)
     (ctx / "configtx.yaml").write_text(yaml.safe_dump({"Organizations": [org]}, sort_keys=False))
-    out = admin.run([str(admin.inst.binary("configtxgen")), "-printOrg", m, "-configPath", str(ctx)])
+    out = cli.tool("configtxgen", "-printOrg", m, "-configPath", str(ctx))
     group = json.loads(out[out.index("{"):out.rindex("}") + 1])
     if "AnchorPeers" not in group.get("values", {}):  # printOrg leaves them out: add the value as Fabric encodes it
         group.setdefault("values", {})["AnchorPeers"] = {
             "mod_policy": "Admins", "version": "0",
-            "value": {"anchor_peers": [{"host": "127.0.0.1", "port": ports.peer(i)}]}}
+            "value": {"anchor_peers": [{"host": anchor[0], "port": anchor[1]}]}}
     return group
+
+
+def add_org_envelope(cli: AdminCLI, msp_id: str, group: dict[str, Any], work: Path) -> Path:
+    """The update envelope adding ``msp_id``'s ``group`` to the Application group (no signature yet)."""
+    config = fetch_config(cli, work)
+    return update_envelope(cli, config, with_application_org(config, msp_id, group), work)
 
 
 def with_application_org(config: dict[str, Any], msp_id: str, group: dict[str, Any]) -> dict[str, Any]:
@@ -125,13 +151,13 @@ def application_orgs(config: dict[str, Any]) -> list[str]:
 
 def propose_org(directory: Path | None, i: int, *, work: Path | None = None) -> Path:
     """Org ``i``'s admin side: its CA and identities, then the update envelope adding it (no signature yet)."""
-    admin = admin_for(directory)
-    d = admin.lay.d
-    work = work or d / "config" / f"add-org{i}"
-    _start_ca_and_enroll(admin, d, i)
-    config = fetch_config(admin, 1, work)
-    return update_envelope(admin, config, with_application_org(config, f"Org{i}MSP", org_definition(admin, i, work)),
-                           work)
+    cli = one_machine_cli(directory, 1)
+    lay = cli.admin.lay
+    work = work or lay.d / "config" / f"add-org{i}"
+    work.mkdir(parents=True, exist_ok=True)
+    _start_ca_and_enroll(cli.admin, lay.d, i)
+    group = org_definition(cli, f"Org{i}MSP", lay.org_dir(i) / "msp", ("127.0.0.1", cli.admin.ports.peer(i)), work)
+    return add_org_envelope(cli, f"Org{i}MSP", group, work)
 
 
 def _start_ca_and_enroll(admin: Admin, d: Path, i: int) -> None:
@@ -140,7 +166,9 @@ def _start_ca_and_enroll(admin: Admin, d: Path, i: int) -> None:
                 (("Admin", "admin"), ("User1", "client")))
     secret = secrets.token_hex(16)
     specs = read_specs(d)
-    specs[org.ca_name] = ca_spec(admin.inst, lay, admin.ports, org, secret)
+    specs[org.ca_name] = ca_server_spec(admin.inst, d / "ca" / org.ca_name, org.ca_name, f"ca.{org.domain}",
+                                        "127.0.0.1", admin.ports.ca(i), admin.ports.ca_operations(i), secret,
+                                        lay.logs / f"{org.ca_name}.log")
     write_specs(d, specs)
     launch(d, org.ca_name, specs[org.ca_name])
     enroll_org(admin, lay, admin.ports, org, secret)
@@ -166,7 +194,7 @@ def join_org(directory: Path | None, i: int, say: Callable[[str], None] = lambda
     admin.peer(i, "channel", "fetch", "0", str(genesis), "-c", CHANNEL, *admin.orderer_args,
                retries=10, retry_on=("SERVICE_UNAVAILABLE", "FORBIDDEN", "connection refused"))
     admin.peer(i, "channel", "join", "-b", str(genesis), retries=10, retry_on=("connection refused", "Unavailable"))
-    _wait_caught_up(admin, i)  # its peer must have the block that made it a member before it approves
+    wait_caught_up(one_machine_cli(d, i), one_machine_cli(d, 1))  # it approves once it knows it is a member
     info = load_network(d)
     for cc in info.chaincodes.values():
         say(f"{name}: install and approve {cc.label}")
@@ -180,24 +208,25 @@ def join_org(directory: Path | None, i: int, say: Callable[[str], None] = lambda
     return load_network(d)
 
 
-def _height(admin: Admin, i: int) -> int:
-    out = admin.peer(i, "channel", "getinfo", "-c", CHANNEL, timeout=30.0)
+def height(cli: AdminCLI) -> int:
+    """Block height of the channel on ``cli``'s peer (``peer channel getinfo``)."""
+    out = cli.peer("channel", "getinfo", "-c", CHANNEL, timeout=30.0)
     return int(json.loads(out[out.index("{"):out.rindex("}") + 1])["height"])
 
 
-def _wait_caught_up(admin: Admin, i: int, timeout_s: float = 120.0) -> None:
-    """Wait until peer ``i`` has every block organisation 1's peer had when this was called."""
-    target = _height(admin, 1)
+def wait_caught_up(new: AdminCLI, reference: AdminCLI, timeout_s: float = 120.0) -> None:
+    """Wait until ``new``'s peer has every block ``reference``'s peer had when this was called."""
+    target = height(reference)
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            if _height(admin, i) >= target:
+            if height(new) >= target:
                 return
-        except FabricNetworkError as exc:  # until it has that block, the peer does not know its own admin
-            if "access denied" not in str(exc):
+        except FabricNetworkError as exc:  # until it has the block that added its organisation,
+            if "access denied" not in str(exc):  # the peer does not know its own admin
                 raise
         if time.monotonic() > deadline:
-            raise FabricNetworkError(f"peer{i} did not reach height {target} within {timeout_s:.0f} s")
+            raise FabricNetworkError(f"the new peer did not reach height {target} within {timeout_s:.0f} s")
         time.sleep(0.2)
 
 
@@ -224,12 +253,11 @@ def add_organisation(directory: Path | None, i: int, signers: list[int], submitt
     ``signers`` and ``submitter`` (together a majority of the existing organisations), submitted
     by ``submitter``, then its peer joins (:func:`join_org`)."""
     d = state_dir(directory)
-    admin = admin_for(d)
     say(f"Org{i}: CA, identities and its definition; the update envelope")
     envelope = propose_org(d, i)
     for org in signers:
         say(f"Org{org}'s admin signs")
-        sign_update(admin, org, envelope)
+        sign_update(one_machine_cli(d, org), envelope)
     say(f"Org{submitter}'s admin signs and submits")
-    submit_update(admin, submitter, envelope)
+    submit_update(one_machine_cli(d, submitter), envelope)
     return join_org(d, i, say)

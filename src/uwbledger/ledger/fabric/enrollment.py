@@ -80,27 +80,42 @@ def ca_orgs(lay: Layout) -> list[CaOrg]:
     return orgs
 
 
-def ca_specs(inst: Installation, lay: Layout, ports: Ports, bootstrap_secret: str) -> dict[str, ProcessSpec]:
-    """One ``fabric-ca-server`` per organisation (TLS on), bootstrapped with the registrar."""
-    return {org.ca_name: ca_spec(inst, lay, ports, org, bootstrap_secret) for org in ca_orgs(lay)}
-
-
-def ca_spec(inst: Installation, lay: Layout, ports: Ports, org: CaOrg, bootstrap_secret: str) -> ProcessSpec:
-    """The ``fabric-ca-server`` of one organisation (its home made here)."""
-    home = lay.d / "ca" / org.ca_name
+def ca_server_spec(inst: Installation, home: Path, ca_name: str, cn: str, address: str, port: int, ops_port: int,
+                   bootstrap_secret: str, log: Path, netns: str | None = None) -> ProcessSpec:
+    """A ``fabric-ca-server`` (TLS on, certificate naming ``address`` and ``cn``) bootstrapped with the
+    registrar; its CA key stays in ``home``."""
     home.mkdir(parents=True, exist_ok=True)
-    cn = f"ca.{org.domain}"
+    hosts = ",".join(dict.fromkeys([address, "localhost", "127.0.0.1", cn]))
     return ProcessSpec(
         argv=(str(inst.binary("fabric-ca-server")), "start", "--home", str(home),
-              "-b", f"registrar:{bootstrap_secret}", "--address", "127.0.0.1", "--port", str(ports.ca(org.i)),
-              "--ca.name", org.ca_name, "--csr.cn", cn, "--csr.hosts", f"127.0.0.1,localhost,{cn}",
-              "--tls.enabled"),
+              "-b", f"registrar:{bootstrap_secret}", "--address", address, "--port", str(port),
+              "--ca.name", ca_name, "--csr.cn", cn, "--csr.hosts", hosts, "--tls.enabled"),
         cwd=home,
-        env={"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"127.0.0.1:{ports.ca_operations(org.i)}",
+        env={"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"{address}:{ops_port}",
              "FABRIC_CA_SERVER_METRICS_PROVIDER": "disabled"},
-        log=lay.logs / f"{org.ca_name}.log", ports=(ports.ca(org.i),),
-        marker=str(inst.binary("fabric-ca-server")),
+        log=log, ports=(port,), marker=str(inst.binary("fabric-ca-server")), netns=netns, address=address,
     )
+
+
+def ca_specs(inst: Installation, lay: Layout, ports: Ports, bootstrap_secret: str) -> dict[str, ProcessSpec]:
+    """One ``fabric-ca-server`` per organisation (TLS on), bootstrapped with the registrar."""
+    specs = {}
+    for org in ca_orgs(lay):
+        home = lay.d / "ca" / org.ca_name
+        home.mkdir(parents=True, exist_ok=True)
+        cn = f"ca.{org.domain}"
+        specs[org.ca_name] = ProcessSpec(
+            argv=(str(inst.binary("fabric-ca-server")), "start", "--home", str(home),
+                  "-b", f"registrar:{bootstrap_secret}", "--address", "127.0.0.1", "--port", str(ports.ca(org.i)),
+                  "--ca.name", org.ca_name, "--csr.cn", cn, "--csr.hosts", f"127.0.0.1,localhost,{cn}",
+                  "--tls.enabled"),
+            cwd=home,
+            env={"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"127.0.0.1:{ports.ca_operations(org.i)}",
+                 "FABRIC_CA_SERVER_METRICS_PROVIDER": "disabled"},
+            log=lay.logs / f"{org.ca_name}.log", ports=(ports.ca(org.i),),
+            marker=str(inst.binary("fabric-ca-server")),
+        )
+    return specs
 
 
 def enroll_org(admin: "Admin", lay: Layout, ports: Ports, org: CaOrg, bootstrap_secret: str) -> None:

@@ -8,9 +8,14 @@ commit status) and then :meth:`LedgerClient.allocate_roles` (``roleallocation:Al
 on a fixed 5 Hz schedule; a tick that takes longer delays the next (the loop is sequential,
 as the session loop is), and the achieved rate is reported.
 
-The records are sent as :meth:`LedgerClient.record_tick` sends them on Fabric (one
-``submit_batch`` of the tick's ``RecordPositions`` calls), but each commit status is waited
-for on its own, so one organisation's failure does not hide the others' acknowledgements.
+Each organisation's robots are clients of their own: every organisation owning nodes gets a
+session of its own (its own Gateway connections to its own peer, its own endorsing threads),
+and its ``RecordPositions`` of each tick goes through it, as in a consortium where every owner
+runs its robots' clients. ``session`` (the first organisation's) allocates. A tick waits for
+its records at most ``tick_wait_s`` before it allocates; records still open are acknowledged
+or failed in the background when they resolve. So an organisation whose peer is cut off --
+its calls fail only at their deadlines -- does not stall the others. (The session loop, one
+process for every owner, waits for every record of its tick.)
 
 An *acknowledged* transaction is one whose commit status came back ``VALID``; each is
 logged (:class:`Ack`: id, kind, tick, when it was started and acknowledged) and, if a
@@ -25,13 +30,15 @@ from __future__ import annotations
 import json
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as wait_futures
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from uwbledger.ledger.api import CommitError, GatewayError
+from uwbledger.ledger.api import CHANNEL, PATH_TRACKING, CommitError, GatewayError
 from uwbledger.ledger.client import LedgerClient, encode_positions
 
 HZ = 5.0
@@ -133,9 +140,13 @@ class LoadGenerator:
     """Record + allocate at ``hz`` on ``session`` (a Fabric ledger session prepared for ``scenario``)."""
 
     def __init__(self, session: Any, scenario: Any, *, hz: float = HZ, first_tick: int = 0,
-                 log_path: Path | None = None) -> None:
+                 log_path: Path | None = None, tick_wait_s: float = 1.0) -> None:
+        from uwbledger.ledger.fabric.backend import FabricLedgerSession
+
         self.client = LedgerClient(session, scenario)
         self.scenario = scenario
+        self._own = {org: FabricLedgerSession(session.info.dir, timeouts=session.timeouts)
+                     for org in sorted(set(self.client.owner.values()))}
         self.hz = hz
         self.next_tick = first_tick
         self.log_path = log_path
@@ -148,6 +159,10 @@ class LoadGenerator:
         self._ticks = 0
         self._lock = threading.Lock()
         self._crash: BaseException | None = None
+        self.tick_wait_s = tick_wait_s
+        #: waits for the commit statuses (several ticks' worth may be open while a peer is away)
+        self._resolver = ThreadPoolExecutor(32, thread_name_prefix="fabric-load-status")
+        self._open: set[Future[None]] = set()
 
     def now(self) -> float:
         """Seconds since the load started."""
@@ -176,6 +191,12 @@ class LoadGenerator:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        with self._lock:
+            still_open = list(self._open)
+        wait_futures(still_open)  # every status resolves within the client's deadlines
+        self._resolver.shutdown(wait=True)
+        for own in self._own.values():
+            own.close()
         if self._crash is not None:
             raise RuntimeError(f"the load generator stopped on an unexpected error: {self._crash!r}") from self._crash
         with self._lock:
@@ -205,18 +226,14 @@ class LoadGenerator:
         for node, p in tick_positions(self.scenario, tick).items():
             per_org.setdefault(self.client.owner[node], {})[node] = p
         orgs = sorted(per_org)
-        calls = [(self.client._path[o], "RecordPositions", [encode_positions(tick, tick / self.hz, "uwb", per_org[o])])
-                 for o in orgs]
-        pending = self.client.session.submit_batch(calls)  # errors come out of each get_status
-        for org, sub in zip(orgs, pending):
-            try:
-                status = sub.get_status()
-                if not status.successful:
-                    raise CommitError(f"transaction {status.transaction_id} was invalidated: {status.code}",
-                                      transaction_id=status.transaction_id, code=status.code)
-                self._ack(status.transaction_id, "record", org, tick, t_start)
-            except GatewayError as exc:
-                self._fail("record", org, tick, exc)
+        pending = [self._own[o].gateway(f"{o}/client").get_network(CHANNEL).get_contract(PATH_TRACKING).submit_async(
+            "RecordPositions", encode_positions(tick, tick / self.hz, "uwb", per_org[o])) for o in orgs]
+        futures = [self._resolver.submit(self._resolve, org, sub, tick, t_start) for org, sub in zip(orgs, pending)]
+        with self._lock:
+            self._open.update(futures)
+        for f in futures:
+            f.add_done_callback(self._closed)
+        wait_futures(futures, timeout=self.tick_wait_s)
         t_alloc = self.now()
         try:
             assignment = self.client.allocate_roles(tick)
@@ -224,13 +241,30 @@ class LoadGenerator:
         except GatewayError as exc:
             self._fail("allocate", self.client.allocator_org, tick, exc)
 
+    def _resolve(self, org: str, sub: Any, tick: int, t_start: float) -> None:
+        """Wait for one record's commit status; acknowledge it or record the failure."""
+        try:
+            status = sub.get_status()
+            if not status.successful:
+                raise CommitError(f"transaction {status.transaction_id} was invalidated: {status.code}",
+                                  transaction_id=status.transaction_id, code=status.code)
+            self._ack(status.transaction_id, "record", org, tick, t_start)
+        except GatewayError as exc:
+            self._fail("record", org, tick, exc)
+
+    def _closed(self, future: "Future[None]") -> None:
+        with self._lock:
+            self._open.discard(future)
+        if future.exception() is not None and self._crash is None:
+            self._crash = future.exception()
+
     def _ack(self, tx_id: str, kind: str, org: str, tick: int, t_start: float) -> None:
         ack = Ack(tx_id, kind, org, tick, t_start, self.now(), time.time())
         with self._lock:
             self._acks.append(ack)
-        if self.log_path is not None:
-            with open(self.log_path, "a") as f:
-                f.write(json.dumps(asdict(ack)) + "\n")
+            if self.log_path is not None:
+                with open(self.log_path, "a") as f:
+                    f.write(json.dumps(asdict(ack)) + "\n")
 
     def _fail(self, kind: str, org: str, tick: int, exc: GatewayError) -> None:
         with self._lock:
