@@ -27,9 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="simulated seconds (default: the scenario's duration_s)")
-    parser.add_argument("--variants", default="improved,paper",
+    parser.add_argument("--variants", default=None,
                         help="comma-separated UWB chains, primary first: improved, paper, improved-crlb, team "
-                             "(default: improved,paper)")
+                             "(default: improved,paper when the frame nodes are fixed; team,improved when the "
+                             "frame moves with the team, i.e. a frame node is not fixed)")
     parser.add_argument("--hysteresis", type=float, default=0.0,
                         help="relative cost hysteresis of the improved chains' allocation, in [0, 1) (default 0: "
                              "measured best for agreement with the reference)")
@@ -93,6 +94,8 @@ def _print_summary(s: dict, scenario) -> None:
     robots = [nid for nid in s["nodes"] if int(nid) not in scenario.always_active]
     print(f"{s['ticks']} ticks ({s['simulated_s']:g} s simulated) in {s['wall_s']:.1f} s wall "
           f"({s['simulated_s'] / max(s['wall_s'], 1e-9):.1f}x real time), ledger {s['ledger']}")
+    if s.get("frame"):
+        print(f"  {s['frame']['statement']}")
     mc = s.get("main_process_cpu")
     if mc:
         pt = mc["per_tick_ms"]
@@ -116,10 +119,12 @@ def _print_summary(s: dict, scenario) -> None:
 
     for line in chain_lines(s, robots):  # robots listed up to 12, aggregated past that
         print(line)
-    from uwbledger.report.console import relative_lines
+    from uwbledger.report.console import calibration_line, relative_lines
 
     for line in relative_lines(s.get("relative", {})):
         print(line)
+    if s.get("uwb_calibration"):
+        print(calibration_line(s["uwb_calibration"], used=s["uwb_calibration"]["used_by_chains"]))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -138,7 +143,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"uwbledger run: --live-speed must be positive, got {args.live_speed}", file=sys.stderr)
         return 2
     out = args.out if args.out is not None else default_out_dir(scenario.name)
-    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    variants = None if args.variants is None else tuple(v.strip() for v in args.variants.split(",") if v.strip())
     duration = scenario.duration_s if args.duration is None else args.duration
     command = "uwbledger run " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else ""
     from uwbledger.app.stopping import exit_code, stop_on_signals

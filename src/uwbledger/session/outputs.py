@@ -114,7 +114,10 @@ def write_outputs(out_dir: Path, run: RunData, *, planned: dict[int, list[tuple[
     from uwbledger.evaluation.summary import relative_summary
     from uwbledger.report.relative import relative_section
 
+    baseline = summary.pop("baseline_mds", None)  # the same-run baseline, beside the chains' figures
     summary["relative"] = relative_summary(run)
+    if baseline is not None:
+        summary["relative"]["baseline_mds"] = baseline
     sections = [*sections, relative_section(summary["relative"])]
     write_positions_csv(out_dir / "positions.csv", run)
     write_secondary_positions(out_dir, run)

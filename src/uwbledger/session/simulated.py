@@ -24,6 +24,7 @@ from typing import Iterator, Mapping, Sequence
 import numpy as np
 
 from uwbledger.errors import UwbledgerError
+from uwbledger.localization.frames import Frame, FrameError, resolve_frame
 from uwbledger.pipeline.calibration import (calibrate_node_offsets, check_calibration_s, default_calibration_s,
                                            measure_session)
 from uwbledger.pipeline.loop import EstimatorConfig, improved_estimator, paper_estimator
@@ -47,6 +48,9 @@ from uwbledger.report.trust import trust_section, trust_summary
 LEDGERS = ("embedded", "fabric", "none")
 VARIANTS = ("improved", "paper", "improved-crlb", "team")
 SIM_DT_S = 0.02
+#: a motion prior's standard deviation per tick (m): narrower than 0.1 mm is a constraint, not a prior
+#: (and its weight (sigma / prior)^2 overflows for absurdly small values)
+MOTION_PRIOR_RANGE_M = (1e-4, 1e3)
 
 
 class ChainWorkerError(UwbledgerError, RuntimeError):
@@ -179,8 +183,9 @@ def _check_arguments(scenario: Scenario, out_dir: Path, ledger: str, seed: int |
     if not (np.isfinite(hysteresis) and 0.0 <= hysteresis < 1.0):
         raise ValueError(f"hysteresis must be a relative margin in [0, 1), got {hysteresis!r}")
     prior = motion_prior_m if motion_prior_m else None
-    if prior is not None and not (np.isfinite(prior) and prior > 0):
-        raise ValueError(f"motion_prior_m must be a positive number of metres, got {motion_prior_m!r}")
+    if prior is not None and not (np.isfinite(prior) and MOTION_PRIOR_RANGE_M[0] <= prior <= MOTION_PRIOR_RANGE_M[1]):
+        raise ValueError(f"motion_prior_m must be {MOTION_PRIOR_RANGE_M[0]:g} to {MOTION_PRIOR_RANGE_M[1]:g} metres "
+                         f"(0: none), got {motion_prior_m!r}")
     if workers is None:
         workers = 1 if len(variants) > 1 and (os.cpu_count() or 1) >= 2 else 0
     if isinstance(workers, bool) or not (isinstance(workers, int) and workers >= 0):
@@ -208,6 +213,26 @@ def _calibrate(scenario: Scenario, traj: Trajectory, radio: RadioParams, seed: i
                      "offsets_m": {str(k): round(v, 5) for k, v in offsets.items()},
                      "true_offsets_m": {str(k): round(v, 5) for k, v in true_c.items()},
                      "max_abs_error_m": round(max(abs(offsets[k] - true_c[k]) for k in offsets), 5)}
+
+
+def scenario_frame(scenario: Scenario) -> Frame:
+    """The relative frame of ``scenario``'s team: its named frame nodes, else the two smallest always-active ids."""
+    return resolve_frame(scenario.node_ids, scenario.always_active, {nd.id: nd.fixed for nd in scenario.nodes},
+                         scenario.frame_nodes)
+
+
+def default_variants(scenario: Scenario) -> tuple[str, ...]:
+    """The chains a run has when none are asked for, primary first.
+
+    A team whose frame nodes are fixed (the laboratory: the frame is the room) runs the improved and
+    the paper's chain; a team whose frame moves with its nodes (no static node defines it) runs the
+    moving-team localizer as primary, the laboratory's improved chain beside it for comparison.
+    """
+    try:
+        moving = scenario_frame(scenario).moving
+    except FrameError:  # no frame nodes: the laboratory chain's frame (two smallest active ids per tick)
+        moving = False
+    return ("team", "improved") if moving else ("improved", "paper")
 
 
 def _estimators(scenario: Scenario, radio: RadioParams, variants: Sequence[str], hysteresis: float,
@@ -280,6 +305,31 @@ def _run_data(scenario: Scenario, opt: _Settings, ledger: str, cfgs: Sequence[Es
                **session_extra},
     )
 
+
+
+def _all_pairs_figures(scenario: Scenario, opt: _Settings, world: _World, primary: EstimatorConfig,
+                       run: RunData) -> dict:
+    """The same-run MDS baseline and the UWB-only calibration's findings, from a stream of its own in
+    which every node ranges (:mod:`uwbledger.session.allpairs`; the chains' streams are untouched)."""
+    from uwbledger.session.allpairs import simulated_figures
+
+    sim = MeasurementSimulator(world.traj, world.radio, _child_rng(opt.seed, 5), scenario.f_uwb_max_hz, world.biases)
+    z = np.array([nd.height_m for nd in scenario.nodes])
+    true_c = {nid: world.radio.tof_bias_m / 2 + world.biases[nid] for nid in scenario.node_ids}
+    return simulated_figures(sim, scenario.node_ids, z, run.t, 1.0 / scenario.loop_hz, run.truth, run.robot_mask,
+                             primary, world.radio, scenario.f_uwb_max_hz, used=world.calibration["method"],
+                             truth_offsets=true_c)
+
+
+def _frame_info(scenario: Scenario) -> dict:
+    """The summary's ``frame``: which nodes define the relative frame and whether it moves."""
+    try:
+        fr = scenario_frame(scenario)
+    except FrameError as exc:
+        return {"origin": None, "axis": None, "rule": None, "moving": None,
+                "statement": f"no frame nodes ({exc}); the per-tick solver takes the two smallest active ids"}
+    return {"origin": fr.origin, "axis": fr.axis, "rule": fr.rule, "moving": fr.moving,
+            "statement": fr.statement()}
 
 
 @dataclass
@@ -375,7 +425,7 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
 
 
 def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded", seed: int | None = None,
-                   duration_s: float | None = None, variants: Sequence[str] = ("improved", "paper"),
+                   duration_s: float | None = None, variants: Sequence[str] | None = None,
                    hysteresis: float = 0.0, sinks: Sequence[Sink] = (), command: str = "",
                    calibration_s: float | None = None, motion_prior_m: float | None = 0.1,
                    workers: int | None = None, stop: StopRequest | None = None,
@@ -387,7 +437,7 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     ticks have run, :class:`StoppedError`.
 
     ``variants``: UWB chains, the first is primary (on the ledger, in the CSVs
-    and the top-level summary fields). ``seed`` overrides the scenario's.
+    and the top-level summary fields); None = :func:`default_variants` of the scenario. ``seed`` overrides the scenario's.
     ``sinks``: extra :class:`~uwbledger.session.loop.Sink` s that take every tick
     (progress, live view, ROS 2 bridge, range capture). ``calibration_s``:
     length (s) of the static all-pairs ranging session at the start layout
@@ -407,6 +457,8 @@ def run_experiment(scenario: Scenario, out_dir: Path, *, ledger: str = "embedded
     simulated either way (the liar's records, and its radio-level lie on every chain).
     """
     out_dir = Path(out_dir)
+    if variants is None:
+        variants = default_variants(scenario)
     opt = _check_arguments(scenario, out_dir, ledger, seed, duration_s, variants, hysteresis, calibration_s,
                            motion_prior_m, workers, trust)
     lock = claim_out_dir(out_dir)
@@ -429,7 +481,7 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
     biases = draw_node_biases(scenario.node_ids, _child_rng(opt.seed, 2), radio)
     offsets = None
     calibration: dict = {"method": "none: the improved chains subtract the radio's constant ToF bias"}
-    if opt.calibration_s > 0 and any(v.startswith("improved") for v in variants):
+    if opt.calibration_s > 0 and any(v.startswith("improved") or v == "team" for v in variants):
         offsets, calibration = _calibrate(scenario, traj, radio, opt.seed, biases, opt.calibration_s,
                                           opt.calibration_rule)
     cfgs = _estimators(scenario, radio, variants, hysteresis, offsets, opt.prior)
@@ -448,6 +500,7 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
         "ledger_check": loop.ledger_check,
         "calibration": calibration,
         "initial_prior": "surveyed start layout (scenario start/position), all chains",
+        "frame": _frame_info(scenario),
         "solver_stats": {c.name: loop.solver_stats[c.name] for c in cfgs},
         "secondary_chains": (f"{loop.n_offloaded} in child process(es), concurrently with the primary chain"
                              if loop.n_offloaded else "in line"),
@@ -457,6 +510,7 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
                       **{"paced": p.summary() for p in sinks if isinstance(p, RealtimePacer)}},
         "stopped_early": opt.ticks < planned_ticks, "stopped_reason": stop.reason if stop else None,
         "ticks_planned": planned_ticks}, loop.collector)
+    run.extra.update(_all_pairs_figures(scenario, opt, world, cfgs[0], run))
     sections = []
     if scenario.adversary is not None or opt.defence:  # honest runs without the defence keep their bytes
         primary = loop.results[cfgs[0].name]
