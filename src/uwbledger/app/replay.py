@@ -26,8 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ledger", choices=("embedded", "fabric", "none"), default="embedded",
                         help="ledger backend for positions and roles, as in 'run' (default: embedded; "
                              "'none' runs in-process only)")
-    parser.add_argument("--variants", default="improved,paper",
-                        help="UWB chains, primary first: improved, paper, improved-crlb (default: improved,paper as run)")
+    parser.add_argument("--variants", default=None,
+                        help="UWB chains, primary first: improved, paper, improved-crlb, team (default: improved,paper "
+                             "with static frame nodes; team,improved when a frame node moves)")
     parser.add_argument("--motion-prior", type=float, default=0.1, metavar="M",
                         help="improved chains: constant-position prior per tick, metres (0 = off; default 0.1 as run)")
     parser.add_argument("--mcap", action="store_true", help="also write DIR/run.mcap (ROS 2 messages for Foxglove)")
@@ -52,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return 2
     out = args.out if args.out is not None else default_out_dir(mapping.name)
-    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    variants = None if args.variants is None else tuple(v.strip() for v in args.variants.split(",") if v.strip())
     command = "uwbledger replay " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     from uwbledger.app.stopping import exit_code, stop_on_signals
     from uwbledger.session.loop import StopRequest, StoppedError
@@ -84,13 +85,23 @@ def main(args: argparse.Namespace) -> int:
         return exit_code(stop)
     print(f"{s['ticks']} ticks at {s['rate_hz']:g} Hz from {args.bag} ({s['replay']['duration_s']:g} s recorded), "
           f"ledger {s['ledger']}")
-    print(f"  frame: {s['replay']['alignment']['text']}")
+    print(f"  {s['frame']['statement']}")
+    moving = s["frame"]["moving"]
+    print(f"  {'positions.csv: ' if moving else ''}frame: {s['replay']['alignment']['text']}"
+          + (" (one alignment for the whole run: with a moving frame only the relative RMSE measures the "
+             "localization)" if moving else ""))
     mocap_nodes = [k for k in s["replay"]["node_body"]]
     for name, v in s["variants"].items():
         ov = " ".join(f"{nid}:{100 * v['nodes'][nid]['overlap']:.1f}" for nid in mocap_nodes)
         ra, rp = v["rmse_active_m"], v["rmse_passive_m"]
-        print(f"  {name:9s} overlap % (mocap nodes) {ov} | RMSE active "
-              f"{'-' if ra is None else f'{ra:.3f}'} m passive {'-' if rp is None else f'{rp:.3f}'} m")
+        rmse = ("" if moving else f" | RMSE active {'-' if ra is None else f'{ra:.3f}'} m "
+                                  f"passive {'-' if rp is None else f'{rp:.3f}'} m")
+        print(f"  {name:9s} overlap % (mocap nodes) {ov}{rmse}")
+    cal = s["replay"].get("uwb_calibration")
+    if cal and "offsets_m" in cal:
+        from uwbledger.report.console import calibration_line
+
+        print(calibration_line(cal, used=s["replay"]["range_bias_m"]))
     from uwbledger.report.console import relative_lines
 
     for line in relative_lines(s.get("relative", {})):

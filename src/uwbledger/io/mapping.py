@@ -43,6 +43,10 @@ class Mapping:
     loop_hz: float = 5.0
     k: int = 4
     always_active: tuple[int, ...] = (1, 2)
+    #: (origin, +x axis) node ids of the relative frame, both always active; None = the two smallest
+    #: always-active ids. They may move (a team without infrastructure): the replay then runs the
+    #: moving-team localizer and only frame-free figures measure the localization
+    frame_nodes: tuple[int, int] | None = None
     cost: str = "tiers-triangles"
     solver: str = "exhaustive"
     hysteresis: float = 0.05
@@ -148,7 +152,8 @@ def _nodes(data: dict[str, Any], orgs: tuple[str, ...]) -> list[NodeMap]:
 def _roles(roles: dict[str, Any], nodes: list[NodeMap]) -> dict[str, Any]:
     """The ``[roles]`` table as :class:`Mapping` fields (always_active, k, cost, solver, hysteresis)."""
     ids = [n.id for n in nodes]
-    always_raw = roles.get("always_active", ids[:2])
+    frame = _frame_nodes(roles, ids)
+    always_raw = roles.get("always_active", list(frame) if frame else ids[:2])
     if not isinstance(always_raw, list):
         raise MappingError(f"roles.always_active must be a list of node ids, got {always_raw!r}")
     always = tuple(_int(a, "roles.always_active[]") for a in always_raw)
@@ -171,7 +176,27 @@ def _roles(roles: dict[str, Any], nodes: list[NodeMap]) -> dict[str, Any]:
     hyst = _num(roles.get("hysteresis", 0.05), "roles.hysteresis")
     if not 0 <= hyst < 1:
         raise MappingError(f"roles.hysteresis must be in [0, 1), got {hyst}")
-    return {"always_active": always, "k": k, "cost": cost, "solver": solver, "hysteresis": hyst}
+    if frame is not None and not set(frame) <= set(always):
+        raise MappingError(f"roles.frame_nodes {list(frame)}: node(s) {sorted(set(frame) - set(always))} must also "
+                           f"be in roles.always_active (the frame nodes range at every tick)")
+    return {"always_active": always, "k": k, "cost": cost, "solver": solver, "hysteresis": hyst,
+            "frame_nodes": frame}
+
+
+def _frame_nodes(roles: dict[str, Any], ids: list[int]) -> tuple[int, int] | None:
+    """``roles.frame_nodes = [origin, axis]``: two different nodes of the mapping, or None when absent."""
+    raw = roles.get("frame_nodes")
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or len(raw) != 2:
+        raise MappingError(f"roles.frame_nodes must be a list of two node ids [origin, +x axis], got {raw!r}")
+    fr = (_int(raw[0], "roles.frame_nodes[]"), _int(raw[1], "roles.frame_nodes[]"))
+    if fr[0] == fr[1]:
+        raise MappingError(f"roles.frame_nodes must be two different nodes, got {list(fr)}")
+    unknown = [f for f in fr if f not in ids]
+    if unknown:
+        raise MappingError(f"roles.frame_nodes: node(s) {unknown} are not in nodes {ids}")
+    return fr
 
 
 def _timing(rec: dict[str, Any], rates: dict[str, Any]) -> dict[str, Any]:

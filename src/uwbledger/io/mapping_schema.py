@@ -24,6 +24,7 @@ MAPPING = S.table({
                           "mocap_lag_s": S.either(S.number(-2.0, 2.0), S.literal("estimate"))}),
     "rates": S.table({"loop_hz": S.number(0.0, 1000.0, lo_open=True)}),
     "roles": S.table({"k": S.integer(0, 4096), "always_active": S.array(S.integer(1, 10**6), 0, 4096),
+                      "frame_nodes": S.array(S.integer(1, 10**6), 2, 2),
                       "cost": S.text(64), "solver": S.text(64), "hysteresis": S.number(0.0, 1.0)}),
     "estimation": S.table({"range_bias_m": S.either(S.number(-10.0, 10.0), S.either(S.literal("mocap"), S.literal("uwb"))),
                            "range_bias_note": S.text(4000)}),
@@ -38,7 +39,14 @@ def check_mapping(data: Any) -> None:
     roles = top.get("roles", {})
     ids = [nd["id"] for nd in top.get("nodes", ())]
     if ids and roles:
-        problem = role_config_problem(roles.get("k", 4), list(roles.get("always_active", ids[:2])),
+        frame = list(roles.get("frame_nodes", ()))
+        if frame and frame[0] == frame[1]:
+            raise S.SchemaError(f"roles.frame_nodes: must be two different nodes (origin, +x axis), got {frame}")
+        unknown = [f for f in frame if f not in ids]
+        if unknown:
+            raise S.SchemaError(f"roles.frame_nodes: node(s) {unknown} are not in nodes {sorted(set(ids))}")
+        default_always = frame or ids[:2]
+        problem = role_config_problem(roles.get("k", 4), list(roles.get("always_active", default_always)),
                                       roles.get("cost", "tiers-triangles"), roles.get("solver", "exhaustive"),
                                       roles.get("hysteresis", 0.05), sorted(set(ids)))
         if problem:

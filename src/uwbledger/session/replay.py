@@ -56,6 +56,7 @@ from uwbledger.io.bags import (
 from uwbledger.io.mapping import Mapping, MappingError, check_mapping
 from uwbledger.io.recorded import relative, tick_measurements
 from uwbledger.localization import solve_active_frame
+from uwbledger.localization.frames import Frame, FrameError, check_declared_fixed, resolve_frame
 from uwbledger.pipeline.loop import EstimatorConfig, reference_allocation
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.html import ReportSection
@@ -151,6 +152,7 @@ class _Prepared:
     moving: set[int]
     static_ids: list[int]
     static_pos: dict[int, np.ndarray]
+    frame: Frame  #: the relative frame's nodes; ``moving`` when a frame node is not static
     uwb_calibration: dict[str, Any] | None = None  #: findings of the UWB-only calibration, if it ran
 
 
@@ -199,29 +201,73 @@ def _prepare(bag: str | Path, mapping: Mapping, recording: Recording | None) -> 
         mapping = replace(mapping, range_bias_m=bias, range_bias_note=note)
     # static nodes: fixed ones plus mocap nodes that do not move (> 5 cm) during the recording
     moving = {nid for nid, b in mapping.bodies.items() if np.ptp(rec.mocap[b][1][:, :2], axis=0).max() > 0.05}
+    check_fixed_bodies(mapping, rec)
     static_ids = [nid for nid in mapping.node_ids if nid not in moving]
-    return _Prepared(mapping, rec, t_origin, lag_info, bias_res, moving, static_ids,
-                     locate_static(mapping, rec, static_ids), uwb_cal)
+    frame = replay_frame(mapping, static_ids)
+    if not frame.moving:
+        static_pos = locate_static(mapping, rec, static_ids)
+    else:
+        no_body = [n_.id for n_ in mapping.nodes if n_.body is None]
+        if no_body:
+            raise MappingError(f"nodes {no_body} have no mocap body, but the frame nodes {[frame.origin, frame.axis]} "
+                               f"move, so nothing locates them: give them a body or name static frame nodes")
+        static_pos = {}
+    return _Prepared(mapping, rec, t_origin, lag_info, bias_res, moving, static_ids, static_pos, frame, uwb_cal)
+
+
+def check_fixed_bodies(mapping: Mapping, rec: Recording) -> None:
+    """A node declared ``fixed = true`` whose mocap body moves in the recording is an error (one line)."""
+    for nd in mapping.nodes:
+        if nd.fixed and nd.body is not None:
+            xy = rec.mocap[nd.body][1][:, None, :2]
+            try:
+                check_declared_fixed([nd.id], [nd.id], xy)
+            except FrameError as exc:
+                raise MappingError(f"nodes[id = {nd.id}] (body {nd.body!r}): {exc}") from None
+
+
+def replay_frame(mapping: Mapping, static_ids: Sequence[int]) -> Frame:
+    """The relative frame of the replay: ``roles.frame_nodes`` or the two smallest always-active ids;
+    it moves unless both frame nodes are static (fixed, or on a mocap body that stays put)."""
+    static = set(static_ids)
+    try:
+        return resolve_frame(mapping.node_ids, mapping.always_active, {i: i in static for i in mapping.node_ids},
+                             mapping.frame_nodes)
+    except FrameError as exc:
+        raise MappingError(f"roles: {exc}") from None
 
 
 def _scenario(mapping: Mapping, static_pos: dict[int, np.ndarray]) -> Scenario:
-    """The scenario the chains and the ledger see: the mapping's nodes, roles and organisations."""
+    """The scenario the chains and the ledger see: the mapping's nodes, roles and organisations.
+
+    With a moving frame (``static_pos`` empty) every node is a robot to the chains."""
+    roles = {"k": mapping.k, "cost": mapping.cost, "solver": mapping.solver,
+             "always_active": list(mapping.always_active), "hysteresis": mapping.hysteresis}
+    if mapping.frame_nodes is not None:
+        roles["frame_nodes"] = list(mapping.frame_nodes)
     return parse_scenario({
         "name": mapping.name, "description": mapping.description, "seed": 0,
         "rates": {"loop_hz": mapping.loop_hz},
-        "roles": {"k": mapping.k, "cost": mapping.cost, "solver": mapping.solver,
-                  "always_active": list(mapping.always_active), "hysteresis": mapping.hysteresis},
+        "roles": roles,
         "orgs": [{"name": o} for o in mapping.orgs],
         "nodes": [({"id": nd.id, "owner": nd.owner, "fixed": True,
                     "position": [float(static_pos[nd.id][0]), float(static_pos[nd.id][1]), nd.height_m]}
-                   if nd.fixed else
+                   if nd.fixed and nd.id in static_pos else
                    {"id": nd.id, "owner": nd.owner, "start": [0.0, 0.0, 0.0], "height_m": nd.height_m})
                   for nd in mapping.nodes],
     }, source=mapping.source, check_layout=False)
 
 
+def default_replay_variants(frame: Frame) -> tuple[str, ...]:
+    """The chains of a replay when none are asked for: the laboratory's with static frame nodes, else the
+    moving-team localizer first (the laboratory's improved chain beside it)."""
+    return ("team", "improved") if frame.moving else ("improved", "paper")
+
+
 def replay_estimators(mapping: Mapping, variants: Sequence[str], motion_prior_m: float | None) -> list[EstimatorConfig]:
     """The chains of ``variants`` (primary first) for a recording described by ``mapping``."""
+    from uwbledger.radio import RadioParams
+
     improved = EstimatorConfig(
         name="improved", description=(
             f"improved: range bias {mapping.range_bias_m:.3f} m subtracted "
@@ -229,13 +275,21 @@ def replay_estimators(mapping: Mapping, variants: Sequence[str], motion_prior_m:
             f"robust least squares, allocation {mapping.cost!r} with hysteresis {mapping.hysteresis:g}"),
         aggregate="median", range_bias_m=mapping.range_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
         cost=mapping.cost, solver=mapping.solver, hysteresis=mapping.hysteresis)
+    radio = RadioParams()
+    team = replace(improved, name="team", team=True, sigma_tof_m=radio.tof_sigma_m, sigma_tdoa_m=radio.tdoa_sigma_m,
+                   description="team: moving-team localizer (named frame, ranges held while young, adaptive "
+                               "constant-velocity trackers, passive-fix validity), "
+                               + improved.description.split(": ", 1)[1])
     if motion_prior_m is not None:
-        if not (math.isfinite(motion_prior_m) and motion_prior_m > 0):
-            raise ValueError(f"motion_prior_m must be a positive number of metres, got {motion_prior_m!r}")
+        from uwbledger.session.simulated import MOTION_PRIOR_RANGE_M as lim
+
+        if not (math.isfinite(motion_prior_m) and lim[0] <= motion_prior_m <= lim[1]):
+            raise ValueError(f"motion_prior_m must be {lim[0]:g} to {lim[1]:g} metres (0: none), got {motion_prior_m!r}")
         improved = replace(improved, motion_prior_m=float(motion_prior_m),
                            description=improved.description + f", motion prior {motion_prior_m:g} m per tick (MAP)")
     makers = {
         "improved": lambda: improved,
+        "team": lambda: team,
         "paper": lambda: EstimatorConfig(
             name="paper", description="plain (as in the paper): latest range of each pair, no bias "
             "calibration, linear least squares, no hysteresis", cost=mapping.cost, solver=mapping.solver),
@@ -279,11 +333,13 @@ def _align(prep: _Prepared, ids: list[int], est: dict[str, np.ndarray], primary:
     # the once-located static nodes share the pipeline's origin and axis but may be its mirror image
     # (each solve picks the handedness by its own convention): take the one that matches the run's
     # mean estimates of the same nodes
-    s_rows = [index[i] for i in prep.static_ids]
-    S = np.array([prep.static_pos[i] for i in prep.static_ids])
-    E = est[primary][:, s_rows].mean(axis=0)
-    flip_static = bool(np.linalg.norm((S * [1.0, -1.0, 1.0] - E)[:, :2], axis=1).mean()
-                       < np.linalg.norm((S - E)[:, :2], axis=1).mean())
+    located = [i for i in prep.static_ids if i in prep.static_pos]  # none with a moving frame
+    flip_static = False
+    if located:
+        S = np.array([prep.static_pos[i] for i in located])
+        E = est[primary][:, [index[i] for i in located]].mean(axis=0)
+        flip_static = bool(np.linalg.norm((S * [1.0, -1.0, 1.0] - E)[:, :2], axis=1).mean()
+                           < np.linalg.norm((S - E)[:, :2], axis=1).mean())
     static_pos = prep.static_pos
     if flip_static:
         static_pos = {i: p * np.array([1.0, -1.0, 1.0]) for i, p in static_pos.items()}
@@ -298,7 +354,7 @@ def _align(prep: _Prepared, ids: list[int], est: dict[str, np.ndarray], primary:
 
     # reference positions in the mocap frame: mocap, and fixed nodes located once
     truth = mocap_t.copy()
-    for nid in (n_.id for n_ in prep.mapping.nodes if n_.fixed):
+    for nid in (n_.id for n_ in prep.mapping.nodes if n_.fixed and n_.id in static_pos):
         truth[:, index[nid]] = to_mocap(static_pos[nid])
     if not np.all(np.isfinite(truth)):
         bad = sorted({ids[a] for a in np.argwhere(~np.isfinite(truth).all(axis=2))[:, 1]})
@@ -358,6 +414,22 @@ def _replay_info(bag: str | Path, prep: _Prepared, al: _Aligned) -> dict[str, An
     }
 
 
+def _baseline(prep: _Prepared, ids: list[int], t: np.ndarray, truth: np.ndarray, robots: np.ndarray) -> dict:
+    """The same-run MDS baseline on the recorded ranges of every pair (newest at most the mapping's
+    ``max_range_age_s`` old at each tick), bias-corrected like the chains, scored on the mocap nodes."""
+    from uwbledger.evaluation.baseline import mds_baseline
+    from uwbledger.localization.selfcal import snapshots_from_ranges
+
+    mp = prep.mapping
+    snaps = snapshots_from_ranges(prep.rec.ranges, ids, t, mp.max_range_age_s)
+    bias = np.full((len(ids), len(ids)), mp.range_bias_m)
+    np.fill_diagonal(bias, 0.0)
+    z = np.array([n_.height_m for n_ in mp.nodes])
+    return mds_baseline(snaps, bias, z, truth, ids, robots,
+                        ranges=f"the recording's ranges of every pair, newest at most {mp.max_range_age_s:g} s old",
+                        bias_note=f"the chains' range bias {mp.range_bias_m:.3f} m per range ({mp.range_bias_note})")
+
+
 def _report_section(bag: str | Path, mapping: Mapping, info: dict[str, Any]) -> ReportSection:
     return ReportSection("Replay of a real recording", (
         f"<p>Recording <code>{escape(str(bag))}</code>, mapping <code>{escape(mapping.source)}</code>. "
@@ -368,14 +440,16 @@ def _report_section(bag: str | Path, mapping: Mapping, info: dict[str, Any]) -> 
 
 
 def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "none",
-           variants: Sequence[str] = ("improved", "paper"), command: str = "", sinks: Sequence[Sink] = (),
+           variants: Sequence[str] | None = None, command: str = "", sinks: Sequence[Sink] = (),
            recording: Recording | None = None, motion_prior_m: float | None = 0.1,
            stop: StopRequest | None = None) -> ReplayOutcome:
     """Replay ``bag`` with ``mapping``; write ``summary.json``, CSVs and ``report.html`` into ``out_dir``.
 
     ``variants``: "improved" (median of the tick's ranges, configured bias,
-    soft-L1, hysteresis), "paper" (latest range, no bias, plain LS) and/or
-    "improved-crlb" (improved with the ``tdoa-crlb`` allocation cost), primary first.
+    soft-L1, hysteresis), "paper" (latest range, no bias, plain LS),
+    "improved-crlb" (improved with the ``tdoa-crlb`` allocation cost) and/or "team" (the
+    moving-team localizer), primary first; None = :func:`default_replay_variants` of the frame
+    (team first when a frame node moves).
     ``ledger``: "none", or "embedded"/"fabric" to record positions/roles as ``run`` does.
     ``sinks``: extra :class:`~uwbledger.session.loop.Sink` s that take every tick (estimates in
     the UWB frame: the alignment to mocap comes after the last tick).
@@ -394,7 +468,8 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     mapping = prep.mapping
     ids = list(mapping.node_ids)
     scenario = _scenario(mapping, prep.static_pos)
-    cfgs = replay_estimators(mapping, variants, motion_prior_m)
+    cfgs = replay_estimators(mapping, default_replay_variants(prep.frame) if variants is None else variants,
+                             motion_prior_m)
     source = RecordedSource(prep.rec, ids, mapping.loop_hz, mapping.max_range_age_s, name=str(bag))
     lock = claim_out_dir(out_dir)
     try:
@@ -430,15 +505,19 @@ def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mappi
             ref[s, index[i]] = True
     wall = time.perf_counter() - wall0
     info = _replay_info(bag, prep, al)
+    robots = np.array([nid in mapping.bodies for nid in ids])
+    extra = {"frame": {"origin": prep.frame.origin, "axis": prep.frame.axis, "rule": prep.frame.rule,
+                       "moving": prep.frame.moving, "statement": prep.frame.statement()},
+             "baseline_mds": _baseline(prep, ids, t, al.truth, robots)}
     run = RunData(
         scenario=mapping.name, seed=0, ledger=ledger, k=mapping.k, rate_hz=mapping.loop_hz,
-        node_ids=tuple(ids), robot_mask=np.array([nid in mapping.bodies for nid in ids]), t=t,
+        node_ids=tuple(ids), robot_mask=robots, t=t,
         truth=al.truth, reference_alloc=ref,
         chains=[ChainData(c.name, c.description, al.est[c.name], chains[c.name].ok, chains[c.name].used,
                           chains[c.name].alloc, chains[c.name].alloc_lat) for c in cfgs],
         latency_s=latency, localization_rate_hz={}, wall_s=wall,
         extra={"replay": info, "stopped_early": done < len(source.t), "stopped_reason": stop.reason if stop else None,
-               "ticks_planned": len(source.t)},
+               "ticks_planned": len(source.t), **extra},
     )
     summary = write_outputs(out_dir, run, command=command, sections=[_report_section(bag, mapping, info)],
                             duration_label="of recording replayed")
