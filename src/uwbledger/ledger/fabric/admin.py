@@ -18,9 +18,14 @@ from .processes import clean_env
 class Admin:
     """Runs Fabric's command-line tools for the network, each call logged to ``logs/admin.log``."""
 
-    def __init__(self, inst: Installation, lay: Layout, ports: Ports) -> None:
+    def __init__(self, inst: Installation, lay: Layout, ports: Ports, *, netns: str | None = None,
+                 peer_envs: dict[int, dict[str, str]] | None = None) -> None:
         self.inst, self.lay, self.ports = inst, lay, ports
         self.log_path = lay.logs / "admin.log"
+        #: run every tool inside this network namespace (the admin's own host), None: here
+        self.netns = netns
+        #: the ``peer`` CLI environment per organisation index, when not the one-machine layout's
+        self.peer_envs = peer_envs or {}
 
     def run(self, argv: list[str], env: dict[str, str] | None = None, retries: int = 0,
             retry_on: tuple[str, ...] = (), timeout: float = 120.0) -> str:
@@ -28,6 +33,8 @@ class Admin:
         full_env = clean_env()
         full_env["FABRIC_LOGGING_SPEC"] = "warning"
         full_env.update(env or {})
+        if self.netns:
+            argv = ["ip", "netns", "exec", self.netns, *argv]
         for attempt in range(retries + 1):
             t0 = time.monotonic()
             proc = subprocess.run(argv, env=full_env, capture_output=True, text=True, timeout=timeout,
@@ -41,12 +48,15 @@ class Admin:
             if attempt < retries and any(r in out for r in retry_on):
                 time.sleep(1.0)
                 continue
-            raise FabricNetworkError(f"{Path(argv[0]).name} {' '.join(argv[1:3])} failed (exit {proc.returncode}):\n"
+            shown = argv[4:] if self.netns else argv
+            raise FabricNetworkError(f"{Path(shown[0]).name} {' '.join(shown[1:3])} failed (exit {proc.returncode}):\n"
                                      f"{out.strip()[-3000:]}")
         raise AssertionError("unreachable")
 
     def peer_env(self, i: int, user: str = "Admin") -> dict[str, str]:
         """Environment of the ``peer`` CLI acting as ``user`` of organisation ``i`` against its peer."""
+        if i in self.peer_envs:
+            return dict(self.peer_envs[i])
         return {
             "FABRIC_CFG_PATH": str(self.lay.peer_home(i)),
             "CORE_PEER_LOCALMSPID": f"Org{i}MSP",
@@ -71,4 +81,12 @@ def admin_for(directory: str | os.PathLike[str] | None) -> Admin:
     """The administrator of the network brought up in ``directory`` (read from ``network.json``)."""
     d = state_dir(directory)
     info = load_network(d)
-    return Admin(installed(Path(info.raw["fabric_home"])), Layout(d), Ports(info.port_base))
+    envs = {}
+    for name, org in info.raw["orgs"].items():
+        cfg_dir = org["peer"].get("cfg_dir")
+        if cfg_dir:  # a view over organisations' own folders (multi-host): each peer's files are named
+            envs[int(name[3:])] = {
+                "FABRIC_CFG_PATH": cfg_dir, "CORE_PEER_LOCALMSPID": org["msp_id"],
+                "CORE_PEER_MSPCONFIGPATH": org["admin"]["msp_dir"], "CORE_PEER_ADDRESS": org["peer"]["endpoint"],
+                "CORE_PEER_TLS_ENABLED": "true", "CORE_PEER_TLS_ROOTCERT_FILE": org["peer"]["tls_ca_cert"]}
+    return Admin(installed(Path(info.raw["fabric_home"])), Layout(d), Ports(info.port_base), peer_envs=envs)

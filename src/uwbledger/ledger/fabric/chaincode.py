@@ -8,16 +8,19 @@ import io
 import json
 import tarfile
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
+
+if TYPE_CHECKING:
+    from cryptography import x509
 
 from .layout import CHAINCODE_VERSION
 
 
-def chaincode_tls(out: Path) -> dict[str, Path]:
+def chaincode_tls(out: Path, hosts: tuple[str, ...] = ("localhost", "127.0.0.1")) -> dict[str, Path]:
     """TLS material for the peer -> chaincode-server link (chaincode as a service).
 
-    A small ECDSA P-256 CA, a server certificate for 127.0.0.1/localhost (the
-    Python chaincode servers) and a client certificate the peers present
+    A small ECDSA P-256 CA, a server certificate naming ``hosts`` (IP addresses or
+    DNS names of the Python chaincode servers) and a client certificate the peers present
     (mutual TLS). Generated with ``cryptography``: cryptogen has no notion of a
     chaincode server identity.
     """
@@ -52,15 +55,13 @@ def chaincode_tls(out: Path) -> dict[str, Path]:
           .sign(ca_key, hashes.SHA256()))
 
     def leaf(cn: str, usage: x509.ObjectIdentifier) -> tuple[bytes, bytes]:
-        import ipaddress
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject)
                 .public_key(key.public_key()).serial_number(x509.random_serial_number())
                 .not_valid_before(now).not_valid_after(until)
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
                 .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
-                .add_extension(x509.SubjectAlternativeName([
-                    x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+                .add_extension(x509.SubjectAlternativeName([_san(h) for h in hosts]), critical=False)
                 .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
                                critical=False)
                 .sign(ca_key, hashes.SHA256()))
@@ -78,6 +79,18 @@ def chaincode_tls(out: Path) -> dict[str, Path]:
     for k in ("server_key", "client_key"):
         files[k].chmod(0o600)
     return files
+
+
+def _san(host: str) -> "x509.GeneralName":
+    """A subject alternative name for ``host``: an IP address entry if it is one, else a DNS name."""
+    import ipaddress
+
+    from cryptography import x509
+
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)
 
 
 def ccaas_package(name: str, address: str, dest: Path, tls: dict[str, Path] | None) -> tuple[str, str]:

@@ -24,40 +24,47 @@ def _meta(rule: str) -> dict[str, str]:
     return {"Type": "ImplicitMeta", "Rule": rule}
 
 
-def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: int) -> dict[str, Any]:
-    """``configtx.yaml`` of the channel: organisations, etcdraft orderer, policies, capabilities."""
-    orderer_org = {
-        "Name": "OrdererMSP", "ID": "OrdererMSP", "MSPDir": str(lay.orderer_org_dir / "msp"),
+def orderer_org_entry(msp_id: str, msp_dir: Path, endpoints: list[str]) -> dict[str, Any]:
+    """An orderer organisation of ``configtx.yaml`` (its nodes' client endpoints)."""
+    return {
+        "Name": msp_id, "ID": msp_id, "MSPDir": str(msp_dir),
         "Policies": {
-            "Readers": _sig("OR('OrdererMSP.member')"),
-            "Writers": _sig("OR('OrdererMSP.member')"),
-            "Admins": _sig("OR('OrdererMSP.admin')"),
+            "Readers": _sig(f"OR('{msp_id}.member')"),
+            "Writers": _sig(f"OR('{msp_id}.member')"),
+            "Admins": _sig(f"OR('{msp_id}.admin')"),
         },
-        "OrdererEndpoints": [f"127.0.0.1:{ports.orderer}"],
+        "OrdererEndpoints": list(endpoints),
     }
-    orgs = []
-    for i in range(1, N_ORGS + 1):
-        m = f"Org{i}MSP"
-        orgs.append({
-            "Name": m, "ID": m, "MSPDir": str(lay.org_dir(i) / "msp"),
-            "Policies": {
-                "Readers": _sig(f"OR('{m}.admin', '{m}.peer', '{m}.client')"),
-                "Writers": _sig(f"OR('{m}.admin', '{m}.client')"),
-                "Admins": _sig(f"OR('{m}.admin')"),
-                "Endorsement": _sig(f"OR('{m}.peer')"),
-            },
-            # every peer is its organisation's anchor peer (written into the genesis block)
-            "AnchorPeers": [{"Host": "127.0.0.1", "Port": ports.peer(i)}],
-        })
-    tls = lay.orderer_node_dir / "tls"
+
+
+def app_org_entry(msp_id: str, msp_dir: Path, anchor: tuple[str, int]) -> dict[str, Any]:
+    """An application organisation of ``configtx.yaml``; its peer ``anchor`` (host, port) is its anchor peer."""
+    m = msp_id
+    return {
+        "Name": m, "ID": m, "MSPDir": str(msp_dir),
+        "Policies": {
+            "Readers": _sig(f"OR('{m}.admin', '{m}.peer', '{m}.client')"),
+            "Writers": _sig(f"OR('{m}.admin', '{m}.client')"),
+            "Admins": _sig(f"OR('{m}.admin')"),
+            "Endorsement": _sig(f"OR('{m}.peer')"),
+        },
+        # written into the genesis block: how the other organisations (and discovery) find its peer
+        "AnchorPeers": [{"Host": anchor[0], "Port": anchor[1]}],
+    }
+
+
+def channel_profile(orderer_orgs: list[dict[str, Any]], app_orgs: list[dict[str, Any]],
+                    consenters: list[tuple[str, int, Path]], batch_timeout: str, max_message_count: int,
+                    endorsement: str = ENDORSEMENT_POLICY, lifecycle_endorsement: str = ENDORSEMENT_POLICY,
+                    profile: str = "UwbChannel") -> dict[str, Any]:
+    """``configtx.yaml`` of a channel: organisations, etcdraft consenters ``(host, port, TLS cert)``,
+    policies (``endorsement``: e.g. ``"MAJORITY Endorsement"``), capabilities."""
     orderer = {
         "OrdererType": "etcdraft",
         "EtcdRaft": {
-            "Consenters": [{
-                "Host": "127.0.0.1", "Port": ports.orderer,
-                "ClientTLSCert": str(tls / "server.crt"), "ServerTLSCert": str(tls / "server.crt"),
-            }],
-            # single consenter: short ticks so the leader is elected about 1 s after start
+            "Consenters": [{"Host": h, "Port": port, "ClientTLSCert": str(cert), "ServerTLSCert": str(cert)}
+                           for h, port, cert in consenters],
+            # short ticks: a leader is elected about 1 s after start (or after losing one)
             "Options": {
                 "TickInterval": "100ms", "ElectionTick": 10, "HeartbeatTick": 1,
                 "MaxInflightBlocks": 5, "SnapshotIntervalSize": "16 MB",
@@ -66,7 +73,7 @@ def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: i
         "BatchTimeout": batch_timeout,
         "BatchSize": {"MaxMessageCount": max_message_count, "AbsoluteMaxBytes": "10 MB",
                       "PreferredMaxBytes": "2 MB"},
-        "Organizations": [orderer_org],
+        "Organizations": orderer_orgs,
         "Policies": {
             "Readers": _meta("ANY Readers"), "Writers": _meta("ANY Writers"),
             "Admins": _meta("MAJORITY Admins"), "BlockValidation": _meta("ANY Writers"),
@@ -74,12 +81,12 @@ def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: i
         "Capabilities": {"V2_0": True},
     }
     application = {
-        "Organizations": orgs,
+        "Organizations": app_orgs,
         "Policies": {
             "Readers": _meta("ANY Readers"), "Writers": _meta("ANY Writers"),
             "Admins": _meta("MAJORITY Admins"),
-            "LifecycleEndorsement": _meta(ENDORSEMENT_POLICY),
-            "Endorsement": _meta(ENDORSEMENT_POLICY),
+            "LifecycleEndorsement": _meta(lifecycle_endorsement),
+            "Endorsement": _meta(endorsement),
         },
         "Capabilities": {"V2_5": True},
     }
@@ -89,9 +96,19 @@ def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: i
         "Capabilities": {"V2_0": True},
     }
     return {
-        "Organizations": [orderer_org, *orgs],
-        "Profiles": {"UwbChannel": {**channel, "Orderer": orderer, "Application": application}},
+        "Organizations": [*orderer_orgs, *app_orgs],
+        "Profiles": {profile: {**channel, "Orderer": orderer, "Application": application}},
     }
+
+
+def configtx(lay: Layout, ports: Ports, batch_timeout: str, max_message_count: int) -> dict[str, Any]:
+    """``configtx.yaml`` of the one-machine channel: one orderer organisation and node, six organisations."""
+    orderer_org = orderer_org_entry("OrdererMSP", lay.orderer_org_dir / "msp", [f"127.0.0.1:{ports.orderer}"])
+    orgs = [app_org_entry(f"Org{i}MSP", lay.org_dir(i) / "msp", ("127.0.0.1", ports.peer(i)))
+            for i in range(1, N_ORGS + 1)]
+    cert = lay.orderer_node_dir / "tls" / "server.crt"
+    return channel_profile([orderer_org], orgs, [("127.0.0.1", ports.orderer, cert)], batch_timeout,
+                           max_message_count)
 
 
 def orderer_yaml(inst: Installation, lay: Layout, ports: Ports) -> dict[str, Any]:
@@ -106,7 +123,7 @@ def orderer_yaml(inst: Installation, lay: Layout, ports: Ports) -> dict[str, Any
 
 
 def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, address: str, port: int, admin: str,
-                 operations: str, admin_client_ca: Path) -> None:
+                 operations: str, admin_client_ca: Path, msp_id: str = "OrdererMSP") -> None:
     """Set one orderer node's listeners, TLS, MSP and files in a sampleconfig ``orderer.yaml`` (in place).
 
     No system channel (channel participation API, admin endpoint with mutual TLS);
@@ -127,7 +144,7 @@ def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, a
     g["BootstrapMethod"] = "none"
     g["BootstrapFile"] = ""
     g["LocalMSPDir"] = str(msp_dir)
-    g["LocalMSPID"] = "OrdererMSP"
+    g["LocalMSPID"] = msp_id
     cfg["FileLedger"]["Location"] = str(home / "ledger")
     cfg["Consensus"] = {"WALDir": str(home / "etcdraft" / "wal"), "SnapDir": str(home / "etcdraft" / "snapshot")}
     cfg["Operations"]["ListenAddress"] = operations
@@ -141,14 +158,24 @@ def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, a
 
 
 def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str, Any]:
-    """Peer ``i``'s ``core.yaml``: sampleconfig with paths, ports, TLS, gossip and the ccaas builder."""
+    """Peer ``i``'s ``core.yaml`` on 127.0.0.1 (see :func:`peer_core`)."""
+    return peer_core(inst, peer_id=lay.peer_host(i), msp_id=f"Org{i}MSP", host="127.0.0.1", port=ports.peer(i),
+                     chaincode_port=ports.peer_chaincode(i), operations_port=ports.peer_operations(i),
+                     tls=lay.peer_dir(i) / "tls", msp_dir=lay.peer_dir(i) / "msp", home=lay.peer_home(i))
+
+
+def peer_core(inst: Installation, *, peer_id: str, msp_id: str, host: str, port: int, chaincode_port: int,
+              operations_port: int, tls: Path, msp_dir: Path, home: Path) -> dict[str, Any]:
+    """A peer's ``core.yaml``: sampleconfig with its listeners on ``host``, TLS, gossip and the ccaas builder.
+
+    ``host:port`` is also its gossip external endpoint, which the other organisations' peers
+    and every gateway's service discovery use to reach it.
+    """
     cfg = yaml.safe_load((inst.config_dir / "core.yaml").read_text())
     p = cfg["peer"]
-    addr = f"127.0.0.1:{ports.peer(i)}"
-    cc_addr = f"127.0.0.1:{ports.peer_chaincode(i)}"
-    tls = lay.peer_dir(i) / "tls"
-    home = lay.peer_home(i)
-    p["id"] = lay.peer_host(i)
+    addr = f"{host}:{port}"
+    cc_addr = f"{host}:{chaincode_port}"
+    p["id"] = peer_id
     p["networkId"] = "uwbledger"
     p["listenAddress"] = addr
     p["address"] = addr
@@ -180,8 +207,8 @@ def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str
         "rootcert": {"file": str(tls / "ca.crt")},
     })
     p["fileSystemPath"] = str(home / "production")
-    p["mspConfigPath"] = str(lay.peer_dir(i) / "msp")
-    p["localMspId"] = f"Org{i}MSP"
+    p["mspConfigPath"] = str(msp_dir)
+    p["localMspId"] = msp_id
     p.setdefault("gateway", {})["enabled"] = True
     cfg["vm"]["endpoint"] = ""  # no Docker: chaincode only through the external builder
     cfg["chaincode"]["externalBuilders"] = [{
@@ -189,7 +216,7 @@ def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str
     }]
     cfg["ledger"]["state"]["stateDatabase"] = "goleveldb"
     cfg["ledger"].setdefault("snapshots", {})["rootDir"] = str(home / "production" / "snapshots")
-    cfg["operations"]["listenAddress"] = f"127.0.0.1:{ports.peer_operations(i)}"
+    cfg["operations"]["listenAddress"] = f"{host}:{operations_port}"
     cfg["operations"]["tls"]["enabled"] = False
     cfg["metrics"]["provider"] = "disabled"
     return cfg

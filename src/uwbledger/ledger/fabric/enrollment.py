@@ -12,7 +12,7 @@ import shutil
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import yaml
 
@@ -58,6 +58,39 @@ def node_ou_config(ca_file: str) -> str:
     return yaml.safe_dump(cfg, sort_keys=False)
 
 
+#: the CA certificate's name in every MSP (msp/config.yaml's NodeOUs point at it)
+CA_FILE = "ca.pem"
+
+
+def enroll_identity(run: Callable[..., Any], url: str, name: str, id_type: str, dest: Path, hosts: list[str],
+                    tls_names: tuple[str, str], ou_config: str, *, where: str = "the CA") -> None:
+    """Register ``name`` (of ``id_type``) at the CA on ``url`` and enroll it twice: an MSP under
+    ``dest/msp`` (NodeOUs config, the CA file named :data:`CA_FILE`) and, with the CA's ``tls``
+    profile, ``dest/tls/{tls_names}`` plus ``ca.crt``. ``run(*args)`` runs ``fabric-ca-client``
+    as the registrar. The private keys are written under ``dest`` only."""
+    import secrets
+
+    secret = secrets.token_hex(16)
+    run("register", "-u", f"https://{url}", "--id.name", name, "--id.secret", secret, "--id.type", id_type)
+    msp = dest / "msp"
+    run("enroll", "-u", f"https://{name}:{secret}@{url}", "-M", str(msp), "--csr.hosts", ",".join(hosts))
+    cacerts = sorted((msp / "cacerts").glob("*.pem"))
+    if len(cacerts) != 1:
+        raise FabricNetworkError(f"enrollment of {name} at {where}: expected one CA cert, got {cacerts}")
+    cacerts[0].rename(msp / "cacerts" / CA_FILE)
+    (msp / "config.yaml").write_text(ou_config)
+    tmp = dest / "tls-enroll"
+    run("enroll", "-u", f"https://{name}:{secret}@{url}", "-M", str(tmp), "--enrollment.profile", "tls",
+        "--csr.hosts", ",".join(hosts))
+    tls = dest / "tls"
+    tls.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(single(tmp / "signcerts", "*.pem"), tls / tls_names[0])
+    shutil.copyfile(single(tmp / "keystore", "*_sk"), tls / tls_names[1])
+    (tls / tls_names[1]).chmod(0o600)
+    shutil.copyfile(single(tmp / "tlscacerts", "*.pem"), tls / "ca.crt")
+    shutil.rmtree(tmp)
+
+
 @dataclass(frozen=True)
 class CaOrg:
     """One organisation as its CA sees it; ``i = 0`` is the orderer organisation."""
@@ -99,23 +132,10 @@ def ca_server_spec(inst: Installation, home: Path, ca_name: str, cn: str, addres
 
 def ca_specs(inst: Installation, lay: Layout, ports: Ports, bootstrap_secret: str) -> dict[str, ProcessSpec]:
     """One ``fabric-ca-server`` per organisation (TLS on), bootstrapped with the registrar."""
-    specs = {}
-    for org in ca_orgs(lay):
-        home = lay.d / "ca" / org.ca_name
-        home.mkdir(parents=True, exist_ok=True)
-        cn = f"ca.{org.domain}"
-        specs[org.ca_name] = ProcessSpec(
-            argv=(str(inst.binary("fabric-ca-server")), "start", "--home", str(home),
-                  "-b", f"registrar:{bootstrap_secret}", "--address", "127.0.0.1", "--port", str(ports.ca(org.i)),
-                  "--ca.name", org.ca_name, "--csr.cn", cn, "--csr.hosts", f"127.0.0.1,localhost,{cn}",
-                  "--tls.enabled"),
-            cwd=home,
-            env={"FABRIC_CA_SERVER_OPERATIONS_LISTENADDRESS": f"127.0.0.1:{ports.ca_operations(org.i)}",
-                 "FABRIC_CA_SERVER_METRICS_PROVIDER": "disabled"},
-            log=lay.logs / f"{org.ca_name}.log", ports=(ports.ca(org.i),),
-            marker=str(inst.binary("fabric-ca-server")),
-        )
-    return specs
+    return {org.ca_name: ca_server_spec(inst, lay.d / "ca" / org.ca_name, org.ca_name, f"ca.{org.domain}", "127.0.0.1",
+                                        ports.ca(org.i), ports.ca_operations(org.i), bootstrap_secret,
+                                        lay.logs / f"{org.ca_name}.log")
+            for org in ca_orgs(lay)}
 
 
 def enroll_org(admin: "Admin", lay: Layout, ports: Ports, org: CaOrg, bootstrap_secret: str) -> None:
@@ -136,30 +156,10 @@ def enroll_org(admin: "Admin", lay: Layout, ports: Ports, org: CaOrg, bootstrap_
         admin.run([ca_client, *args, *common], env=env, retries=5, retry_on=("connection refused",))
 
     run("enroll", "-u", f"https://registrar:{bootstrap_secret}@{url}", "-M", str(client_home / "msp"))
-    ca_file = "ca.pem"
-    ou_config = node_ou_config(ca_file)
+    ou_config = node_ou_config(CA_FILE)
 
     def enroll(name: str, id_type: str, dest: Path, hosts: list[str], tls_names: tuple[str, str]) -> None:
-        secret = secrets.token_hex(16)
-        run("register", "-u", f"https://{url}", "--id.name", name, "--id.secret", secret, "--id.type", id_type)
-        msp = dest / "msp"
-        run("enroll", "-u", f"https://{name}:{secret}@{url}", "-M", str(msp), "--csr.hosts", ",".join(hosts))
-        # name the CA file predictably so msp/config.yaml (NodeOUs) can point at it
-        cacerts = sorted((msp / "cacerts").glob("*.pem"))
-        if len(cacerts) != 1:
-            raise FabricNetworkError(f"enrollment of {name} at {org.ca_name}: expected one CA cert, got {cacerts}")
-        cacerts[0].rename(msp / "cacerts" / ca_file)
-        (msp / "config.yaml").write_text(ou_config)
-        tmp = dest / "tls-enroll"
-        run("enroll", "-u", f"https://{name}:{secret}@{url}", "-M", str(tmp), "--enrollment.profile", "tls",
-            "--csr.hosts", ",".join(hosts))
-        tls = dest / "tls"
-        tls.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(single(tmp / "signcerts", "*.pem"), tls / tls_names[0])
-        shutil.copyfile(single(tmp / "keystore", "*_sk"), tls / tls_names[1])
-        (tls / tls_names[1]).chmod(0o600)
-        shutil.copyfile(single(tmp / "tlscacerts", "*.pem"), tls / "ca.crt")
-        shutil.rmtree(tmp)
+        enroll_identity(run, url, name, id_type, dest, hosts, tls_names, ou_config, where=org.ca_name)
 
     node_dir = org.org_dir / ("orderers" if org.node_kind == "orderer" else "peers") / org.node_host
     enroll(org.node_host.split(".")[0], org.node_kind, node_dir, [org.node_host, "127.0.0.1", "localhost"],
@@ -171,7 +171,7 @@ def enroll_org(admin: "Admin", lay: Layout, ports: Ports, org: CaOrg, bootstrap_
     msp = org.org_dir / "msp"
     for sub in ("cacerts", "tlscacerts"):
         (msp / sub).mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(ca_cert, msp / sub / ca_file)  # one CA per org issues both enrollment and TLS certs
+        shutil.copyfile(ca_cert, msp / sub / CA_FILE)  # one CA per org issues both enrollment and TLS certs
     (msp / "config.yaml").write_text(ou_config)
 
 
