@@ -1,10 +1,12 @@
-"""``uwbledger fabric install | up | down | status | stop | start``."""
+"""``uwbledger fabric install | up | down | status | stop | start``, and the consortium members' steps
+(``org-init | orderer-init | export | channel-create | join | approve | commit | client-view | consortium-up``)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dir(p)
     p.add_argument("--json", action="store_true", help="print JSON")
 
+    _add_member_commands(sub, add_dir)
+
     for name, help_text in (("stop", "stop one process by name (orderer, peer1..peer6, pathtracking, roleallocation)"),
                             ("start", "start one stopped process by name")):
         p = sub.add_parser(name, help=help_text)
@@ -54,6 +58,78 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("process")
         if name == "stop":
             p.add_argument("--kill", action="store_true", help="SIGKILL instead of SIGTERM")
+
+
+def _add_member_commands(sub: "argparse._SubParsersAction[argparse.ArgumentParser]", add_dir: Any) -> None:
+    """The steps each consortium member's admin runs on its own host, against its own folder."""
+    def member(name: str, help_text: str, kind: str) -> None:
+        p = sub.add_parser(name, help=help_text)
+        p.add_argument("consortium", help="the consortium description (TOML)")
+        p.add_argument(f"--{kind}", required=True, help=f"which {kind} of the consortium this folder is")
+        p.add_argument("--dir", required=True, help="the member's own folder (created; must be empty)")
+        p.add_argument("--netns", default=None,
+                       help="start the processes and tools inside this network namespace (a host of a test bed)")
+
+    member("org-init", "an organisation: its CA, identities, peer and chaincode servers", "org")
+    member("orderer-init", "an orderer node: its CA, identities and orderer", "orderer")
+    p = sub.add_parser("export", help="write the member's public bundle (certificates, endpoints; no private key)")
+    p.add_argument("--dir", required=True, help="the member's folder")
+    p.add_argument("--out", required=True, help="bundle file to write (JSON)")
+    p = sub.add_parser("channel-create", help="the channel's creator: genesis block from every member's bundle")
+    p.add_argument("consortium", help="the consortium description (TOML)")
+    p.add_argument("--bundle", action="append", required=True, help="a member's bundle (once per member)")
+    p.add_argument("--out", required=True, help="channel folder to write (hand it to every admin)")
+    for name, help_text in (("join", "join this member's node (orderer or peer) to the channel"),
+                            ("approve", "approve the chaincode definitions as this organisation"),
+                            ("commit", "commit the chaincode definitions once every organisation approved")):
+        p = sub.add_parser(name, help=help_text)
+        p.add_argument("--dir", required=True, help="the member's folder")
+        p.add_argument("--channel", required=True, help="the channel folder from channel-create")
+    p = sub.add_parser("client-view", help="network.json for clients over the given members' folders")
+    p.add_argument("--out", required=True, help="folder for network.json (use it as --dir / UWBLEDGER_FABRIC_DIR)")
+    p.add_argument("--member", action="append", required=True, help="a member's folder (repeat)")
+    p.add_argument("--channel", required=True, help="the channel folder")
+    p = sub.add_parser("consortium-up", help="every member of a consortium from its own folder, on this machine")
+    p.add_argument("consortium", help="the consortium description (TOML)")
+    p.add_argument("--dir", required=True, help="folder for the members' folders, bundles, channel, view")
+
+
+def _member_main(args: argparse.Namespace) -> int:
+    """Run one member step; returns the exit status (errors are raised to :func:`main`)."""
+    from pathlib import Path
+
+    from uwbledger.ledger.fabric import member as _m
+    from uwbledger.ledger.fabric import multihost as _mh
+    from uwbledger.ledger.fabric.consortium import load_consortium
+
+    cmd = args.fabric_command
+    if cmd in ("org-init", "orderer-init"):
+        c = load_consortium(args.consortium)
+        init = _m.init_org if cmd == "org-init" else _m.init_orderer
+        m = init(c, args.org if cmd == "org-init" else args.orderer, Path(args.dir), netns=args.netns, say=print)
+        print(f"{m.name} initialised in {m.d}")
+    elif cmd == "export":
+        print(f"bundle written: {_m.write_bundle(Path(args.dir), Path(args.out))}")
+    elif cmd == "channel-create":
+        ch = _m.create_channel(load_consortium(args.consortium), [Path(b) for b in args.bundle], Path(args.out),
+                               say=print)
+        print(f"channel folder: {ch.d} (genesis block {ch.block.name})")
+    elif cmd in ("join", "approve", "commit"):
+        step = {"join": _m.join, "approve": _m.approve, "commit": _m.commit}[cmd]
+        step(Path(args.dir), Path(args.channel))
+        if cmd == "commit":
+            _m.wait_committed(Path(args.dir), Path(args.channel))
+        print(f"{cmd}: done")
+    elif cmd == "client-view":
+        print(f"client view: {_m.client_view(Path(args.out), [Path(p) for p in args.member], Path(args.channel))}")
+    elif cmd == "consortium-up":
+        cn = _mh.up_consortium(Path(args.dir), load_consortium(args.consortium), say=print)
+        print(f"consortium up: {cn.view / 'network.json'}")
+    return 0
+
+
+MEMBER_COMMANDS = ("org-init", "orderer-init", "export", "channel-create", "join", "approve", "commit", "client-view",
+                   "consortium-up")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -70,6 +146,14 @@ def main(args: argparse.Namespace) -> int:
         return 0
     directory = _net.state_dir(getattr(args, "dir", None))
     try:
+        if cmd in MEMBER_COMMANDS:
+            return _member_main(args)
+        if cmd == "down" and (directory / "consortium.json").is_file():
+            from uwbledger.ledger.fabric import multihost as _mh
+
+            stopped = _mh.down_consortium(directory, wipe=args.wipe)
+            print(f"stopped {len(stopped)} process(es) of the consortium's members")
+            return 0
         if cmd == "up":
             info = _net.up(
                 directory, port_base=args.port_base, batch_timeout=args.batch_timeout,

@@ -324,7 +324,8 @@ def local_consortium(hosts: Mapping[str, str] | None = None, *, n_orgs: int = 6,
 
     ``hosts`` maps ``Org<N>`` to its host and ``orderer_hosts`` ``orderer<N>`` to its host (a
     network-namespace test bed, one address each); missing hosts are ``127.0.0.1`` with ports
-    kept apart by ``100 * N`` from ``port_base`` (the one-machine layout).
+    kept apart by 100 per member from ``port_base`` (the one-machine layout: organisation N at
+    ``port_base + 100 N + 51..62``, orderer M at ``port_base + 100 (n_orgs + M) + 43..55``).
     """
     hosts, orderer_hosts = dict(hosts or {}), dict(orderer_hosts or {})
     raw: dict[str, Any] = {"channel": CHANNEL, "orgs": [], "orderers": []}
@@ -337,7 +338,7 @@ def local_consortium(hosts: Mapping[str, str] | None = None, *, n_orgs: int = 6,
             "ca_operations_port": port_base + 55 + off, "chaincode_port": port_base + 60 + off})
     for j in range(1, n_orderers + 1):
         name = f"orderer{j}"
-        off = 0 if name in orderer_hosts else 100 * (50 + j)
+        off = 0 if name in orderer_hosts else 100 * (n_orgs + j)
         raw["orderers"].append({
             "name": name, "host": orderer_hosts.get(name, "127.0.0.1"), "port": port_base + 50 + off,
             "admin_port": port_base + 53 + off, "operations_port": port_base + 43 + off,

@@ -141,8 +141,6 @@ def ca_specs(inst: Installation, lay: Layout, ports: Ports, bootstrap_secret: st
 def enroll_org(admin: "Admin", lay: Layout, ports: Ports, org: CaOrg, bootstrap_secret: str) -> None:
     """Register and enroll the node, admin and client identities of one organisation at its CA,
     each with an enrollment (MSP) certificate and a TLS certificate (the CA's ``tls`` profile)."""
-    import secrets
-
     home = lay.d / "ca" / org.ca_name
     ca_cert = home / "ca-cert.pem"
     client_home = lay.d / "ca" / "clients" / org.ca_name

@@ -30,6 +30,7 @@ from .consortium import Consortium, local_consortium
 from .hosts import HostNet
 from .layout import STATE_MARKER, FabricNetworkError, write_json
 from .lifecycle import down
+from .raft import RaftNode
 from .member import (approve, client_view, commit, create_channel, init_orderer, init_org, join, open_member,
                      wait_committed, write_bundle)
 
@@ -47,6 +48,11 @@ class ConsortiumNet:
     channel_dir: Path
     view: Path  #: folder of the client view's network.json (``open_fabric_ledger(view)``)
     seconds: float  #: wall time of the bring-up
+
+    def raft_nodes(self) -> list[RaftNode]:
+        """The orderer nodes, for :func:`~.raft.raft_leader` (who leads, read from their metrics)."""
+        return [RaftNode(n.name, self.netns[n.name], n.host, n.port, n.operations_port)
+                for n in self.consortium.orderers]
 
     def process(self, member: str) -> tuple[Path, str]:
         """``(folder, process name)`` of the member's node (``peerN`` / ``ordererN``), for
@@ -110,12 +116,22 @@ def up_consortium(d: Path, c: Consortium, *, net: HostNet | None = None, fabric_
         commit(members[creator], ch.d, fabric_home=fabric_home)
         _parallel(lambda n: wait_committed(members[n], ch.d, fabric_home=fabric_home), orgs)
         view = client_view(d / "view", list(members.values()), ch.d, fabric_home=fabric_home).parent
+        step("every organisation's gateway can plan endorsements (discovery)")
+        _parallel(lambda n: _wait_discovery(view, n), orgs)
     except BaseException:
         down_consortium(d)
         raise
     seconds = time.monotonic() - t0
     step(f"consortium up ({seconds:.1f} s)")
     return ConsortiumNet(d, c, members, netns, ch.d, view, seconds)
+
+
+def _wait_discovery(view: Path, org: str) -> None:
+    """Until ``org``'s gateway (its own peer) finds enough peers by discovery to endorse."""
+    from .backend import FabricLedgerSession
+
+    with FabricLedgerSession(view, pipelined=False) as session:
+        session.wait_ready(label=f"{org}/client")
 
 
 def down_consortium(d: Path, wipe: bool = False) -> list[str]:

@@ -11,8 +11,8 @@ reads who leads from the nodes' ``consensus_etcdraft_is_leader`` metric,
 :func:`channel_status` what a node says of its channel. ``lifecycle.down(d)``
 stops the cluster like any network.
 
-This is the orderer half of a multi-host consortium; the organisations' peers
-and CAs on their own hosts are not built here yet.
+A consortium with peers (:mod:`.multihost`) lists its orderers as ``RaftNode``s
+with :meth:`~.multihost.ConsortiumNet.raft_nodes`, so :func:`raft_leader` works on it too.
 """
 
 from __future__ import annotations
@@ -44,12 +44,14 @@ class RaftNode:
     """One orderer node: its process name, host (namespace) and address."""
 
     name: str
-    netns: str
+    netns: str | None
     address: str
+    port: int = RAFT_PORT
+    operations_port: int = OPERATIONS_PORT  #: where its Prometheus metrics are read
 
     @property
     def endpoint(self) -> str:
-        return f"{self.address}:{RAFT_PORT}"
+        return f"{self.address}:{self.port}"
 
 
 def _sig(rule: str) -> dict[str, str]:
@@ -187,7 +189,7 @@ def raft_leader(nodes: list[RaftNode], timeout_s: float = 60.0, exclude: tuple[s
             if node.name in exclude:
                 continue
             try:
-                with opener.open(f"http://{node.address}:{OPERATIONS_PORT}/metrics", timeout=2) as r:
+                with opener.open(f"http://{node.address}:{node.operations_port}/metrics", timeout=2) as r:
                     text = r.read().decode()
             except OSError:
                 continue
