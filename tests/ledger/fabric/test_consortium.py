@@ -101,8 +101,7 @@ def test_file_errors_are_one_line_with_the_path(tmp_path: Path) -> None:
         load_consortium(bad)
 
 
-_hosts = st.one_of(st.ip_addresses(v=4).map(str).filter(lambda h: not h.startswith(("0.", "224.", "225.", "239.",
-                                                                                     "24", "23"))),
+_hosts = st.one_of(st.ip_addresses(v=4).filter(lambda a: not (a.is_multicast or a.is_unspecified)).map(str),
                    st.sampled_from(["peer.example.com", "org-a.example", "localhost"]))
 
 

@@ -59,8 +59,10 @@ def test_each_admin_builds_its_part_from_its_own_folder(tmp_path: Path, capsys: 
             assert cli_main(["fabric", "approve", "--dir", str(dirs[org]), "--channel", str(ch)]) == 0
         assert cli_main(["fabric", "commit", "--dir", str(dirs["Org1"]), "--channel", str(ch)]) == 0
         view = tmp_path / "view"
+        # Org2's own view: its folder and the channel folder, nothing of the other members
         assert cli_main(["fabric", "client-view", "--out", str(view), "--member", str(dirs["Org2"]),
-                         "--member", str(dirs["orderer1"]), "--channel", str(ch)]) == 0
+                         "--channel", str(ch)]) == 0
+        assert sorted(json.loads((view / "network.json").read_text())["orgs"]) == ["Org2"]
         with FabricLedgerSession(view) as session:  # gossip membership, hence discovery, takes a moment
             session.wait_ready(label="Org2/admin")
         gw = connect(view, "Org2/admin")

@@ -51,7 +51,7 @@ class OrdererInfo:
     admin_endpoint: str
     operations: str
     msp_id: str
-    admin: Identity
+    admin: Identity | None  #: None in an organisation's own client view (no orderer admin there)
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,7 @@ def load_network(directory: str | os.PathLike[str] | None = None) -> NetworkInfo
     raw = json.loads(path.read_text())
     o = raw["orderer"]
     orderer = OrdererInfo(o["endpoint"], Path(o["tls_ca_cert"]), o["host_override"], o["admin_endpoint"],
-                          o["operations"], o["msp_id"], _identity(o["admin"]))
+                          o["operations"], o["msp_id"], _identity(o["admin"]) if o.get("admin") else None)
     orgs = {}
     for name, org in raw["orgs"].items():
         p = org["peer"]

@@ -546,22 +546,33 @@ def _orderer_entry(m: Member) -> dict[str, Any]:
                    "tls_ca_cert": str(m.d / "ca" / "server" / "ca-cert.pem")}}
 
 
+def _orderer_from_bundle(ch: Channel, b: dict[str, Any], c: Consortium) -> dict[str, Any]:
+    """An orderer's client-view entry from its public bundle (no admin identity)."""
+    o = b["orderer"]
+    return {"name": b["name"], "endpoint": o["endpoint"], "tls_ca_cert": str(ch.orderer_tls_ca(b["name"])),
+            "host_override": b["host_override"], "admin_endpoint": o["admin_endpoint"], "operations": o["operations"],
+            "msp_id": b["msp_id"], "admin": None, "batch_timeout": c.batch_timeout,
+            "max_message_count": c.max_message_count}
+
+
 def client_view(out: Path, member_dirs: list[Path], channel_dir: Path, *, fabric_home: Path | None = None) -> Path:
     """``out/network.json`` over the given members' folders (their identities and nodes), so that
     :func:`~uwbledger.ledger.fabric.info.load_network` and the ledger session work on it: each
     organisation's clients use its own peer; the gateway finds the others by discovery.
 
-    One organisation's admin passes its own folder and an orderer's (the orderer admin identity is
-    only needed for ``osnadmin``); a simulation of every organisation's robots passes all folders.
+    An organisation's own view passes only its folder (the orderers are then read from the
+    channel folder's bundles, without an admin identity); a simulation of every organisation's
+    robots passes every folder.
     """
     inst = installed(fabric_home)
     ch = open_channel(channel_dir)
     members = [open_member(p) for p in member_dirs]
     orgs = {m.name: _org_entry(m) for m in members if m.kind == "org"}
-    orderers = [_orderer_entry(m) for m in members if m.kind == "orderer"]
-    if not orgs or not orderers:
-        raise FabricNetworkError("a client view needs at least one organisation's and one orderer's folder")
+    if not orgs:
+        raise FabricNetworkError("a client view needs at least one organisation's folder")
     c = members[0].consortium
+    orderers = ([_orderer_entry(m) for m in members if m.kind == "orderer"]
+                or [_orderer_from_bundle(ch, b, c) for b in ch.orderers()])
     first = next(iter(orgs.values()))
     chaincodes = {cc: {"label": f"{cc}_{CHAINCODE_VERSION}", "version": CHAINCODE_VERSION,
                        "sequence": CHAINCODE_SEQUENCE, "package_id": first["package_ids"][cc],
