@@ -66,3 +66,24 @@ def fabric_network(tmp_path_factory: pytest.TempPathFactory) -> Iterator["object
         yield info
     finally:
         network.down(directory, wipe=True)
+
+
+def assert_run_equals_embedded(network_dir: Path, out: Path, monkeypatch: pytest.MonkeyPatch) -> dict:
+    """``uwbledger run --ledger fabric`` on the network in ``network_dir`` and ``--ledger embedded``
+    (paper scenario, 3 s, same seed) write the same roles and positions; returns the Fabric run's summary."""
+    import json
+
+    from uwbledger.cli import main as cli_main
+
+    monkeypatch.setenv("UWBLEDGER_FABRIC_DIR", str(network_dir))
+    runs = {}
+    for backend in ("fabric", "embedded"):
+        runs[backend] = out / backend
+        assert cli_main(["run", "--ledger", backend, "--duration", "3", "--out", str(runs[backend]), "--quiet"]) == 0
+    for name in ("roles.csv", "positions.csv"):
+        assert (runs["fabric"] / name).read_bytes() == (runs["embedded"] / name).read_bytes(), name
+    summary = json.loads((runs["fabric"] / "summary.json").read_text())
+    assert summary["ledger"] == "fabric"
+    assert summary["ledger_check"]["roles_match_ledger"] is True
+    assert summary["ledger_check"]["assignments_on_ledger"] == 15
+    return summary

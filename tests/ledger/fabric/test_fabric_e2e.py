@@ -367,28 +367,14 @@ def test_uwbledger_run_on_fabric_gives_the_embedded_roles(tmp_path, monkeypatch)
     """``uwbledger run --ledger fabric`` (paper scenario, same seed) writes the roles and positions
     of ``--ledger embedded``. Needs a fresh network of its own: the paper's node owners differ
     from the session network's registry, and Fabric state cannot be reset."""
-    from uwbledger.cli import main as cli_main
-
-    from .conftest import test_port_base
+    from .conftest import assert_run_equals_embedded, test_port_base
 
     d = tmp_path / "net"
     port_base = test_port_base(skip=3)  # a free block: other test sessions on the machine may hold 28000
     try:
         fabnet.up(d, port_base=port_base)
-        monkeypatch.setenv("UWBLEDGER_FABRIC_DIR", str(d))
-        runs = {}
-        for backend in ("fabric", "embedded"):
-            out = tmp_path / backend
-            rc = cli_main(["run", "--ledger", backend, "--duration", "3", "--out", str(out), "--quiet"])
-            assert rc == 0
-            runs[backend] = out
-        for name in ("roles.csv", "positions.csv"):
-            assert (runs["fabric"] / name).read_bytes() == (runs["embedded"] / name).read_bytes(), name
-        summary = json.loads((runs["fabric"] / "summary.json").read_text())
-        assert summary["ledger"] == "fabric"
-        assert summary["ledger_check"]["roles_match_ledger"] is True
-        assert summary["ledger_check"]["assignments_on_ledger"] == 15
-        pointer = json.loads((runs["fabric"] / "ledger" / "fabric-network.json").read_text())
+        assert_run_equals_embedded(d, tmp_path, monkeypatch)
+        pointer = json.loads((tmp_path / "fabric" / "ledger" / "fabric-network.json").read_text())
         assert Path(pointer["network_dir"]) == d
     finally:
         fabnet.down(d, wipe=True)

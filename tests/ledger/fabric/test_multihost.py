@@ -97,22 +97,11 @@ def test_run_on_the_multi_host_network_gives_the_embedded_roles(consortium: mult
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
     """``uwbledger run --ledger fabric`` (paper scenario, same seed) writes the roles and positions of
     ``--ledger embedded``; each organisation's records go through its own peer."""
-    from uwbledger.cli import main as cli_main
+    from .conftest import assert_run_equals_embedded
 
-    monkeypatch.setenv("UWBLEDGER_FABRIC_DIR", str(consortium.view))
-    runs = {}
-    for backend in ("fabric", "embedded"):
-        out = tmp_path / backend
-        t0 = time.monotonic()
-        assert cli_main(["run", "--ledger", backend, "--duration", "3", "--out", str(out), "--quiet"]) == 0
-        print(f"run --ledger {backend}: {time.monotonic() - t0:.1f} s")
-        runs[backend] = out
-    for name in ("roles.csv", "positions.csv"):
-        assert (runs["fabric"] / name).read_bytes() == (runs["embedded"] / name).read_bytes(), name
-    summary = json.loads((runs["fabric"] / "summary.json").read_text())
-    assert summary["ledger"] == "fabric"
-    assert summary["ledger_check"]["roles_match_ledger"] is True
-    assert summary["ledger_check"]["assignments_on_ledger"] == 15
+    t0 = time.monotonic()
+    assert_run_equals_embedded(consortium.view, tmp_path, monkeypatch)
+    print(f"run --ledger fabric and --ledger embedded: {time.monotonic() - t0:.1f} s")
 
 
 def test_a_client_of_one_organisation_reaches_the_others_by_discovery(consortium: multihost.ConsortiumNet) -> None:

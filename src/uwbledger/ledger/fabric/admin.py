@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import time
@@ -75,6 +76,63 @@ class Admin:
         """The ``peer`` CLI's arguments that name the orderer (TLS)."""
         return ["-o", f"127.0.0.1:{self.ports.orderer}", "--tls",
                 "--cafile", str(self.lay.orderer_node_dir / "tls" / "ca.crt")]
+
+
+    # -- the channel and chaincode steps, shared by the one-machine network and the consortium members --
+
+    def join_orderer(self, admin_endpoint: str, ca_file: Path, client_tls: Path, channel: str, block: Path,
+                     timeout_s: float = 120.0) -> None:
+        """``osnadmin channel join`` (mutual TLS with ``client_tls/client.{crt,key}``), then wait until the
+        node is an active consenter of ``channel``."""
+        osn = [str(self.inst.binary("osnadmin")), "channel"]
+        conn = ["-o", admin_endpoint, "--ca-file", str(ca_file), "--client-cert", str(client_tls / "client.crt"),
+                "--client-key", str(client_tls / "client.key")]
+        self.run([*osn, "join", "--channelID", channel, "--config-block", str(block), *conn], retries=10,
+                 retry_on=("connection refused",))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            out = self.run([*osn, "list", "--channelID", channel, *conn], retries=10, retry_on=("connection refused",))
+            body = json.loads(out[out.index("{"):out.rindex("}") + 1])
+            if body.get("status") == "active" and body.get("consensusRelation") == "consenter":
+                return
+            if time.monotonic() > deadline:
+                raise FabricNetworkError(f"orderer {admin_endpoint} did not become an active consenter of {channel}: "
+                                         f"{body}")
+            time.sleep(0.2)
+
+    def lifecycle(self, env: dict[str, str], *args: str, **kw: Any) -> str:
+        """``peer lifecycle chaincode ARGS`` with the ``peer`` CLI environment ``env``."""
+        return self.run([str(self.inst.binary("peer")), "lifecycle", "chaincode", *args], env=env, **kw)
+
+    def approve(self, env: dict[str, str], orderer_args: list[str], definition: list[str], name: str,
+                package_id: str) -> None:
+        """``approveformyorg`` of chaincode ``name`` with ``package_id``, as the admin in ``env``."""
+        # The peer CLI waits for the approval's commit event (30 s by default); on a loaded 2-core
+        # machine that can take longer (seen in CI: "timed out waiting for txid on all peers"). A
+        # timed-out approval cannot simply be retried (it may still commit), so wait longer instead.
+        self.lifecycle(env, "approveformyorg", *orderer_args, *definition, "--waitForEventTimeout", "120s",
+                       "--name", name, "--package-id", package_id, retries=20, retry_on=RETRY_ORDERING,
+                       timeout=180.0)
+
+    def commit(self, env: dict[str, str], orderer_args: list[str], definition: list[str], name: str,
+               peer_args: list[str], msp_ids: set[str], timeout_s: float = 120.0) -> None:
+        """Wait until every organisation in ``msp_ids`` approved chaincode ``name``, then commit it,
+        endorsed by the peers in ``peer_args`` (``--peerAddresses A --tlsRootCertFiles F`` each)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            out = self.lifecycle(env, "checkcommitreadiness", *definition, "--name", name, "--output", "json")
+            approvals = json.loads(out[out.index("{"):])["approvals"]
+            if msp_ids <= {msp for msp, ok in approvals.items() if ok}:
+                break
+            if time.monotonic() > deadline:
+                raise FabricNetworkError(f"{name}: not approved by every organisation: {approvals}")
+            time.sleep(0.5)
+        self.lifecycle(env, "commit", *orderer_args, *definition, "--waitForEventTimeout", "120s", "--name", name,
+                       *peer_args, retries=5, retry_on=RETRY_ORDERING, timeout=180.0)
+
+
+#: CLI failures worth retrying while the ordering service elects a leader or a node starts
+RETRY_ORDERING = ("no Raft leader", "SERVICE_UNAVAILABLE", "connection refused", "Unavailable")
 
 
 def admin_for(directory: str | os.PathLike[str] | None) -> Admin:

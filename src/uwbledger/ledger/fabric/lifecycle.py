@@ -198,12 +198,8 @@ def _join_channel(b: _Build) -> None:
     """The orderer joins the channel (channel participation API), then every peer."""
     b.step(f"osnadmin channel join {CHANNEL}")
     lay = b.lay
-    adm_tls = lay.orderer_admin_dir / "tls"
-    osn = [str(b.inst.binary("osnadmin")), "channel"]
-    osn_conn = ["-o", f"127.0.0.1:{b.ports.orderer_admin}", "--ca-file", str(lay.orderer_node_dir / "tls" / "ca.crt"),
-                "--client-cert", str(adm_tls / "client.crt"), "--client-key", str(adm_tls / "client.key")]
-    b.admin.run([*osn, "join", "--channelID", CHANNEL, "--config-block", str(lay.block), *osn_conn])
-    _wait_orderer_active(b.admin, osn, osn_conn)
+    b.admin.join_orderer(f"127.0.0.1:{b.ports.orderer_admin}", lay.orderer_node_dir / "tls" / "ca.crt",
+                         lay.orderer_admin_dir / "tls", CHANNEL, lay.block, timeout_s=60.0)
     b.step("6 peers join the channel")
     with ThreadPoolExecutor(N_ORGS) as pool:
         list(pool.map(lambda i: b.admin.peer(i, "channel", "join", "-b", str(lay.block), retries=10,
@@ -265,46 +261,19 @@ def _approve_and_commit(b: _Build, chaincodes: dict[str, dict[str, Any]]) -> Non
     """Every organisation approves each chaincode definition, then organisation 1 commits it."""
     b.step(f"approveformyorg x {N_ORGS} orgs x {len(CHAINCODES)} chaincodes")
     admin = b.admin
-    common = ["--channelID", CHANNEL, "--version", CHAINCODE_VERSION, "--sequence", str(CHAINCODE_SEQUENCE)]
-    retry_on = ("no Raft leader", "SERVICE_UNAVAILABLE", "connection refused", "Unavailable")
-    # The peer CLI waits for each approval's commit event (30 s by default). Twelve approvals at once
-    # on a 2-core machine that may also run a second network can take longer than that (seen once in
-    # CI: "timed out waiting for txid on all peers"); a timed-out approval cannot simply be retried
-    # (it may still commit), so wait longer instead.
-    wait = ["--waitForEventTimeout", "120s"]
+    definition = ["--channelID", CHANNEL, "--version", CHAINCODE_VERSION, "--sequence", str(CHAINCODE_SEQUENCE)]
     jobs = [(i, name) for i in range(1, N_ORGS + 1) for name in CHAINCODES]
     with ThreadPoolExecutor(N_ORGS) as pool:
-        list(pool.map(lambda job: admin.peer(
-            job[0], "lifecycle", "chaincode", "approveformyorg", *admin.orderer_args, *common, *wait,
-            "--name", job[1], "--package-id", chaincodes[job[1]]["package_id"], retries=20, retry_on=retry_on,
-            timeout=180.0,
-        ), jobs))
+        list(pool.map(lambda job: admin.approve(admin.peer_env(job[0]), admin.orderer_args, definition, job[1],
+                                                chaincodes[job[1]]["package_id"]), jobs))
     b.step("commit (endorsed by all 6 peers)")
     peer_args: list[str] = []
     for i in range(1, N_ORGS + 1):
         peer_args += ["--peerAddresses", f"127.0.0.1:{b.ports.peer(i)}",
                       "--tlsRootCertFiles", str(b.lay.peer_dir(i) / "tls" / "ca.crt")]
+    msp_ids = {f"Org{i}MSP" for i in range(1, N_ORGS + 1)}
     for name in CHAINCODES:
-        ready = admin.peer(1, "lifecycle", "chaincode", "checkcommitreadiness", *common, "--name", name,
-                           "--output", "json")
-        approvals = json.loads(ready[ready.index("{"):])["approvals"]
-        if not all(approvals.get(f"Org{i}MSP") for i in range(1, N_ORGS + 1)):
-            raise FabricNetworkError(f"{name}: not approved by every organisation: {approvals}")
-        admin.peer(1, "lifecycle", "chaincode", "commit", *admin.orderer_args, *common, *wait, "--name", name,
-                   *peer_args, retries=5, retry_on=retry_on, timeout=180.0)
-
-
-def _wait_orderer_active(admin: Admin, osn: list[str], osn_conn: list[str], timeout: float = 60.0) -> None:
-    """Wait until the orderer is an active consenter of the channel."""
-    deadline = time.monotonic() + timeout
-    while True:
-        out = admin.run([*osn, "list", "--channelID", CHANNEL, *osn_conn])
-        body = json.loads(out[out.index("{"):out.rindex("}") + 1])
-        if body.get("status") == "active" and body.get("consensusRelation") == "consenter":
-            return
-        if time.monotonic() > deadline:
-            raise FabricNetworkError(f"orderer did not become an active consenter of {CHANNEL}: {body}")
-        time.sleep(0.2)
+        admin.commit(admin.peer_env(1), admin.orderer_args, definition, name, peer_args, msp_ids)
 
 
 def _wait_committed_everywhere(admin: Admin, timeout: float = 60.0) -> None:

@@ -119,11 +119,10 @@ def _new_member(c: Consortium, kind: str, name: str, d: Path, netns: str | None)
     return Member(d, c, kind, name, netns)
 
 
-def _busy(m: Member, ports: list[int]) -> None:
-    host = m.spec.host
+def _busy(name: str, host: str, ports: list[int]) -> None:
     busy = [p for p in ports if port_open(p, host)]
     if busy:
-        raise FabricNetworkError(f"{m.name}: ports already in use on {host}: {busy}")
+        raise FabricNetworkError(f"{name}: ports already in use on {host}: {busy}")
 
 
 def _start_ca(m: Member, inst: Installation, specs: dict[str, ProcessSpec]) -> Callable[..., Any]:
@@ -166,18 +165,26 @@ def _enroll(m: Member, run: Callable[..., Any]) -> None:
     (m.d / "msp" / "config.yaml").write_text(ou)
 
 
-def init_org(c: Consortium, name: str, d: Path, *, netns: str | None = None, fabric_home: Path | None = None,
-             say: Say = lambda _m: None) -> Member:
-    """An organisation's admin, on its host: CA, identities, peer, chaincode servers, packages installed."""
+def _begin(c: Consortium, kind: str, name: str, d: Path, netns: str | None, fabric_home: Path | None, say: Say,
+           ports: list[int]) -> tuple[Installation, Member, dict[str, ProcessSpec]]:
+    """A new member's folder, its ports checked free, its CA started and its identities enrolled."""
     inst = installed(fabric_home)
     if not inst.has_fabric_ca:
         raise FabricNetworkError("fabric-ca-server/-client are not installed (see 'uwbledger fabric install')")
-    m = _new_member(c, "org", name, d, netns)
-    s = c.org(name)
-    _busy(m, [s.ca_port, s.peer_port, s.peer_operations_port, *(s.chaincode_port + k for k in range(len(CHAINCODES)))])
+    _busy(name, (c.org(name) if kind == "org" else c.orderer(name)).host, ports)  # before anything is written
+    m = _new_member(c, kind, name, d, netns)
     specs: dict[str, ProcessSpec] = {}
-    say(f"{name}: CA on {s.host}:{s.ca_port}, enrolling peer, Admin, User1")
+    say(f"{name}: CA on {m.spec.host}:{m.spec.ca_port}, enrolling its identities")
     _enroll(m, _start_ca(m, inst, specs))
+    return inst, m, specs
+
+
+def init_org(c: Consortium, name: str, d: Path, *, netns: str | None = None, fabric_home: Path | None = None,
+             say: Say = lambda _m: None) -> Member:
+    """An organisation's admin, on its host: CA, identities, peer, chaincode servers, packages installed."""
+    s = c.org(name)
+    inst, m, specs = _begin(c, "org", name, d, netns, fabric_home, say, [
+        s.ca_port, s.peer_port, s.peer_operations_port, *(s.chaincode_port + k for k in range(len(CHAINCODES)))])
     cfg = peer_core(inst, peer_id=m.node_host, msp_id=s.msp_id, host=s.host, port=s.peer_port,
                     chaincode_port=s.peer_chaincode_port, operations_port=s.peer_operations_port,
                     tls=m.d / "node" / "tls", msp_dir=m.d / "node" / "msp", home=m.d / "home")
@@ -233,15 +240,9 @@ def peer_env(m: Member, user: str = "Admin") -> dict[str, str]:
 def init_orderer(c: Consortium, name: str, d: Path, *, netns: str | None = None, fabric_home: Path | None = None,
                  say: Say = lambda _m: None) -> Member:
     """An orderer node's admin, on its host: CA, node and admin identities, the orderer (no channel yet)."""
-    inst = installed(fabric_home)
-    if not inst.has_fabric_ca:
-        raise FabricNetworkError("fabric-ca-server/-client are not installed (see 'uwbledger fabric install')")
-    m = _new_member(c, "orderer", name, d, netns)
     s = c.orderer(name)
-    _busy(m, [s.ca_port, s.port, s.admin_port, s.operations_port])
-    specs: dict[str, ProcessSpec] = {}
-    say(f"{name}: CA on {s.host}:{s.ca_port}, enrolling the orderer and Admin")
-    _enroll(m, _start_ca(m, inst, specs))
+    inst, m, specs = _begin(c, "orderer", name, d, netns, fabric_home, say,
+                            [s.ca_port, s.port, s.admin_port, s.operations_port])
     cfg = yaml.safe_load((inst.config_dir / "orderer.yaml").read_text())
     orderer_node(cfg, tls=m.d / "node" / "tls", msp_dir=m.d / "node" / "msp", home=m.d / "home", address=s.host,
                  port=s.port, admin=s.admin_endpoint, operations=f"{s.host}:{s.operations_port}",
@@ -430,20 +431,12 @@ def join(d: Path, channel_dir: Path, *, fabric_home: Path | None = None, timeout
     API (then waits until it is an active consenter), a peer with ``peer channel join``."""
     m, ch, inst = open_member(d), open_channel(channel_dir), installed(fabric_home)
     if m.kind == "orderer":
-        osnadmin(m, inst, "join", "--channelID", ch.name, "--config-block", str(ch.block))
-        deadline = time.monotonic() + timeout_s
-        while True:
-            st = osnadmin(m, inst, "list", "--channelID", ch.name)
-            if st.get("status") == "active" and st.get("consensusRelation") == "consenter":
-                return
-            if time.monotonic() > deadline:
-                raise FabricNetworkError(f"{m.name} did not become an active consenter of {ch.name}: {st}")
-            time.sleep(0.25)
+        s = m.consortium.orderer(m.name)
+        m.admin(inst).join_orderer(s.admin_endpoint, m.d / "node" / "tls" / "ca.crt", m.user("Admin") / "tls",
+                                   ch.name, ch.block, timeout_s=timeout_s)
+        return
     m.admin(inst).run([str(inst.binary("peer")), "channel", "join", "-b", str(ch.block)], env=peer_env(m),
                       retries=10, retry_on=("connection refused", "Unavailable"))
-
-
-_RETRY = ("no Raft leader", "SERVICE_UNAVAILABLE", "connection refused", "Unavailable", "deadline exceeded")
 
 
 def _orderer_args(ch: Channel, k: int = 0) -> list[str]:
@@ -461,42 +454,24 @@ def approve(d: Path, channel_dir: Path, *, fabric_home: Path | None = None) -> N
     if m.kind != "org":
         raise FabricNetworkError(f"{m.name} is an orderer node: only organisations approve chaincodes")
     packages = json.loads((m.d / "chaincode" / "packages.json").read_text())
-    admin = m.admin(inst)
     k = m.consortium.orgs.index(m.consortium.org(m.name))  # spread the organisations over the orderers
     for cc in CHAINCODES:
-        # a timed-out approval may still commit, so it is not retried: wait long instead
-        admin.run([str(inst.binary("peer")), "lifecycle", "chaincode", "approveformyorg", *_orderer_args(ch, k),
-                   *_definition(ch), "--waitForEventTimeout", "120s", "--name", cc,
-                   "--package-id", packages[cc]["package_id"]],
-                  env=peer_env(m), retries=20, retry_on=_RETRY, timeout=180.0)
+        m.admin(inst).approve(peer_env(m), _orderer_args(ch, k), _definition(ch), cc, packages[cc]["package_id"])
 
 
 def commit(d: Path, channel_dir: Path, *, fabric_home: Path | None = None, timeout_s: float = 120.0) -> None:
     """The creator (an organisation's admin) commits each definition once every organisation approved it,
-    endorsed by every organisation's peer; then waits until every peer lists it committed."""
+    endorsed by every organisation's peer."""
     m, ch, inst = open_member(d), open_channel(channel_dir), installed(fabric_home)
     if m.kind != "org":
         raise FabricNetworkError(f"{m.name} is an orderer node: an organisation's admin commits chaincodes")
-    admin, env = m.admin(inst), peer_env(m)
-    peer = [str(inst.binary("peer")), "lifecycle", "chaincode"]
     peers: list[str] = []
     for b in ch.orgs():
         peers += ["--peerAddresses", b["peer"]["endpoint"],
                   "--tlsRootCertFiles", str(ch.msp(b["name"]) / "tlscacerts" / CA_FILE)]
-    want = {b["msp_id"] for b in ch.orgs()}
     for cc in CHAINCODES:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            out = admin.run([*peer, "checkcommitreadiness", *_definition(ch), "--name", cc, "--output", "json"],
-                            env=env)
-            approvals = json.loads(out[out.index("{"):])["approvals"]
-            if want <= {msp for msp, ok in approvals.items() if ok}:
-                break
-            if time.monotonic() > deadline:
-                raise FabricNetworkError(f"{cc}: not approved by every organisation: {approvals}")
-            time.sleep(0.5)
-        admin.run([*peer, "commit", *_orderer_args(ch), *_definition(ch), "--waitForEventTimeout", "120s",
-                   "--name", cc, *peers], env=env, retries=5, retry_on=_RETRY, timeout=180.0)
+        m.admin(inst).commit(peer_env(m), _orderer_args(ch), _definition(ch), cc, peers,
+                             {b["msp_id"] for b in ch.orgs()}, timeout_s=timeout_s)
 
 
 def wait_committed(d: Path, channel_dir: Path, *, fabric_home: Path | None = None, timeout_s: float = 120.0) -> None:
