@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario()
     tmp = Path(tempfile.mkdtemp(prefix="uwbledger-consortium-bench-"))
     out: dict[str, Any] = {"load_before": _load(), "ticks_per_round": args.ticks, "rounds": args.rounds}
-    net, c = multihost.hostnet_consortium(6, 3, prefix=f"uwb{os.getpid() % 10000}", subnet="10.217.0.0/24")
+    net, c = multihost.hostnet_consortium(6, 3, prefix=f"uwb{os.getpid() % 10000}")
     with net:
         try:
             t0 = time.monotonic()

@@ -36,8 +36,8 @@ def _netns_names() -> set[str]:
 @pytest.fixture(scope="module")
 def consortium(tmp_path_factory: pytest.TempPathFactory) -> Iterator[multihost.ConsortiumNet]:
     install()
-    before = _netns_names()
-    net, c = multihost.hostnet_consortium(6, 3, prefix=f"uwm{os.getpid() % 10000}", subnet="10.215.0.0/24")
+    prefix = f"uwm{os.getpid() % 10000}"
+    net, c = multihost.hostnet_consortium(6, 3, prefix=prefix)
     d = tmp_path_factory.mktemp("consortium") / "c"
     with net:
         try:
@@ -46,7 +46,8 @@ def consortium(tmp_path_factory: pytest.TempPathFactory) -> Iterator[multihost.C
             yield cn
         finally:
             multihost.down_consortium(d)
-    assert _netns_names() == before, "the test's namespaces were not all removed"
+    left = {n for n in _netns_names() if n.startswith(prefix + "-")}  # other sessions may hold namespaces of their own
+    assert not left, f"the test's namespaces were not all removed: {left}"
 
 
 def test_every_member_runs_inside_its_own_host(consortium: multihost.ConsortiumNet) -> None:
@@ -61,7 +62,7 @@ def test_every_member_runs_inside_its_own_host(consortium: multihost.ConsortiumN
             assert os.stat(f"/proc/{pid}/ns/net").st_ino == ns_inode, f"{name}/{proc} is not in {ns}"
             host = (consortium.consortium.org(name).host if name.startswith("Org")
                     else consortium.consortium.orderer(name).host)
-            assert spec.address == host and host.startswith("10.215.0.")
+            assert spec.address == host and not host.startswith("127.")
             assert not processes.port_open(spec.ports[0], "127.0.0.1"), f"{name}/{proc} listens on this loopback"
     leader = raft.raft_leader(consortium.raft_nodes())
     assert leader in {n.name for n in consortium.consortium.orderers}

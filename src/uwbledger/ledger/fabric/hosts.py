@@ -35,6 +35,27 @@ def _ip(*args: str) -> None:
         raise HostNetError(f"ip {' '.join(args)}: {(proc.stderr or proc.stdout).strip()}")
 
 
+def free_subnet(candidates: list[str] | None = None) -> str:
+    """The first /24 among ``candidates`` (default 10.215.0.0/24 .. 10.239.0.0/24) that no route of this
+    namespace overlaps, so that test sessions running side by side get bridges of their own."""
+    proc = subprocess.run(["ip", "-4", "route", "show"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise HostNetError(f"ip -4 route show: {(proc.stderr or proc.stdout).strip()}")
+    routed = []
+    for line in proc.stdout.splitlines():
+        dest = line.split()[0] if line.strip() else ""
+        if dest and dest != "default":
+            try:
+                routed.append(ipaddress.ip_network(dest, strict=False))
+            except ValueError:
+                continue
+    for cand in candidates or [f"10.{k}.0.0/24" for k in range(215, 240)]:
+        net = ipaddress.ip_network(cand)
+        if not any(net.overlaps(r) for r in routed):
+            return cand
+    raise HostNetError(f"no free subnet among {candidates or '10.215-239.0.0/24'}: every one is routed already")
+
+
 @dataclass
 class HostNet:
     """Namespaces ``{prefix}-{host}`` with addresses ``subnet.1, .2, ...`` on bridge ``{prefix}-br``."""

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Callable
 
 from .consortium import Consortium, local_consortium
-from .hosts import HostNet
+from .hosts import HostNet, free_subnet
 from .layout import STATE_MARKER, FabricNetworkError, write_json
 from .lifecycle import down
 from .raft import RaftNode
@@ -61,14 +61,15 @@ class ConsortiumNet:
 
 
 def hostnet_consortium(n_orgs: int = 6, n_orderers: int = 3, *, prefix: str | None = None,
-                       subnet: str = "10.214.0.0/24", extra_hosts: tuple[str, ...] = ()) -> tuple[HostNet, Consortium]:
+                       subnet: str | None = None, extra_hosts: tuple[str, ...] = ()) -> tuple[HostNet, Consortium]:
     """A :class:`HostNet` with hosts ``org1..orgN``, ``orderer1..ordererM`` and ``extra_hosts`` (e.g.
     ``("org7",)`` for an organisation that joins later; not yet created) and the consortium that
-    puts each organisation and each orderer node on its own host."""
+    puts each organisation and each orderer node on its own host. ``subnet``: by default the first
+    /24 from 10.215.0.0 on that this machine has no route to yet (:func:`~.hosts.free_subnet`)."""
     orgs = [f"org{i}" for i in range(1, n_orgs + 1)]
     orderers = [f"orderer{j}" for j in range(1, n_orderers + 1)]
     net = HostNet(tuple(orgs + orderers + list(extra_hosts)), prefix=prefix or f"uwc{os.getpid() % 10000}",
-                  subnet=subnet)
+                  subnet=subnet or free_subnet())
     c = local_consortium({f"Org{i}": net.addresses[f"org{i}"] for i in range(1, n_orgs + 1)}, n_orgs=n_orgs,
                          n_orderers=n_orderers, orderer_hosts={h: net.addresses[h] for h in orderers})
     return net, c
