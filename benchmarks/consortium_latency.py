@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
                 for r in range(args.rounds):
                     for name, session in sessions.items():
                         rounds[name].append(bench_session(session, scenario, "fabric", ticks=args.ticks,
-                                                          first_tick=r * args.ticks))
+                                                          first_tick=r * 3 * args.ticks))  # each round: ticks + lone records
             finally:
                 for s in sessions.values():
                     s.close()

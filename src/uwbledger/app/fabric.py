@@ -154,6 +154,12 @@ def main(args: argparse.Namespace) -> int:
             stopped = _mh.down_consortium(directory, wipe=args.wipe)
             print(f"stopped {len(stopped)} process(es) of the consortium's members")
             return 0
+        if cmd == "up" and (directory / "member.json").is_file():  # a consortium member's folder: restart it
+            from uwbledger.ledger.fabric.member import start_member
+
+            started = start_member(directory)
+            print(f"started {len(started)} process(es){': ' + ', '.join(started) if started else ''}")
+            return 0
         if cmd == "up":
             info = _net.up(
                 directory, port_base=args.port_base, batch_timeout=args.batch_timeout,

@@ -140,3 +140,19 @@ def test_a_client_of_one_organisation_reaches_the_others_by_discovery(consortium
     assert len(set(answers.values())) == 1 and json.loads(answers["Org1"])["t_ms"] == t_ms
     heights = {o.name: channel_height(info_dir, o.index) for o in consortium.consortium.orgs}
     assert len(set(heights.values())) == 1, heights
+
+
+def test_an_organisation_stopped_whole_restarts_from_its_folder_and_catches_up(
+        consortium: multihost.ConsortiumNet, capsys: pytest.CaptureFixture) -> None:
+    from uwbledger.cli import main as cli_main
+
+    folder = consortium.members["Org5"]
+    assert cli_main(["fabric", "down", "--dir", str(folder)]) == 0
+    assert all(processes.running_pid(folder, n, s) is None for n, s in processes.read_specs(folder).items())
+    assert cli_main(["fabric", "up", "--dir", str(folder)]) == 0  # the member's own files: CA, peer, chaincodes
+    assert "started 5 process(es)" in capsys.readouterr().out
+    want = channel_height(consortium.view, 1)
+    deadline = time.monotonic() + 60
+    while channel_height(consortium.view, 5) < want:
+        assert time.monotonic() < deadline, "peer5 did not catch up"
+        time.sleep(0.5)

@@ -47,7 +47,7 @@ from .install import FABRIC_VERSION, Installation, installed
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_SERVER_MODULE, CHAINCODE_VERSION, CHAINCODES, DOMAIN,
                      FABRIC_LOGGING_SPEC, FabricNetworkError, Layout, identity_dict, write_json)
 from .ports import Ports, port_open
-from .processes import ProcessSpec, launch, read_specs, write_specs
+from .processes import ProcessSpec, launch, read_specs, running_pid, write_specs
 
 MEMBER_MARKER = ".uwbledger-fabric-member"
 BUNDLE_KIND = "uwbledger-fabric-bundle"
@@ -570,6 +570,21 @@ def member_processes(d: Path) -> dict[str, ProcessSpec]:
     return read_specs(Path(d))
 
 
+def start_member(d: Path) -> list[str]:
+    """Start every stopped process of the member from its folder (CA, then its node, then its
+    chaincode servers); its ledger, keys and configuration are the files already there.
+    Returns the names started."""
+    d = Path(d)
+    specs = read_specs(d)
+    order = sorted(specs, key=lambda n: (0 if n.startswith("ca-") else 2 if n in CHAINCODES else 1, n))
+    started = []
+    for name in order:
+        if running_pid(d, name, specs[name]) is None:
+            launch(d, name, specs[name])
+            started.append(name)
+    return started
+
+
 __all__ = ["Channel", "ConsortiumError", "Member", "approve", "client_view", "commit", "create_channel",
            "export_bundle", "init_orderer", "init_org", "join", "member_processes", "open_channel", "open_member",
-           "osnadmin", "read_bundle", "wait_committed", "write_bundle"]
+           "osnadmin", "read_bundle", "start_member", "wait_committed", "write_bundle"]
