@@ -62,6 +62,7 @@ BAD = [
      "orgs[1].peer_port: 10.0.0.1:7051 is already taken by orgs[0].peer_port"),
     (lambda r: r["orderers"][1].update(host="10.0.0.9"), "orderers[1].host: give exactly one of 'host'"),
     (lambda r: r["orderers"][1].update(org="Org9"), "orderers[1].org: no organisation 'Org9'"),
+    (lambda r: r["orderers"][1].update(org=["Org1"]), "orderers[1].org: no organisation ['Org1']"),
     (lambda r: r["orgs"][0].update(name="Acme"), "orgs[0].name: must be Org<N>"),
     (lambda r: r["orgs"][0].update(peer_port=70000), "orgs[0].peer_port: must be a TCP port"),
     (lambda r: r["orgs"][0].update(peer_port=True), "orgs[0].peer_port: must be a TCP port"),

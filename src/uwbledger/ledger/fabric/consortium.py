@@ -227,7 +227,7 @@ def _orderer(raw: Any, k: int, orgs: Mapping[str, OrgSpec]) -> OrdererSpec:
         raise ConsortiumError(f"{where}host: give exactly one of 'host' (a host of its own) or 'org' "
                               "(an organisation's host)")
     if org is not None:
-        if org not in orgs:
+        if not isinstance(org, str) or org not in orgs:
             raise ConsortiumError(f"{where}org: no organisation {org!r} (have {', '.join(orgs) or 'none'})")
         host = orgs[org].host
     else:
