@@ -8,6 +8,7 @@ servers started by the network code's own launcher (:func:`processes.launch`).
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from uwbledger.ledger.fabric import processes
-from uwbledger.ledger.fabric.hosts import HostNet, HostNetError
+from uwbledger.ledger.fabric.hosts import HostNet, HostNetError, free_subnet
 
 ECHO = ("import socket, sys; s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1); "
         "s.bind((sys.argv[1], 7051)); s.listen()\n"
@@ -42,9 +43,15 @@ def _dial(net: HostNet, from_host: str, address: str, timeout: float = 2.0) -> s
     return proc.stdout.strip()
 
 
+def _own(prefix: str) -> set[str]:
+    """Namespaces and links of the HostNet with ``prefix`` (``{prefix}-host``, ``{prefix}br``, veths)."""
+    own = re.compile(rf"{prefix}(-.+|br|[hn][0-9]+)")
+    return {n for n in _netns_names() | _links() if own.fullmatch(n)}
+
+
 def test_hosts_reach_each_other_by_address_until_cut_and_everything_is_removed(tmp_path: Path) -> None:
-    before_ns, before_links = _netns_names(), _links()
-    net = HostNet(("org1", "org2", "orderer1"), prefix=f"uwt{os.getpid() % 10000}")
+    prefix = f"uwt{os.getpid() % 10000}"
+    net = HostNet(("org1", "org2", "orderer1"), prefix=prefix, subnet=free_subnet())
     pids = {}
     with net:
         assert {net.netns(h) for h in net.hosts} <= _netns_names()
@@ -67,13 +74,13 @@ def test_hosts_reach_each_other_by_address_until_cut_and_everything_is_removed(t
         finally:
             for host, pid in pids.items():
                 processes.terminate(pid, "uwb-hosts-echo", kill=True)
-    assert _netns_names() == before_ns
-    assert _links() == before_links
+    # only this test's own: other sessions on the machine may make namespaces meanwhile
+    assert not _own(prefix)
 
 
 def test_a_failed_create_removes_what_it_made() -> None:
-    before_ns, before_links = _netns_names(), _links()
-    net = HostNet(("a", "b"), prefix=f"uwf{os.getpid() % 10000}")
+    prefix = f"uwx{os.getpid() % 10000}"
+    net = HostNet(("a", "b"), prefix=prefix, subnet=free_subnet())
     subprocess.run(["ip", "netns", "add", net.netns("b")], check=True)  # taken: the second host cannot be made
     try:
         with pytest.raises(HostNetError, match=f"ip netns add {net.netns('b')}"):
@@ -81,7 +88,7 @@ def test_a_failed_create_removes_what_it_made() -> None:
         assert net.netns("a") not in _netns_names() and net.bridge not in _links()
     finally:
         subprocess.run(["ip", "netns", "del", net.netns("b")], check=True)
-    assert _netns_names() == before_ns and _links() == before_links
+    assert not _own(prefix)
 
 
 def test_bad_host_lists_are_refused() -> None:
