@@ -14,7 +14,10 @@ record + allocate tick alone on the embedded ledger, trust off and on.
 Prints, for honest paper runs (seeds, default radio and RadioParams.conservative())
 the nodes ever flagged suspect; for each byzantine scenario the time from the
 lie's start to suspicion, honest nodes flagged, and the honest robots'
-relative RMSE and role agreement with the defence and without it (same seed).
+relative RMSE and role agreement with the defence and without it (same seed),
+with the ledger calls' CPU and the ledger's growth per tick of both runs;
+byzantine-ranges also as kinds ``delay`` (on the air) and ``recorded-ranges``
+(records only); the 0.5 m offset in 8 directions.
 
     .venv/bin/python benchmarks/trust.py [--seeds 1 2 3 4 5] [--duration 600] [--json]
 """
@@ -53,8 +56,11 @@ def run(scenario: Scenario, radio: dict[str, float] | None, seed: int, duration_
     with tempfile.TemporaryDirectory() as d:
         o = run_experiment(sc, Path(d) / "run", seed=seed, duration_s=duration_s, variants=("improved",),
                            trust=defence)
+        size = sum(f.stat().st_size for f in (Path(d) / "run" / "ledger").rglob("*") if f.is_file())
     ledger_ms = o.summary["main_process_cpu"]["per_tick_ms"]["ledger_calls"]
-    return {**o.summary["trust"], "ledger_cpu_ms_per_tick": round(ledger_ms, 3)}
+    ticks = max(int(round(duration_s * scenario.loop_hz)), 1)
+    return {**o.summary["trust"], "ledger_cpu_ms_per_tick": round(ledger_ms, 3),
+            "ledger_bytes_per_tick": int(size / ticks)}
 
 
 def ledger_cost(ticks: int) -> dict[str, Any]:
@@ -133,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"honest {name:12s} seed {seed}: suspects {sorted(r['suspect_since_s']) or 'none'}, "
                       f"flagged {r['flagged_ticks'] or 'none'}, relative RMSE {r['honest_relative_rmse_m']} m, "
                       f"role agreement {r['honest_role_agreement']}, ledger calls {r['ledger_cpu_ms_per_tick']} "
-                      f"ms CPU/tick", flush=True)
+                      f"ms CPU/tick, ledger {r['ledger_bytes_per_tick']} B/tick", flush=True)
     for name in args.only:
         sc = load_scenario(ROOT / "scenarios" / f"{name}.toml")
         base = run(replace(sc, adversary=None), None, args.byzantine_seed,
@@ -153,23 +159,27 @@ def main(argv: list[str] | None = None) -> int:
               f"{on['honest_relative_rmse_m']} m ({on['honest_relative_rmse_m'] / base['honest_relative_rmse_m']:.2f}x), "
               f"no defence {off['honest_relative_rmse_m']} m "
               f"({off['honest_relative_rmse_m'] / base['honest_relative_rmse_m']:.2f}x); role agreement "
-              f"{base['honest_role_agreement']} / {on['honest_role_agreement']} / {off['honest_role_agreement']}",
+              f"{base['honest_role_agreement']} / {on['honest_role_agreement']} / {off['honest_role_agreement']}; "
+              f"ledger calls CPU {on['ledger_cpu_ms_per_tick']} / {off['ledger_cpu_ms_per_tick']} ms/tick, ledger "
+              f"{on['ledger_bytes_per_tick']} / {off['ledger_bytes_per_tick']} B/tick (defence / none)",
               flush=True)
     if "byzantine-ranges" in args.only:
-        # the same liar lying only in its records of the ranges (the radio honest)
-        sc = load_scenario(ROOT / "scenarios" / "byzantine-ranges.toml")
-        sc = replace(sc, adversary=replace(sc.adversary, kind="recorded-ranges"))
-        rows = {d: run(sc, None, args.byzantine_seed, sc.duration_s, d)
-                for d in (True, False)}
-        on, liar = rows[True], str(sc.adversary.nodes[0])
-        since = on["suspect_since_s"].get(liar)
-        ttd = None if since is None else round(since - sc.adversary.start_s, 3)
-        false = sorted(n for n in on["flagged_ticks"] if n != liar)
-        out["recorded_ranges"] = {"defence": on, "no_defence": rows[False], "time_to_suspect_s": ttd,
-                                  "honest_nodes_flagged": false}
-        print(f"byzantine-ranges as recorded-ranges (radio honest): time to suspect {ttd} s; honest nodes flagged "
-              f"{false or 'none'}; honest relative RMSE defence {on['honest_relative_rmse_m']} m, no defence "
-              f"{rows[False]['honest_relative_rmse_m']} m", flush=True)
+        # the same liar inflating its ranges otherwise: on the air (kind delay: both ends measure the long
+        # range, the listeners' TDoA shifted) and only in its ledger records (kind recorded-ranges)
+        for kind in ("delay", "recorded-ranges"):
+            sc = load_scenario(ROOT / "scenarios" / "byzantine-ranges.toml")
+            sc = replace(sc, adversary=replace(sc.adversary, kind=kind))
+            rows = {d: run(sc, None, args.byzantine_seed, sc.duration_s, d)
+                    for d in (True, False)}
+            on, liar = rows[True], str(sc.adversary.nodes[0])
+            since = on["suspect_since_s"].get(liar)
+            ttd = None if since is None else round(since - sc.adversary.start_s, 3)
+            false = sorted(n for n in on["flagged_ticks"] if n != liar)
+            out.setdefault("ranges_kinds", {})[kind] = {"defence": on, "no_defence": rows[False],
+                                                        "time_to_suspect_s": ttd, "honest_nodes_flagged": false}
+            print(f"byzantine-ranges as kind {kind}: time to suspect {ttd} s; honest nodes flagged "
+                  f"{false or 'none'}; honest relative RMSE defence {on['honest_relative_rmse_m']} m, no defence "
+                  f"{rows[False]['honest_relative_rmse_m']} m", flush=True)
     if "byzantine-offset" in args.only and args.sweep:
         # the ranges only see the offset's component along each measured pair: the same lie in 8 directions
         sc = load_scenario(ROOT / "scenarios" / "byzantine-offset.toml")

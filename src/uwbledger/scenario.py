@@ -24,7 +24,7 @@ Schema (see ``scenarios/paper.toml``)::
     [[nodes]] id, owner, fixed, position = [x, y, z]  (fixed nodes)
               start = [x, y, heading_rad], waypoints = [[x, y], ...]  (robots)
     [adversary] nodes (ids; several of different organisations: collusion), kind ("offset" |
-             "ranges" | "recorded-ranges" | "replay"), schedule = [[t_s, magnitude], ...] (offset or range inflation
+             "ranges" | "delay" | "recorded-ranges" | "replay"), schedule = [[t_s, magnitude], ...] (offset or range inflation
              in m from t_s on; replay: the lag in s), direction = [dx, dy] (offset only)
 
 ``start_time`` is the wall-clock instant of the run's first tick, a TOML
@@ -68,7 +68,7 @@ class NodeSpec:
     height_m: float = 0.0  #: antenna height above the floor, metres
 
 
-ADVERSARY_KINDS = ("offset", "ranges", "recorded-ranges", "replay")
+ADVERSARY_KINDS = ("offset", "ranges", "delay", "recorded-ranges", "replay")
 
 
 @dataclass(frozen=True)
@@ -76,8 +76,9 @@ class AdversarySpec:
     """Who lies, how and from when (the simulation knows the truth; see :mod:`uwbledger.sim.adversary`)."""
 
     nodes: tuple[int, ...]  #: the lying nodes (two or more of different organisations: collusion)
-    #: "offset" (recorded positions moved), "ranges" (the radio's ranges inflated), "recorded-ranges"
-    #: (only the liars' records of their ranges inflated), "replay" (old positions)
+    #: "offset" (recorded positions moved), "ranges" (the liars serve and record their ranges inflated),
+    #: "delay" (their transmissions delayed on the air: ranges long at both ends, TDoA shifted),
+    #: "recorded-ranges" (only the liars' records of their ranges inflated), "replay" (old positions)
     kind: str
     schedule: tuple[tuple[float, float], ...]  #: (from t s, magnitude: m, or the replay lag s), ascending t
     direction: tuple[float, float] = (0.0, 1.0)  #: unit vector of the offset, relative UWB frame

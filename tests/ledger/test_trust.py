@@ -348,3 +348,26 @@ def test_residuals_use_both_ends_offsets_or_the_constant_bias():
     pos = {1: (0, 0, 0), 2: (3400, 0, 0), 3: (0, 1000, 0)}
     rows = tick_residuals([[1, 2, 3777], [1, 3, 1377]], pos, 377, {"1": 100, "2": 250})
     assert rows == [[1, 2, 27, None], [1, 3, 0, None]]  # 3 has no offset: the constant bias
+
+
+def test_a_gross_lie_is_suspect_on_its_first_flag_a_moderate_one_after_three(ids):
+    """Two organisations each contradicting by more than strong_factor x the tolerance: suspect at once."""
+    gross, moderate = setup(ids), setup(ids)
+    for tick in range(4):
+        run_tick(gross, tick)
+        run_tick(moderate, tick)
+    first = {}
+    for tick in range(4, 20):
+        for h, name, lie in ((gross, "gross", (0.0, 2.0)), (moderate, "moderate", (0.0, 0.5))):
+            run_tick(h, tick, lies={3: lie})
+            if "3" in suspects(h)["suspects"] and name not in first:
+                first[name] = tick
+    flags = {name: json.loads(h.call("Org4/client", "trust", "GetFlags", "3", "0", "100"))["flags"]
+             for h, name in ((gross, "gross"), (moderate, "moderate"))}
+    strong = [f for f in flags["gross"] if "strong" in f]
+    # the window mean passes 3 x 150 mm on the lie's second tick: suspect there, not three flags later
+    assert first["gross"] == strong[0]["tick"] == 5 and strong[0]["strong"] == ["Org1MSP", "Org2MSP"]
+    assert first["moderate"] == flags["moderate"][DEFAULTS["flags_to_suspect"] - 1]["tick"]
+    assert all("strong" not in f for f in flags["moderate"])
+    team_decision(gross, "trust", "SetConfig", {"strong_factor": 10**6})  # off: three flags again
+    assert json.loads(gross.call("Org1/client", "trust", "GetConfig"))["strong_factor"] == 10**6

@@ -1,4 +1,4 @@
-"""The simulator's liars: schedule, offset, replay, range inflation; the [adversary] scenario table."""
+"""The simulator's liars: schedule, offset, replay, range inflation (served, on the air, recorded); the [adversary] scenario table."""
 
 from __future__ import annotations
 
@@ -114,3 +114,30 @@ def test_uwbledger_run_without_a_ledger_simulates_the_liar_undefended(tmp_path):
     o = run_experiment(load_scenario("byzantine-offset"), tmp_path / "out", ledger="none", duration_s=1.0,
                        variants=("improved",), calibration_s=0)
     assert o.summary["trust"]["defence"] is False and o.summary["trust"]["adversaries"] == {"6": 30.0}
+
+
+def tdoa_meas(t0: float) -> TickMeasurements:
+    m = meas(t0)
+    return replace(m, tdoa_t=np.array([t0, t0, t0]), tdoa_l=np.array([4, 4, 4]), tdoa_i=np.array([1, 3, 1]),
+                   tdoa_j=np.array([3, 2, 2]), tdoa_diff=np.array([0.1, 0.2, 0.3]))
+
+
+def test_served_ranges_reach_the_localization_and_only_the_liars_records():
+    adv = Adversary(AdversarySpec((3,), "ranges", ((1.0, 0.5),)), IDS, 5.0)
+    got = adv.measurements(tdoa_meas(1.0))
+    assert np.allclose(got.tof_range, [3.0, 4.5, 5.5])
+    assert got.tdoa_diff.tolist() == [0.1, 0.2, 0.3]  # the air is honest
+    rows = [(3, 1, 4.5), (1, 3, 4.5), (1, 2, 3.0)]  # the tick's ranges as served
+    assert adv.evidence(0.5, rows) == rows
+    assert adv.evidence(1.0, rows) == [(3, 1, 4.5), (1, 3, 4.0), (1, 2, 3.0)]  # node 1 records what it measured
+
+
+def test_delay_lengthens_both_ends_and_shifts_the_listeners_tdoa():
+    adv = Adversary(AdversarySpec((3,), "delay", ((1.0, 0.5),)), IDS, 5.0)
+    assert adv.measurements(tdoa_meas(0.0)).tdoa_diff.tolist() == [0.1, 0.2, 0.3]
+    got = adv.measurements(tdoa_meas(1.0))
+    assert np.allclose(got.tof_range, [3.0, 4.5, 5.5])
+    # liar as responder (1 -> 3): +0.5; as initiator (3 -> 2): -0.5; not in the pair: unchanged
+    assert np.allclose(got.tdoa_diff, [0.6, -0.3, 0.3])
+    rows = [(3, 1, 4.5), (1, 3, 4.5)]
+    assert adv.evidence(1.0, rows) == rows  # both ends measured the long range

@@ -7,13 +7,21 @@ scenario's ``[adversary]`` table, :class:`uwbledger.scenario.AdversarySpec`):
   ``magnitude * direction`` (m, relative UWB frame); the radio is honest.
   Two or more liars with the same offset is a *collusion*: a common translation
   keeps their mutual distances, so their ranges to each other stay consistent.
-- ``ranges``: the liars delay their two-way-ranging replies, so every range
-  they take part in reads ``magnitude`` m long (a distance-enlargement attack:
-  both ends measure the inflated range); positions are recorded honestly as
-  estimated. The TDoA the listeners hear is left as the radio made it.
-- ``recorded-ranges``: the radio is honest, but the liars' organisations record
-  every range their nodes measured ``magnitude`` m long (:meth:`Adversary.evidence`);
-  the other end's record of the same exchange contradicts it.
+- ``ranges``: the liars' organisations serve every range their nodes take part
+  in ``magnitude`` m long: the localization takes those reports (every chain
+  ranges with the inflated value) and the liars' records on the ledger carry
+  them, while the honest end of each exchange records what its node measured
+  (:meth:`Adversary.evidence`); the radio itself, and so the TDoA the listeners
+  hear, is honest. Positions are recorded as estimated.
+- ``delay``: the liars delay their two-way-ranging transmissions against what
+  they report (distance enlargement on the air): every range they take part in
+  reads ``magnitude`` m long at *both* ends (the records agree), and a
+  listener overhearing the exchange times the same late transmission: its
+  range difference ``|p_l - p_j| - |p_l - p_i|`` reads ``magnitude`` m more
+  when the liar is the responder ``j``, less when it is the initiator ``i``.
+- ``recorded-ranges``: the radio and the reports are honest, but the liars'
+  organisations record every range their nodes measured ``magnitude`` m long
+  on the ledger only; the other end's record of the same exchange contradicts it.
 - ``replay``: the liars record the position their node had ``magnitude`` s
   earlier (their own estimate then) instead of the current one.
 
@@ -59,21 +67,30 @@ class Adversary:
         return t >= self.spec.start_s and self.magnitude(t) > 0
 
     def measurements(self, meas: TickMeasurements) -> TickMeasurements:
-        """``meas`` as the radio delivers it with the liars' replies delayed (kind ``ranges``)."""
-        if self.spec.kind != "ranges" or not len(meas.tof_t):
+        """``meas`` as the localization receives it: the liars' ranges served long (kind ``ranges``),
+        or their transmissions delayed on the air (kind ``delay``: ranges long, TDoA shifted)."""
+        if self.spec.kind not in ("ranges", "delay") or not len(meas.tof_t):
             return meas
         liars = np.asarray(self.spec.nodes, dtype=np.int64)
         liar = np.isin(meas.tof_i, liars) | np.isin(meas.tof_j, liars)
         extra = np.array([self.magnitude(float(t)) for t in meas.tof_t]) * liar
-        return replace(meas, tof_range=meas.tof_range + extra)
+        out = replace(meas, tof_range=meas.tof_range + extra)
+        if self.spec.kind == "delay" and len(meas.tdoa_t):
+            sign = np.isin(meas.tdoa_j, liars).astype(np.float64) - np.isin(meas.tdoa_i, liars)
+            mag = np.array([self.magnitude(float(t)) for t in meas.tdoa_t])
+            out = replace(out, tdoa_diff=meas.tdoa_diff + sign * mag)
+        return out
 
     def evidence(self, t: float, ranges: Sequence[tuple[int, int, float]]) -> list[tuple[int, int, float]]:
-        """The ranges ``(from, to, m)`` as the organisations record them at time ``t`` s."""
+        """The ranges ``(from, to, m)`` as the organisations record them at time ``t`` s, given the
+        tick's ranges as the localization received them (:meth:`measurements` applied)."""
         mag = self.magnitude(t)
-        if self.spec.kind != "recorded-ranges" or mag <= 0:
-            return list(ranges)
         liars = set(self.spec.nodes)
-        return [(a, b, r + mag if a in liars else r) for a, b, r in ranges]
+        if self.spec.kind == "recorded-ranges" and mag > 0:
+            return [(a, b, r + mag if a in liars else r) for a, b, r in ranges]
+        if self.spec.kind == "ranges" and mag > 0:  # the honest end records what its node measured
+            return [(a, b, r - mag if b in liars and a not in liars else r) for a, b, r in ranges]
+        return list(ranges)
 
     def remember(self, est: np.ndarray) -> None:
         """Keep this tick's estimates (n, 3) m: what a replay re-records later. Once per tick, in order."""
@@ -83,7 +100,7 @@ class Adversary:
         """The positions (n, 3) m the organisations record at time ``t`` s, given the estimates ``est``."""
         est = np.asarray(est, dtype=np.float64)
         mag = self.magnitude(t)
-        if mag <= 0 or self.spec.kind in ("ranges", "recorded-ranges"):
+        if mag <= 0 or self.spec.kind in ("ranges", "delay", "recorded-ranges"):
             return est
         out = est.copy()
         if self.spec.kind == "offset":

@@ -9,7 +9,8 @@ any member) tests each node's recorded position against the ranges that
 *other* organisations' nodes measured to it, and each recorded range against
 the reverse measurement, over a short window of ticks. A node contradicting at
 least two other organisations in one tick is *flagged* (the evidence is kept);
-after ``flags_to_suspect`` consecutive flagged ticks it is *suspect*, which
+after ``flags_to_suspect`` consecutive flagged ticks (or one flag in which two
+organisations contradict it by ``strong_factor`` times the tolerance) it is *suspect*, which
 role allocation honours by never making it active. It is cleared by
 ``clean_to_clear`` consecutive ticks in which at least two other organisations
 tested it and none contradicted it, or by ``ApproveClear`` from the admins of a
@@ -85,13 +86,16 @@ MAX_OFFSET_MM = 10**5
 #: radio, 1.4x with the conservative one); ``rev_tol_mm`` the largest window-mean
 #: difference of the two ends' records of one pair (honest: equal); ``window`` ticks
 #: of evidence (1 s at 5 Hz), of which ``min_ticks`` must hold the pair; a node is
-#: suspect after ``flags_to_suspect`` consecutive flagged ticks and is cleared after
-#: ``clean_to_clear`` consecutive consistent ones (60 s at 5 Hz).
+#: suspect after ``flags_to_suspect`` consecutive flagged ticks, or at once when two
+#: organisations each contradict it by more than ``strong_factor`` times the tolerance
+#: (honest window means stay below 40 mm against 150 mm once the calibration's offsets are
+#: subtracted), and is cleared after ``clean_to_clear`` consecutive consistent ones (60 s at 5 Hz).
 DEFAULTS: Mapping[str, int] = {"bias_mm": 377, "pos_tol_mm": 150, "rev_tol_mm": 150, "window": 5,
-                               "min_ticks": 3, "flags_to_suspect": 3, "clean_to_clear": 300}
+                               "min_ticks": 3, "flags_to_suspect": 3, "strong_factor": 3, "clean_to_clear": 300}
 _LIMITS: Mapping[str, tuple[int, int]] = {"bias_mm": (-10**5, 10**5), "pos_tol_mm": (1, 10**6),
                                           "rev_tol_mm": (1, 10**6), "window": (1, 100), "min_ticks": (1, 100),
-                                          "flags_to_suspect": (1, 10**6), "clean_to_clear": (1, 10**9)}
+                                          "flags_to_suspect": (1, 10**6), "strong_factor": (1, 10**6),
+                                          "clean_to_clear": (1, 10**9)}
 
 
 def rng_key(tick: int, msp: str) -> str:
@@ -251,6 +255,18 @@ def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], 
     return out
 
 
+def _strong_orgs(pairs: Sequence[Mapping[str, Any]], contra: Sequence[str], cfg: Mapping[str, int]) -> list[str]:
+    """The organisations of ``contra`` with a pair whose window mean exceeds ``strong_factor`` x its tolerance."""
+    f, need = cfg.get("strong_factor", DEFAULTS["strong_factor"]), cfg["min_ticks"]
+    out = set()
+    for p in pairs:
+        pos = p["pos_n"] >= need and abs(p["pos_sum_mm"]) > f * cfg["pos_tol_mm"] * p["pos_n"]
+        rev = p["rev_n"] >= need and abs(p["rev_sum_mm"]) > f * cfg["rev_tol_mm"] * p["rev_n"]
+        if p["org"] in contra and (pos or rev):
+            out.add(p["org"])
+    return sorted(out)
+
+
 class TrustContract(GovernedContract):
     """Range evidence per organisation and tick, the consistency check, and the suspects."""
 
@@ -346,7 +362,11 @@ class TrustContract(GovernedContract):
 
     def _update(self, stub: ChaincodeStub, tick: int, verdicts: Mapping[int, Mapping[str, Any]],
                 cfg: Mapping[str, int]) -> dict[str, int]:
-        """Advance each tested node's counters; write flags, suspects, log and status if they change."""
+        """Advance each tested node's counters; write flags, suspects, log and status if they change.
+
+        A flag in which two organisations each
+        contradict by more than ``strong_factor`` times the tolerance makes the node suspect at
+        once (a lie of that size is no noise; honest window means stay ~4x below the tolerance)."""
         raw = stub.get_state(STATUS_KEY)
         status = {} if raw is None else {int(k): list(v) for k, v in json.loads(raw)["nodes"].items()}
         suspects = self._suspects(stub)
@@ -354,17 +374,19 @@ class TrustContract(GovernedContract):
         events = []
         for node in sorted(verdicts):
             v = verdicts[node]
+            contra, tested = v["contra"], v["tested"]
             flags, clean, since = status.get(node, [0, 0, -1])
-            if len(v["contra"]) >= 2:
+            if len(contra) >= 2:
                 flags, clean = flags + 1, 0
+                strong = _strong_orgs(v["pairs"], contra, cfg)
                 stub.put_state(flag_key(node, tick), canonical_json(
-                    {"contra": v["contra"], "node": node, "pairs": v["pairs"], "tested": v["tested"],
-                     "tick": tick, "window": cfg["window"]}))
-                if since < 0 and flags >= cfg["flags_to_suspect"]:
+                    {"contra": contra, "node": node, "pairs": v["pairs"], "tested": tested, "tick": tick,
+                     "window": cfg["window"], **({"strong": strong} if len(strong) >= 2 else {})}))
+                if since < 0 and (flags >= cfg["flags_to_suspect"] or len(strong) >= 2):
                     since = tick
                     new_suspects[str(node)] = tick
-                    events.append({"event": "suspect", "node": node, "tick": tick, "by": v["contra"]})
-            elif len(v["tested"]) >= 2 and not v["contra"]:
+                    events.append({"event": "suspect", "node": node, "tick": tick, "by": contra})
+            elif len(tested) >= 2 and not contra:
                 flags = 0
                 if since >= 0:
                     clean += 1
