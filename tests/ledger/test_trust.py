@@ -371,3 +371,40 @@ def test_a_gross_lie_is_suspect_on_its_first_flag_a_moderate_one_after_three(ids
     assert all("strong" not in f for f in flags["moderate"])
     team_decision(gross, "trust", "SetConfig", {"strong_factor": 10**6})  # off: three flags again
     assert json.loads(gross.call("Org1/client", "trust", "GetConfig"))["strong_factor"] == 10**6
+
+
+def test_an_organisation_owning_a_suspect_robot_is_no_witness(ids):
+    """Two liars (3, 4) in different directions contradict every honest node; once both are suspect their
+    organisations' contradictions are discounted, so no honest node is flagged afterwards."""
+    h = setup(ids)
+    team_decision(h, "trust", "SetConfig", {"frame_nodes": [1, 2]})
+    lies = {3: (0.0, 1.0), 4: (1.0, 0.0)}
+    tick = 0
+    while not {"3", "4"} <= set(suspects(h)["suspects"]):
+        run_tick(h, tick, lies=lies)
+        tick += 1
+        assert tick < 30
+    caught = tick - 1
+    for t in range(tick, tick + 8):
+        run_tick(h, t, lies=lies)
+    for honest in (1, 2, 5):
+        late = [f for f in json.loads(h.call("Org1/client", "trust", "GetFlags", str(honest), str(caught + 1),
+                                             "100"))["flags"]]
+        assert late == [], (honest, late)
+    assert {"3", "4"} <= set(suspects(h)["suspects"])  # the liars stay suspect on the others' evidence
+    liar = json.loads(h.call("Org1/client", "trust", "GetFlags", "3", str(tick + 7), str(tick + 7)))["flags"]
+    assert liar and liar[0]["discounted"] == ["Org4MSP"] and "Org4MSP" not in liar[0]["contra"]
+
+
+@pytest.mark.parametrize("frame, msg", [
+    (1, "'frame_nodes' must be a list"),
+    ([1, 9], "9 is not a registered node id"),
+    ([1, 1], "appears twice"),
+    (["1"], r"frame_nodes\[0\] must be an integer"),
+])
+def test_malformed_frame_nodes_rejected_and_nothing_written(ids, frame, msg):
+    h = setup(ids)
+    before = h.snapshot()
+    with pytest.raises(ContractError, match=msg):
+        h.call("Org1/admin", "trust", "Propose", "SetConfig", json.dumps({"frame_nodes": frame}))
+    assert h.snapshot() == before

@@ -45,6 +45,7 @@ def test_check_config_follows_the_radio():
     assert check_config(RadioParams.conservative()) == {"bias_mm": 300, "pos_tol_mm": 300}
     assert check_config(RadioParams(), {2: 0.2004, 1: -0.0126}) == {
         "bias_mm": 377, "pos_tol_mm": 150, "offsets_mm": {"1": -13, "2": 200}}
+    assert check_config(RadioParams(), None, (2, 1))["frame_nodes"] == [1, 2]
 
 
 def test_listeners_take_the_recorded_anchors():

@@ -371,7 +371,8 @@ def _run_chains(scenario: Scenario, opt: _Settings, ledger: str, out_dir: Path, 
                                                  dt_tick)
         # the check subtracts the biases the primary chain does (the calibration's per-node offsets)
         client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency,
-                                        trust=check_config(radio, cfgs[0].node_offsets_m) if opt.defence else None)
+                                        trust=check_config(radio, cfgs[0].node_offsets_m, scenario.always_active)
+                                        if opt.defence else None)
     except BaseException:
         for w in offload.values():
             w.kill()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -14,7 +14,8 @@ from uwbledger.radio.measurements import TickMeasurements
 MIN_POS_TOL_MM = 150
 
 
-def check_config(radio: RadioParams, offsets_m: Mapping[int, float] | None = None) -> dict[str, Any]:
+def check_config(radio: RadioParams, offsets_m: Mapping[int, float] | None = None,
+                 frame_nodes: Sequence[int] = ()) -> dict[str, Any]:
     """The ``trust:SetConfig`` argument for a radio model: its bias, and a position tolerance of
     ``max(150 mm, 2 tof_sigma)`` (the worst honest 5-tick window mean seen was ~1.0 sigma with
     the default radio and ~1.4 sigma with the conservative one; docs/trust.md).
@@ -23,11 +24,15 @@ def check_config(radio: RadioParams, offsets_m: Mapping[int, float] | None = Non
     carries ``c_i + c_j``, :func:`uwbledger.pipeline.calibration.calibrate_node_offsets`), so the
     check subtracts the same biases the localization does: with one constant bias an honest
     node whose antenna delay is 2-3 sigma off contradicts every peer (``node_bias_sigma_m``
-    54 mm: the pair bias alone has a 76 mm spread against a 150 mm tolerance)."""
+    54 mm: the pair bias alone has a 76 mm spread against a 150 mm tolerance).
+    ``frame_nodes``: the always-active nodes (``frame_nodes``: a suspect among them keeps its
+    organisation a witness)."""
     cfg: dict[str, Any] = {"bias_mm": int(round(radio.tof_bias_m * 1000)),
                            "pos_tol_mm": max(MIN_POS_TOL_MM, int(round(2000 * radio.tof_sigma_m)))}
     if offsets_m:
         cfg["offsets_mm"] = {str(int(k)): int(round(1000 * float(v))) for k, v in sorted(offsets_m.items())}
+    if frame_nodes:
+        cfg["frame_nodes"] = sorted(int(n) for n in frame_nodes)
     return cfg
 
 

@@ -21,7 +21,9 @@ State (keys plain ASCII, fixed-width numbers, values canonical JSON):
 
 - ``config`` -> the check's parameters (``SetConfig``; defaults :data:`DEFAULTS`), optionally
   ``offsets_mm`` ``{"<id>": c_i}``: the per-node range offsets of the team's calibration session
-  (antenna delay plus half the common bias), used for a pair whose both ends have one.
+  (antenna delay plus half the common bias), used for a pair whose both ends have one; and
+  ``frame_nodes``: the always-active nodes (a suspect among them does not bar its organisation
+  as a witness; a suspect robot does).
 - ``rng/<tick:15>/<msp>`` -> ``{"msp", "ranges": [[from, to, range_mm], ...], "t_ms", "tick"}``:
   the raw (not bias-corrected) range each listed ``from`` node (owned by ``msp``)
   measured to ``to`` during the tick, integer millimetres. Written once.
@@ -140,6 +142,19 @@ def _parse_offsets(fn: str, raw: Any, owners: Mapping[int, str]) -> dict[str, in
             raise ContractError(f"{fn}: offsets_mm: {key!r} is not a registered node id")
         out[int(key)] = check_int(fn, f"offsets_mm[{key}]", raw[key], -MAX_OFFSET_MM, MAX_OFFSET_MM)
     return {str(k): out[k] for k in sorted(out)}
+
+
+def _parse_frame(fn: str, raw: Any, owners: Mapping[int, str]) -> list[int]:
+    """``frame_nodes`` of SetConfig: the always-active node ids (sorted, registered, no repeats)."""
+    if not isinstance(raw, list):
+        raise ContractError(f"{fn}: 'frame_nodes' must be a list of node ids, got {raw!r}")
+    ids = [check_int(fn, f"frame_nodes[{n}]", v, 1, MAX_NODE_ID) for n, v in enumerate(raw)]
+    for v in ids:
+        if v not in owners:
+            raise ContractError(f"{fn}: frame_nodes: {v} is not a registered node id")
+    if len(set(ids)) != len(ids):
+        raise ContractError(f"{fn}: frame_nodes: a node appears twice in {ids}")
+    return sorted(ids)
 
 
 def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str]) -> tuple[int, int, list[list[int]]]:
@@ -278,11 +293,15 @@ class TrustContract(GovernedContract):
         return True  # the defaults apply from the start: every change is a team decision
 
     def _apply_SetConfig(self, stub: ChaincodeStub, fn: str, raw: bytes) -> bytes:
-        body = check_keys(fn, "argument", parse_json(fn, "argument", raw), set(), {*DEFAULTS, "offsets_mm"})
+        body = check_keys(fn, "argument", parse_json(fn, "argument", raw), set(),
+                          {*DEFAULTS, "offsets_mm", "frame_nodes"})
         cfg = _config(stub)
         for key in sorted(body):
             if key == "offsets_mm":
                 cfg[key] = _parse_offsets(fn, body[key], _registry(stub))
+                continue
+            if key == "frame_nodes":
+                cfg[key] = _parse_frame(fn, body[key], _registry(stub))
                 continue
             lo, hi = _LIMITS[key]
             cfg[key] = check_int(fn, key, body[key], lo, hi)
@@ -358,11 +377,18 @@ class TrustContract(GovernedContract):
             if raw is not None:
                 window.append(json.loads(raw)["pairs"])
         window.append(rows)
-        return self._update(stub, tick, judge(window, owners, cfg), cfg)
+        return self._update(stub, tick, judge(window, owners, cfg), cfg, owners)
 
     def _update(self, stub: ChaincodeStub, tick: int, verdicts: Mapping[int, Mapping[str, Any]],
-                cfg: Mapping[str, int]) -> dict[str, int]:
+                cfg: Mapping[str, Any], owners: Mapping[int, str]) -> dict[str, int]:
         """Advance each tested node's counters; write flags, suspects, log and status if they change.
+
+        An organisation owning a suspect robot is no witness while it is suspect: its
+        contradictions and tests of other nodes are discounted (listed in the flag as
+        ``discounted``), so a caught liar, or colluder, stops helping to flag honest nodes.
+        A suspect frame node (``frame_nodes``, always active) does not bar its organisation:
+        two colluders active with the frame can make a frame node suspect (two against one)
+        and would otherwise silence the frame's organisation, the one that tests every robot.
 
         A flag in which two organisations each
         contradict by more than ``strong_factor`` times the tolerance makes the node suspect at
@@ -370,18 +396,23 @@ class TrustContract(GovernedContract):
         raw = stub.get_state(STATUS_KEY)
         status = {} if raw is None else {int(k): list(v) for k, v in json.loads(raw)["nodes"].items()}
         suspects = self._suspects(stub)
+        frame = set(cfg.get("frame_nodes", ()))
+        barred = {owners[int(n)] for n in suspects if int(n) in owners and int(n) not in frame}
         new_suspects = dict(suspects)
         events = []
         for node in sorted(verdicts):
             v = verdicts[node]
-            contra, tested = v["contra"], v["tested"]
+            contra = [o for o in v["contra"] if o not in barred]
+            tested = [o for o in v["tested"] if o not in barred]
             flags, clean, since = status.get(node, [0, 0, -1])
             if len(contra) >= 2:
                 flags, clean = flags + 1, 0
                 strong = _strong_orgs(v["pairs"], contra, cfg)
                 stub.put_state(flag_key(node, tick), canonical_json(
                     {"contra": contra, "node": node, "pairs": v["pairs"], "tested": tested, "tick": tick,
-                     "window": cfg["window"], **({"strong": strong} if len(strong) >= 2 else {})}))
+                     "window": cfg["window"], **({"strong": strong} if len(strong) >= 2 else {}),
+                     **({"discounted": sorted(set(v["contra"]) - set(contra))} if len(contra) < len(v["contra"])
+                        else {})}))
                 if since < 0 and (flags >= cfg["flags_to_suspect"] or len(strong) >= 2):
                     since = tick
                     new_suspects[str(node)] = tick
