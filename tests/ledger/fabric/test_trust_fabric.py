@@ -56,6 +56,11 @@ def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
             roles.submit_transaction("SetConfig", canonical_json(want))
         else:
             team_decision(session, voters, ROLE_ALLOCATION, "SetConfig", want)
+        # the check's parameters as a run sets them: per-node offsets (half the bias each) and the frame
+        team_decision(session, voters, TRUST, "SetConfig", {
+            "offsets_mm": {str(n): DEFAULTS["bias_mm"] // 2 for n in ids}, "frame_nodes": ids[:2]})
+        cfg = json.loads(admin.get_contract(TRUST).evaluate_transaction("GetConfig"))
+        assert cfg["frame_nodes"] == ids[:2] and len(cfg["offsets_mm"]) == len(ids)
         client = LedgerClient(session, sc)
         became = None
         try:
@@ -74,6 +79,7 @@ def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
                     became = step
                     assert liar not in a.active
                 assert set(sus) <= {str(liar)}, sus
+            # a 1 m lie is more than strong_factor x the tolerance: suspect on its first flag or soon after
             assert became is not None and became <= DEFAULTS["min_ticks"] + DEFAULTS["flags_to_suspect"], became
             flags = json.loads(admin.get_contract(TRUST).evaluate_transaction(
                 "GetFlags", str(liar), str(tick), str(tick + 11)))["flags"]
