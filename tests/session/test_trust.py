@@ -108,3 +108,14 @@ def test_defence_without_a_ledger_is_one_clear_error(tmp_path: Path) -> None:
         run_experiment(load_scenario("byzantine-offset"), tmp_path / "run", duration_s=2.0, ledger="none",
                        trust=True)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("name", ["byzantine-ranges", "byzantine-replay"])
+def test_served_long_ranges_and_replay_are_suspect_within_two_seconds(tmp_path: Path, name: str) -> None:
+    """The liar serving long ranges is contradicted by the honest ends' records; the replayed position by
+    every peer's range (two organisations beyond 3x the tolerance: suspect on the first flag). Only it."""
+    o = run_experiment(load_scenario(name), tmp_path / "run", duration_s=34.0, variants=("improved",), seed=1)
+    t = o.summary["trust"]
+    assert t["defence"] is True and set(t["suspect_since_s"]) == {"6"}
+    assert 0 <= t["time_to_suspect_s"]["6"] <= 2.0
+    assert t["honest_flagged"] == [] and t["honest_suspect"] == []
