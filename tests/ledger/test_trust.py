@@ -328,19 +328,24 @@ def test_per_node_offsets_of_the_calibration_are_the_check_bias(ids):
     assert list(suspects(h)["suspects"]) == ["3"]
 
 
-@pytest.mark.parametrize("offsets, msg", [
-    ([1, 2], "'offsets_mm' must be an object"),
-    ({"9": 10}, "'9' is not a registered node id"),
-    ({"01": 10}, "'01' is not a registered node id"),
-    ({"x": 10}, "'x' is not a registered node id"),
-    ({"1": 10.5}, r"offsets_mm\[1\] must be an integer"),
-    ({"1": 10**6}, r"offsets_mm\[1\] = 1000000 is outside"),
+@pytest.mark.parametrize("key, value, msg", [
+    ("offsets_mm", [1, 2], "'offsets_mm' must be an object"),
+    ("offsets_mm", {"9": 10}, "'9' is not a registered node id"),
+    ("offsets_mm", {"01": 10}, "'01' is not a registered node id"),
+    ("offsets_mm", {"x": 10}, "'x' is not a registered node id"),
+    ("offsets_mm", {"1": 10.5}, r"offsets_mm\[1\] must be an integer"),
+    ("offsets_mm", {"1": 10**6}, r"offsets_mm\[1\] = 1000000 is outside"),
+    ("frame_nodes", 1, "'frame_nodes' must be a list"),
+    ("frame_nodes", [1, 9], "9 is not a registered node id"),
+    ("frame_nodes", [1, 1], "appears twice"),
+    ("frame_nodes", ["1"], r"frame_nodes\[0\] must be an integer"),
+    ("strong_factor", 0, "strong_factor = 0 is outside"),
 ])
-def test_malformed_offsets_rejected_and_nothing_written(ids, offsets, msg):
+def test_malformed_check_parameters_rejected_and_nothing_written(ids, key, value, msg):
     h = setup(ids)
     before = h.snapshot()
     with pytest.raises(ContractError, match=msg):
-        h.call("Org1/admin", "trust", "Propose", "SetConfig", json.dumps({"offsets_mm": offsets}))
+        h.call("Org1/admin", "trust", "Propose", "SetConfig", json.dumps({key: value}))
     assert h.snapshot() == before
 
 
@@ -395,16 +400,3 @@ def test_an_organisation_owning_a_suspect_robot_is_no_witness(ids):
     liar = json.loads(h.call("Org1/client", "trust", "GetFlags", "3", str(tick + 7), str(tick + 7)))["flags"]
     assert liar and liar[0]["discounted"] == ["Org4MSP"] and "Org4MSP" not in liar[0]["contra"]
 
-
-@pytest.mark.parametrize("frame, msg", [
-    (1, "'frame_nodes' must be a list"),
-    ([1, 9], "9 is not a registered node id"),
-    ([1, 1], "appears twice"),
-    (["1"], r"frame_nodes\[0\] must be an integer"),
-])
-def test_malformed_frame_nodes_rejected_and_nothing_written(ids, frame, msg):
-    h = setup(ids)
-    before = h.snapshot()
-    with pytest.raises(ContractError, match=msg):
-        h.call("Org1/admin", "trust", "Propose", "SetConfig", json.dumps({"frame_nodes": frame}))
-    assert h.snapshot() == before
