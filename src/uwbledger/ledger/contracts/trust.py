@@ -389,10 +389,9 @@ class TrustContract(GovernedContract):
         A suspect frame node (``frame_nodes``, always active) does not bar its organisation:
         two colluders active with the frame can make a frame node suspect (two against one)
         and would otherwise silence the frame's organisation, the one that tests every robot.
-
-        A flag in which two organisations each
-        contradict by more than ``strong_factor`` times the tolerance makes the node suspect at
-        once (a lie of that size is no noise; honest window means stay ~4x below the tolerance)."""
+        A flag in which two organisations each contradict by more than ``strong_factor`` times
+        the tolerance makes the node suspect at once (a lie of that size is no noise; honest
+        window means stay ~4x below the tolerance)."""
         raw = stub.get_state(STATUS_KEY)
         status = {} if raw is None else {int(k): list(v) for k, v in json.loads(raw)["nodes"].items()}
         suspects = self._suspects(stub)
