@@ -177,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     rows = []
     print(f"machine load (1/5/15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    always = set(load_scenario("team-4-moving").always_active)
+    tally: dict[int, list[int]] = {}
     for k in a.k:
         for seed in a.seeds:
             r = run_one(seed, k, a.duration)
@@ -189,11 +191,23 @@ def main(argv: list[str] | None = None) -> int:
                   f"cpu {r['cpu_s']} s")
             for nid in r["chain_m"]:
                 c, m = r["chain_m"][nid], r["mds_m"][nid]
-                verdict = "below" if c < m else "NOT below"
-                print(f"  robot {nid}: chain {c:.3f} m vs MDS {m:.3f} m ({verdict}; ratio {c / m:.2f}), passive "
+                # the targets: with k = n every robot below MDS; with fewer active nodes the always-active
+                # robots below it, the others (passive part of the time) within 2x of it
+                need = 1.0 if (k >= len(r["chain_m"]) or nid in always) else 2.0
+                met = c < m if need == 1.0 else c <= 2.0 * m
+                t = tally.setdefault(k, [0, 0, 0])
+                t[0] += met
+                t[1] += 1
+                pub_ok = r["max_published_error_m"][nid] <= 1.0
+                t[2] += pub_ok
+                print(f"  robot {nid}: chain {c:.3f} m vs MDS {m:.3f} m (ratio {c / m:.2f}; target "
+                      f"{'below' if need == 1.0 else 'within 2x'}: {'met' if met else 'NOT met'}), passive "
                       f"{100 * r['passive_share'][nid]:.0f} % of ticks, max published-fix error "
                       f"{r['max_published_error_m'][nid]:.2f} m | mirror per tick (diagnostic): chain "
                       f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m")
+    for k, (met, tot, pub) in tally.items():
+        print(f"k={k}: relative-RMSE target met for {met} of {tot} robot-runs; max published-fix error "
+              f"<= 1 m for {pub} of {tot}")
     if a.shortbag:
         sb = shortbag(a.shortbag, a.mapping)
         rows.append({"shortbag": sb})

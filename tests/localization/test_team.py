@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from uwbledger.evaluation import relative_errors
@@ -67,3 +68,48 @@ def test_range_hold_keeps_the_newest_while_young(t: float, age: float, v: float)
     got = h.get((2, 5), t + age)
     assert (got == v) if age <= 0.6 else np.isnan(got)
     assert np.isnan(h.get((5, 6), t))
+
+
+def _shape_rmse(E: np.ndarray, T: np.ndarray) -> float:
+    """RMSE (m) after the best rigid fit per tick with the mirror chosen per tick: the shape's error only."""
+    from uwbledger.evaluation import align_per_tick
+
+    errs = []
+    for mirror in (False, True):
+        A, _, _ = align_per_tick(E, T, mirror=mirror)
+        errs.append(((A - T[..., :2]) ** 2).sum(-1).mean(1))
+    return float(np.sqrt(np.minimum(*errs).mean()))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_motion_prior_is_never_worse_than_no_prior_on_a_moving_team(seed: int) -> None:
+    # no prior: every tick's held ranges on their own (classical MDS of the snapshot, the same holds);
+    # with the motion prior: the team filter. Scored by the shape (mirror per tick) so a snapshot
+    # method's arbitrary per-tick mirror costs it nothing.
+    from uwbledger.localization.mds import classical_mds
+
+    params = RadioParams()
+    sc = load_scenario("team-4-moving")
+    ids = list(sc.node_ids)
+    dt = 1.0 / sc.loop_hz
+    traj = simulate_trajectories(sc, 61.0, 0.02, waypoint_seed=seed)
+    sim = MeasurementSimulator(traj, params, np.random.default_rng(seed), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
+    loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
+                        lambda i, j: params.tof_bias_m)
+    hold = RangeHold(0.6)
+    E, M, T = [], [], []
+    for s in range(300):
+        t1 = (s + 1) * dt
+        meas = sim.measure(s, s * dt, t1, tuple(ids))
+        E.append(loc.step(meas, t1).est)
+        for t, i, j, r in zip(meas.tof_t, meas.tof_i, meas.tof_j, meas.tof_range):
+            hold.put(tuple(sorted((int(i), int(j)))), float(t), float(r))
+        R = np.array([[hold.get(tuple(sorted((a, b))), t1) - params.tof_bias_m if a != b else 0.0 for b in ids]
+                      for a in ids])
+        m = classical_mds(R)
+        M.append(np.column_stack([m.xy, np.zeros(len(ids))]) if m.ok else np.full((len(ids), 3), np.nan))
+        T.append(traj.at(t1))
+    E, M, T = np.array(E)[10:], np.array(M)[10:], np.array(T)[10:]
+    good = np.isfinite(M).all((1, 2))
+    assert good.mean() > 0.9
+    assert _shape_rmse(E[good], T[good]) <= _shape_rmse(M[good], T[good])

@@ -1,22 +1,29 @@
-"""One tick of localization for a team where any node may move: held ranges, named frame, tracker, fix validity.
+"""One tick of localization for a team where any node may move: one filter, named frame, fix validity.
 
 What a moving team needs beyond the laboratory chain (and what this does):
 
-* **Ranges at a lower rate than the loop.** A pair not ranged during this
-  tick keeps its newest range while it is at most ``max_range_age_s`` old
-  (:class:`RangeHold`); same for a listener's TDoA of an anchor pair.
-* **A named frame** (:mod:`uwbledger.localization.frames`): the origin node
-  first, the axis node second, whatever the ids and the active set -- so the
-  frame does not jump when the active set changes.
-* **A motion prior that follows the motion**
-  (:class:`~uwbledger.localization.motion.ConstantVelocityTracker`): every
-  solve starts from the node's predicted position without a fixed-width
-  prior, and the fix is fused by the node's Kalman filter with the fix's own
-  covariance; what is published is the filtered position.
-* **Passive-fix validity** (:mod:`uwbledger.localization.validity`): a TDoA
-  fix the geometry does not support is flagged with its reason, not fused,
-  and the node's published position is its prediction (``ok`` False), so the
-  role allocation does not take the fix as-is.
+* **Ranges at a lower rate than the loop, used in time.** Every two-way range
+  and every passive TDoA is fused at the time it was measured into one Kalman
+  filter over the whole team (:class:`~uwbledger.localization.teamfilter.TeamFilter`:
+  constant velocity per node, adaptive process noise, robust updates). A
+  snapshot of held ranges of different ages is only used to start (or
+  restart) nodes (:class:`RangeHold`, classical MDS + Gauss-Newton).
+* **Handedness kept over time.** Ranges define the team up to a mirror image;
+  the filter's updates are local, so its handedness is chosen once, at the
+  start, and carried by the motion model. Where the team is nearly on a line
+  (RMS distance from its principal line below ``line_enter_m``), range noise
+  would bend the estimate out of the line to a side nothing decides; there the
+  parts of the state across the line follow the motion model alone until the
+  team is thicker than ``line_leave_m`` again.
+* **A named frame** (:mod:`uwbledger.localization.frames`): published
+  positions have the origin node at (0, 0) and the axis node on +x, whatever
+  the ids and the active set.
+* **Passive-fix validity** (:mod:`uwbledger.localization.validity`): a
+  listener whose position the geometry does not support (outside the active
+  hull, ill-conditioned, inconsistent with its track, or more uncertain than
+  ``max_sigma_m``) is flagged with its reason; its published position is the
+  filter's track, marked not ``ok``, so the role allocation does not take it
+  as a good fix.
 
 Positions are metres in the relative frame (origin node at (0, 0), axis
 node on +x, z the known heights). Pure numeric code; no I/O.
@@ -31,14 +38,9 @@ import numpy as np
 
 from uwbledger.localization.rigid import rigid_fit_2d
 from uwbledger.localization.frames import Frame, frame_order
-from uwbledger.localization.motion import ConstantVelocityTracker
-from uwbledger.localization.multilateration import solve_active_frame
+from uwbledger.localization.teamfilter import TeamFilter, thinness
 from uwbledger.localization.validity import check_passive_fixes
 from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
-
-
-import os
-FIT = os.environ.get("FIT", "1") == "1"
 
 
 class RangeHold:
@@ -74,7 +76,7 @@ class TeamTick:
     est: np.ndarray  #: (n, 3) published positions, m, always finite
     ok: np.ndarray  #: (n,) a fresh, supported fix was fused this tick
     sigma: np.ndarray  #: (n,) planar standard deviation of the published position, m (inf if unknown)
-    raw: np.ndarray  #: (n, 3) this tick's solver fixes before the filter (NaN where none), m
+    raw: np.ndarray  #: (n, 3) positions of the nodes with a measurement fused this tick (NaN elsewhere), m
     flags: dict[int, str]  #: node id -> why its passive fix was not used (flagged fixes only)
 
 
@@ -103,14 +105,16 @@ def _handedness(sol: np.ndarray, pred: np.ndarray, w: np.ndarray) -> float:
 class TeamLocalizer:
     """Positions of a team, tick by tick; see the module docstring.
 
-    ``pair_bias(i, j)``: metres subtracted from a range between i and j
-    (the calibration's); sigmas in metres; ``accel_sigma_mps2`` the trackers'
-    process noise.
+    ``pair_bias(i, j)``: metres subtracted from a range between i and j (the calibration's);
+    sigmas in metres; ``accel_sigma_mps2`` the filter's process noise; ``max_sigma_m``: a
+    published position counts as a good (``ok``) fix only while its uncertainty relative to the
+    team is at most this.
     """
 
     def __init__(self, node_ids: Sequence[int], heights: Sequence[float], frame: Frame, pair_bias, *,
                  max_range_age_s: float = 0.6, loss: str = "soft_l1", f_scale_m: float = 0.2,
-                 sigma_tof_m: float = 0.06, sigma_tdoa_m: float = 0.05, accel_sigma_mps2: float = 0.3):
+                 sigma_tof_m: float = 0.06, sigma_tdoa_m: float = 0.05, accel_sigma_mps2: float = 0.3,
+                 max_sigma_m: float = 0.3):
         self.ids = [int(i) for i in node_ids]
         self.index = {nid: a for a, nid in enumerate(self.ids)}
         self.z = np.asarray(heights, float)
@@ -119,20 +123,52 @@ class TeamLocalizer:
         self.ranges = RangeHold(max_range_age_s)
         self.tdoa = RangeHold(max_range_age_s)
         self.loss, self.f_scale, self.s_tof, self.s_tdoa = loss, float(f_scale_m), float(sigma_tof_m), float(sigma_tdoa_m)
-        self.tracker = ConstantVelocityTracker(len(self.ids), accel_sigma_mps2=accel_sigma_mps2)
+        self.filter = TeamFilter(len(self.ids), self.z, accel_sigma_mps2=accel_sigma_mps2, sigma_tof_m=sigma_tof_m,
+                                 sigma_tdoa_m=sigma_tdoa_m)
+        self.max_sigma_m = float(max_sigma_m)
         self.est = np.zeros((len(self.ids), 3))
         self.est[:, 2] = self.z
-        self.started = False
-        self.coast_decay = 0.7  #: per tick without a fix
-        self.max_gated = 2  #: an active node's fix is refused at most this many ticks in a row
-        self._gated = np.zeros(len(self.ids), int)
+        #: fuse a flagged listener's TDoA all the same (its published position is then not ``ok``)
+        self.fuse_flagged = True
+        self.restart_after = 3  #: ticks in a row with most of a node's measurements refused: restart it
+        self._bad = np.zeros(len(self.ids), int)
+        self.line_enter_m, self.line_leave_m, self.line_hold_s = 0.15, 0.25, 5.0
+        self._hold_since = 0.0
 
+    # -- measurements in -------------------------------------------------------------------------
+    def _hold(self, meas) -> None:
+        """This tick's ranges (per pair) and TDoA (per listener and pair, as ``i < j``) into the holds."""
+        keys = [tuple(sorted((int(i), int(j)))) for i, j in zip(meas.tof_i, meas.tof_j)]
+        for key, (t, v) in _medians(keys, np.asarray(meas.tof_t, float), np.asarray(meas.tof_range, float)).items():
+            if np.isfinite(v):
+                self.ranges.put(key, t, v)
+        keys = [(int(l), *sorted((int(i), int(j)))) for l, i, j in zip(meas.tdoa_l, meas.tdoa_i, meas.tdoa_j)]
+        sign = np.array([1.0 if int(i) < int(j) else -1.0 for i, j in zip(meas.tdoa_i, meas.tdoa_j)])
+        vals = np.asarray(meas.tdoa_diff, float) * (sign if len(sign) else 1.0)
+        for key, (t, v) in _medians(keys, np.asarray(meas.tdoa_t, float), vals).items():
+            if np.isfinite(v):
+                self.tdoa.put(key, t, v)
+
+    def _fuse(self, meas, exclude: frozenset[int] = frozenset()) -> None:
+        """Every range and TDoA of the tick into the filter at its own time (ranges first at a tie);
+        the TDoA of listeners in ``exclude`` (indices) is left out."""
+        ix, f = self.index, self.filter
+        ev = [(float(t), 0, ix.get(int(i)), ix.get(int(j)), None, float(r))
+              for t, i, j, r in zip(meas.tof_t, meas.tof_i, meas.tof_j, meas.tof_range)]
+        ev += [(float(t), 1, ix.get(int(i)), ix.get(int(j)), ix.get(int(l)), float(d))
+               for t, l, i, j, d in zip(meas.tdoa_t, meas.tdoa_l, meas.tdoa_i, meas.tdoa_j, meas.tdoa_diff)]
+        ev.sort(key=lambda e: (e[0], e[1]))
+        for t, kind, a, b, l, v in ev:
+            if a is None or b is None:
+                continue
+            if kind == 0:
+                f.update_range(t, a, b, max(v - self.pair_bias(self.ids[a], self.ids[b]), 0.0))
+            elif l is not None and l not in exclude:
+                f.update_tdoa(t, l, a, b, v)
+
+    # -- starting nodes --------------------------------------------------------------------------
     def _active_matrix(self, act: list[int], now: float) -> np.ndarray:
-        """Held, bias-corrected ranges among ``act`` at ``now`` (m, NaN = none young enough).
-
-        (Carrying a held range forward by the tracked range rate was tried: with per-tick velocity
-        noise of ~0.5 m/s it adds more error than a 0.3 s old range has.)
-        """
+        """Held, bias-corrected ranges among ``act`` at ``now`` (m, NaN = none young enough)."""
         k = len(act)
         R = np.full((k, k), np.nan)
         for a in range(k):
@@ -142,9 +178,8 @@ class TeamLocalizer:
         return R
 
     def _solve_active(self, R: np.ndarray, prior: np.ndarray, ai: np.ndarray):
-        """Warm-started solve from the prior and from classical MDS of the same ranges (global: no
-        local minimum; both mirrors), the lowest residual wins. A solve from the prior alone can stay
-        in the basin of a node flipped across the line through two others."""
+        """Solve of held ranges started from ``prior`` and from classical MDS of the same ranges
+        (global: no local minimum; both mirrors), the lowest residual wins; None if none converged."""
         from uwbledger.localization.mds import classical_mds
 
         starts = [prior]
@@ -165,156 +200,170 @@ class TeamLocalizer:
                 best = fr
         return best
 
-    def _to_named(self, xy: np.ndarray) -> np.ndarray:
-        """Planar positions (n, 2) in the tracker's frame -> the named frame (origin node at 0, axis on +x)."""
-        o, x = xy[self.index[self.frame.origin]], xy[self.index[self.frame.axis]]
-        ang = float(np.arctan2(*(x - o)[::-1]))
-        c, s_ = np.cos(-ang), np.sin(-ang)
-        return (xy - o) @ np.array([[c, -s_], [s_, c]]).T
+    def _start_actives(self, act: list[int], ai: np.ndarray, now: float, nodes: np.ndarray) -> bool:
+        """Start (or restart) ``nodes`` (indices, among ``ai``) from a solve of the held active ranges,
+        placed onto the started active nodes' current positions (rotation + translation; the mirror by
+        :func:`_handedness` when three or more are started). False if the ranges do not solve."""
+        f = self.filter
+        R = self._active_matrix(act, now)
+        prior = np.column_stack([np.zeros((len(ai), 2)), self.z[ai]])
+        fr = self._solve_active(R, prior, ai)
+        if fr is None:
+            return False
+        sol = fr.pos[:, :2].copy()
+        f.predict(now)
+        ref = np.array([f.started[a] and a not in set(nodes.tolist()) for a in ai.tolist()])
+        if ref.sum() < 2 and nodes.size < len(ai):  # restarting part of a team: keep the rest as reference
+            ref = f.started[ai].copy()
+        if ref.sum() >= 2:
+            cur = f.positions()[ai]
+            flip = _handedness(sol[ref], cur[ref], np.ones(int(ref.sum()))) if ref.sum() >= 3 else 1.0
+            sol = sol * np.array([1.0, flip])
+            Rm, t = rigid_fit_2d(sol[ref], cur[ref])
+            sol = sol @ Rm.T + t
+        pos = {a: q for q, a in enumerate(ai.tolist())}
+        var = [max(0.5 * float(np.trace(fr.cov_xy[pos[a]])), 0.01) for a in nodes.tolist()]
+        f.start_nodes(nodes, sol[[pos[a] for a in nodes.tolist()]], var)
+        return True
 
+    def _start_passive(self, a: int, act: list[int], ai: np.ndarray, now: float) -> None:
+        """Start listener ``a`` from a TDoA solve of its held differences (anchors: the filter's actives)."""
+        f = self.filter
+        srt = sorted(act)
+        pos_in = {nid: q for q, nid in enumerate(act)}
+        pair_ids = [(i, j) for q, i in enumerate(srt) for j in srt[q + 1:]]
+        pairs = np.array([(pos_in[i], pos_in[j]) for i, j in pair_ids])
+        d = np.array([self.tdoa.get((self.ids[a], i, j), now) for i, j in pair_ids])
+        use = np.isfinite(d)
+        if use.sum() < 2:
+            return
+        anchors = np.column_stack([f.positions()[ai], self.z[ai]])
+        x0 = anchors[:, :2].mean(axis=0)
+        r = tdoa_batch(anchors, pairs[use], d[use][None], x0[None], self.z[a:a + 1], loss=self.loss,
+                       f_scale=self.f_scale, sigma_m=self.s_tdoa)
+        if r.ok[0]:
+            f.start_nodes([a], r.pos[:, :2], max(0.5 * float(np.trace(r.cov_xy[0])), 0.25))
+
+    # -- one tick ----------------------------------------------------------------------------------
     def step(self, meas, now: float) -> TeamTick:
         """Localize every node from one tick's measurements (``TickMeasurements``-like), time ``now`` (s).
 
-        The trackers run in a frame of their own that moves smoothly (each tick's active solution is
-        rigidly fitted onto their predictions, the mirror nearer to them chosen: ranges cannot tell
-        it); published positions are in the named frame. A frame pinned to two moving nodes a short
-        distance apart would turn the trackers' frame with every range's noise.
+        The filter runs in a frame of its own (the team's centre of mass, no net spin); published
+        positions are in the named frame (origin node at 0, axis node on +x).
         """
-        n = len(self.ids)
-        keys = [tuple(sorted((int(i), int(j)))) for i, j in zip(meas.tof_i, meas.tof_j)]
-        for key, (t, v) in _medians(keys, np.asarray(meas.tof_t, float), np.asarray(meas.tof_range, float)).items():
-            if np.isfinite(v):
-                self.ranges.put(key, t, v)
+        n, f = len(self.ids), self.filter
+        self._hold(meas)
         act = frame_order(meas.active_ids, self.frame)
         ai = np.array([self.index[a] for a in act])
-        pred, pcov_pred, started = self.tracker.predict(now)
-        run = self.started and bool(started[ai].all())
-        prior = self.est.copy()
-        if run:
-            prior[:, :2] = self._to_named(pred)
-        raw = np.full((n, 3), np.nan)
-        fix_cov = np.full((n, 2, 2), np.nan)
-        R = self._active_matrix(act, now)
-        fr = self._solve_active(R, prior[ai], ai) if run else None
-        if fr is not None and all(fr.ok.tolist()):
-            raw[ai], fix_cov[ai] = fr.pos, fr.cov_xy
-        else:
-            sol = solve_active_frame(act, R, {a: prior[self.index[a]] for a in act} if run else None, dim=2,
-                                     z={a: float(self.z[self.index[a]]) for a in act}, loss=self.loss,
-                                     f_scale=self.f_scale, sigma_m=self.s_tof, origin_id=act[0], axis_id=act[1])
-            for a, e in sol.items():
-                if e.ok:
-                    raw[self.index[a]], fix_cov[self.index[a]] = e.position, e.covariance[:2, :2]
+        passive = [a for a in range(n) if self.ids[a] not in set(act)]
         flags: dict[int, str] = {}
-        if run and np.isfinite(raw[ai]).all():
-            pvar = pcov_pred[:, 0, 0] + pcov_pred[:, 1, 1]
-            far = self._into_tracker_frame(ai, raw, fix_cov, pred, pvar)[0]
-            for r in far:
-                if self._gated[r] >= self.max_gated:  # its track is what is wrong now: take the fix
-                    self._gated[r] = 0
-                    continue
-                self._gated[r] += 1
-                raw[r] = np.nan
-                flags[self.ids[r]] = "active fix inconsistent with its track (> 0.5 m from the prediction)"
-            for r in ai:
-                if r not in far:
-                    self._gated[r] = 0
-        flags |= self._passive(meas, act, raw, fix_cov, prior if not run else np.column_stack([pred, self.z]),
-                              pred, started, now)
-        have = np.isfinite(raw).all(1) & np.isfinite(fix_cov).all((1, 2))
-        cov = np.where(have[:, None, None], fix_cov, 0.0) + 1e-6 * np.eye(2)
-        self.tracker.update(now, np.where(have[:, None], raw[:, :2], 0.0), cov, have)
-        # a node without a fix coasts: its velocity decays (a stopped robot is likelier than one that keeps
-        # driving straight for seconds), so an unfused passive node does not run off on its own prediction
-        self.tracker.x[~have, 2:] *= self.coast_decay
-        self._anchor_tracker()
-        pos, pcov, st = self.tracker.predict(now)
-        if st[self.index[self.frame.origin]] and st[self.index[self.frame.axis]]:
-            self.est[st, :2] = pos[st]
+        f.begin_tick()
+        self._hold_through_line()
+        if not f.started[ai].all():
+            if not f.started.any():
+                f.t = float(now)
+            self._start_actives(act, ai, now, ai[~f.started[ai]])
+            f.predict(now)
+        else:
+            snap = f.snapshot()
+            pred_xy, pred_cov = f.predicted(now)
+            self._fuse(meas)
+            f.predict(now)
+            flags = self._check(act, ai, passive, pred_xy, pred_cov)
+            if flags and not self.fuse_flagged:
+                f.restore(snap)
+                f.begin_tick()
+                self._fuse(meas, exclude=frozenset(self.index[l] for l in flags))
+                f.predict(now)
+            self._restart_failing(act, ai, passive, now)
+            for a in passive:
+                if not f.started[a]:
+                    self._start_passive(a, act, ai, now)
+        f.fix_gauge()
+        return self._publish(flags, ai)
+
+    def _hold_through_line(self) -> None:
+        """Near-collinear team (RMS distance from its line below ``line_enter_m``): range noise would
+        bend the estimate out of the line to either side, i.e. choose its handedness at random, so the
+        parts of the state across the line follow the motion model alone until the team is thicker
+        than ``line_leave_m`` again (or for at most ``line_hold_s``)."""
+        f = self.filter
+        on = f.started
+        if self.line_enter_m <= 0 or on.sum() < 3:
+            f.hold_normal_to = None
+            return
+        d, u = thinness(f.positions()[on])
+        if f.hold_normal_to is None:
+            if d < self.line_enter_m:
+                f.hold_normal_to, self._hold_since = u, f.t
+        elif d > self.line_leave_m or f.t - self._hold_since > self.line_hold_s:
+            f.hold_normal_to = None
+        else:
+            f.hold_normal_to = u
+
+    def _check(self, act: list[int], ai: np.ndarray, passive: list[int], pred_xy: np.ndarray,
+               pred_cov: np.ndarray) -> dict[int, str]:
+        """Validity of every listener's position after this tick's TDoA (node id -> reason if flagged)."""
+        f = self.filter
+        pos, cov = f.positions(), f.position_cov()
+        anchors = np.column_stack([pos[ai], self.z[ai]])
+        pairs = np.array([(p, q) for p in range(len(ai)) for q in range(p + 1, len(ai))])
+        flags: dict[int, str] = {}
+        for a in passive:
+            if not f.started[a]:
+                continue
+            if f.stats.fused[a] == 0:
+                if f.stats.refused[a]:
+                    flags[self.ids[a]] = "TDoA refused: inconsistent with its track"
+                continue
+            sf = float(np.sqrt(max(np.trace(cov[a]), 0.0)))
+            sp = float(np.sqrt(max(np.trace(pred_cov[a]), 0.0)))
+            v = check_passive_fixes(np.array([[*pos[a], self.z[a]]]), anchors, pairs, predicted_xy=pred_xy[a:a + 1],
+                                    predicted_sigma_m=np.array([sp]), fix_sigma_m=np.array([sf]))
+            reasons = [] if v.ok[0] else [v.reason[0]]
+            if sf > self.max_sigma_m:
+                reasons.append(f"uncertain: {sf:.2f} m relative to the team (> {self.max_sigma_m:g} m)")
+            if reasons:
+                flags[self.ids[a]] = "; ".join(reasons)
+        return flags
+
+    def _restart_failing(self, act: list[int], ai: np.ndarray, passive: list[int], now: float) -> None:
+        """A node most of whose measurements were refused ``restart_after`` ticks in a row is restarted:
+        active nodes from the held ranges, a listener from its held TDoA."""
+        st = self.filter.stats
+        failing = (st.refused > st.fused) & self.filter.started
+        self._bad = np.where(failing, self._bad + 1, 0)
+        due = np.flatnonzero(self._bad >= self.restart_after)
+        if not len(due):
+            return
+        self._bad[due] = 0
+        act_due = np.array([a for a in due.tolist() if a in set(ai.tolist())], int)
+        if len(act_due):
+            self._start_actives(act, ai, now, act_due)
+        for a in due.tolist():
+            if a in passive:
+                self.filter.started[a] = False
+                self._start_passive(a, act, ai, now)
+
+    def _publish(self, flags: dict[int, str], ai: np.ndarray) -> TeamTick:
+        f = self.filter
+        n = len(self.ids)
+        o, x = self.index[self.frame.origin], self.index[self.frame.axis]
+        raw = np.full((n, 3), np.nan)
+        st = f.started.copy()
+        cov = f.position_cov()
+        sig = np.where(st, np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0)), np.inf)
+        if st[o] and st[x]:
+            p = f.positions()
+            po = p[o]
+            ang = float(np.arctan2(*(p[x] - po)[::-1]))
+            c, s_ = np.cos(-ang), np.sin(-ang)
+            named = (p - po) @ np.array([[c, -s_], [s_, c]]).T
+            self.est[st, :2] = named[st]
         self.est[:, 2] = self.z
-        self.started = self.started or bool(have[ai].all())
-        sig = np.where(st, np.sqrt(np.maximum(pcov[:, 0, 0] + pcov[:, 1, 1], 0.0)), np.inf)
+        fresh = st & (f.stats.fused > 0)
+        raw[fresh] = self.est[fresh]
+        ok = fresh & (sig <= self.max_sigma_m) & np.array([nid not in flags for nid in self.ids])
         if not np.all(np.isfinite(self.est)):
             raise FloatingPointError("non-finite position in the team localizer")
-        return TeamTick(self.est.copy(), have, sig, raw, flags)
-
-    def _anchor_tracker(self) -> None:
-        """Re-express the trackers' state in the named frame (origin node at rest at 0, axis node on +x):
-        the team's common translation and rotation are not observable from ranges, and left free they
-        would drift."""
-        trk = self.tracker
-        o, x = self.index[self.frame.origin], self.index[self.frame.axis]
-        if not (trk.started[o] and trk.started[x]):
-            return
-        p0, v0 = trk.x[o, :2].copy(), trk.x[o, 2:].copy()
-        ang = float(np.arctan2(*(trk.x[x, :2] - p0)[::-1]))
-        c, s_ = np.cos(-ang), np.sin(-ang)
-        Rn = np.array([[c, -s_], [s_, c]])
-        trk.x[:, :2] = (trk.x[:, :2] - p0) @ Rn.T
-        trk.x[:, 2:] = (trk.x[:, 2:] - v0) @ Rn.T
-        J = np.zeros((4, 4))
-        J[:2, :2] = J[2:, 2:] = Rn
-        trk.P = J @ trk.P @ J.T
-
-    @staticmethod
-    def _into_tracker_frame(ai: np.ndarray, raw: np.ndarray, fix_cov: np.ndarray, pred: np.ndarray,
-                            pred_var: np.ndarray, gate_m: float = 0.5) -> tuple[list[int], float]:
-        """Map the active solution onto the trackers' predictions (both in the named frame): its
-        handedness by :func:`_handedness` (ranges cannot tell a solution from its mirror image), then
-        the best rotation + translation, each node weighted by 1 / its prediction variance
-        (``pred_var``, m^2: a node that was passive and unfused for a while must not turn the frame).
-        A single node of four or more then farther than ``gate_m`` from its prediction is returned
-        (the caller may refuse its fix); more than one: the team moved otherwise than predicted, and the
-        solution is taken. Also returns the fit's weighted RMS (m)."""
-        w = 1.0 / np.maximum(pred_var[ai], 1e-4)
-        flip = _handedness(raw[ai, :2], pred[ai], w)
-        src = raw[ai, :2] * np.array([1.0, flip])
-        Rm, t = rigid_fit_2d(src, pred[ai], w)
-        rms = float(np.sqrt((w * ((src @ Rm.T + t - pred[ai]) ** 2).sum(1)).sum() / w.sum()))
-        A = Rm @ np.diag([1.0, flip])
-        raw[ai, :2] = raw[ai, :2] @ A.T + t
-        fix_cov[ai] = A @ fix_cov[ai] @ A.T
-        far = [int(r) for r in ai if np.hypot(*(raw[r, :2] - pred[r])) > gate_m]
-        if len(far) != 1 or len(ai) < 4:
-            return [], rms
-        return far, rms
-
-    def _passive(self, meas, act: list[int], raw: np.ndarray, fix_cov: np.ndarray, prior: np.ndarray,
-                 pred: np.ndarray, started: np.ndarray, now: float) -> dict[int, str]:
-        passive = [nid for nid in self.ids if nid not in set(act)]
-        ai = [self.index[a] for a in act]
-        if not passive or not np.isfinite(raw[ai]).all():
-            return {}
-        pos_in = {a: q for q, a in enumerate(act)}
-        keys = [(int(l), *sorted((int(i), int(j)))) for l, i, j in zip(meas.tdoa_l, meas.tdoa_i, meas.tdoa_j)]
-        sign = np.array([1.0 if int(i) < int(j) else -1.0 for i, j in zip(meas.tdoa_i, meas.tdoa_j)])
-        vals = np.asarray(meas.tdoa_diff, float) * (sign if len(sign) else 1.0)
-        for key, (t, v) in _medians(keys, np.asarray(meas.tdoa_t, float), vals).items():
-            if np.isfinite(v):
-                self.tdoa.put(key, t, v)
-        pairs = np.array([(pos_in[i], pos_in[j]) for q, i in enumerate(sorted(act)) for j in sorted(act)[q + 1:]])
-        pair_ids = [(i, j) for q, i in enumerate(sorted(act)) for j in sorted(act)[q + 1:]]
-        anchors = raw[ai]
-        flags: dict[int, str] = {}
-        for l in passive:
-            a = self.index[l]
-            d = np.array([self.tdoa.get((l, i, j), now) for i, j in pair_ids])
-            use = np.isfinite(d)
-            if use.sum() < 2:
-                flags[l] = "fewer than two TDoA pairs heard"
-                continue
-            x0 = prior[a, :2] if self.started else anchors[:, :2].mean(axis=0)
-            r = tdoa_batch(anchors, pairs[use], d[use][None], x0[None], self.z[a:a + 1], loss=self.loss,
-                           f_scale=self.f_scale, sigma_m=self.s_tdoa)
-            if not r.ok[0]:
-                flags[l] = "TDoA solve did not converge plausibly"
-                continue
-            sp = np.sqrt(np.trace(self.tracker.predict(now)[1][a])) if started[a] else np.inf
-            sf = np.sqrt(max(np.trace(r.cov_xy[0]), 0.0))
-            v = check_passive_fixes(r.pos, anchors, pairs[use], predicted_xy=pred[a:a + 1] if started[a] else None,
-                                    predicted_sigma_m=np.array([sp]), fix_sigma_m=np.array([sf]))
-            if not v.ok[0]:
-                flags[l] = v.reason[0]
-                continue
-            raw[a], fix_cov[a] = r.pos[0], r.cov_xy[0]
-        return flags
+        return TeamTick(self.est.copy(), ok, sig, raw, flags)
