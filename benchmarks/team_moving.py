@@ -111,10 +111,15 @@ def run_one(seed: int, k: int, duration: float) -> dict:
     err = np.hypot(*(A - truth[skip:, :, :2]).transpose(2, 0, 1))
     pub = ok[skip:] & scored[:, None]
     max_pub = {ids[a]: float(err[pub[:, a], a].max()) if pub[:, a].any() else float("nan") for a in range(n)}
+    # diagnostic: the same with the mirror chosen per tick (what is left once whole-team flips are forgiven)
+    A1, _, _ = align_per_tick(est[skip:], truth[skip:], mirror=not chain.mirrored)
+    err1 = np.hypot(*(A1 - truth[skip:, :, :2]).transpose(2, 0, 1))
+    err_pt = np.where(((err1 ** 2).sum(1) < (err ** 2).sum(1))[:, None], err1, err)
+    max_pub_pt = {ids[a]: float(err_pt[pub[:, a], a].max()) if pub[:, a].any() else float("nan") for a in range(n)}
     return {"seed": seed, "k": k, "ticks": ticks, "cpu_s": round(cpu, 2),
             "chain_m": chain.per_node, "mds_m": base.per_node, "chain_role_m": chain.per_role,
             "passive_share": {ids[a]: float(1 - used[skip:, a].mean()) for a in range(n)},
-            "max_published_error_m": max_pub,
+            "max_published_error_m": max_pub, "max_published_error_mirror_per_tick_m": max_pub_pt,
             "chain_mirror_per_tick_m": per_tick_mirror_rmse(est[skip:], truth[skip:], ids),
             "mds_mirror_per_tick_m": per_tick_mirror_rmse(np.concatenate([mds[skip:], np.zeros_like(mds[skip:, :, :1])], -1),
                                                           truth[skip:], ids, mds_ok[skip:]), "published_share": float(pub.mean()), "flagged_fixes": flagged,
@@ -204,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{'below' if need == 1.0 else 'within 2x'}: {'met' if met else 'NOT met'}), passive "
                       f"{100 * r['passive_share'][nid]:.0f} % of ticks, max published-fix error "
                       f"{r['max_published_error_m'][nid]:.2f} m | mirror per tick (diagnostic): chain "
-                      f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m")
+                      f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m, max "
+                      f"published-fix error {r['max_published_error_mirror_per_tick_m'][nid]:.2f} m")
     for k, (met, tot, pub) in tally.items():
         print(f"k={k}: relative-RMSE target met for {met} of {tot} robot-runs; max published-fix error "
               f"<= 1 m for {pub} of {tot}")
