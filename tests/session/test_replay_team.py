@@ -89,3 +89,14 @@ def test_the_example_mapping_parses_with_its_frame() -> None:
     mp = parse_mapping(copy.deepcopy(_example()))
     assert mp.frame_nodes == (5, 6) and mp.always_active == (5, 6) and mp.node_ids == (2, 5, 6, 9)
     assert not any(n.fixed for n in mp.nodes)
+
+
+def test_identified_node_offsets_reach_the_improved_and_team_chains() -> None:
+    from uwbledger.session.replay import replay_estimators
+
+    mp = parse_mapping(copy.deepcopy(_example()))
+    offs = {2: 0.12, 5: 0.22, 6: 0.2, 9: 0.18}
+    team, improved, paper = replay_estimators(mp, ("team", "improved", "paper"), None, offs, passive_validity=True)
+    assert team.team and team.node_offsets_m == offs and improved.node_offsets_m == offs
+    assert paper.node_offsets_m is None and not paper.passive_validity and improved.passive_validity
+    assert "per-node range offsets 2: 0.120" in improved.description

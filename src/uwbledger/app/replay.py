@@ -101,7 +101,10 @@ def main(args: argparse.Namespace) -> int:
     if cal and "offsets_m" in cal:
         from uwbledger.report.console import calibration_line
 
-        print(calibration_line(cal, used=s["replay"]["range_bias_m"]))
+        offs = s["replay"].get("node_offsets_m")
+        used = ("these per-node offsets (c_i + c_j per range; improved and team chains)" if offs
+                else s["replay"]["range_bias_m"])
+        print(calibration_line(cal, used=used))
     from uwbledger.report.console import relative_lines
 
     for line in relative_lines(s.get("relative", {})):

@@ -63,6 +63,7 @@ class SolveStats:
     passive_many: int = 0  #: listener fixes by the batch fallback (tdoa_locate_many)
     failed: int = 0  #: node-ticks that kept their previous position
     gated: int = 0  #: fixes rejected by the plausibility gate (``max_jump_m``)
+    passive_flagged: int = 0  #: passive fixes the chain's validity check held back (``passive_validity``)
 
 
 # ---------------------------------------------------------------------------

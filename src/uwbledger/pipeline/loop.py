@@ -78,6 +78,11 @@ class EstimatorConfig:
     #: localize with :class:`uwbledger.localization.team.TeamLocalizer` (any team, moving frame nodes,
     #: held ranges, adaptive trackers, passive-fix validity) instead of the per-tick solves
     team: bool = False
+    #: check every fresh passive (TDoA) fix for geometric support (:mod:`uwbledger.localization.validity`:
+    #: > 1 m outside the active hull, TDoA DOP > 8 or singular); a flagged fix is not published as fresh
+    #: (``ok`` False, sigma inf) and the node keeps its previous published position, which is what the
+    #: role allocation then sees. The team chain does this itself (with its track test too)
+    passive_validity: bool = False
 
     def __post_init__(self) -> None:
         if self.aggregate not in ("last", "median"):
@@ -99,12 +104,13 @@ def paper_estimator(scenario: Scenario) -> EstimatorConfig:
 def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float = 0.0, *,
                        cost: str | None = None, name: str = "improved",
                        node_offsets_m: Mapping[int, float] | None = None,
-                       motion_prior_m: float | None = None) -> EstimatorConfig:
+                       motion_prior_m: float | None = None, passive_validity: bool = False) -> EstimatorConfig:
     """Bias-calibrated, tick-median, robust (soft-L1) estimation; the scenario's allocation unless ``cost`` is given.
 
     ``node_offsets_m``: per-node offsets from a calibration session (else the
     radio's constant ``tof_bias_m`` is subtracted). ``motion_prior_m``: MAP
-    solves with a constant-position prior of that standard deviation per tick.
+    solves with a constant-position prior of that standard deviation per tick. ``passive_validity``:
+    hold back passive fixes the geometry does not support (:attr:`EstimatorConfig.passive_validity`).
     ``cost="tdoa-crlb"`` makes the allocation uncertainty-aware (the TDoA
     Cramer-Rao bound of the listeners), at the price of agreeing less with the
     reference, which always uses the authors' ``tiers-triangles``.
@@ -121,7 +127,8 @@ def improved_estimator(scenario: Scenario, radio: RadioParams, hysteresis: float
         aggregate="median", range_bias_m=radio.tof_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
         sigma_tof_m=radio.tof_sigma_m, sigma_tdoa_m=radio.tdoa_sigma_m,
         cost=c, solver=scenario.solver, hysteresis=hysteresis,
-        node_offsets_m=dict(node_offsets_m) if node_offsets_m else None, motion_prior_m=motion_prior_m)
+        node_offsets_m=dict(node_offsets_m) if node_offsets_m else None, motion_prior_m=motion_prior_m,
+        passive_validity=passive_validity)
 
 
 # ---------------------------------------------------------------------------
@@ -202,6 +209,8 @@ class UwbChain:
         else:
             est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats,
                                          self.prev_ok, anchors_of=None if owners is None else owners.anchors_of(t))
+            if self.cfg.passive_validity:
+                est, ok, sig = self._validate_passive(meas, est, ok, sig)
         used = tuple(meas.active_ids)
         # published positions are what the ledger holds: integer millimetres
         est = quantize_m(est)
@@ -252,6 +261,29 @@ class UwbChain:
                              alloc_latency_s=dt_alloc, ledger_latency_s=lat, cost=cost, ledger_tx=tx)
 
         return finish
+
+    def _validate_passive(self, meas: TickMeasurements, est: np.ndarray, ok: np.ndarray,
+                          sig: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fresh passive fixes (m) that the active nodes' geometry does not support: held at the previous
+        published position, not fresh, sigma inf (:func:`uwbledger.localization.validity.check_passive_fixes`,
+        every active pair as heard)."""
+        from uwbledger.localization.validity import check_passive_fixes
+
+        act = [self.index[a] for a in meas.active_ids]
+        aset = set(act)
+        pas = np.array([a for a in range(len(self.node_ids)) if ok[a] and a not in aset], dtype=np.int64)
+        if len(pas) == 0 or len(act) < 3 or not ok[act].all():
+            return est, ok, sig
+        k = len(act)
+        pairs = np.array([(p, q) for p in range(k) for q in range(p + 1, k)])
+        bad = pas[~check_passive_fixes(est[pas], est[act], pairs).ok]
+        if len(bad) == 0:
+            return est, ok, sig
+        est, ok, sig = est.copy(), ok.copy(), sig.copy()
+        held = self.prev if self.prev is not None else est
+        est[bad], ok[bad], sig[bad] = held[bad], False, np.inf
+        self.stats.passive_flagged += len(bad)
+        return est, ok, sig
 
     def _allocate_without(self, rec: np.ndarray, barred: set[int]) -> tuple[int, ...]:
         """The allocation on the records ``rec`` (n, 3) m among the nodes not in ``barred`` (ids), as the

@@ -154,9 +154,12 @@ class _Prepared:
     static_pos: dict[int, np.ndarray]
     frame: Frame  #: the relative frame's nodes; ``moving`` when a frame node is not static
     uwb_calibration: dict[str, Any] | None = None  #: findings of the UWB-only calibration, if it ran
+    #: per-node offsets c_i (m) when the UWB-only calibration identified them (the improved and team
+    #: chains then subtract c_i + c_j from a range i-j instead of the one constant); else None
+    node_offsets: dict[int, float] | None = None
 
 
-def _uwb_bias(mapping: Mapping, rec: Recording) -> tuple[float, str, dict[str, Any]]:
+def _uwb_bias(mapping: Mapping, rec: Recording) -> tuple[float, str, dict[str, Any], dict[int, float] | None]:
     """The range bias (m) from the UWB ranges alone (no mocap): per-node offsets, else one common bias,
     else the radio's prior; the mean pair bias of the model used (the replay subtracts one constant)."""
     from uwbledger.localization.selfcal import SelfCalibrationError, calibrate, snapshots_from_ranges
@@ -172,10 +175,12 @@ def _uwb_bias(mapping: Mapping, rec: Recording) -> tuple[float, str, dict[str, A
     try:
         cal = calibrate(snaps, ids, z, prior_bias_m=prior.tof_bias_m, node_sigma_m=prior.node_bias_sigma_m)
     except SelfCalibrationError as exc:
-        return prior.tof_bias_m, f"UWB-only calibration impossible ({exc}); the radio's prior used", {"error": str(exc)}
+        return (prior.tof_bias_m, f"UWB-only calibration impossible ({exc}); the radio's prior used",
+                {"error": str(exc)}, None)
     n = len(ids)
     bias = float(np.mean([cal.pair_bias(ids[a], ids[b]) for a in range(n) for b in range(a + 1, n)]))
-    return bias, f"UWB-only calibration (no mocap): {cal.reason}", cal.as_dict()
+    offsets = cal.node_offsets() if cal.used == "node" else None
+    return bias, f"UWB-only calibration (no mocap): {cal.reason}", cal.as_dict(), offsets
 
 
 def _prepare(bag: str | Path, mapping: Mapping, recording: Recording | None) -> _Prepared:
@@ -195,9 +200,9 @@ def _prepare(bag: str | Path, mapping: Mapping, recording: Recording | None) -> 
         mapping = replace(mapping, range_bias_m=float(np.median([m for m, _ in bias_res.values()])),
                           range_bias_note="calibrated on this recording: median over mocap pairs of median(UWB - "
                                           "mocap distance), in-sample")
-    uwb_cal = None
+    uwb_cal = offsets = None
     if mapping.range_bias_from_uwb:
-        bias, note, uwb_cal = _uwb_bias(mapping, rec)
+        bias, note, uwb_cal, offsets = _uwb_bias(mapping, rec)
         mapping = replace(mapping, range_bias_m=bias, range_bias_note=note)
     # static nodes: fixed ones plus mocap nodes that do not move (> 5 cm) during the recording
     moving = {nid for nid, b in mapping.bodies.items() if np.ptp(rec.mocap[b][1][:, :2], axis=0).max() > 0.05}
@@ -212,7 +217,7 @@ def _prepare(bag: str | Path, mapping: Mapping, recording: Recording | None) -> 
             raise MappingError(f"nodes {no_body} have no mocap body, but the frame nodes {[frame.origin, frame.axis]} "
                                f"move, so nothing locates them: give them a body or name static frame nodes")
         static_pos = {}
-    return _Prepared(mapping, rec, t_origin, lag_info, bias_res, moving, static_ids, static_pos, frame, uwb_cal)
+    return _Prepared(mapping, rec, t_origin, lag_info, bias_res, moving, static_ids, static_pos, frame, uwb_cal, offsets)
 
 
 def check_fixed_bodies(mapping: Mapping, rec: Recording) -> None:
@@ -264,17 +269,25 @@ def default_replay_variants(frame: Frame) -> tuple[str, ...]:
     return ("team", "improved") if frame.moving else ("improved", "paper")
 
 
-def replay_estimators(mapping: Mapping, variants: Sequence[str], motion_prior_m: float | None) -> list[EstimatorConfig]:
-    """The chains of ``variants`` (primary first) for a recording described by ``mapping``."""
+def replay_estimators(mapping: Mapping, variants: Sequence[str], motion_prior_m: float | None,
+                      node_offsets: dict[int, float] | None = None,
+                      passive_validity: bool = False) -> list[EstimatorConfig]:
+    """The chains of ``variants`` (primary first) for a recording described by ``mapping``;
+    ``node_offsets`` (m): per-node range offsets the improved and team chains subtract (c_i + c_j)
+    instead of the mapping's one constant; ``passive_validity``: the improved chains hold back
+    unsupported passive fixes (:attr:`EstimatorConfig.passive_validity`)."""
     from uwbledger.radio import RadioParams
 
+    bias = (f"per-node range offsets {', '.join(f'{k}: {v:.3f}' for k, v in node_offsets.items())} m subtracted"
+            if node_offsets else f"range bias {mapping.range_bias_m:.3f} m subtracted")
     improved = EstimatorConfig(
         name="improved", description=(
-            f"improved: range bias {mapping.range_bias_m:.3f} m subtracted "
+            f"improved: {bias} "
             f"({mapping.range_bias_note or 'from the mapping'}), median of the tick's ranges per pair, soft-L1 "
             f"robust least squares, allocation {mapping.cost!r} with hysteresis {mapping.hysteresis:g}"),
         aggregate="median", range_bias_m=mapping.range_bias_m, loss="soft_l1", tdoa_loss="soft_l1",
-        cost=mapping.cost, solver=mapping.solver, hysteresis=mapping.hysteresis)
+        cost=mapping.cost, solver=mapping.solver, hysteresis=mapping.hysteresis, passive_validity=passive_validity,
+        node_offsets_m=dict(node_offsets) if node_offsets else None)
     radio = RadioParams()
     team = replace(improved, name="team", team=True, sigma_tof_m=radio.tof_sigma_m, sigma_tdoa_m=radio.tdoa_sigma_m,
                    description="team: moving-team localizer (named frame, ranges held while young, adaptive "
@@ -408,6 +421,8 @@ def _replay_info(bag: str | Path, prep: _Prepared, al: _Aligned) -> dict[str, An
         "range_bias_m": round(mp.range_bias_m, 4),
         "range_bias_note": mp.range_bias_note,
         "uwb_calibration": prep.uwb_calibration,
+        "node_offsets_m": (None if prep.node_offsets is None else
+                           {str(k): round(v, 5) for k, v in prep.node_offsets.items()}),
         "errors_frame": "mocap frame (after the alignment above); planar (x, y) errors",
         "overlap_definition": ("per node, share of ticks whose allocation from UWB equals the allocation from the "
                                "reference positions (mocap nodes: mocap; fixed nodes: located once)"),
@@ -417,17 +432,19 @@ def _replay_info(bag: str | Path, prep: _Prepared, al: _Aligned) -> dict[str, An
 def _baseline(prep: _Prepared, ids: list[int], t: np.ndarray, truth: np.ndarray, robots: np.ndarray) -> dict:
     """The same-run MDS baseline on the recorded ranges of every pair (newest at most the mapping's
     ``max_range_age_s`` old at each tick), bias-corrected like the chains, scored on the mocap nodes."""
-    from uwbledger.evaluation.baseline import mds_baseline
+    from uwbledger.evaluation.baseline import mds_baseline, pair_bias_matrix
     from uwbledger.localization.selfcal import snapshots_from_ranges
 
     mp = prep.mapping
     snaps = snapshots_from_ranges(prep.rec.ranges, ids, t, mp.max_range_age_s)
-    bias = np.full((len(ids), len(ids)), mp.range_bias_m)
-    np.fill_diagonal(bias, 0.0)
+    offs = prep.node_offsets
+    bias = pair_bias_matrix(ids, (lambda i, j: offs[i] + offs[j]) if offs else (lambda i, j: mp.range_bias_m))
+    note = ("the improved chain's per-node offsets (UWB-only calibration)" if offs
+            else f"the chains' range bias {mp.range_bias_m:.3f} m per range ({mp.range_bias_note})")
     z = np.array([n_.height_m for n_ in mp.nodes])
     return mds_baseline(snaps, bias, z, truth, ids, robots,
                         ranges=f"the recording's ranges of every pair, newest at most {mp.max_range_age_s:g} s old",
-                        bias_note=f"the chains' range bias {mp.range_bias_m:.3f} m per range ({mp.range_bias_note})")
+                        bias_note=note)
 
 
 def _report_section(bag: str | Path, mapping: Mapping, info: dict[str, Any]) -> ReportSection:
@@ -469,7 +486,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     ids = list(mapping.node_ids)
     scenario = _scenario(mapping, prep.static_pos)
     cfgs = replay_estimators(mapping, default_replay_variants(prep.frame) if variants is None else variants,
-                             motion_prior_m)
+                             motion_prior_m, prep.node_offsets, passive_validity=prep.frame.moving)
     source = RecordedSource(prep.rec, ids, mapping.loop_hz, mapping.max_range_age_s, name=str(bag))
     lock = claim_out_dir(out_dir)
     try:
