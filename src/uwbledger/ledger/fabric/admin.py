@@ -100,6 +100,15 @@ class Admin:
                                          f"{body}")
             time.sleep(0.2)
 
+    def join_peer(self, env: dict[str, str], block: Path) -> None:
+        """``peer channel join`` as the admin in ``env`` against its own peer (retried while it starts)."""
+        self.run([str(self.inst.binary("peer")), "channel", "join", "-b", str(block)], env=env, retries=10,
+                 retry_on=("connection refused", "Unavailable"))
+
+    def install(self, env: dict[str, str], package: Path | str) -> None:
+        """``peer lifecycle chaincode install`` of a package on the peer in ``env``."""
+        self.lifecycle(env, "install", str(package), retries=10, retry_on=("connection refused", "Unavailable"))
+
     def lifecycle(self, env: dict[str, str], *args: str, **kw: Any) -> str:
         """``peer lifecycle chaincode ARGS`` with the ``peer`` CLI environment ``env``."""
         return self.run([str(self.inst.binary("peer")), "lifecycle", "chaincode", *args], env=env, **kw)

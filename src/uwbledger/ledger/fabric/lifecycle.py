@@ -202,8 +202,7 @@ def _join_channel(b: _Build) -> None:
                          lay.orderer_admin_dir / "tls", CHANNEL, lay.block, timeout_s=60.0)
     b.step("6 peers join the channel")
     with ThreadPoolExecutor(N_ORGS) as pool:
-        list(pool.map(lambda i: b.admin.peer(i, "channel", "join", "-b", str(lay.block), retries=10,
-                                             retry_on=("connection refused", "Unavailable")), range(1, N_ORGS + 1)))
+        list(pool.map(lambda i: b.admin.join_peer(b.admin.peer_env(i), lay.block), range(1, N_ORGS + 1)))
 
 
 def _install_chaincodes(b: _Build, chaincode_tls: bool) -> tuple[dict[str, dict[str, Any]], dict[str, Path] | None]:
@@ -226,8 +225,7 @@ def _install_chaincodes(b: _Build, chaincode_tls: bool) -> tuple[dict[str, dict[
     b.step(f"installing {', '.join(CHAINCODES)} on 6 peers")
     jobs = [(i, name) for i in range(1, N_ORGS + 1) for name in CHAINCODES]
     with ThreadPoolExecutor(N_ORGS) as pool:
-        list(pool.map(lambda job: b.admin.peer(job[0], "lifecycle", "chaincode", "install",
-                                               chaincodes[job[1]]["package"]), jobs))
+        list(pool.map(lambda job: b.admin.install(b.admin.peer_env(job[0]), chaincodes[job[1]]["package"]), jobs))
     for i in range(1, N_ORGS + 1):
         out = b.admin.peer(i, "lifecycle", "chaincode", "queryinstalled", "--output", "json")
         ids = {c["package_id"] for c in json.loads(out[out.index("{"):]).get("installed_chaincodes", [])}

@@ -225,8 +225,7 @@ def _org_chaincodes(m: Member, inst: Installation, specs: dict[str, ProcessSpec]
         launch(m.d, cc, specs[cc])
     admin = m.admin(inst)
     for cc in CHAINCODES:
-        admin.run([str(inst.binary("peer")), "lifecycle", "chaincode", "install", packages[cc]["package"]],
-                  env=peer_env(m), retries=10, retry_on=("connection refused", "Unavailable"))
+        admin.install(peer_env(m), packages[cc]["package"])
 
 
 def peer_env(m: Member, user: str = "Admin") -> dict[str, str]:
@@ -435,8 +434,7 @@ def join(d: Path, channel_dir: Path, *, fabric_home: Path | None = None, timeout
         m.admin(inst).join_orderer(s.admin_endpoint, m.d / "node" / "tls" / "ca.crt", m.user("Admin") / "tls",
                                    ch.name, ch.block, timeout_s=timeout_s)
         return
-    m.admin(inst).run([str(inst.binary("peer")), "channel", "join", "-b", str(ch.block)], env=peer_env(m),
-                      retries=10, retry_on=("connection refused", "Unavailable"))
+    m.admin(inst).join_peer(peer_env(m), ch.block)
 
 
 def _orderer_args(ch: Channel, k: int = 0) -> list[str]:
