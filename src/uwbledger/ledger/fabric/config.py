@@ -163,7 +163,7 @@ def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, a
 #: dropped) is noticed within seconds and redialled, with a reconnect backoff of at most
 #: KEEPALIVE. With Fabric's defaults (60 s pings, 20 s timeout, a backoff growing up to an hour)
 #: a peer cut off for 30 s and healed took 29-41 s to get blocks again (the old stream waiting on
-#: TCP retransmissions); with these, 3.6-14.7 s (docs/fabric-deploy.md).
+#: TCP retransmissions); with these 3.6-23.6 s (docs/fabric-deploy.md).
 KEEPALIVE = "5s"
 KEEPALIVE_MIN = "2s"
 

@@ -18,6 +18,9 @@ the admins of a majority of the existing organisations (``/Channel/Application/A
 ``MAJORITY Admins``) and submitted; its peer starts, joins from the genesis block (and
 replays every block since), gets the chaincodes installed and approves them for its
 organisation at the committed sequence; ``network.json`` gains the organisation.
+:func:`add_member_org` is the same join on a consortium (:mod:`.member` folders, one host per
+member): the definition from the new organisation's public bundle, each signature made in the
+signing admin's own folder and host.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import yaml
 
 from .admin import Admin, admin_for
 from .config import core_yaml
-from .enrollment import CaOrg, ca_server_spec, enroll_org
+from .enrollment import CA_FILE, CaOrg, ca_server_spec, enroll_org
 from .info import NetworkInfo, load_network
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricNetworkError,
                      identity_dict, state_dir, write_json)
@@ -65,6 +68,27 @@ def one_machine_cli(directory: Path | None, i: int) -> AdminCLI:
     """Organisation ``i``'s admin on the one-machine network in ``directory``."""
     admin = admin_for(directory)
     return AdminCLI(admin, admin.peer_env(i), tuple(admin.orderer_args))
+
+
+def member_cli(member_dir: Path, channel_dir: Path, fabric_home: Path | None = None) -> AdminCLI:
+    """The admin of the consortium member in ``member_dir`` (its own folder, tools run in its host),
+    talking to the channel's first orderer node."""
+    from .install import installed
+    from .member import open_channel, open_member, peer_env
+
+    m, ch = open_member(member_dir), open_channel(channel_dir)
+    first = ch.orderers()[0]
+    return AdminCLI(m.admin(installed(fabric_home)), peer_env(m),
+                    ("-o", first["orderer"]["endpoint"], "--tls", "--cafile", str(ch.orderer_tls_ca(first["name"]))))
+
+
+def bundle_msp(bundle: dict[str, Any], dest: Path) -> Path:
+    """The MSP folder configtxgen reads, from a member's public bundle (certificates only)."""
+    for sub in ("cacerts", "tlscacerts"):
+        (dest / sub).mkdir(parents=True, exist_ok=True)
+        (dest / sub / CA_FILE).write_text(bundle["msp"][sub])
+    (dest / "config.yaml").write_text(bundle["msp"]["config.yaml"])
+    return dest
 
 
 def fetch_config(cli: AdminCLI, work: Path) -> dict[str, Any]:
@@ -245,6 +269,28 @@ def _add_to_network_json(d: Path, admin: Admin, i: int) -> None:
         "client": identity_dict(m, lay.user_dir(i, "User1")),
     }
     write_json(d / "network.json", raw)
+
+
+def add_member_org(channel_dir: Path, org_dir: Path, signers: list[Path], submitter: Path,
+                   work: Path) -> None:
+    """A consortium's new organisation (its member folder made by its admin, ``member.init_org``)
+    joins: its public bundle gives its definition; the admins in the ``signers`` folders sign the
+    update, the one in ``submitter`` signs and submits it; then the new admin joins its peer (once
+    it has caught up) and approves the chaincodes."""
+    from .member import approve, export_bundle, join
+
+    bundle = export_bundle(org_dir)
+    creator = member_cli(signers[0] if signers else submitter, channel_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    host, port = bundle["peer"]["anchor"]
+    group = org_definition(creator, bundle["msp_id"], bundle_msp(bundle, work / "msp"), (host, int(port)), work)
+    envelope = add_org_envelope(creator, bundle["msp_id"], group, work)
+    for d in signers:
+        sign_update(member_cli(d, channel_dir), envelope)
+    submit_update(member_cli(submitter, channel_dir), envelope)
+    join(org_dir, channel_dir)
+    wait_caught_up(member_cli(org_dir, channel_dir), member_cli(submitter, channel_dir))
+    approve(org_dir, channel_dir)
 
 
 def add_organisation(directory: Path | None, i: int, signers: list[int], submitter: int,
