@@ -37,7 +37,7 @@ import yaml
 
 from .admin import Admin, admin_for
 from .config import core_yaml
-from .enrollment import CA_FILE, CaOrg, ca_server_spec, enroll_org
+from .enrollment import CaOrg, ca_server_spec, enroll_org
 from .info import NetworkInfo, load_network
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricNetworkError,
                      identity_dict, state_dir, write_json)
@@ -80,15 +80,6 @@ def member_cli(member_dir: Path, channel_dir: Path, fabric_home: Path | None = N
     first = ch.orderers()[0]
     return AdminCLI(m.admin(installed(fabric_home)), peer_env(m),
                     ("-o", first["orderer"]["endpoint"], "--tls", "--cafile", str(ch.orderer_tls_ca(first["name"]))))
-
-
-def bundle_msp(bundle: dict[str, Any], dest: Path) -> Path:
-    """The MSP folder configtxgen reads, from a member's public bundle (certificates only)."""
-    for sub in ("cacerts", "tlscacerts"):
-        (dest / sub).mkdir(parents=True, exist_ok=True)
-        (dest / sub / CA_FILE).write_text(bundle["msp"][sub])
-    (dest / "config.yaml").write_text(bundle["msp"]["config.yaml"])
-    return dest
 
 
 def fetch_config(cli: AdminCLI, work: Path) -> dict[str, Any]:
@@ -277,7 +268,7 @@ def add_member_org(channel_dir: Path, org_dir: Path, signers: list[Path], submit
     joins: its public bundle gives its definition; the admins in the ``signers`` folders sign the
     update, the one in ``submitter`` signs and submits it; then the new admin joins its peer (once
     it has caught up) and approves the chaincodes."""
-    from .member import approve, export_bundle, join
+    from .member import approve, bundle_msp, export_bundle, join
 
     bundle = export_bundle(org_dir)
     creator = member_cli(signers[0] if signers else submitter, channel_dir)

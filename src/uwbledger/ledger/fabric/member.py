@@ -303,7 +303,7 @@ def read_bundle(path: Path) -> dict[str, Any]:
     return raw
 
 
-def _write_msp(bundle: dict[str, Any], dest: Path) -> Path:
+def bundle_msp(bundle: dict[str, Any], dest: Path) -> Path:
     """A member's MSP folder (as configtxgen and the peer CLI read it) from its bundle."""
     for sub in ("cacerts", "tlscacerts"):
         (dest / sub).mkdir(parents=True, exist_ok=True)
@@ -383,7 +383,7 @@ def create_channel(c: Consortium, bundle_files: list[Path], out: Path, *, fabric
         (out / sub).mkdir(parents=True, exist_ok=True)
     for n, b in bundles.items():
         write_json(out / "bundles" / f"{n}.json", b)
-        _write_msp(b, out / "msp" / n)
+        bundle_msp(b, out / "msp" / n)
     ch = Channel(out, c.channel, bundles)
     _genesis(c, ch, inst, say)
     write_json(out / "channel.json", {"channel": c.channel, "members": list(want)})
@@ -583,6 +583,6 @@ def start_member(d: Path) -> list[str]:
     return started
 
 
-__all__ = ["Channel", "ConsortiumError", "Member", "approve", "client_view", "commit", "create_channel",
+__all__ = ["Channel", "ConsortiumError", "Member", "approve", "bundle_msp", "client_view", "commit", "create_channel",
            "export_bundle", "init_orderer", "init_org", "join", "member_processes", "open_channel", "open_member",
            "osnadmin", "read_bundle", "start_member", "wait_committed", "write_bundle"]
