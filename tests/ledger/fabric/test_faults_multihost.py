@@ -175,8 +175,11 @@ def test_one_organisation_cut_off_for_30_s_catches_up(consortium, load_session) 
         net.cut(org.lower())
         time.sleep(PARTITION_S)
         net.heal(org.lower())
-        gen.mark("heal")
+        heal = gen.mark("heal")
         figures["catch_up_s"] = round(_peer_catch_up(cn, org, "Org1"), 3)
+        # its robots' client notices its old connections are dead only when they time out
+        while not gen.acked_by(org, after=heal) and gen.now() - heal < 120:
+            time.sleep(0.2)
         return figures
 
     report, figures, first = run_fault(session, scenario, fault, after_s=5.0)

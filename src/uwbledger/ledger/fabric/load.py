@@ -174,6 +174,11 @@ class LoadGenerator:
         self._marks[name] = t
         return t
 
+    def acked_by(self, org: str, after: float) -> bool:
+        """Whether ``org``'s client had a transaction acknowledged after ``after``."""
+        with self._lock:
+            return any(a.org == org and a.t_ack > after for a in self._acks)
+
     def acks_after(self, t: float) -> int:
         """How many acknowledgements came after ``t``."""
         with self._lock:
