@@ -131,7 +131,6 @@ def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, a
     cluster client certificate.
     """
     g = cfg["General"]
-    g["Keepalive"]["ServerMinInterval"] = KEEPALIVE_MIN  # peers' deliver streams ping every KEEPALIVE
     g["ListenAddress"] = address
     g["ListenPort"] = port
     g["TLS"].update({
@@ -156,22 +155,6 @@ def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, a
         "RootCAs": [str(tls / "ca.crt")], "ClientAuthRequired": True, "ClientRootCAs": [str(admin_client_ca)],
     })
     cfg["ChannelParticipation"]["Enabled"] = True
-
-
-#: Keepalive pings on a peer's deliver stream from the orderer, allowed by orderers (and peers)
-#: from KEEPALIVE_MIN on: a stream that died silently in a network partition (no reset, packets
-#: dropped) is noticed within seconds and redialled, with a reconnect backoff of at most
-#: KEEPALIVE. With Fabric's defaults (60 s pings, 20 s timeout, a backoff growing up to an hour)
-#: a peer cut off for 30 s and healed took 29-41 s to get blocks again (the old stream waiting on
-#: TCP retransmissions); with these 3.6-23.6 s (docs/fabric-deploy.md).
-KEEPALIVE = "5s"
-KEEPALIVE_MIN = "2s"
-
-
-def _partition_keepalive(p: dict[str, Any]) -> None:
-    """A peer's keepalive and orderer-reconnect settings (``peer`` section of core.yaml, in place)."""
-    p["keepalive"].update({"minInterval": KEEPALIVE_MIN, "deliveryClient": {"interval": KEEPALIVE, "timeout": KEEPALIVE}})
-    p["deliveryclient"]["reConnectBackoffThreshold"] = KEEPALIVE
 
 
 def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str, Any]:
@@ -218,7 +201,6 @@ def peer_core(inst: Installation, *, peer_id: str, msp_id: str, host: str, port:
     # the orderer itself, nobody in its organisation to gossip blocks to.
     p["deliveryclient"]["blockGossipEnabled"] = False
     p["deliveryclient"]["reconnectTotalTimeThreshold"] = "3600s"
-    _partition_keepalive(p)
     p["tls"].update({
         "enabled": True, "clientAuthRequired": False,
         "cert": {"file": str(tls / "server.crt")}, "key": {"file": str(tls / "server.key")},
