@@ -51,6 +51,16 @@ def consortium(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[multi
             multihost.down_consortium(d)
     left = {n for n in _netns_names() if n.startswith(f"{net.prefix}-")}
     assert not left, f"the test's namespaces were not all removed: {left}"
+    alive = _alive_processes(d)
+    assert not alive, f"processes left running after the consortium was taken down: {alive}"
+
+
+def _alive_processes(d: Path) -> list[str]:
+    """Member processes (every folder under ``d/members``, Org7's too) whose pid still runs."""
+    from uwbledger.ledger.fabric.processes import read_specs, running_pid
+
+    return [f"{f.parent.name}/{name}" for f in sorted((d / "members").glob("*/processes.json"))
+            for name, spec in read_specs(f.parent).items() if running_pid(f.parent, name, spec)]
 
 
 @pytest.fixture(scope="module")

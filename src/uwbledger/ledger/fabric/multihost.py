@@ -138,12 +138,16 @@ def _wait_discovery(view: Path, org: str) -> None:
 
 
 def down_consortium(d: Path, wipe: bool = False) -> list[str]:
-    """Stop every member's processes (each folder's ``processes.json``); ``wipe`` removes ``d``."""
+    """Stop every member's processes (each folder's ``processes.json``, also of members that
+    joined later under ``d/members``); ``wipe`` removes ``d``."""
     d = Path(d)
     stopped: list[str] = []
     path = d / "consortium.json"
     if path.is_file():
         folders = [Path(p) for p in json.loads(path.read_text())["members"].values()]
+        # a member that joined the running channel later (a seventh organisation) has its
+        # folder beside the others but is not in consortium.json: stop it too
+        folders += [p.parent for p in sorted((d / "members").glob("*/processes.json")) if p.parent not in folders]
         with ThreadPoolExecutor(max(1, len(folders))) as pool:
             for names in pool.map(lambda p: down(p) if (p / "processes.json").is_file() else [], folders):
                 stopped += names
