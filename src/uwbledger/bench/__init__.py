@@ -6,7 +6,8 @@
 * :mod:`~uwbledger.bench.pipeline`: ``uwbledger run`` speed, in-process vs on the embedded ledger;
 * :mod:`~uwbledger.bench.ledger`: submit->commit latency of the ledger backends;
 * :mod:`~uwbledger.bench.ledger_session`: its paced tick loop, ``bench_session``, on any backend's session;
-* :mod:`~uwbledger.bench.fabric`: the Fabric rows of it, on a fresh network.
+* :mod:`~uwbledger.bench.fabric`: the Fabric rows of it, on a fresh network;
+* :mod:`~uwbledger.bench.fabric_load`: a record + allocate load with an acknowledgement log, for fault tests.
 
 Nothing in the library imports this package.
 """

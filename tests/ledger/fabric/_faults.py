@@ -8,7 +8,7 @@ from typing import Any, Callable
 
 from uwbledger.ledger.fabric import digest
 from uwbledger.ledger.fabric.gateway import Timeouts
-from uwbledger.ledger.fabric.load import LoadGenerator, LoadReport
+from uwbledger.bench.fabric_load import LoadGenerator, LoadReport
 
 #: short deadlines: under a fault a call fails (typed) within seconds instead of hanging a tick
 FAULT_TIMEOUTS = Timeouts(evaluate_s=5, endorse_s=5, submit_s=5, commit_status_s=15)

@@ -17,7 +17,7 @@ import pytest
 from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, run_fault
 from tests.ledger.fabric import conftest as fabric_conftest
 from uwbledger.ledger.fabric import digest
-from uwbledger.ledger.fabric.load import Ack, LoadReport, load_scenario
+from uwbledger.bench.fabric_load import Ack, LoadReport, load_scenario
 
 pytestmark = [pytest.mark.fabric, pytest.mark.slow]
 

@@ -21,7 +21,7 @@ import pytest
 from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, run_fault
 from uwbledger.ledger.api import GatewayError
 from uwbledger.ledger.fabric import digest, multihost, processes, raft
-from uwbledger.ledger.fabric.load import LoadGenerator, LoadReport, load_scenario
+from uwbledger.bench.fabric_load import LoadGenerator, LoadReport, load_scenario
 
 pytestmark = [pytest.mark.fabric, pytest.mark.slow]
 
