@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 from uwbledger.evaluation.baseline import mds_baseline, pair_bias_matrix
 from uwbledger.report.console import relative_lines
@@ -22,6 +22,10 @@ def test_exact_ranges_with_their_bias_subtracted_give_the_shape(seed: int, bias:
     # a team moving smoothly (5 cm per tick): one handedness over the run is then decidable
     start, vel = rng.uniform(0, 5, (1, 4, 2)), rng.normal(0, 0.05, (1, 4, 2))
     truth = np.concatenate([start + vel * np.arange(T)[:, None, None], np.zeros((T, 4, 1))], axis=-1)
+    # ... and a team that is nowhere near a line: a nearly collinear team is nearly its own mirror image,
+    # so its handedness is not decidable from the snapshots (a draw 17 mm off a line flipped, 33 mm error)
+    spread = [np.linalg.svd(x[:, :2] - x[:, :2].mean(0), compute_uv=False)[-1] for x in truth]
+    assume(min(spread) > 0.2)
     R = _ranges(truth) + bias
     B = pair_bias_matrix(ids, lambda i, j: bias)
     out = mds_baseline(R, B, np.zeros(4), truth, ids, np.ones(4, bool), ranges="test", bias_note="test")
