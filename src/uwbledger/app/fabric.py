@@ -1,5 +1,6 @@
 """``uwbledger fabric install | up | down | status | stop | start``, and the consortium members' steps
-(``org-init | orderer-init | export | channel-create | join | approve | commit | client-view | consortium-up``)."""
+(``org-init | orderer-init | export | channel-create | join | approve | commit | client-view | consortium-up``,
+and for an organisation joining later ``add-org-update | sign-update | submit-update``)."""
 
 from __future__ import annotations
 
@@ -85,6 +86,19 @@ def _add_member_commands(sub: "argparse._SubParsersAction[argparse.ArgumentParse
         p = sub.add_parser(name, help=help_text)
         p.add_argument("--dir", required=True, help="the member's folder")
         p.add_argument("--channel", required=True, help="the channel folder from channel-create")
+    p = sub.add_parser("add-org-update", help="an organisation's admin: the config update adding a new "
+                       "organisation from its public bundle (unsigned; each admin then signs it)")
+    p.add_argument("--dir", required=True, help="this organisation's folder")
+    p.add_argument("--channel", required=True, help="the channel folder")
+    p.add_argument("--bundle", required=True, help="the new organisation's bundle (from its 'export')")
+    p.add_argument("--out", required=True, help="update file to write (new file; hand it to the signing admins)")
+    p = sub.add_parser("sign-update", help="an organisation's admin: check the update, add its signature (in place)")
+    p.add_argument("--dir", required=True, help="this organisation's folder (its admin's key signs)")
+    p.add_argument("--update", required=True, help="the update file")
+    p = sub.add_parser("submit-update", help="an organisation's admin: check, sign and submit the update")
+    p.add_argument("--dir", required=True, help="this organisation's folder")
+    p.add_argument("--channel", required=True, help="the channel folder")
+    p.add_argument("--update", required=True, help="the update file, signed by enough admins")
     p = sub.add_parser("client-view", help="network.json for clients over the given members' folders")
     p.add_argument("--out", required=True, help="folder for network.json (use it as --dir / UWBLEDGER_FABRIC_DIR)")
     p.add_argument("--member", action="append", required=True, help="a member's folder (repeat)")
@@ -120,6 +134,17 @@ def _member_main(args: argparse.Namespace) -> int:
         if cmd == "commit":
             _m.wait_committed(Path(args.dir), Path(args.channel))
         print(f"{cmd}: done")
+    elif cmd in ("add-org-update", "sign-update", "submit-update"):
+        from uwbledger.ledger.fabric import configupdate as _cu
+
+        if cmd == "add-org-update":
+            summary = _cu.propose_member_org(Path(args.dir), Path(args.channel), Path(args.bundle), Path(args.out))
+            print(f"update written: {args.out} ({summary.line()})")
+        elif cmd == "sign-update":
+            print(f"signed: {args.update} ({_cu.sign_member_update(Path(args.dir), Path(args.update)).line()})")
+        else:
+            summary = _cu.submit_member_update(Path(args.dir), Path(args.channel), Path(args.update))
+            print(f"submitted: {summary.line()}")
     elif cmd == "client-view":
         print(f"client view: {_m.client_view(Path(args.out), [Path(p) for p in args.member], Path(args.channel))}")
     elif cmd == "consortium-up":
@@ -128,8 +153,8 @@ def _member_main(args: argparse.Namespace) -> int:
     return 0
 
 
-MEMBER_COMMANDS = ("org-init", "orderer-init", "export", "channel-create", "join", "approve", "commit", "client-view",
-                   "consortium-up")
+MEMBER_COMMANDS = ("org-init", "orderer-init", "export", "channel-create", "join", "approve", "commit",
+                   "add-org-update", "sign-update", "submit-update", "client-view", "consortium-up")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -188,6 +213,9 @@ def main(args: argparse.Namespace) -> int:
     except _install.InstallError as exc:
         print(f"uwbledger fabric {cmd}: error: {exc}", file=sys.stderr)
         return 1
+    except _net.FabricInputError as exc:  # refused before anything was written
+        print(f"uwbledger fabric {cmd}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     except _net.FabricNetworkError as exc:
         if cmd == "status" and args.json:  # JSON in every state: no network, a broken one
             print(json.dumps({"dir": str(directory), "network": False, "error": str(exc)}, indent=2))

@@ -28,6 +28,8 @@ from __future__ import annotations
 import copy
 import json
 import secrets
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +41,8 @@ from .admin import Admin, admin_for
 from .config import core_yaml
 from .enrollment import CaOrg, ca_server_spec, enroll_org
 from .info import NetworkInfo, load_network
-from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricNetworkError,
+from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricInputError,
+                     FabricNetworkError,
                      identity_dict, state_dir, write_json)
 from .processes import ProcessSpec, launch, read_specs, write_specs
 
@@ -154,7 +157,7 @@ def with_application_org(config: dict[str, Any], msp_id: str, group: dict[str, A
     out = copy.deepcopy(config)
     orgs = out["channel_group"]["groups"]["Application"]["groups"]
     if msp_id in orgs:
-        raise FabricNetworkError(f"{msp_id} is already an organisation of {CHANNEL}")
+        raise FabricInputError(f"{msp_id} is already an organisation of {CHANNEL}")
     orgs[msp_id] = group
     return out
 
@@ -298,3 +301,143 @@ def add_organisation(directory: Path | None, i: int, signers: list[int], submitt
     say(f"Org{submitter}'s admin signs and submits")
     submit_update(one_machine_cli(d, submitter), envelope)
     return join_org(d, i, say)
+
+
+# -- the same exchange between admins on separate hosts, one command each -------------------
+
+#: an update envelope adding one organisation is a few kB; a larger file is refused unread
+MAX_UPDATE_BYTES = 1 << 20
+
+
+@dataclass(frozen=True)
+class UpdateSummary:
+    """What a configuration update envelope does, read back from the file itself."""
+
+    channel: str
+    adds: tuple[str, ...]  #: MSP ids of the application organisations it adds
+    signers: tuple[str, ...]  #: MSP ids of the admins who signed it so far
+
+    def line(self) -> str:
+        signed = ", ".join(self.signers) or "nobody yet"
+        return f"adds {', '.join(self.adds)} to {self.channel}; signed by {signed}"
+
+
+def _org_admin(member_dir: Path, what: str) -> Any:
+    from .member import open_member
+
+    m = open_member(member_dir)
+    if m.kind != "org":
+        raise FabricInputError(f"{m.name} is an orderer node: an organisation's admin {what}")
+    return m
+
+
+def propose_member_org(member_dir: Path, channel_dir: Path, bundle_file: Path, out: Path, *,
+                       fabric_home: Path | None = None) -> UpdateSummary:
+    """An existing organisation's admin, in its own folder: the (unsigned) update envelope ``out``
+    adding the organisation whose public bundle is ``bundle_file``. Its definition comes from
+    ``configtxgen -printOrg`` over the bundle's certificates, the change from ``configtxlator
+    compute_update`` against the channel's current configuration. Every input is checked before
+    ``out`` is written; ``out`` is never overwritten."""
+    from .member import bundle_msp, check_org_bundle, open_channel, read_bundle
+
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise FabricInputError(f"{out} exists: an update is written to a new file")
+    bundle = read_bundle(Path(bundle_file))
+    msp_id, host, port = check_org_bundle(bundle, str(bundle_file))
+    _org_admin(member_dir, "builds the update")
+    ch = open_channel(channel_dir)
+    taken = {b["msp_id"]: n for n, b in ch.bundles.items()}
+    if msp_id in taken or bundle["name"] in ch.bundles:
+        raise FabricInputError(f"{bundle_file}: {bundle['name']} ({msp_id}) is already a member of {ch.name}")
+    cli = member_cli(member_dir, channel_dir, fabric_home)
+    with tempfile.TemporaryDirectory(prefix="uwbledger-update-") as tmp:
+        work = Path(tmp)
+        group = org_definition(cli, msp_id, bundle_msp(bundle, work / "msp"), (host, port), work)
+        config = fetch_config(cli, work)
+        if msp_id in application_orgs(config):  # joined after the channel folder was made
+            raise FabricInputError(f"{bundle_file}: {msp_id} is already an organisation of {ch.name}")
+        envelope = update_envelope(cli, config, with_application_org(config, msp_id, group), work)
+        summary = read_update(cli, envelope, ch.name, work)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(envelope, out)
+    return summary
+
+
+def read_update(cli: AdminCLI, path: Path, channel: str, work: Path) -> UpdateSummary:
+    """The update envelope in ``path``, decoded (``configtxlator``) and checked: a configuration
+    update of ``channel`` that adds application organisations and changes nothing else."""
+    path = Path(path)
+    if not path.is_file():
+        raise FabricInputError(f"{path}: no such update file")
+    if path.stat().st_size > MAX_UPDATE_BYTES:
+        raise FabricInputError(f"{path}: {path.stat().st_size} bytes is too large for an update envelope")
+    try:
+        cli.tool("configtxlator", "proto_decode", "--input", str(path), "--type", "common.Envelope",
+                 "--output", str(work / "read_envelope.json"))
+        env = json.loads((work / "read_envelope.json").read_text())
+        header = env["payload"]["header"]["channel_header"]
+        data = env["payload"]["data"]
+        update = data["config_update"]
+    except (FabricNetworkError, ValueError, KeyError, TypeError):
+        raise FabricInputError(f"{path}: not a channel configuration update envelope") from None
+    if (header.get("type"), header.get("channel_id"), update.get("channel_id")) != (CONFIG_UPDATE, channel, channel):
+        raise FabricInputError(f"{path}: not a configuration update of channel {channel}")
+    adds = _added_orgs(update, path)
+    signers = tuple(s.get("signature_header", {}).get("creator", {}).get("mspid", "?")
+                    for s in data.get("signatures") or [])
+    return UpdateSummary(channel, adds, signers)
+
+
+def _added_orgs(update: dict[str, Any], path: Path) -> tuple[str, ...]:
+    """MSP ids the update adds to the Application group; refused if it touches anything else
+    (every other element of its write set is at its read set's version)."""
+    def app(s: str) -> dict[str, Any]:
+        return ((update.get(s) or {}).get("groups") or {}).get("Application") or {}
+
+    read, write = app("read_set"), app("write_set")
+    top_r, top_w = update.get("read_set") or {}, update.get("write_set") or {}
+    if set((top_w.get("groups") or {})) != {"Application"} or top_w.get("values") or top_w.get("policies"):
+        raise FabricInputError(f"{path}: the update changes more than the channel's organisations")
+    if int(top_w.get("version", 0)) != int(top_r.get("version", 0)):
+        raise FabricInputError(f"{path}: the update changes more than the channel's organisations")
+    old, new = read.get("groups") or {}, write.get("groups") or {}
+    adds = tuple(sorted(set(new) - set(old)))
+    if not adds or set(old) - set(new):
+        raise FabricInputError(f"{path}: the update adds no organisation (or removes one)")
+    changed = [k for k in old if int(new[k].get("version", 0)) != int(old[k].get("version", 0))]
+    for kind in ("values", "policies"):
+        w, r = write.get(kind) or {}, read.get(kind) or {}
+        changed += [k for k in w if k not in r or int(w[k].get("version", 0)) != int(r[k].get("version", 0))]
+    if changed:
+        raise FabricInputError(f"{path}: the update also changes {', '.join(sorted(changed))}")
+    return adds
+
+
+def sign_member_update(member_dir: Path, update: Path, *, fabric_home: Path | None = None) -> UpdateSummary:
+    """An organisation's admin, in its own folder: check what the update in ``update`` does, then
+    add its signature (made with its own key, in place). Returns the summary after signing."""
+    from .install import installed
+    from .member import peer_env
+
+    m = _org_admin(member_dir, "signs the update")
+    cli = AdminCLI(m.admin(installed(fabric_home)), peer_env(m), ())
+    with tempfile.TemporaryDirectory(prefix="uwbledger-update-") as tmp:
+        read_update(cli, update, m.consortium.channel, Path(tmp))
+        sign_update(cli, Path(update).resolve())
+        return read_update(cli, update, m.consortium.channel, Path(tmp))
+
+
+def submit_member_update(member_dir: Path, channel_dir: Path, update: Path, *,
+                         fabric_home: Path | None = None) -> UpdateSummary:
+    """An organisation's admin, in its own folder: check the update, sign it and submit it to the
+    ordering service; raises if the channel refuses it (e.g. too few admins signed)."""
+    from .member import open_channel
+
+    _org_admin(member_dir, "submits the update")
+    cli = member_cli(member_dir, channel_dir, fabric_home)
+    with tempfile.TemporaryDirectory(prefix="uwbledger-update-") as tmp:
+        summary = read_update(cli, update, open_channel(channel_dir).name, Path(tmp))
+        submit_update(cli, Path(update).resolve())
+    return UpdateSummary(summary.channel, summary.adds, (*summary.signers, cli.env["CORE_PEER_LOCALMSPID"]))
+

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from .layout import CHAINCODES, CHANNEL, DEFAULT_BATCH_TIMEOUT, DEFAULT_MAX_MESSAGE_COUNT, FabricNetworkError
+from .layout import CHAINCODES, CHANNEL, DEFAULT_BATCH_TIMEOUT, DEFAULT_MAX_MESSAGE_COUNT, FabricInputError
 
 POLICY_RULES = ("ANY", "MAJORITY", "ALL")
 _ORG_RE = re.compile(r"Org([1-9][0-9]{0,3})")
@@ -53,7 +53,7 @@ _DNS_RE = re.compile(r"(?=.{1,253}$)([a-zA-Z0-9]([a-zA-Z0-9-]{0,61}[a-zA-Z0-9])?
 _DURATION_RE = re.compile(r"[1-9][0-9]{0,5}(ms|s)")
 
 
-class ConsortiumError(FabricNetworkError, ValueError):
+class ConsortiumError(FabricInputError):
     """The consortium description is invalid; the one-line message names the field."""
 
 

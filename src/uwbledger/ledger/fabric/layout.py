@@ -40,6 +40,11 @@ class FabricNetworkError(UwbledgerError, RuntimeError):
     """The network could not be brought up / down / inspected; the message says why."""
 
 
+class FabricInputError(FabricNetworkError, ValueError):
+    """An admin's input is refused before anything is written (a file, a folder, a bundle, an update);
+    the one-line message names it. The command line exits 2."""
+
+
 def state_dir(directory: str | os.PathLike[str] | None = None) -> Path:
     """Resolve the state directory: argument, ``$UWBLEDGER_FABRIC_DIR``, or the default."""
     if directory:

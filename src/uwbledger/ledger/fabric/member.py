@@ -45,12 +45,14 @@ from .consortium import Consortium, ConsortiumError, OrdererSpec, OrgSpec, load_
 from .enrollment import CA_FILE, ca_server_spec, enroll_identity, node_ou_config
 from .install import FABRIC_VERSION, Installation, installed
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_SERVER_MODULE, CHAINCODE_VERSION, CHAINCODES, DOMAIN,
-                     FABRIC_LOGGING_SPEC, FabricNetworkError, Layout, identity_dict, write_json)
+                     FABRIC_LOGGING_SPEC, FabricInputError, FabricNetworkError, Layout, identity_dict, write_json)
 from .ports import Ports, port_open
 from .processes import ProcessSpec, launch, read_specs, running_pid, write_specs
 
 MEMBER_MARKER = ".uwbledger-fabric-member"
 BUNDLE_KIND = "uwbledger-fabric-bundle"
+#: a bundle is a few kB of certificates and endpoints; a larger file is refused unread
+MAX_BUNDLE_BYTES = 1 << 20
 Say = Callable[[str], None]
 
 
@@ -97,22 +99,29 @@ def open_member(d: Path) -> Member:
     """The member whose folder is ``d`` (made by :func:`init_org` or :func:`init_orderer`)."""
     path = Path(d) / "member.json"
     if not path.is_file():
-        raise FabricNetworkError(f"{d} is not a consortium member's folder (no member.json): run "
+        raise FabricInputError(f"{d} is not a consortium member's folder (no member.json): run "
                                  "'uwbledger fabric org-init' or 'orderer-init' first")
     raw = json.loads(path.read_text())
     return Member(Path(d).resolve(), load_consortium(Path(d) / "consortium.toml"), raw["kind"], raw["name"],
                   raw.get("netns"))
 
 
+def new_folder(d: Path, c: Consortium, marker: str, what: str) -> Path:
+    """Create the folder ``d`` (refused if it exists and is not empty) with its ``marker`` file
+    (saying ``what`` it holds) and the consortium description ``consortium.toml``; returns it resolved."""
+    d = Path(d).resolve()
+    if d.exists() and (not d.is_dir() or any(d.iterdir())):
+        raise FabricInputError(f"{d} exists and is not an empty folder: {what} must start empty")
+    d.mkdir(parents=True, exist_ok=True)
+    (d / marker).write_text(f"{what}\n")
+    (d / "consortium.toml").write_text(c.to_toml())
+    return d
+
+
 def _new_member(c: Consortium, kind: str, name: str, d: Path, netns: str | None) -> Member:
     """Check the name and the folder (absent or empty), then write the folder's marker and description."""
     c.org(name) if kind == "org" else c.orderer(name)
-    d = Path(d).resolve()
-    if d.exists() and any(d.iterdir()):
-        raise FabricNetworkError(f"{d} exists and is not empty: a member's folder must start empty")
-    d.mkdir(parents=True, exist_ok=True)
-    (d / MEMBER_MARKER).write_text("files of one member of a uwbledger Fabric consortium\n")
-    (d / "consortium.toml").write_text(c.to_toml())
+    d = new_folder(d, c, MEMBER_MARKER, "the files of one member of a uwbledger Fabric consortium")
     write_json(d / "member.json", {"kind": kind, "name": name, "netns": netns})
     for sub in ("logs", "run", "home"):
         (d / sub).mkdir()
@@ -292,15 +301,58 @@ def write_bundle(d: Path, out: Path) -> Path:
 
 def read_bundle(path: Path) -> dict[str, Any]:
     """A bundle file, checked for its kind and for the absence of any private key."""
+    path = Path(path)
+    if not path.is_file():
+        raise FabricInputError(f"{path}: no such bundle file")
+    if path.stat().st_size > MAX_BUNDLE_BYTES:
+        raise FabricInputError(f"{path}: {path.stat().st_size} bytes is too large for a member's bundle")
     try:
-        raw = json.loads(Path(path).read_text())
+        raw = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise FabricNetworkError(f"{path}: not a readable bundle: {exc}") from None
+        raise FabricInputError(f"{path}: not a readable bundle: {exc}") from None
     if not isinstance(raw, dict) or raw.get("kind") != BUNDLE_KIND or raw.get("member") not in ("org", "orderer"):
-        raise FabricNetworkError(f"{path}: not a uwbledger Fabric member bundle")
+        raise FabricInputError(f"{path}: not a uwbledger Fabric member bundle")
     if "PRIVATE KEY" in json.dumps(raw):
-        raise FabricNetworkError(f"{path}: a bundle must not carry a private key")
+        raise FabricInputError(f"{path}: a bundle must not carry a private key")
     return raw
+
+
+def check_org_bundle(b: dict[str, Any], where: str) -> tuple[str, str, int]:
+    """An organisation's bundle (from :func:`read_bundle`) checked field by field before anything of it
+    reaches a channel configuration: name, MSP id, anchor peer, the MSP's certificates and NodeOUs.
+    Returns ``(msp_id, anchor host, anchor port)``; raises :class:`FabricInputError` naming the field."""
+    from cryptography import x509
+
+    from .consortium import _MSP_RE, _ORG_RE, _host, _port
+
+    if b["member"] != "org":
+        raise FabricInputError(f"{where}: {b.get('name')!r} is an orderer node's bundle: an organisation joins")
+    for key, pattern, what in (("name", _ORG_RE, "Org<N>"), ("msp_id", _MSP_RE, "an MSP id")):
+        if not isinstance(b.get(key), str) or not pattern.fullmatch(b[key]):
+            raise FabricInputError(f"{where}: {key} must be {what}, not {b.get(key)!r}")
+    anchor = (b.get("peer") or {}).get("anchor") if isinstance(b.get("peer"), dict) else None
+    if not isinstance(anchor, list) or len(anchor) != 2:
+        raise FabricInputError(f"{where}: peer.anchor must be [host, port], not {anchor!r}")
+    try:
+        host = _host({"host": anchor[0]}, "host", "peer.anchor.")
+        port = _port({"port": anchor[1]}, "port", "peer.anchor.", 0)
+    except ConsortiumError as exc:
+        raise FabricInputError(f"{where}: {exc}") from None
+    msp = b.get("msp")
+    if not isinstance(msp, dict):
+        raise FabricInputError(f"{where}: msp must be a table of the MSP's files")
+    for sub in ("cacerts", "tlscacerts"):
+        try:
+            x509.load_pem_x509_certificate(str(msp.get(sub)).encode())
+        except ValueError:
+            raise FabricInputError(f"{where}: msp.{sub} is not a PEM certificate") from None
+    try:
+        ou = yaml.safe_load(str(msp.get("config.yaml")))
+    except yaml.YAMLError:
+        ou = None
+    if not isinstance(ou, dict) or not isinstance(ou.get("NodeOUs"), dict):
+        raise FabricInputError(f"{where}: msp.config.yaml is not an MSP configuration with NodeOUs")
+    return b["msp_id"], host, port
 
 
 def bundle_msp(bundle: dict[str, Any], dest: Path) -> Path:
@@ -345,7 +397,7 @@ def open_channel(d: Path) -> Channel:
     d = Path(d).resolve()
     path = d / "channel.json"
     if not path.is_file():
-        raise FabricNetworkError(f"{d} is not a channel folder (no channel.json): the channel's creator makes it "
+        raise FabricInputError(f"{d} is not a channel folder (no channel.json): the channel's creator makes it "
                                  "with 'uwbledger fabric channel-create'")
     raw = json.loads(path.read_text())
     bundles = {n: read_bundle(d / "bundles" / f"{n}.json") for n in raw["members"]}
@@ -367,18 +419,18 @@ def create_channel(c: Consortium, bundle_files: list[Path], out: Path, *, fabric
     for f in bundle_files:
         b = read_bundle(Path(f))
         if b["name"] in bundles:
-            raise FabricNetworkError(f"{f}: a second bundle of {b['name']}")
+            raise FabricInputError(f"{f}: a second bundle of {b['name']}")
         bundles[b["name"]] = b
     want = {o.name: o.msp_id for o in c.orgs} | {n.name: n.msp_id for n in c.orderers}
     have = {n: b["msp_id"] for n, b in bundles.items()}
     if have != want:
         missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
         wrong = sorted(n for n in set(want) & set(have) if want[n] != have[n])
-        raise FabricNetworkError(f"the bundles do not match the consortium: missing {missing}, not members {extra}, "
+        raise FabricInputError(f"the bundles do not match the consortium: missing {missing}, not members {extra}, "
                                  f"other MSP id {wrong}")
     out = Path(out).resolve()
     if out.exists() and any(out.iterdir()):
-        raise FabricNetworkError(f"{out} exists and is not empty")
+        raise FabricInputError(f"{out} exists and is not empty")
     for sub in ("bundles", "msp", "logs"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     for n, b in bundles.items():
@@ -427,7 +479,8 @@ def osnadmin(m: Member, inst: Installation, *args: str) -> dict[str, Any]:
 
 def join(d: Path, channel_dir: Path, *, fabric_home: Path | None = None, timeout_s: float = 120.0) -> None:
     """The member's admin joins its node to the channel: an orderer by the channel participation
-    API (then waits until it is an active consenter), a peer with ``peer channel join``."""
+    API (then waits until it is an active consenter), a peer with ``peer channel join`` (an
+    organisation added later by a configuration update then waits until its peer has caught up)."""
     m, ch, inst = open_member(d), open_channel(channel_dir), installed(fabric_home)
     if m.kind == "orderer":
         s = m.consortium.orderer(m.name)
@@ -435,6 +488,36 @@ def join(d: Path, channel_dir: Path, *, fabric_home: Path | None = None, timeout
                                    ch.name, ch.block, timeout_s=timeout_s)
         return
     m.admin(inst).join_peer(peer_env(m), ch.block)
+    if m.name not in ch.bundles:  # joined by a configuration update after the channel began
+        _wait_caught_up(m, ch, inst, timeout_s)
+
+
+def _wait_caught_up(m: Member, ch: Channel, inst: Installation, timeout_s: float) -> None:
+    """Until the member's peer holds the ordering service's newest block (from the genesis block
+    it replays the chain; it knows its own admin once it has the block that added its organisation)."""
+    import tempfile
+
+    admin, env = m.admin(inst), peer_env(m)
+    peer = str(inst.binary("peer"))
+    with tempfile.TemporaryDirectory(prefix="uwbledger-join-") as tmp:
+        newest = Path(tmp) / "newest.block"
+        admin.run([peer, "channel", "fetch", "newest", str(newest), "-c", ch.name, *_orderer_args(ch)], env=env,
+                  retries=20, retry_on=("SERVICE_UNAVAILABLE", "FORBIDDEN", "connection refused", "Unavailable"))
+        admin.run([str(inst.binary("configtxlator")), "proto_decode", "--input", str(newest), "--type",
+                   "common.Block", "--output", str(Path(tmp) / "newest.json")])
+        target = int(json.loads((Path(tmp) / "newest.json").read_text())["header"]["number"]) + 1
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            out = admin.run([peer, "channel", "getinfo", "-c", ch.name], env=env, timeout=30.0)
+            if int(json.loads(out[out.index("{"):out.rindex("}") + 1])["height"]) >= target:
+                return
+        except FabricNetworkError as exc:
+            if "access denied" not in str(exc):
+                raise
+        if time.monotonic() > deadline:
+            raise FabricNetworkError(f"{m.name}'s peer did not reach height {target} within {timeout_s:.0f} s")
+        time.sleep(0.25)
 
 
 def _orderer_args(ch: Channel, k: int = 0) -> list[str]:
@@ -583,6 +666,7 @@ def start_member(d: Path) -> list[str]:
     return started
 
 
-__all__ = ["Channel", "ConsortiumError", "Member", "approve", "bundle_msp", "client_view", "commit", "create_channel",
-           "export_bundle", "init_orderer", "init_org", "join", "member_processes", "open_channel", "open_member",
+__all__ = ["Channel", "ConsortiumError", "Member", "approve", "bundle_msp", "check_org_bundle", "client_view", "commit",
+           "create_channel", "export_bundle", "init_orderer", "init_org", "join", "member_processes", "new_folder",
+           "open_channel", "open_member",
            "osnadmin", "read_bundle", "start_member", "wait_committed", "write_bundle"]

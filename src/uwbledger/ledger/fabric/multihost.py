@@ -31,8 +31,8 @@ from .hosts import HostNet, free_subnet
 from .layout import STATE_MARKER, FabricNetworkError, write_json
 from .lifecycle import down
 from .raft import RaftNode
-from .member import (approve, client_view, commit, create_channel, init_orderer, init_org, join, open_member,
-                     wait_committed, write_bundle)
+from .member import (approve, client_view, commit, create_channel, init_orderer, init_org, join, new_folder,
+                     open_member, wait_committed, write_bundle)
 
 Say = Callable[[str], None]
 
@@ -87,12 +87,7 @@ def up_consortium(d: Path, c: Consortium, *, net: HostNet | None = None, fabric_
     ``net.netns('orderer2')`` for ``orderer2``). Raises :class:`FabricNetworkError`; on failure
     every process started is stopped again."""
     t0 = time.monotonic()
-    d = Path(d).resolve()
-    if d.exists() and any(d.iterdir()):
-        raise FabricNetworkError(f"{d} exists and is not empty")
-    d.mkdir(parents=True, exist_ok=True)
-    (d / STATE_MARKER).write_text("a uwbledger Fabric consortium: one folder per member under members/\n")
-    (d / "consortium.toml").write_text(c.to_toml())
+    d = new_folder(d, c, STATE_MARKER, "a uwbledger Fabric consortium: one folder per member under members/")
     names = [o.name for o in c.orgs] + [n.name for n in c.orderers]
     members = {n: d / "members" / n for n in names}
     netns = {n: (net.netns(n.lower()) if net is not None else None) for n in names}

@@ -49,7 +49,8 @@ from __future__ import annotations
 from .info import ChaincodeInfo, Identity, NetworkInfo, OrdererInfo, OrgInfo, PeerInfo, load_network
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_SERVER_MODULE, CHAINCODE_VERSION, CHAINCODES, CHANNEL,
                      DEFAULT_BATCH_TIMEOUT, DEFAULT_DIR_DISPLAY, DEFAULT_MAX_MESSAGE_COUNT, DEFAULT_PORT_BASE, DOMAIN,
-                     ENDORSEMENT_POLICY, ENDORSEMENT_POLICY_REF, N_ORGS, FabricNetworkError, state_dir)
+                     ENDORSEMENT_POLICY, ENDORSEMENT_POLICY_REF, N_ORGS, FabricInputError, FabricNetworkError,
+                     state_dir)
 from .lifecycle import down, up
 from .ports import Ports, ephemeral_port_range, free_port_base
 from .processes import ProcessSpec, start_process, stop_process
@@ -59,7 +60,7 @@ __all__ = [
     "CHAINCODES", "CHAINCODE_SEQUENCE", "CHAINCODE_SERVER_MODULE", "CHAINCODE_VERSION", "CHANNEL",
     "DEFAULT_BATCH_TIMEOUT", "DEFAULT_DIR_DISPLAY", "DEFAULT_MAX_MESSAGE_COUNT", "DEFAULT_PORT_BASE", "DOMAIN",
     "ENDORSEMENT_POLICY", "ENDORSEMENT_POLICY_REF", "N_ORGS",
-    "ChaincodeInfo", "FabricNetworkError", "Identity", "NetworkInfo", "OrdererInfo", "OrgInfo", "PeerInfo", "Ports",
+    "ChaincodeInfo", "FabricInputError", "FabricNetworkError", "Identity", "NetworkInfo", "OrdererInfo", "OrgInfo", "PeerInfo", "Ports",
     "ProcessSpec", "channel_height", "down", "ephemeral_port_range", "format_status", "free_port_base",
     "load_network", "peer_cli", "query_committed", "start_process", "state_dir", "status", "stop_process", "up",
 ]
