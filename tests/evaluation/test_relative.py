@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from uwbledger.evaluation import align_per_tick, relative_errors, rigid_fit_2d
+from uwbledger.evaluation import align_per_tick, max_published_error, relative_errors, rigid_fit_2d
 
 
 def _rot(th: float) -> np.ndarray:
@@ -82,3 +82,39 @@ def test_one_displaced_node_per_role_and_invalid_ticks() -> None:
 def test_shape_mismatch_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="est and ref"):
         align_per_tick(np.zeros((2, 3, 2)), np.zeros((2, 4, 2)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds, st.integers(3, 7), st.booleans())
+def test_largest_published_error_is_zero_for_a_rigid_copy_and_nan_where_nothing_was_published(
+        seed: int, n: int, flip: bool) -> None:
+    rng = np.random.default_rng(seed)
+    T = 6
+    ref = rng.uniform(-5, 5, (T, n, 2))
+    est = np.stack([(ref[t] * (np.array([-1.0, 1.0]) if flip else 1.0)) @ _rot(rng.uniform(-3, 3)).T
+                    + rng.uniform(-9, 9, 2) for t in range(T)])
+    pub = rng.random((T, n)) < 0.6
+    pub[:, 0] = False
+    worst = max_published_error(est, ref, list(range(n)), pub)
+    assert np.isnan(worst[0])
+    for a in range(1, n):
+        assert np.isnan(worst[a]) if not pub[:, a].any() else worst[a] < 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds, st.integers(3, 7))
+def test_largest_published_error_is_the_largest_aligned_distance_and_grows_with_what_is_published(
+        seed: int, n: int) -> None:
+    rng = np.random.default_rng(seed)
+    T = 8
+    ref = rng.uniform(-5, 5, (T, n, 2))
+    est = ref + rng.normal(0, 0.4, ref.shape)
+    pub = rng.random((T, n)) < 0.5
+    more = pub | (rng.random((T, n)) < 0.3)
+    worst, worst_more = (max_published_error(est, ref, list(range(n)), p) for p in (pub, more))
+    A, scored, _ = align_per_tick(est, ref)
+    d = np.linalg.norm(A - ref, axis=-1)
+    for a in range(n):
+        sel = pub[:, a] & scored
+        assert np.isnan(worst[a]) if not sel.any() else np.isclose(worst[a], d[sel, a].max())
+        assert np.nan_to_num(worst[a], nan=-1.0) <= np.nan_to_num(worst_more[a], nan=-1.0) + 1e-12

@@ -3,9 +3,12 @@
 * :func:`relative_errors` -- per tick, the best rigid 2-D fit (rotation +
   translation, no scale) of the estimated team onto the reference, the mirror
   decided once per run; per-node and per-role "relative RMSE".
+* :func:`max_published_error` -- per node, the largest such error of a fix
+  published as good.
 * :func:`rigid_fit_2d` -- the fit of one tick (closed-form 2-D Kabsch/Umeyama).
 """
 
-from uwbledger.evaluation.relative import RelativeErrors, align_per_tick, relative_errors, rigid_fit_2d
+from uwbledger.evaluation.relative import (RelativeErrors, align_per_tick, max_published_error, relative_errors,
+                                          rigid_fit_2d)
 
-__all__ = ["RelativeErrors", "align_per_tick", "relative_errors", "rigid_fit_2d"]
+__all__ = ["RelativeErrors", "align_per_tick", "max_published_error", "relative_errors", "rigid_fit_2d"]

@@ -144,3 +144,27 @@ def relative_errors(est: ArrayLike, ref: ArrayLike, node_ids: Sequence[int], val
     overall, _ = rms(v)
     return RelativeErrors(per_node, per_role, overall, mirrored, int(scored.sum()), int(len(scored)),
                           n_node, n_role)
+
+
+def max_published_error(est: ArrayLike, ref: ArrayLike, node_ids: Sequence[int], published: ArrayLike,
+                        valid: ArrayLike | None = None, *, mirror: bool | None = None) -> dict[int, float]:
+    """Per node, the largest relative error (m) of a fix published as good; NaN where none was.
+
+    The error is the one :func:`relative_errors` averages: per tick, after the best rigid 2-D fit
+    of the team (``valid`` nodes) onto the reference, mirror decided once per run (or ``mirror``);
+    taken over the scored ticks at which ``published`` (T, n) bool marks the node's fix as good.
+    """
+    A, scored, _ = align_per_tick(est, ref, valid, mirror=mirror)
+    Rf = np.asarray(ref, float)[..., :2]
+    pub = np.asarray(published, bool)
+    if pub.shape != A.shape[:2]:
+        raise ValueError(f"published must be (T, n) = {A.shape[:2]}, got {pub.shape}")
+    E = np.asarray(est, float)[..., :2]
+    fin = np.isfinite(E).all(-1) & np.isfinite(Rf).all(-1)
+    v = (fin if valid is None else np.asarray(valid, bool) & fin) & scored[:, None] & pub
+    err = np.where(v, np.linalg.norm(np.where(v[..., None], A - Rf, 0.0), axis=-1), -np.inf)
+    ids = [int(i) for i in node_ids]
+    if len(ids) != E.shape[1]:
+        raise ValueError(f"node_ids has {len(ids)} ids for {E.shape[1]} nodes")
+    worst = err.max(axis=0) if len(err) else np.full(len(ids), -np.inf)
+    return {nid: float(w) if np.isfinite(w) else float("nan") for nid, w in zip(ids, worst)}
