@@ -50,6 +50,19 @@ def test_example_reads_with_defaults_and_an_orderer_on_an_organisations_host() -
     assert parse_consortium(tomllib.loads(c.to_toml())) == c
 
 
+def test_members_may_have_names_of_their_own() -> None:
+    raw = tomllib.loads(EXAMPLE)
+    raw["orgs"][0]["name"], raw["orgs"][1]["name"] = "acme", "Fleet-Ops2"
+    raw["orderers"][0]["name"] = "ord-east"
+    raw["orderers"][1]["org"] = "acme"
+    c = parse_consortium(raw)
+    assert [o.msp_id for o in c.orgs] == ["acmeMSP", "Fleet-Ops2MSP"]
+    assert c.orderer("ord-east").msp_id == "ord-eastMSP" and c.orderer("orderer2").msp_id == "Orderer2MSP"
+    assert parse_consortium(tomllib.loads(c.to_toml())) == c
+    with pytest.raises(ConsortiumError, match="has no number"):
+        c.org("acme").index
+
+
 def test_one_machine_layout_is_a_consortium_on_127_0_0_1() -> None:
     c = local_consortium(n_orgs=6, n_orderers=3, port_base=20000)
     assert {o.host for o in c.orgs} | {n.host for n in c.orderers} == {"127.0.0.1"}
@@ -63,7 +76,14 @@ BAD = [
     (lambda r: r["orderers"][1].update(host="10.0.0.9"), "orderers[1].host: give exactly one of 'host'"),
     (lambda r: r["orderers"][1].update(org="Org9"), "orderers[1].org: no organisation 'Org9'"),
     (lambda r: r["orderers"][1].update(org=["Org1"]), "orderers[1].org: no organisation ['Org1']"),
-    (lambda r: r["orgs"][0].update(name="Acme"), "orgs[0].name: must be Org<N>"),
+    (lambda r: r["orgs"][0].update(name="Acme_1"), "orgs[0].name: must be a DNS label"),
+    (lambda r: r["orgs"][0].update(name="acme-"), "orgs[0].name: must be a DNS label"),
+    (lambda r: r["orgs"][0].update(name="../org1"), "orgs[0].name: must be a DNS label"),
+    (lambda r: r["orgs"][0].update(name="a" * 33), "orgs[0].name: must be a DNS label"),
+    (lambda r: r["orderers"][0].update(name="orderer 1"), "orderers[0].name: must be a DNS label"),
+    (lambda r: r["orgs"][1].update(name="ORG1"), "member name (compared without case) 'org1' appears more than once"),
+    (lambda r: r["orderers"][0].update(name="org2"),
+     "member name (compared without case) 'org2' appears more than once"),
     (lambda r: r["orgs"][0].update(peer_port=70000), "orgs[0].peer_port: must be a TCP port"),
     (lambda r: r["orgs"][0].update(peer_port=True), "orgs[0].peer_port: must be a TCP port"),
     (lambda r: r["orgs"][0].update(host="0.0.0.0"), "orgs[0].host: must be a host's IP address or DNS name"),

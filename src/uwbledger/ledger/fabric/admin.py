@@ -11,7 +11,7 @@ from typing import Any
 
 from .info import load_network
 from .install import Installation, installed
-from .layout import FabricNetworkError, Layout, state_dir
+from .layout import FabricNetworkError, Layout, org_number, state_dir
 from .ports import Ports
 from .processes import clean_env
 
@@ -20,12 +20,13 @@ class Admin:
     """Runs Fabric's command-line tools for the network, each call logged to ``logs/admin.log``."""
 
     def __init__(self, inst: Installation, lay: Layout, ports: Ports, *, netns: str | None = None,
-                 peer_envs: dict[int, dict[str, str]] | None = None) -> None:
+                 peer_envs: dict[int | str, dict[str, str]] | None = None) -> None:
         self.inst, self.lay, self.ports = inst, lay, ports
         self.log_path = lay.logs / "admin.log"
         #: run every tool inside this network namespace (the admin's own host), None: here
         self.netns = netns
-        #: the ``peer`` CLI environment per organisation index, when not the one-machine layout's
+        #: the ``peer`` CLI environment per organisation (its name, and N for ``Org<N>``), when not the
+        #: one-machine layout's
         self.peer_envs = peer_envs or {}
 
     def run(self, argv: list[str], env: dict[str, str] | None = None, retries: int = 0,
@@ -54,10 +55,13 @@ class Admin:
                                      f"{out.strip()[-3000:]}")
         raise AssertionError("unreachable")
 
-    def peer_env(self, i: int, user: str = "Admin") -> dict[str, str]:
-        """Environment of the ``peer`` CLI acting as ``user`` of organisation ``i`` against its peer."""
+    def peer_env(self, i: int | str, user: str = "Admin") -> dict[str, str]:
+        """Environment of the ``peer`` CLI acting as ``user`` of organisation ``i`` (N of ``Org<N>``, or
+        the organisation's name in a consortium's view) against its peer."""
         if i in self.peer_envs:
             return dict(self.peer_envs[i])
+        if isinstance(i, str):
+            raise FabricNetworkError(f"no organisation {i!r} in this network")
         return {
             "FABRIC_CFG_PATH": str(self.lay.peer_home(i)),
             "CORE_PEER_LOCALMSPID": f"Org{i}MSP",
@@ -67,7 +71,7 @@ class Admin:
             "CORE_PEER_TLS_ROOTCERT_FILE": str(self.lay.peer_dir(i) / "tls" / "ca.crt"),
         }
 
-    def peer(self, i: int, *args: str, **kw: Any) -> str:
+    def peer(self, i: int | str, *args: str, **kw: Any) -> str:
         """``peer ARGS`` as organisation ``i``'s admin."""
         return self.run([str(self.inst.binary("peer")), *args], env=self.peer_env(i), **kw)
 
@@ -148,11 +152,12 @@ def admin_for(directory: str | os.PathLike[str] | None) -> Admin:
     """The administrator of the network brought up in ``directory`` (read from ``network.json``)."""
     d = state_dir(directory)
     info = load_network(d)
-    envs = {}
+    envs: dict[int | str, dict[str, str]] = {}
     for name, org in info.raw["orgs"].items():
         cfg_dir = org["peer"].get("cfg_dir")
         if cfg_dir:  # a view over organisations' own folders (multi-host): each peer's files are named
-            envs[int(name[3:])] = {
+            n = org_number(name)
+            envs[name if n is None else n] = envs[name] = {
                 "FABRIC_CFG_PATH": cfg_dir, "CORE_PEER_LOCALMSPID": org["msp_id"],
                 "CORE_PEER_MSPCONFIGPATH": org["admin"]["msp_dir"], "CORE_PEER_ADDRESS": org["peer"]["endpoint"],
                 "CORE_PEER_TLS_ENABLED": "true", "CORE_PEER_TLS_ROOTCERT_FILE": org["peer"]["tls_ca_cert"]}

@@ -20,9 +20,10 @@ from typing import Any, Sequence
 
 from uwbledger.errors import UwbledgerError
 from uwbledger.ledger.fabric.gateway import FabricGateway, ReadYourWrites, Timeouts
+from uwbledger.ledger.fabric.layout import MEMBER_NAME_PATTERN, org_number, org_sort_key
 from uwbledger.ledger.fabric.signing import Identity, Signer
 
-_LABEL_RE = re.compile(r"(Org[1-9][0-9]*)/(admin|client)")
+_LABEL_RE = re.compile(rf"({MEMBER_NAME_PATTERN})/(admin|client)")
 
 
 class FabricBackendError(UwbledgerError, RuntimeError):
@@ -54,7 +55,7 @@ def connect(
     info = network if network is not None else _load(network_dir)
     m = _LABEL_RE.fullmatch(identity)
     if not m:
-        raise FabricBackendError(f"identity {identity!r} must look like 'Org1/client' or 'Org1/admin'")
+        raise FabricBackendError(f"identity {identity!r} must look like 'Org1/client' or 'acme/admin'")
     org_name, role = m.groups()
     if org_name not in info.orgs:
         raise FabricBackendError(f"no organisation {org_name} in {info.dir / 'network.json'} (have {sorted(info.orgs)})")
@@ -131,7 +132,7 @@ class FabricLedgerSession:
 
     @property
     def organisations(self) -> list[str]:
-        return sorted(self.info.orgs, key=lambda s: int(s[3:]))
+        return sorted(self.info.orgs, key=org_sort_key)
 
     @property
     def identities(self) -> tuple[str, ...]:
@@ -172,7 +173,8 @@ class FabricLedgerSession:
         """Block height of ``org``'s peer on the channel (via the peer CLI)."""
         from uwbledger.ledger.fabric.network import channel_height
 
-        return channel_height(self.info.dir, int(org[3:]))
+        n = org_number(org)
+        return channel_height(self.info.dir, org if n is None else n)
 
     def close(self) -> None:
         if self._executor is not None:

@@ -19,13 +19,13 @@ file. A one-machine network is a consortium whose hosts are all ``127.0.0.1``
     max_message_count = 6
 
     [[orgs]]
-    name = "Org1"                     # Org<N>; MSP id defaults to Org<N>MSP
+    name = "Org1"                     # a DNS label (Org1, acme, ...); MSP id defaults to <name>MSP
     host = "10.0.0.1"
     peer_port = 7051                  # also gossip; +1 chaincode listener, operations_port for /healthz
     ca_port = 7054
 
     [[orderers]]
-    name = "orderer1"                 # orderer<N>; MSP id defaults to Orderer<N>MSP
+    name = "orderer1"                 # a DNS label; MSP id defaults to Orderer<N>MSP (orderer<N>), else <name>MSP
     host = "10.0.0.7"                 # or: org = "Org1" (runs on that organisation's host)
     port = 7050
 
@@ -42,11 +42,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from .layout import CHAINCODES, CHANNEL, DEFAULT_BATCH_TIMEOUT, DEFAULT_MAX_MESSAGE_COUNT, FabricInputError
+from .layout import (CHAINCODES, CHANNEL, DEFAULT_BATCH_TIMEOUT, DEFAULT_MAX_MESSAGE_COUNT, MEMBER_NAME_PATTERN,
+                     FabricInputError, org_number)
 
 POLICY_RULES = ("ANY", "MAJORITY", "ALL")
-_ORG_RE = re.compile(r"Org([1-9][0-9]{0,3})")
-_ORDERER_RE = re.compile(r"orderer([1-9][0-9]{0,3})")
+_ORG_RE = _ORDERER_RE = re.compile(MEMBER_NAME_PATTERN)
+_NUMBERED_ORDERER = re.compile(r"orderer([1-9][0-9]{0,3})")
+_NAME_WHAT = "a DNS label (letters, digits, inner '-'; at most 32 characters), e.g. Org3 or acme"
 _MSP_RE = re.compile(r"[A-Za-z][A-Za-z0-9.-]{0,63}")
 _CHANNEL_RE = re.compile(r"[a-z][a-z0-9.-]{0,48}")
 _DNS_RE = re.compile(r"(?=.{1,253}$)([a-zA-Z0-9]([a-zA-Z0-9-]{0,61}[a-zA-Z0-9])?)(\.[a-zA-Z0-9]([a-zA-Z0-9-]{0,61}[a-zA-Z0-9])?)*")
@@ -73,7 +75,11 @@ class OrgSpec:
 
     @property
     def index(self) -> int:
-        return int(self.name[3:])
+        """``N`` of ``Org<N>`` (the one-machine network's numbering); other names have none."""
+        n = org_number(self.name)
+        if n is None:
+            raise ConsortiumError(f"organisation {self.name!r} has no number (it is not named Org<N>)")
+        return n
 
     @property
     def peer_endpoint(self) -> str:
@@ -204,7 +210,7 @@ def _org(raw: Any, k: int) -> OrgSpec:
     if not isinstance(raw, Mapping):
         raise ConsortiumError(f"orgs[{k}]: must be a table ([[orgs]])")
     _known(raw, _ORG_KEYS, where)
-    name = _str(raw, "name", where, _ORG_RE, "Org<N> (N = 1..9999)")
+    name = _str(raw, "name", where, _ORG_RE, _NAME_WHAT)
     peer = _port(raw, "peer_port", where, 7051)
     return OrgSpec(
         name=name, msp_id=_str(raw, "msp_id", where, _MSP_RE, "an MSP id (letters, digits, '.', '-')", f"{name}MSP"),
@@ -221,7 +227,7 @@ def _orderer(raw: Any, k: int, orgs: Mapping[str, OrgSpec]) -> OrdererSpec:
     if not isinstance(raw, Mapping):
         raise ConsortiumError(f"orderers[{k}]: must be a table ([[orderers]])")
     _known(raw, _ORDERER_KEYS, where)
-    name = _str(raw, "name", where, _ORDERER_RE, "orderer<N> (N = 1..9999)")
+    name = _str(raw, "name", where, _ORDERER_RE, _NAME_WHAT)
     org = raw.get("org")
     if ("host" in raw) == (org is not None):
         raise ConsortiumError(f"{where}host: give exactly one of 'host' (a host of its own) or 'org' "
@@ -234,7 +240,7 @@ def _orderer(raw: Any, k: int, orgs: Mapping[str, OrgSpec]) -> OrdererSpec:
         host = _host(raw, "host", where)
     return OrdererSpec(
         name=name, msp_id=_str(raw, "msp_id", where, _MSP_RE, "an MSP id (letters, digits, '.', '-')",
-                               f"Orderer{name[7:]}MSP"),
+                               f"Orderer{name[7:]}MSP" if _NUMBERED_ORDERER.fullmatch(name) else f"{name}MSP"),
         host=host, port=_port(raw, "port", where, 7050), admin_port=_port(raw, "admin_port", where, 7053),
         operations_port=_port(raw, "operations_port", where, 8443), ca_port=_port(raw, "ca_port", where, 7055),
         ca_operations_port=_port(raw, "ca_operations_port", where, 8444), org=org,
@@ -264,6 +270,8 @@ def _listeners(c: Consortium) -> None:
         seen[(host, port)] = field_name
     for kind, names in (("organisation name", [o.name for o in c.orgs]),
                         ("orderer name", [n.name for n in c.orderers]),
+                        # a name is its member's domain, CA and folder: unique among all members, whatever the case
+                        ("member name (compared without case)", [x.name.lower() for x in (*c.orgs, *c.orderers)]),
                         ("MSP id", [o.msp_id for o in c.orgs] + [n.msp_id for n in c.orderers])):
         dup = sorted({x for x in names if names.count(x) > 1})
         if dup:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,24 @@ STATE_MARKER = ".uwbledger-fabric-network"
 FABRIC_LOGGING_SPEC = os.environ.get("UWBLEDGER_FABRIC_LOGGING_SPEC", "warning")
 #: How long a process may take to start listening before up() gives up (seconds).
 READY_TIMEOUT_S = 60.0
+
+
+#: a consortium member's name (organisation or orderer node): a DNS label, since it names the
+#: member's domain (``<name>.uwbledger.local``), CA, folder and process names; at most 32 characters
+MEMBER_NAME_PATTERN = r"[A-Za-z](?:[A-Za-z0-9-]{0,30}[A-Za-z0-9])?"
+_NUMBERED_ORG = re.compile(r"Org([1-9][0-9]{0,3})")
+
+
+def org_number(name: str) -> int | None:
+    """``N`` of an organisation named ``Org<N>`` (the one-machine network's names), else None."""
+    m = _NUMBERED_ORG.fullmatch(name)
+    return int(m.group(1)) if m else None
+
+
+def org_sort_key(name: str) -> tuple[int, int, str]:
+    """Order of organisations: ``Org1, Org2, .., Org10`` by number, then other names alphabetically."""
+    n = org_number(name)
+    return (0, n, "") if n is not None else (1, 0, name)
 
 
 class FabricNetworkError(UwbledgerError, RuntimeError):

@@ -45,7 +45,8 @@ from .consortium import Consortium, ConsortiumError, OrdererSpec, OrgSpec, load_
 from .enrollment import CA_FILE, ca_server_spec, enroll_identity, node_ou_config
 from .install import FABRIC_VERSION, Installation, installed
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_SERVER_MODULE, CHAINCODE_VERSION, CHAINCODES, DOMAIN,
-                     FABRIC_LOGGING_SPEC, FabricInputError, FabricNetworkError, Layout, identity_dict, write_json)
+                     FABRIC_LOGGING_SPEC, FabricInputError, FabricNetworkError, Layout, identity_dict, org_number,
+                     write_json)
 from .ports import Ports, port_open
 from .processes import ProcessSpec, launch, read_specs, running_pid, write_specs
 
@@ -63,7 +64,7 @@ class Member:
     d: Path
     consortium: Consortium
     kind: str  #: "org" or "orderer"
-    name: str  #: "Org3" or "orderer2"
+    name: str  #: "Org3", "orderer2", "acme" (a DNS label)
     netns: str | None  #: the network namespace its processes (and its admin's tools) run in
 
     @property
@@ -77,12 +78,15 @@ class Member:
     @property
     def node_host(self) -> str:
         """The node's TLS server name (also in its certificate beside the host address)."""
-        return f"{'peer' + self.name[3:] if self.kind == 'org' else self.name}.{self.domain}"
+        return f"{self.node_name}.{self.domain}"
 
     @property
     def node_name(self) -> str:
-        """The node's process name: ``peerN`` or ``ordererN``."""
-        return f"peer{self.name[3:]}" if self.kind == "org" else self.name
+        """The node's process name: an orderer node's name; ``peerN`` for ``Org<N>``, ``peer-<name>`` else."""
+        if self.kind != "org":
+            return self.name
+        n = org_number(self.name)
+        return f"peer{n}" if n is not None else f"peer-{self.name.lower()}"
 
     @property
     def ca_name(self) -> str:
@@ -327,7 +331,7 @@ def check_org_bundle(b: dict[str, Any], where: str) -> tuple[str, str, int]:
 
     if b["member"] != "org":
         raise FabricInputError(f"{where}: {b.get('name')!r} is an orderer node's bundle: an organisation joins")
-    for key, pattern, what in (("name", _ORG_RE, "Org<N>"), ("msp_id", _MSP_RE, "an MSP id")):
+    for key, pattern, what in (("name", _ORG_RE, "a DNS label"), ("msp_id", _MSP_RE, "an MSP id")):
         if not isinstance(b.get(key), str) or not pattern.fullmatch(b[key]):
             raise FabricInputError(f"{where}: {key} must be {what}, not {b.get(key)!r}")
     anchor = (b.get("peer") or {}).get("anchor") if isinstance(b.get("peer"), dict) else None

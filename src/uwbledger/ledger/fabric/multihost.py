@@ -98,7 +98,8 @@ def up_consortium(d: Path, c: Consortium, *, net: HostNet | None = None, fabric_
 
     try:
         step(f"each member initialises its own folder: {len(c.orgs)} organisations, {len(c.orderers)} orderers")
-        _parallel(lambda n: (init_org if n.startswith("Org") else init_orderer)(
+        org_names = {o.name for o in c.orgs}
+        _parallel(lambda n: (init_org if n in org_names else init_orderer)(
             c, n, members[n], netns=netns[n], fabric_home=fabric_home), names)
         bundles = [write_bundle(members[n], d / "bundles" / f"{n}.json") for n in names]
         creator = c.orgs[0].name

@@ -12,8 +12,9 @@ from .layout import CHANNEL, N_ORGS, FabricNetworkError, state_dir
 from .processes import read_specs, running_pid
 
 
-def channel_height(directory: str | os.PathLike[str] | None, org: int) -> int:
-    """Block height of ``uwbchannel`` on peer ``org`` (1..6), via ``peer channel getinfo``."""
+def channel_height(directory: str | os.PathLike[str] | None, org: int | str) -> int:
+    """Block height of ``uwbchannel`` on organisation ``org``'s peer (N of ``Org<N>``, or its name in a
+    consortium's view), via ``peer channel getinfo``."""
     admin = admin_for(directory)
     out = admin.peer(org, "channel", "getinfo", "-c", CHANNEL, timeout=30.0)
     start = out.index("{")
