@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from uwbledger.cli import main as cli_main
+from uwbledger.ledger.fabric.configupdate import summarize_update
 from uwbledger.ledger.fabric.layout import FabricInputError
 from uwbledger.ledger.fabric.member import BUNDLE_KIND, check_org_bundle, read_bundle
 
@@ -144,3 +145,89 @@ def test_each_update_command_refuses_a_folder_that_is_not_an_organisations(
         err = capsys.readouterr().err
         assert rc == 2 and err.count("\n") == 1 and message in err, (argv[0], err)
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
+# -- the update envelope as configtxlator decodes it ----------------------------------------
+
+
+def _group(version: str, **kw: Any) -> dict[str, Any]:
+    return {"groups": {}, "mod_policy": "", "policies": {}, "values": {}, "version": version, **kw}
+
+
+def decoded_update(channel: str = "uwbchannel") -> dict[str, Any]:
+    """An envelope adding Org7MSP, shaped as ``compute_update`` and ``proto_decode`` write it."""
+    old = {f"Org{i}MSP": _group("0") for i in (1, 2)}
+    new = {**copy.deepcopy(old), "Org7MSP": _group("0", mod_policy="Admins", values={"MSP": {"version": "0"}})}
+    update = {"channel_id": channel,
+              "read_set": _group("0", groups={"Application": _group("1", groups=old)}),
+              "write_set": _group("0", groups={"Application": _group("2", groups=new, mod_policy="Admins")})}
+    sig = {"signature_header": {"creator": {"mspid": "Org2MSP", "id_bytes": "LS0t"}, "nonce": "AA=="},
+           "signature": "MEU="}
+    return {"payload": {"header": {"channel_header": {"channel_id": channel, "type": 2}},
+                        "data": {"config_update": update, "signatures": [sig]}}}
+
+
+def test_an_update_adding_one_organisation_reads_as_such() -> None:
+    s = summarize_update(decoded_update(), "uwbchannel", "u.pb")
+    assert (s.adds, s.signers) == (("Org7MSP",), ("Org2MSP",))
+    assert s.line() == "adds Org7MSP to uwbchannel; signed by Org2MSP"
+
+
+def _app(env: dict[str, Any], side: str) -> dict[str, Any]:
+    return env["payload"]["data"]["config_update"][side]["groups"]["Application"]
+
+
+CHANGES = [
+    (lambda e: _app(e, "write_set")["groups"].pop("Org1MSP"), "adds no organisation (or removes one)"),
+    (lambda e: _app(e, "write_set")["groups"]["Org1MSP"].update(version="1"), "also changes Org1MSP"),
+    (lambda e: _app(e, "write_set")["policies"].update(Admins={"version": "1"}), "also changes Admins"),
+    (lambda e: e["payload"]["data"]["config_update"]["write_set"]["values"].update(
+        BatchSize={"version": "1"}), "changes more than the channel's organisations"),
+    (lambda e: e["payload"]["data"]["config_update"]["write_set"]["groups"].update(Orderer=_group("1")),
+     "changes more than the channel's organisations"),
+    (lambda e: e["payload"]["header"]["channel_header"].update(type=1), "not a configuration update of channel"),
+    (lambda e: e["payload"]["header"]["channel_header"].update(channel_id="other"),
+     "not a configuration update of channel"),
+    (lambda e: _app(e, "write_set")["groups"].update({"Evil\nMSP": _group("0")}), "not an MSP id"),
+    (lambda e: e["payload"]["data"].pop("config_update"), "not a channel configuration update envelope"),
+]
+
+
+@pytest.mark.parametrize("change,message", CHANGES, ids=[m for _, m in CHANGES])
+def test_an_update_that_does_anything_else_is_refused_in_one_line(change: Any, message: str) -> None:
+    env = decoded_update()
+    change(env)
+    with pytest.raises(FabricInputError) as ei:
+        summarize_update(env, "uwbchannel", "u.pb")
+    assert message in str(ei.value) and "\n" not in str(ei.value).replace("Evil\nMSP", "")
+
+
+def _paths(obj: Any, prefix: tuple = ()) -> list[tuple]:
+    out = [prefix] if prefix else []
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(obj, list):
+        for k, v in enumerate(obj):
+            out += _paths(v, (*prefix, k))
+    return out
+
+
+_UPDATE_PATHS = _paths(decoded_update())
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(_UPDATE_PATHS), _junk)
+def test_any_part_of_an_update_replaced_by_junk_is_read_or_refused_in_one_line(path: tuple, junk: Any) -> None:
+    env = decoded_update()
+    target = env
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = junk
+    try:
+        s = summarize_update(env, "uwbchannel", "u.pb")
+    except FabricInputError as exc:
+        assert str(exc).startswith("u.pb: ") and len(str(exc)) < 400
+        assert "\n" not in str(exc)
+    else:
+        assert s.adds and all("\n" not in x for x in (*s.adds, *s.signers))

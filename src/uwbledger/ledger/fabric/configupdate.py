@@ -39,6 +39,7 @@ import yaml
 
 from .admin import Admin, admin_for
 from .config import core_yaml
+from .consortium import _MSP_RE
 from .enrollment import CaOrg, ca_server_spec, enroll_org
 from .info import NetworkInfo, load_network
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricInputError,
@@ -347,8 +348,8 @@ def propose_member_org(member_dir: Path, channel_dir: Path, bundle_file: Path, o
     msp_id, host, port = check_org_bundle(bundle, str(bundle_file))
     _org_admin(member_dir, "builds the update")
     ch = open_channel(channel_dir)
-    taken = {b["msp_id"]: n for n, b in ch.bundles.items()}
-    if msp_id in taken or bundle["name"] in ch.bundles:
+    taken = {b["msp_id"] for b in ch.bundles.values()}
+    if msp_id in taken or bundle["name"].lower() in {n.lower() for n in ch.bundles}:  # names: as in a description
         raise FabricInputError(f"{bundle_file}: {bundle['name']} ({msp_id}) is already a member of {ch.name}")
     cli = member_cli(member_dir, channel_dir, fabric_home)
     with tempfile.TemporaryDirectory(prefix="uwbledger-update-") as tmp:
@@ -376,20 +377,33 @@ def read_update(cli: AdminCLI, path: Path, channel: str, work: Path) -> UpdateSu
         cli.tool("configtxlator", "proto_decode", "--input", str(path), "--type", "common.Envelope",
                  "--output", str(work / "read_envelope.json"))
         env = json.loads((work / "read_envelope.json").read_text())
+    except (FabricNetworkError, ValueError):
+        raise FabricInputError(f"{path}: not a channel configuration update envelope") from None
+    return summarize_update(env, channel, str(path))
+
+
+def summarize_update(env: Any, channel: str, where: str) -> UpdateSummary:
+    """What the decoded envelope ``env`` (``configtxlator proto_decode`` JSON) does: refused with one
+    line naming ``where`` unless it is a configuration update of ``channel`` that adds application
+    organisations and changes nothing else."""
+    try:
         header = env["payload"]["header"]["channel_header"]
         data = env["payload"]["data"]
         update = data["config_update"]
-    except (FabricNetworkError, ValueError, KeyError, TypeError):
-        raise FabricInputError(f"{path}: not a channel configuration update envelope") from None
-    if (header.get("type"), header.get("channel_id"), update.get("channel_id")) != (CONFIG_UPDATE, channel, channel):
-        raise FabricInputError(f"{path}: not a configuration update of channel {channel}")
-    adds = _added_orgs(update, path)
-    signers = tuple(s.get("signature_header", {}).get("creator", {}).get("mspid", "?")
-                    for s in data.get("signatures") or [])
+        if (header.get("type"), header.get("channel_id"), update.get("channel_id")) != (CONFIG_UPDATE, channel, channel):
+            raise FabricInputError(f"{where}: not a configuration update of channel {channel}")
+        adds = _added_orgs(update, where)
+        signers = tuple(s["signature_header"]["creator"]["mspid"] for s in data.get("signatures") or [])
+        if not all(isinstance(m, str) and _MSP_RE.fullmatch(m) for m in signers):
+            raise FabricInputError(f"{where}: a signature's creator has no MSP id")
+    except FabricInputError:
+        raise
+    except (AttributeError, KeyError, TypeError, ValueError):  # a shape configtxlator does not write
+        raise FabricInputError(f"{where}: not a channel configuration update envelope") from None
     return UpdateSummary(channel, adds, signers)
 
 
-def _added_orgs(update: dict[str, Any], path: Path) -> tuple[str, ...]:
+def _added_orgs(update: dict[str, Any], path: str) -> tuple[str, ...]:
     """MSP ids the update adds to the Application group; refused if it touches anything else
     (every other element of its write set is at its read set's version)."""
     def app(s: str) -> dict[str, Any]:
@@ -405,6 +419,8 @@ def _added_orgs(update: dict[str, Any], path: Path) -> tuple[str, ...]:
     adds = tuple(sorted(set(new) - set(old)))
     if not adds or set(old) - set(new):
         raise FabricInputError(f"{path}: the update adds no organisation (or removes one)")
+    if not all(_MSP_RE.fullmatch(a) for a in adds):
+        raise FabricInputError(f"{path}: the update adds an organisation whose name is not an MSP id")
     changed = [k for k in old if int(new[k].get("version", 0)) != int(old[k].get("version", 0))]
     for kind in ("values", "policies"):
         w, r = write.get(kind) or {}, read.get(kind) or {}
