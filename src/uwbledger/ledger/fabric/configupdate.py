@@ -405,28 +405,35 @@ def summarize_update(env: Any, channel: str, where: str) -> UpdateSummary:
 
 def _added_orgs(update: dict[str, Any], path: str) -> tuple[str, ...]:
     """MSP ids the update adds to the Application group; refused if it touches anything else
-    (every other element of its write set is at its read set's version)."""
-    def app(s: str) -> dict[str, Any]:
-        return ((update.get(s) or {}).get("groups") or {}).get("Application") or {}
+    (every other element of its write set is at its read set's version). Raises TypeError for a
+    part that is not the table it should be."""
+    def table(x: Any, key: str) -> dict[str, Any]:
+        value = x.get(key) or {}
+        if not isinstance(value, dict):
+            raise TypeError(key)
+        return value
 
-    read, write = app("read_set"), app("write_set")
-    top_r, top_w = update.get("read_set") or {}, update.get("write_set") or {}
-    if set((top_w.get("groups") or {})) != {"Application"} or top_w.get("values") or top_w.get("policies"):
+    def version(x: Any) -> int:
+        return int(x.get("version", 0))
+
+    top_r, top_w = table(update, "read_set"), table(update, "write_set")
+    read, write = table(table(top_r, "groups"), "Application"), table(table(top_w, "groups"), "Application")
+    if set(table(top_w, "groups")) != {"Application"} or table(top_w, "values") or table(top_w, "policies") \
+            or version(top_w) != version(top_r):
         raise FabricInputError(f"{path}: the update changes more than the channel's organisations")
-    if int(top_w.get("version", 0)) != int(top_r.get("version", 0)):
-        raise FabricInputError(f"{path}: the update changes more than the channel's organisations")
-    old, new = read.get("groups") or {}, write.get("groups") or {}
+    old, new = table(read, "groups"), table(write, "groups")
     adds = tuple(sorted(set(new) - set(old)))
     if not adds or set(old) - set(new):
         raise FabricInputError(f"{path}: the update adds no organisation (or removes one)")
     if not all(_MSP_RE.fullmatch(a) for a in adds):
         raise FabricInputError(f"{path}: the update adds an organisation whose name is not an MSP id")
-    changed = [k for k in old if int(new[k].get("version", 0)) != int(old[k].get("version", 0))]
+    changed = [k for k in old if version(new[k]) != version(old[k])]
     for kind in ("values", "policies"):
-        w, r = write.get(kind) or {}, read.get(kind) or {}
-        changed += [k for k in w if k not in r or int(w[k].get("version", 0)) != int(r[k].get("version", 0))]
+        w, r = table(write, kind), table(read, kind)
+        changed += [k for k in w if k not in r or version(w[k]) != version(r[k])]
     if changed:
-        raise FabricInputError(f"{path}: the update also changes {', '.join(sorted(changed))}")
+        shown = ", ".join(sorted(k if _MSP_RE.fullmatch(k) else repr(k) for k in changed))
+        raise FabricInputError(f"{path}: the update also changes {shown}")
     return adds
 
 
