@@ -14,7 +14,7 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, run_fault
+from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, endorse_named, run_fault
 from tests.ledger.fabric import conftest as fabric_conftest
 from uwbledger.ledger.fabric import digest
 from uwbledger.bench.fabric_load import Ack, LoadReport, load_scenario
@@ -86,7 +86,7 @@ def test_seventh_organisation_joins_by_a_majority_signed_update_and_endorses(fau
         codes = {}
         for k, endorsers in enumerate((["Org7MSP", "Org1MSP", "Org2MSP", "Org3MSP"], ["Org1MSP", "Org2MSP", "Org3MSP"])):
             body = encode_positions(0, 1.0 + k, "uwb", {9: (1.0, 1.0, 0.0, 0.9)})  # node 9 is Org7's robot
-            tx = c.new_proposal("RecordPositions", body, endorsing_organizations=endorsers).endorse_with_retry()
+            tx = endorse_named(c.new_proposal("RecordPositions", body, endorsing_organizations=endorsers))
             codes[len(endorsers)] = tx.submit().get_status().code
         # MAJORITY Endorsement of 7 organisations is 4 (7 // 2 + 1), as it was of 6: Org7's
         # endorsement is one of the 4; three organisations without it are not enough
@@ -135,3 +135,16 @@ def test_report_gap_and_latency_figures() -> None:
     assert r.longest_gap(after=4.3) == (pytest.approx(0.7), 4.3)  # nothing after: to the end
     assert np.allclose(r.latencies(after=3.0), [0.1, 0.1])
     assert r.rate_hz() == 0.0 and r.summary()["acked"] == 4
+
+
+def test_a_tick_counts_only_with_its_allocation_and_every_record() -> None:
+    def ack(kind: str, org: str, tick: int, t: float) -> Ack:
+        return Ack(f"{kind}{org}{tick}", kind, org, tick, t - 0.1, t, 0.0)
+
+    acks = [ack("record", "Org1", 0, 0.2), ack("record", "Org2", 0, 0.2), ack("allocate", "Org1", 0, 0.4),
+            ack("record", "Org1", 1, 0.4), ack("allocate", "Org1", 1, 0.6),  # Org2's record of tick 1 lost
+            ack("record", "Org1", 2, 0.6), ack("record", "Org2", 2, 0.6)]  # tick 2 never allocated
+    r = LoadReport(acks, [], 3, 2.0, {"fault": 1.0}, ("Org1", "Org2"), 5.0, (0.0, 0.2, 0.4))
+    assert r.acked_ticks() == [0]
+    assert r.rate_hz() == pytest.approx(0.5) and r.rate_hz(after=0.5) == 0.0
+    assert r.rate_before("fault") == {"offered_hz": 5.0, "sent_hz": 3.0, "acked_hz": 1.0, "window_s": 1.0}

@@ -18,7 +18,7 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, run_fault
+from tests.ledger.fabric._faults import FAULT_TIMEOUTS, assert_nothing_lost, endorse_named, run_fault
 from uwbledger.ledger.api import GatewayError
 from uwbledger.ledger.fabric import digest, multihost, processes, raft
 from uwbledger.bench.fabric_load import LoadGenerator, LoadReport, load_scenario
@@ -110,7 +110,7 @@ def test_seventh_organisation_joins_the_consortium_and_endorses(consortium) -> N
         codes = {}
         for k, endorsers in enumerate((["Org7MSP", "Org1MSP", "Org2MSP", "Org3MSP"], ["Org1MSP", "Org2MSP", "Org3MSP"])):
             body = encode_positions(0, 1.0 + k, "uwb", {9: (1.0, 1.0, 0.0, 0.9)})  # node 9: Org7's robot
-            tx = c.new_proposal("RecordPositions", body, endorsing_organizations=endorsers).endorse_with_retry()
+            tx = endorse_named(c.new_proposal("RecordPositions", body, endorsing_organizations=endorsers))
             codes[len(endorsers)] = tx.submit().get_status().code
         assert codes == {4: "VALID", 3: "ENDORSEMENT_POLICY_FAILURE"}, codes
 

@@ -94,19 +94,23 @@ def block_codes(raw_block: bytes) -> dict[str, str]:
         if chdr.type != common_pb2.ENDORSER_TRANSACTION:
             continue
         code = flags[i] if i < len(flags) else transaction_pb2.TxValidationCode.NOT_VALIDATED
-        out[chdr.tx_id] = transaction_pb2.TxValidationCode.Name(code)
+        out.setdefault(chdr.tx_id, transaction_pb2.TxValidationCode.Name(code))  # a copy later in the block: DUPLICATE_TXID
     return out
 
 
 def validation_codes(session: Any, org: str, first: int, end: int, threads: int = 4) -> dict[str, str]:
-    """``{transaction id: code}`` of blocks ``first..end-1`` as ``org``'s peer validated them."""
+    """``{transaction id: code}`` of blocks ``first..end-1`` as ``org``'s peer validated them.
+
+    An id that occurs more than once (an envelope submitted again) keeps its first occurrence's
+    code, as the peer's commit status does; the later copies are ``DUPLICATE_TXID``."""
     def one(n: int) -> dict[str, str]:
         return block_codes(_qscc(session, org, "GetBlockByNumber", str(n)))
 
     out: dict[str, str] = {}
     with ThreadPoolExecutor(threads) as pool:
-        for codes in pool.map(one, range(first, end)):
-            out.update(codes)
+        for codes in pool.map(one, range(first, end)):  # in block order
+            for tx, code in codes.items():
+                out.setdefault(tx, code)
     return out
 
 
