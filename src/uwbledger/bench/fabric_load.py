@@ -30,8 +30,8 @@ the same block:
 
 So one block round trip (endorse, order, commit) per tick instead of two. A transaction whose
 predecessor of the same kind (the organisation's previous record, the previous allocation) is
-still open is not sent (a ``NotSent`` failure: that tick is not acknowledged), since one of the
-two would be invalidated; an organisation whose latest record failed is not waited for (its
+still open is not sent (it goes to :attr:`LoadReport.not_sent`; that tick is not acknowledged),
+since one of the two would be invalidated; an organisation whose latest record failed is not waited for (its
 calls fail only at their deadlines, e.g. while its peer is cut off). A transaction whose commit
 status has not come within ``resubmit_s`` (doubling) is submitted again, the same signed
 envelope: one whose first copy was lost (an orderer killed with it) commits from the second,
@@ -128,6 +128,8 @@ class LoadReport:
     orgs: tuple[str, ...] = ()  #: the organisations recording every tick
     hz: float = HZ  #: the offered tick rate
     tick_starts: tuple[float, ...] = ()  #: when each tick's slot started sending
+    #: (kind, organisation, tick, s since start): not sent, the previous one of its kind still open
+    not_sent: tuple[tuple[str, str, int, float], ...] = ()
 
     @property
     def acked_ids(self) -> list[str]:
@@ -178,6 +180,7 @@ class LoadReport:
         return {"offered_hz": self.hz, "offered_ticks": int(self.duration * self.hz), "ticks": self.ticks,
                 "acked_ticks": len(self.acked_ticks()), "duration_s": round(self.duration, 2),
                 "rate_hz": round(self.rate_hz(), 2), "acked": len(self.acks), "failures": self.errors_by_type(),
+                "not_sent": len(self.not_sent),
                 "latency_p50_s": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
                 "latency_max_s": round(float(lat.max()), 3) if lat.size else None,
                 "longest_gap_s": round(gap, 3), "longest_gap_at_s": round(at, 2),
@@ -238,9 +241,15 @@ class LoadGenerator:
         self.resubmit_s = resubmit_s
         #: envelopes submitted again (no commit status within resubmit_s)
         self.resubmits = 0
+        #: (kind, tick, sent, endorsed, submitted, commit status) of every pipelined transaction
+        #: that got a status, seconds since the start
+        self.steps: list[tuple[str, int, float, float, float, float]] = []
         self.pin_endorsers = pin_endorsers
         #: MSP id -> when an endorsement or a record of that organisation last failed (s since start)
         self._suspect: dict[str, float] = {}
+        #: (kind, organisation, tick, s since start) of the transactions not sent: the previous one of
+        #: their kind was still open
+        self._not_sent: list[tuple[str, str, int, float]] = []
         self._acks: list[Ack] = []
         self._failures: list[Failure] = []
         self._marks: dict[str, float] = {}
@@ -303,7 +312,8 @@ class LoadGenerator:
             raise RuntimeError(f"the load generator stopped on an unexpected error: {self._crash!r}") from self._crash
         with self._lock:
             return LoadReport(list(self._acks), list(self._failures), len(self._tick_starts), self.now(),
-                              dict(self._marks), tuple(sorted(self._own)), self.hz, tuple(self._tick_starts))
+                              dict(self._marks), tuple(sorted(self._own)), self.hz, tuple(self._tick_starts),
+                              tuple(self._not_sent))
 
     def _run(self) -> None:
         try:
@@ -341,8 +351,7 @@ class LoadGenerator:
         else:
             submitted.set()
             if alloc_tick is not None:
-                self._fail_now("allocate", self.client.allocator_org, alloc_tick, "NotSent",
-                               "the previous allocation is still open")
+                self._not_sent.append(("allocate", self.client.allocator_org, alloc_tick, self.now()))
         if tick is None:
             return
         per_org: dict[str, dict[int, tuple[float, float, float, float]]] = {}
@@ -353,7 +362,7 @@ class LoadGenerator:
                 self._send("record", org, tick, encode_positions(tick, tick / self.hz, "uwb", per_org[org]),
                            submitted)
             else:
-                self._fail_now("record", org, tick, "NotSent", f"the previous record of {org} is still open")
+                self._not_sent.append(("record", org, tick, self.now()))
 
     def _wait_predecessors(self) -> None:
         """Wait until the open transactions are resolved, each at most until ``wait_s`` after it
@@ -388,13 +397,12 @@ class LoadGenerator:
             self._open.add(future)
         future.add_done_callback(self._closed)
 
-    #: an organisation whose endorsement failed is left out of the chosen endorsers this long (s)
-    SUSPECT_S = 10.0
 
     def _endorsers(self, org: str, tick: int) -> list[str] | None:
         """MSP ids of a majority of organisations for a transaction of ``org``: its own first, then
-        the others in a rotation with ``tick``, leaving out those whose endorsement failed within
-        :attr:`SUSPECT_S`; None (the gateway plans) if too few are left or ``pin_endorsers`` is off.
+        the others in a rotation with ``tick``, leaving out those whose endorsement failed since
+        their own client's latest acknowledgement; None (the gateway plans) if too few are left
+        or ``pin_endorsers`` is off.
 
         Named endorsers are asked all at once; without them the gateway runs the proposal on its
         own peer first and only then on the others it plans from the result (two round trips)."""
@@ -402,8 +410,7 @@ class LoadGenerator:
             return None
         info = self.session.info
         orgs = self.session.organisations
-        now = self.now()
-        ok = [o for o in orgs if o == org or now - self._suspect.get(info.orgs[o].msp_id, -1e9) > self.SUSPECT_S]
+        ok = [o for o in orgs if o == org or info.orgs[o].msp_id not in self._suspect]
         need = len(orgs) // 2 + 1
         if len(ok) < need or org not in ok:
             return None
@@ -426,9 +433,9 @@ class LoadGenerator:
             try:
                 tx.submit()
                 self.resubmits += 1
-            except SubmitError:
-                pass  # no orderer took it now (e.g. no Raft leader yet): the next round tries again
-            wait *= 2
+                wait *= 2
+            except SubmitError:  # no orderer took it now (e.g. no Raft leader yet): again shortly
+                wait = self.resubmit_s / 4
 
     def _suspect_endorsers(self, exc: EndorseError, org: str) -> None:
         """Note the organisations an endorsement error names (the gateway's per-endorser details
@@ -448,13 +455,16 @@ class LoadGenerator:
         try:
             try:
                 tx = proposal.endorse_with_retry()
+                t_endorsed = self.now()
                 if kind == "record":
                     submitted.wait(self.wait_s)
                 commit = tx.submit()
+                t_submitted = self.now()
             finally:
                 if kind == "allocate":
                     submitted.set()
             status = self._status(tx, commit)
+            self.steps.append((kind, tick, t_start, t_endorsed, t_submitted, self.now()))
             if not status.successful:
                 raise CommitError(f"transaction {status.transaction_id} was invalidated: {status.code}",
                                   transaction_id=status.transaction_id, code=status.code)
@@ -514,6 +524,7 @@ class LoadGenerator:
         ack = Ack(tx_id, kind, org, tick, t_start, self.now(), time.time())
         with self._lock:
             self._acks.append(ack)
+            self._suspect.pop(self.session.info.orgs[org].msp_id, None)  # its peer endorses again
             self._last_failed[org if kind == "record" else ""] = False
             if self.log_path is not None:
                 with open(self.log_path, "a") as f:
@@ -526,8 +537,7 @@ class LoadGenerator:
     def _fail_now(self, kind: str, org: str, tick: int, error: str, message: str, tx_id: str = "") -> None:
         with self._lock:
             self._failures.append(Failure(kind, org, tick, self.now(), error, message, tx_id))
-            if error != "NotSent":
-                self._last_failed[org if kind == "record" else ""] = True
+            self._last_failed[org if kind == "record" else ""] = True
 
 
 #: tick-0 positions (metres, relative UWB frame) of the load's nodes: two fixed, one robot per organisation
