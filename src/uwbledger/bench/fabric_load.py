@@ -81,7 +81,6 @@ from uwbledger.ledger.api import (
     SubmitError,
 )
 from uwbledger.ledger.client import LedgerClient, encode_positions
-from uwbledger.ledger.fabric.gateway import PAYLOAD_MISMATCH
 
 HZ = 5.0
 
@@ -439,9 +438,9 @@ class LoadGenerator:
 
     def _suspect_endorsers(self, exc: EndorseError, org: str) -> None:
         """Note the organisations an endorsement error names (the gateway's per-endorser details
-        "address (MSP id): message", or "no endorsing peers for org(s): ..."); none named: ``org``'s
-        own peer did not answer."""
-        named = {m for d in exc.details if PAYLOAD_MISMATCH not in d for m in re.findall(r"\((\w+)\): ", d)}
+        "address (MSP id): message" -- down, cut off, or still behind after the re-endorsements --
+        or "no endorsing peers for org(s): ..."); none named: ``org``'s own peer did not answer."""
+        named = {m for d in exc.details for m in re.findall(r"\((\w+)\): ", d)}  # a mismatch: a lagging peer
         named |= set(re.findall(r"org\(s\): ([\w, ]+)", str(exc))[0].split(", ")) if "org(s): " in str(exc) else set()
         if not named and not exc.details:
             named = {self.session.info.orgs[org].msp_id}
