@@ -150,15 +150,23 @@ def encode_positions(tick: int, t_s: float, source: str,
     return f'{{"positions":[{",".join(items)}],"source":"{source}","t_ms":{t_ms:d},"tick":{tick:d}}}'.encode("ascii")
 
 
-def encode_ranges(tick: int, t_s: float, ranges: Iterable[tuple[int, int, float]]) -> bytes:
-    """The ranges argument of ``trust:RecordTick``: ``(from, to, range)`` (metres, raw) -> integer mm."""
+def encode_ranges(tick: int, t_s: float, ranges: Iterable[tuple[int, int, float]],
+                  tdoa: Iterable[tuple[int, int, int, float]] = ()) -> bytes:
+    """The ranges argument of ``trust:RecordTick``: ``(from, to, range)`` (metres, raw) -> integer mm;
+    ``tdoa``: ``(listener, i, j, |p_l - p_j| - |p_l - p_i|)`` (metres) -> integer mm (key left out if empty)."""
     t_ms = int(round(_finite("t_s", t_s, 0.0, MAX_T_S) * 1000.0))
     rows = []
     for a, b, r in ranges:
         if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, int) or not isinstance(b, int):
             raise LedgerInputError(f"range ends must be node ids, got {a!r}, {b!r}")
         rows.append([a, b, int(round(_finite(f"range {a}->{b}", r, 0.0, MAX_RANGE_M) * 1000.0))])
-    return canonical_json({"ranges": sorted(rows), "t_ms": t_ms, "tick": int(tick)})
+    heard = []
+    for lst, a, b, r in tdoa:
+        if any(isinstance(v, bool) or not isinstance(v, int) for v in (lst, a, b)):
+            raise LedgerInputError(f"tdoa listener and ends must be node ids, got {lst!r}, {a!r}, {b!r}")
+        heard.append([lst, a, b, int(round(_finite(f"tdoa {lst}: {a}->{b}", r, -MAX_RANGE_M, MAX_RANGE_M) * 1000.0))])
+    return canonical_json({"ranges": sorted(rows), "t_ms": t_ms, "tick": int(tick),
+                           **({"tdoa": sorted(heard)} if heard else {})})
 
 
 def _check(status: Status) -> Status:
@@ -273,7 +281,8 @@ class LedgerClient:
     def record_tick(self, tick: int, t_s: float,
                     by_source: Mapping[str, Mapping[int, Sequence[float]]], *,
                     durable: bool = True,
-                    ranges: Sequence[tuple[int, int, float]] | None = None) -> list[Status]:
+                    ranges: Sequence[tuple[int, int, float]] | None = None,
+                    tdoa: Sequence[tuple[int, int, int, float]] = ()) -> list[Status]:
         """Record ``{source: {node: (x, y, z, quality)}}`` for one tick; wait until all are committed.
 
         One transaction per (owning organisation, source), all in flight at
@@ -284,7 +293,8 @@ class LedgerClient:
         the next durable commit (e.g. :meth:`allocate_roles`) acknowledges it.
         ``ranges`` (``(from, to, metres)``, the raw ranges each node measured this
         tick): the ``uwb`` positions go with their owner's ranges to ``trust:RecordTick``
-        (evidence for the consistency check) instead of ``pathtracking:RecordPositions``.
+        (evidence for the consistency check) instead of ``pathtracking:RecordPositions``; ``tdoa``
+        (``(listener, i, j, metres)``, what each passive listener heard) go with the listener's owner's.
         """
         t0 = time.perf_counter()
         calls: list[tuple[Contract, str, list[bytes]]] = []
@@ -298,7 +308,8 @@ class LedgerClient:
                 body = encode_positions(tick, t_s, source, per_org[org])
                 if ranges is not None and source == "uwb":
                     mine = [r for r in ranges if self.owner.get(r[0]) == org]
-                    calls.append((self._trust[org], "RecordTick", [body, encode_ranges(tick, t_s, mine)]))
+                    heard = [r for r in tdoa if self.owner.get(r[0]) == org]
+                    calls.append((self._trust[org], "RecordTick", [body, encode_ranges(tick, t_s, mine, heard)]))
                 else:
                     calls.append((self._path[org], "RecordPositions", [body]))
         if self.capabilities.batch_submit:

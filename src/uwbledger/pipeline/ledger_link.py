@@ -90,11 +90,13 @@ class LedgerLink:
         self.cpu_s = 0.0  #: CPU time of the calling thread in the ledger calls of :meth:`publish`, seconds
 
     def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray, sigma: np.ndarray, *,
-                ranges: Sequence[tuple[int, int, float]] | None = None) -> tuple[tuple[int, ...], dict[str, float]]:
+                ranges: Sequence[tuple[int, int, float]] | None = None,
+                tdoa: Sequence[tuple[int, int, int, float]] = ()) -> tuple[tuple[int, ...], dict[str, float]]:
         """Record positions, allocate on the ledger, read the roles back.
 
         ``est`` (n, 3) metres (finite), ``ok`` (n,) fresh estimate, ``sigma`` (n,) m; ``ranges``
-        ``(from, to, m)``: the tick's evidence (with trust on; then :attr:`suspects` is read back too).
+        ``(from, to, m)``: the tick's evidence (with trust on; then :attr:`suspects` is read back too);
+        ``tdoa`` ``(listener, i, j, m)``: what the passive listeners heard (evidence too).
         Returns (active node ids for the next tick, {label: seconds}).
         """
         if not np.all(np.isfinite(est)):
@@ -113,7 +115,8 @@ class LedgerLink:
             # the next publish (or finish) waits for it before any further ledger call. Other
             # backends wait for their own commit in each call.
             self.client.record_tick(int(tick), float(t), {self.source: positions}, durable=False,
-                                    ranges=(list(ranges) if ranges is not None else []) if self.trust else None)
+                                    ranges=(list(ranges) if ranges is not None else []) if self.trust else None,
+                                    tdoa=list(tdoa) if self.trust else [])
             t1 = time.perf_counter()
             self.client.allocate_roles(int(tick), durable=not self._background_sync)
             t2 = time.perf_counter()

@@ -217,6 +217,7 @@ class UwbChain:
         # what the owners record (a liar's lie applied): the ledger allocates on these
         rec = est if owners is None else quantize_m(owners.recorded(t, est))
         ranges = None if owners is None else owners.evidence(t, meas)
+        heard = None if owners is None else owners.tdoa(t, meas)
         t0 = time.perf_counter()
         alloc = allocate(rec[:, :2], self.scenario.k, cost=self.cfg.cost, always_active=self.always,
                          solver=self.cfg.solver, previous=self._prev_alloc, hysteresis=self.cfg.hysteresis)
@@ -225,7 +226,7 @@ class UwbChain:
         fut = None
         if self.ledger is not None:
             ledger = self.ledger
-            extra = {} if ranges is None else {"ranges": ranges}
+            extra = {} if ranges is None else {"ranges": ranges, **({"tdoa": heard} if heard else {})}
             if executor is not None:
                 fut = executor.submit(ledger.publish, tick, t, rec, ok, sig, **extra)
             else:
@@ -307,7 +308,8 @@ class LedgerPort(Protocol):
     last_assignment: Assignment
 
     def publish(self, tick: int, t: float, est: np.ndarray, ok: np.ndarray, sigma: np.ndarray, *,
-                ranges: Sequence[tuple[int, int, float]] | None = None) -> tuple[tuple[int, ...], dict[str, float]]:
+                ranges: Sequence[tuple[int, int, float]] | None = None,
+                tdoa: Sequence[tuple[int, int, int, float]] = ()) -> tuple[tuple[int, ...], dict[str, float]]:
         """Record positions, allocate on the ledger, read the roles back; returns (active ids, latencies s)."""
         ...
 

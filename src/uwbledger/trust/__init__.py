@@ -29,6 +29,8 @@ def check_config(radio: RadioParams, offsets_m: Mapping[int, float] | None = Non
     organisation a witness)."""
     cfg: dict[str, Any] = {"bias_mm": int(round(radio.tof_bias_m * 1000)),
                            "pos_tol_mm": max(MIN_POS_TOL_MM, int(round(2000 * radio.tof_sigma_m)))}
+    # the listeners' test: half the position tolerance (the lie vector it predicts is estimated from ranges)
+    cfg["tdoa_tol_mm"] = cfg["pos_tol_mm"] // 2
     if offsets_m:
         cfg["offsets_mm"] = {str(int(k)): int(round(1000 * float(v))) for k, v in sorted(offsets_m.items())}
     if frame_nodes:
@@ -58,3 +60,20 @@ def tick_ranges(meas: TickMeasurements) -> list[tuple[int, int, float]]:
         a, b, med = k >> 21, k & ((1 << 21) - 1), float(np.median(seg))
         out += [(a, b, med), (b, a, med)]
     return out
+
+
+def tick_tdoa(meas: TickMeasurements) -> list[tuple[int, int, int, float]]:
+    """``[(listener, i, j, diff m), ...]``: per listener and heard exchange pair (initiator ``i``,
+    responder ``j``) the median of the tick's TDoA ``|p_l - p_j| - |p_l - p_i|``, sorted."""
+    if not len(meas.tdoa_t):
+        return []
+    d = np.asarray(meas.tdoa_diff, dtype=np.float64)
+    ok = np.isfinite(d)
+    trip = np.stack([meas.tdoa_l, meas.tdoa_i, meas.tdoa_j], axis=1).astype(np.int64)[ok]
+    if not len(trip):
+        return []
+    uniq, inv = np.unique(trip, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    segs = np.split(d[ok][order], np.flatnonzero(np.diff(inv[order])) + 1)
+    return [(int(l), int(i), int(j), float(np.median(seg))) for (l, i, j), seg in zip(uniq.tolist(), segs)]

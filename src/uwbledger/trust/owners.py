@@ -23,7 +23,7 @@ import numpy as np
 
 from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.sim.adversary import Adversary
-from uwbledger.trust import tick_ranges
+from uwbledger.trust import tick_ranges, tick_tdoa
 
 
 class Owners:
@@ -61,6 +61,11 @@ class Owners:
             return None
         ranges = tick_ranges(meas)
         return ranges if self.adversary is None else self.adversary.evidence(t, ranges)
+
+    def tdoa(self, t: float, meas: TickMeasurements) -> list[tuple[int, int, int, float]] | None:
+        """The passive listeners' TDoA ``(listener, i, j, m)`` the owners record at ``t`` s (tick
+        medians, as heard); None with the defence off."""
+        return tick_tdoa(meas) if self.defence else None
 
     def end_tick(self, est: np.ndarray, suspects: Sequence[int]) -> None:
         """After the tick: keep ``est`` (n, 3) m for a replay lie and the ledger's ``suspects``."""

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import json
 import math
+from fractions import Fraction
 from functools import lru_cache
 from types import MappingProxyType
 from typing import Any, Mapping, Sequence
@@ -76,6 +77,9 @@ LOG_KEY = "log"
 #: Largest accepted range, mm (1 km: UWB reaches ~100 m; more is a unit error).
 MAX_RANGE_MM = 10**6
 MAX_RANGES_PER_TX = 2048
+MAX_TDOA_PER_TX = 4096
+#: fixed-point scale of the unit vectors of the TDoA test (1 = 2**20)
+UNIT = 1 << 20
 MAX_FLAG_RANGE = 10000
 #: Largest accepted per-node range offset, mm (antenna delays are centimetres; 100 m is a unit error).
 MAX_OFFSET_MM = 10**5
@@ -93,11 +97,12 @@ MAX_OFFSET_MM = 10**5
 #: (honest window means stay below 40 mm against 150 mm once the calibration's offsets are
 #: subtracted), and is cleared after ``clean_to_clear`` consecutive consistent ones (60 s at 5 Hz).
 DEFAULTS: Mapping[str, int] = {"bias_mm": 377, "pos_tol_mm": 150, "rev_tol_mm": 150, "window": 5,
-                               "min_ticks": 3, "flags_to_suspect": 3, "strong_factor": 3, "clean_to_clear": 300}
+                               "min_ticks": 3, "flags_to_suspect": 3, "strong_factor": 3, "clean_to_clear": 300,
+                               "tdoa_tol_mm": 75}
 _LIMITS: Mapping[str, tuple[int, int]] = {"bias_mm": (-10**5, 10**5), "pos_tol_mm": (1, 10**6),
                                           "rev_tol_mm": (1, 10**6), "window": (1, 100), "min_ticks": (1, 100),
                                           "flags_to_suspect": (1, 10**6), "strong_factor": (1, 10**6),
-                                          "clean_to_clear": (1, 10**9)}
+                                          "clean_to_clear": (1, 10**9), "tdoa_tol_mm": (1, 10**6)}
 
 
 def rng_key(tick: int, msp: str) -> str:
@@ -157,9 +162,11 @@ def _parse_frame(fn: str, raw: Any, owners: Mapping[int, str]) -> list[int]:
     return sorted(ids)
 
 
-def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str]) -> tuple[int, int, list[list[int]]]:
-    """``(tick, t_ms, sorted [[from, to, mm], ...])`` of a RecordTick ranges argument, checked."""
-    body = check_keys(fn, "ranges argument", parse_json(fn, "ranges argument", raw), {"tick", "t_ms", "ranges"})
+def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str]
+                  ) -> tuple[int, int, list[list[int]], list[list[int]]]:
+    """``(tick, t_ms, sorted [[from, to, mm], ...], sorted tdoa rows)`` of a RecordTick ranges argument, checked."""
+    body = check_keys(fn, "ranges argument", parse_json(fn, "ranges argument", raw), {"tick", "t_ms", "ranges"},
+                      {"tdoa"})
     tick = check_int(fn, "ranges.tick", body["tick"], 0, MAX_INT)
     t_ms = check_int(fn, "ranges.t_ms", body["t_ms"], 0, MAX_INT)
     rows = body["ranges"]
@@ -186,7 +193,36 @@ def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str
         seen.add((a, b))
         out.append([a, b, mm])
     out.sort()
-    return tick, t_ms, out
+    return tick, t_ms, out, _parse_tdoa(fn, body.get("tdoa", []), owned, owners)
+
+
+def _parse_tdoa(fn: str, rows: Any, owned: set[int], owners: Mapping[int, str]) -> list[list[int]]:
+    """``sorted [[listener, i, j, diff_mm], ...]`` of a RecordTick ``tdoa`` field, checked: each
+    listener among the transaction's nodes, ``diff_mm`` its measured ``|p_l - p_j| - |p_l - p_i|``."""
+    if not isinstance(rows, list):
+        raise ContractError(f"{fn}: 'tdoa' must be a list of [listener, i, j, diff_mm]")
+    if len(rows) > MAX_TDOA_PER_TX:
+        raise ContractError(f"{fn}: {len(rows)} tdoa rows exceed the limit of {MAX_TDOA_PER_TX}")
+    out, seen = [], set()
+    for n, r in enumerate(rows):
+        if not isinstance(r, list) or len(r) != 4:
+            raise ContractError(f"{fn}: tdoa[{n}] must be [listener, i, j, diff_mm], got {r!r}")
+        ids = [check_int(fn, f"tdoa[{n}] {w}", r[k], 1, MAX_NODE_ID) for k, w in enumerate(("listener", "i", "j"))]
+        mm = check_int(fn, f"tdoa[{n}] diff_mm", r[3], -MAX_RANGE_MM, MAX_RANGE_MM)
+        if ids[0] not in owned:
+            raise ContractError(f"{fn}: tdoa[{n}]: listener {ids[0]} is not one of the nodes whose positions "
+                                f"this transaction records ({sorted(owned)})")
+        for v in ids[1:]:
+            if v not in owners:
+                raise ContractError(f"{fn}: tdoa[{n}]: unknown node {v}")
+        if len(set(ids)) != 3:
+            raise ContractError(f"{fn}: tdoa[{n}]: listener, i and j must be three different nodes, got {ids}")
+        if tuple(ids) in seen:
+            raise ContractError(f"{fn}: tdoa[{n}]: {ids[0]} hearing {ids[1]} -> {ids[2]} appears twice")
+        seen.add(tuple(ids))
+        out.append([*ids, mm])
+    out.sort()
+    return out
 
 
 def _positions_at(stub: ChaincodeStub, tick: int) -> dict[int, tuple[int, int, int]]:
@@ -224,8 +260,128 @@ def tick_residuals(ranges: Sequence[Sequence[int]], positions: Mapping[int, tupl
     return [pairs[k] for k in sorted(pairs)]
 
 
-def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], cfg: Mapping[str, int]
-          ) -> dict[int, dict[str, Any]]:
+def _unit(frm: Sequence[int], to: Sequence[int]) -> tuple[int, int] | None:
+    """The horizontal unit vector from ``frm`` to ``to`` (mm points), scaled by :data:`UNIT` (floor); None if equal."""
+    dx, dy = to[0] - frm[0], to[1] - frm[1]
+    d = math.isqrt(dx * dx + dy * dy)
+    return None if d == 0 else (dx * UNIT // d, dy * UNIT // d)
+
+
+def lie_vectors(rows: Sequence[Sequence[Any]], positions: Mapping[int, tuple[int, int, int]],
+                owners: Mapping[int, str]) -> dict[int, tuple[int, int]]:
+    """``{node: (vx, vy)}`` mm: the shift of each node's recorded position that explains the residuals of the
+    ranges other organisations' nodes measured to it (least squares, linearised: ``e_j = -u_ji . v``).
+
+    ``rows``: the tick's ``ev`` pair rows. A node is left out unless its peers' directions span the
+    plane (``det >= trace**2 / 40``: two peers at least ~18 degrees apart). Integer-exact."""
+    acc: dict[int, list[int]] = {}  # node -> [a00, a01, a11, b0, b1]
+    for lo, hi, e_lo, e_hi in rows:
+        for i, j, e_j in ((lo, hi, e_hi), (hi, lo, e_lo)):
+            if e_j is None or owners.get(i) is None or owners.get(i) == owners.get(j):
+                continue
+            u = _unit(positions[j], positions[i])
+            if u is None:
+                continue
+            a = acc.setdefault(i, [0, 0, 0, 0, 0])
+            a[0] += u[0] * u[0]
+            a[1] += u[0] * u[1]
+            a[2] += u[1] * u[1]
+            a[3] -= u[0] * e_j
+            a[4] -= u[1] * e_j
+    out = {}
+    for i in sorted(acc):
+        a00, a01, a11, b0, b1 = acc[i]
+        det = a00 * a11 - a01 * a01
+        if det <= 0 or 40 * det < (a00 + a11) ** 2:
+            continue
+        out[i] = ((a11 * b0 - a01 * b1) * UNIT // det, (a00 * b1 - a01 * b0) * UNIT // det)
+    return out
+
+
+def _solve3(g: Sequence[Sequence[int]], c: Sequence[Fraction]) -> list[Fraction] | None:
+    """``g^-1 c`` for a symmetric 3x3 integer matrix (Cramer's rule, exact); None if singular."""
+    def det3(m: Sequence[Sequence[Any]]) -> Any:
+        return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+    d = det3(g)
+    if d == 0:
+        return None
+    out = []
+    for k in range(3):
+        m = [[c[r] if col == k else g[r][col] for col in range(3)] for r in range(3)]
+        out.append(Fraction(det3(m)) / d)
+    return out
+
+
+def tdoa_tests(tdoa: Sequence[Sequence[int]], positions: Mapping[int, tuple[int, int, int]],
+               lies: Mapping[int, tuple[int, int]], owners: Mapping[int, str]) -> list[list[int]]:
+    """``[[node, listener, s_obs, s_pred], ...]`` sorted: a listener's spare TDoA consistency against the
+    hypothesis that ``node``'s recorded position is off by its lie vector (:func:`lie_vectors`).
+
+    Per listener ``l`` with every pair of its anchors heard (at least 4 anchors): the row residuals
+    ``diff - (|p_l - p_j| - |p_l - p_i|)`` give per anchor ``a`` the excess ``rho_a`` of its measured
+    over its recorded distance (least squares over the pairs, up to a constant); its own position
+    error and that constant are projected out (``P``: the complement of ``[1, w_x, w_y]``, ``w_a`` the
+    unit vector from ``l`` to ``a``), so the listener's fix, which absorbed the lie, does not enter.
+    The hypothesis predicts ``rho_a = g_a = -w_a . v_a``: ``s_pred = |g_a| sqrt(P_aa)``, and the
+    observation along that prediction is ``s_obs = sign(g_a) (P rho)_a / sqrt(P_aa)`` (mm); they agree
+    when ``a`` lies by ``v_a``. Only for anchors of another organisation than the listener's. Exact
+    (fractions of integers; square roots by ``isqrt``)."""
+    by_l: dict[int, dict[tuple[int, int], list[int]]] = {}
+    for l, i, j, mm in tdoa:
+        pl, pi, pj = positions.get(l), positions.get(i), positions.get(j)
+        if pl is None or pi is None or pj is None:
+            continue
+        r = mm - (_dist(pl, pj) - _dist(pl, pi))  # rho_j - rho_i
+        key, sgn = ((i, j), 1) if i < j else ((j, i), -1)
+        a = by_l.setdefault(l, {}).setdefault(key, [0, 0])
+        a[0] += sgn * r
+        a[1] += 1
+    out = []
+    for l in sorted(by_l):
+        pairs = by_l[l]
+        anchors = sorted({n for k in pairs for n in k})
+        n = len(anchors)
+        if n < 4 or len(pairs) != n * (n - 1) // 2:
+            continue
+        units = [_unit(positions[l], positions[a]) for a in anchors]
+        if any(u is None for u in units):
+            continue
+        idx = {a: k for k, a in enumerate(anchors)}
+        rho = [Fraction(0)] * n  # n rho_a = sum_b (rho_a - rho_b), the complete graph's least squares
+        for (a, b), (sm, cnt) in pairs.items():
+            q = Fraction(sm, cnt)  # rho_b - rho_a
+            rho[idx[a]] -= q / n
+            rho[idx[b]] += q / n
+        x = [(1, u[0], u[1]) for u in units]  # rows of X; w scaled by UNIT
+        g = [[sum(r[p] * r[q] for r in x) for q in range(3)] for p in range(3)]
+        beta = _solve3(g, [sum(x[k][p] * rho[k] for k in range(n)) for p in range(3)])
+        if beta is None:
+            continue
+        for a in anchors:
+            v = lies.get(a)
+            if v is None or owners.get(a) is None or owners.get(a) == owners.get(l):
+                continue
+            k = idx[a]
+            col = _solve3(g, [Fraction(x[k][p]) for p in range(3)])
+            paa = 1 - sum(x[k][p] * col[p] for p in range(3))  # (P e_a)_a
+            ya = rho[k] - sum(x[k][p] * beta[p] for p in range(3))  # (P rho)_a
+            root = math.isqrt(math.floor(paa * UNIT * UNIT)) if paa > 0 else 0
+            if root == 0:
+                continue
+            ga = -(units[k][0] * v[0] + units[k][1] * v[1]) // UNIT
+            sgn = 1 if ga >= 0 else -1
+            out.append([a, l, math.floor(sgn * ya * UNIT / root), abs(ga) * root // UNIT])
+    out.sort()
+    return out
+
+
+def _dist(p: Sequence[int], q: Sequence[int]) -> int:
+    return math.isqrt((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2)
+
+
+def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], cfg: Mapping[str, Any],
+          tdoa_window: Sequence[Sequence[Sequence[int]]] | None = None) -> dict[int, dict[str, Any]]:
     """Per node of the window's last tick: which other organisations tested it and which contradict it.
 
     ``window``: the ``ev`` pair rows of consecutive ticks, oldest first. For a node
@@ -234,6 +390,7 @@ def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], 
     range against ``o``'s reverse measurement (sum of ``e_i - e_j``). ``o`` contradicts
     ``i`` if either window mean exceeds its tolerance on at least ``min_ticks`` ticks
     of evidence; ``o`` tested ``i`` if the pair has that much evidence at all.
+    ``tdoa_window``: the ``ev`` TDoA rows of the same ticks (:func:`tdoa_tests`, :func:`_judge_tdoa`).
     Returns ``{node: {"tested": [msp], "contra": [msp], "pairs": [evidence]}}``.
     """
     acc: dict[tuple[int, int], list[Any]] = {}  # (i, j) -> [pos_sum, pos_n, rev_sum, rev_n, ticks]
@@ -250,6 +407,7 @@ def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], 
                 a[4].append(t)
     current = {i for lo, hi, _, _ in (window[-1] if window else ()) for i in (lo, hi)}
     need, ptol, rtol = cfg["min_ticks"], cfg["pos_tol_mm"], cfg["rev_tol_mm"]
+    frame = set(cfg.get("frame_nodes", ()))
     out: dict[int, dict[str, Any]] = {}
     for (i, j) in sorted(acc):
         oi, oj = owners.get(i), owners.get(j)
@@ -258,16 +416,69 @@ def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], 
         ps, pn, rs, rn, ticks = acc[(i, j)]
         if max(pn, rn) < need:
             continue
-        bad = (pn >= need and abs(ps) > ptol * pn) or (rn >= need and abs(rs) > rtol * rn)
+        # a frame node's recorded position defines the frame: a range that disagrees with it indicts
+        # the other end, so it is tested by the reverse measurement only
+        bad = (pn >= need and abs(ps) > ptol * pn and i not in frame) or (rn >= need and abs(rs) > rtol * rn)
         node = out.setdefault(i, {"tested": set(), "contra": set(), "pairs": []})
         node["tested"].add(oj)
         if bad:
             node["contra"].add(oj)
             node["pairs"].append({"peer": j, "org": oj, "ticks": len(ticks), "pos_sum_mm": ps, "pos_n": pn,
                                   "rev_sum_mm": rs, "rev_n": rn})
+    _judge_tdoa(tdoa_window or (), owners, cfg, current, out)
     for v in out.values():
         v["tested"], v["contra"] = sorted(v["tested"]), sorted(v["contra"])
     return out
+
+
+def _judge_tdoa(window: Sequence[Sequence[Sequence[int]]], owners: Mapping[int, str], cfg: Mapping[str, Any],
+                current: set[int], out: dict[int, dict[str, Any]]) -> None:
+    """Add the listeners' organisations that confirm a node's lie (:func:`tdoa_tests`) to ``out``'s contra.
+
+    Over the window, per node ``i`` and listener ``l`` (another organisation's) with at least
+    ``min_ticks`` ticks: the means of ``s_obs`` and ``s_pred``. The hypothesis "``i``'s record is off by
+    its lie vector" holds if at *every* such listener the observation is within half of the prediction,
+    or within ``tdoa_tol_mm / 2`` of it when the prediction is small (one spare consistency per listener
+    cannot tell which anchor lies; all listeners together can). Then each listener's organisation
+    whose mean prediction exceeds ``tdoa_tol_mm`` contradicts ``i`` -- if ``i``'s hypothesis explains
+    the listeners best among the window's nodes, and another organisation's ranges contradict ``i``
+    already (a listener corroborates, it never makes a flag alone)."""
+    acc: dict[tuple[int, int], list[int]] = {}  # (node, listener) -> [obs sum, pred sum, n]
+    for rows in window:
+        for i, l, so, sp in rows:
+            a = acc.setdefault((i, l), [0, 0, 0])
+            a[0] += so
+            a[1] += sp
+            a[2] += 1
+    need, tol = cfg["min_ticks"], cfg.get("tdoa_tol_mm", DEFAULTS["tdoa_tol_mm"])
+    frame = set(cfg.get("frame_nodes", ()))
+    per_node: dict[int, list[tuple[int, int, int, int]]] = {}
+    for (i, l) in sorted(acc):
+        so, sp, n = acc[(i, l)]
+        oi, ol = owners.get(i), owners.get(l)
+        if oi is not None and ol is not None and oi != ol and n >= need:
+            per_node.setdefault(i, []).append((l, so, sp, n))
+    held = {}  # node -> mean squared mismatch of the window means over its listeners, mm^2
+    for i in sorted(per_node):
+        rows = per_node[i]
+        if any(2 * abs(so - sp) > max(sp, tol * n) for _, so, sp, n in rows):
+            continue  # some listener hears something else than this node's lie would give
+        if any(sp > tol * n for _, _, sp, n in rows):
+            held[i] = sum(Fraction(so - sp, n) ** 2 for _, so, sp, n in rows) / len(rows)
+    if not held:
+        return
+    # a neighbour of a liar can fit its own hypothesis passably (the pair's range sees "it moved the
+    # other way"): only the hypothesis that explains the listeners best is confirmed
+    best = min(held.values())
+    for i in sorted(held):
+        if held[i] != best or i not in current or i in frame or not out.get(i, {}).get("contra"):
+            continue  # a listener only corroborates another organisation's contradiction from ranges
+        for l, so, sp, n in per_node[i]:
+            if sp > tol * n:
+                node = out.setdefault(i, {"tested": set(), "contra": set(), "pairs": []})
+                node["contra"].add(owners[l])
+                node["pairs"].append({"listener": l, "org": owners[l], "ticks": n, "spare_obs_sum_mm": so,
+                                      "spare_pred_sum_mm": sp})
 
 
 def _strong_orgs(pairs: Sequence[Mapping[str, Any]], contra: Sequence[str], cfg: Mapping[str, int]) -> list[str]:
@@ -275,6 +486,8 @@ def _strong_orgs(pairs: Sequence[Mapping[str, Any]], contra: Sequence[str], cfg:
     f, need = cfg.get("strong_factor", DEFAULTS["strong_factor"]), cfg["min_ticks"]
     out = set()
     for p in pairs:
+        if "listener" in p:  # a listener's confirmation is never strong on its own
+            continue
         pos = p["pos_n"] >= need and abs(p["pos_sum_mm"]) > f * cfg["pos_tol_mm"] * p["pos_n"]
         rev = p["rev_n"] >= need and abs(p["rev_sum_mm"]) > f * cfg["rev_tol_mm"] * p["rev_n"]
         if p["org"] in contra and (pos or rev):
@@ -325,18 +538,20 @@ class TrustContract(GovernedContract):
         rec = json.loads(stub.invoke_chaincode(PATH_TRACKING, [b"RecordPositions", bytes(args[0])]))
         if rec["source"] != "uwb":
             raise ContractError(f"{fn}: positions must be of source 'uwb', got {rec['source']!r}")
-        tick, t_ms, ranges = _parse_ranges(fn, bytes(args[1]), set(rec["nodes"]), _registry(stub))
+        tick, t_ms, ranges, tdoa = _parse_ranges(fn, bytes(args[1]), set(rec["nodes"]), _registry(stub))
         if (tick, t_ms) != (rec["tick"], rec["t_ms"]):
             raise ContractError(f"{fn}: ranges are of tick {tick} (t_ms {t_ms}) but the positions of tick "
                                 f"{rec['tick']} (t_ms {rec['t_ms']})")
         if stub.get_state(ev_key(tick)) is not None:  # else an early Assess could leave these ranges unchecked
             raise ContractError(f"{fn}: tick {tick} has already been assessed; its evidence is closed")
-        if ranges:
+        if ranges or tdoa:
             key = rng_key(tick, msp)
             if stub.get_state(key) is not None:
                 raise ContractError(f"{fn}: {msp} has already recorded ranges for tick {tick}")
-            stub.put_state(key, canonical_json({"msp": msp, "ranges": ranges, "t_ms": t_ms, "tick": tick}))
-        return canonical_json({"nodes": rec["nodes"], "ranges": len(ranges), "t_ms": t_ms, "tick": tick})
+            stub.put_state(key, canonical_json({"msp": msp, "ranges": ranges, "t_ms": t_ms, "tick": tick,
+                                                **({"tdoa": tdoa} if tdoa else {})}))
+        return canonical_json({"nodes": rec["nodes"], "ranges": len(ranges), "t_ms": t_ms, "tick": tick,
+                               **({"tdoa": len(tdoa)} if tdoa else {})})
 
     def _fn_GetRanges(self, stub: ChaincodeStub, fn: str, args: Sequence[bytes]) -> bytes:
         check_args(fn, args, 1)
@@ -361,23 +576,30 @@ class TrustContract(GovernedContract):
         # point reads only (one per organisation, one per tick of the window): a range scan costs
         # more on every backend and the keys are known
         owners = _registry(stub)
-        ranges = []
+        ranges, tdoa = [], []
         for msp in sorted(set(owners.values())):
             raw = stub.get_state(rng_key(tick, msp))
             if raw is not None:
-                ranges += json.loads(raw)["ranges"]
+                doc = json.loads(raw)
+                ranges += doc["ranges"]
+                tdoa += doc.get("tdoa", [])
         if not ranges:
             return self._suspects(stub)  # no evidence this tick: nothing to test, nothing written
         cfg = _config(stub)
-        rows = tick_residuals(ranges, _positions_at(stub, tick), cfg["bias_mm"], cfg.get("offsets_mm"))
-        stub.put_state(ev_key(tick), canonical_json({"pairs": rows, "tick": tick}))
-        window = []
+        positions = _positions_at(stub, tick)
+        rows = tick_residuals(ranges, positions, cfg["bias_mm"], cfg.get("offsets_mm"))
+        spare = tdoa_tests(sorted(tdoa), positions, lie_vectors(rows, positions, owners), owners) if tdoa else []
+        stub.put_state(ev_key(tick), canonical_json({"pairs": rows, "tick": tick, **({"tdoa": spare} if spare else {})}))
+        window, tdoa_window = [], []
         for t in range(max(0, tick - cfg["window"] + 1), tick):
             raw = stub.get_state(ev_key(t))
             if raw is not None:
-                window.append(json.loads(raw)["pairs"])
+                doc = json.loads(raw)
+                window.append(doc["pairs"])
+                tdoa_window.append(doc.get("tdoa", []))
         window.append(rows)
-        return self._update(stub, tick, judge(window, owners, cfg), cfg, owners)
+        tdoa_window.append(spare)
+        return self._update(stub, tick, judge(window, owners, cfg, tdoa_window), cfg, owners)
 
     def _update(self, stub: ChaincodeStub, tick: int, verdicts: Mapping[int, Mapping[str, Any]],
                 cfg: Mapping[str, Any], owners: Mapping[int, str]) -> dict[str, int]:
