@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from uwbledger.ledger.api import ContractError
 from uwbledger.ledger.client import encode_positions, encode_ranges
-from uwbledger.ledger.contracts.trust import DEFAULTS, judge, tick_residuals
+from uwbledger.ledger.contracts.trust import DEFAULTS, judge, lie_vectors, tdoa_tests, tick_residuals
 
 from tests.ledger._harness import Harness, make_identities
 
@@ -400,3 +400,201 @@ def test_an_organisation_owning_a_suspect_robot_is_no_witness(ids):
     liar = json.loads(h.call("Org1/client", "trust", "GetFlags", "3", str(tick + 7), str(tick + 7)))["flags"]
     assert liar and liar[0]["discounted"] == ["Org4MSP"] and "Org4MSP" not in liar[0]["contra"]
 
+
+
+# -- the passive listeners' TDoA ---------------------------------------------------------------------
+# Frame nodes 1, 2 of one organisation, robots 3, 4 active (their line horizontal), listeners 5, 6 of
+# two more organisations: a lie of 4 along +y is seen by the frame's ranges only (one organisation).
+L_OWNERS = {1: "Org1MSP", 2: "Org1MSP", 3: "Org2MSP", 4: "Org3MSP", 5: "Org4MSP", 6: "Org5MSP"}
+L_TRUTH = {1: (0.0, 0.0), 2: (3.4, 0.0), 3: (0.2, 3.0), 4: (3.2, 3.0), 5: (1.2, 1.4), 6: (2.6, 4.4)}
+L_ACTIVE = (1, 2, 3, 4)
+L_LISTENERS = (5, 6)
+
+
+def l_setup(ids) -> Harness:
+    h = Harness(ids)
+    h.call("Org1/admin", "pathtracking", "SetNodes", json.dumps({"nodes": {str(k): v for k, v in L_OWNERS.items()}}))
+    h.call("Org1/admin", "roleallocation", "SetConfig", json.dumps(
+        {"k": 4, "always_active": [1, 2], "cost": "tiers-triangles", "solver": "exhaustive", "trust": True}))
+    voters = sorted(set(L_OWNERS.values()))
+    prop = json.loads(h.call(f"{voters[0][:-3]}/admin", "trust", "Propose", "SetConfig",
+                             json.dumps({"frame_nodes": [1, 2]})))
+    for msp in voters[1:]:
+        if prop["status"] == "applied":
+            break
+        prop = json.loads(h.call(f"{msp[:-3]}/admin", "trust", "Approve", prop["id"]))
+    return h
+
+
+def l_calls(tick, lies=None, tdoa=True, noise=None, order=None, listener_error=None):
+    """Every organisation's RecordTick: true ranges among L_ACTIVE (+ bias), positions as recorded
+    (``lies``: node -> (dx, dy) m), and with ``tdoa`` the listeners' true range differences of every
+    active pair (``noise``: mm values, one per listener and pair; ``listener_error``: (dx, dy) m added to
+    the listeners' recorded positions, as a fix that absorbed the lie)."""
+    lies, noise = lies or {}, list(noise or [])
+    pairs = [(i, j) for i in L_ACTIVE for j in L_ACTIVE if i < j]
+    t = tick * 0.2
+    out = []
+    for org in order or sorted(set(v[:-3] for v in L_OWNERS.values())):
+        mine = [n for n in L_OWNERS if L_OWNERS[n][:-3] == org]
+        pos = {}
+        for n in mine:
+            dx, dy = lies.get(n, (0.0, 0.0))
+            if n in L_LISTENERS and listener_error:
+                dx, dy = dx + listener_error[0], dy + listener_error[1]
+            pos[n] = (L_TRUTH[n][0] + dx, L_TRUTH[n][1] + dy, 0.0, 0.9)
+        ranges = [(a, b, math.dist(L_TRUTH[a], L_TRUTH[b]) + BIAS_M) for a in mine if a in L_ACTIVE
+                  for b in L_ACTIVE if b != a]
+        heard = []
+        if tdoa:
+            for lst in (n for n in mine if n in L_LISTENERS):
+                for k, (i, j) in enumerate(pairs):  # the same noise per row whatever the order
+                    e = noise[(L_LISTENERS.index(lst) * len(pairs) + k) % len(noise)] / 1000.0 if noise else 0.0
+                    heard.append((lst, i, j, math.dist(L_TRUTH[lst], L_TRUTH[j])
+                                  - math.dist(L_TRUTH[lst], L_TRUTH[i]) + e))
+        out.append((f"{org}/client", encode_positions(tick, t, "uwb", pos), encode_ranges(tick, t, ranges, heard)))
+    return out
+
+
+def l_run(h, ticks, **kw):
+    for tick in ticks:
+        for label, pos, rng in l_calls(tick, **kw):
+            h.call(label, "trust", "RecordTick", pos, rng)
+        h.call("Org1/client", "trust", "Assess", str(tick))
+    return suspects(h)
+
+
+def test_listeners_are_the_second_witness_of_a_lie_the_robots_range_does_not_see(ids):
+    """4 lies 0.5 m along +y: the frame's ranges contradict it (Org1), 3's range across does not; without
+    the listeners' TDoA it is never flagged, with it the listeners' organisations corroborate: suspect
+    after three flags, and no honest node is flagged."""
+    lie = {4: (0.0, 0.5)}
+    without = l_setup(ids)
+    assert l_run(without, range(12), lies=lie, tdoa=False)["suspects"] == {}
+    h = l_setup(ids)
+    l_run(h, range(3))
+    s = l_run(h, range(3, 12), lies=lie, listener_error=(0.05, -0.12))
+    assert list(s["suspects"]) == ["4"]
+    flags = json.loads(h.call("Org2/client", "trust", "GetFlags", "4", "0", "100"))["flags"]
+    assert s["suspects"]["4"] == flags[DEFAULTS["flags_to_suspect"] - 1]["tick"]
+    listeners = [p for p in flags[0]["pairs"] if "listener" in p]
+    assert {p["org"] for p in listeners} <= {"Org4MSP", "Org5MSP"} and listeners
+    assert "Org1MSP" in flags[0]["contra"] and "Org2MSP" not in flags[0]["contra"]
+    for p in listeners:  # the listener heard what the lie vector predicts
+        assert 2 * abs(p["spare_obs_sum_mm"] - p["spare_pred_sum_mm"]) <= p["spare_pred_sum_mm"]
+    for honest in (1, 2, 3, 5, 6):
+        assert json.loads(h.call("Org1/client", "trust", "GetFlags", str(honest), "0", "100"))["flags"] == []
+
+
+def test_a_listener_never_flags_alone_and_a_frame_node_is_not_indicted_by_positions(ids):
+    """The frame's organisation lies about frame node 1 (0.5 m along +y): the others' ranges and the
+    listeners disagree with that record, but the frame's records define the frame: no position evidence
+    is held against a frame node, and no robot is flagged by the frame's lie (one organisation)."""
+    h = l_setup(ids)
+    s = l_run(h, range(12), lies={1: (0.0, 0.5)})
+    assert s == {"status": {}, "suspects": {}}
+    assert [k for (ns, k) in h.state.values if ns == "trust" and k.startswith("flag/")] == []
+
+
+def test_tdoa_test_is_invariant_to_the_listeners_own_fix():
+    """s_obs does not depend (to first order) on where the listener recorded itself; it equals s_pred for
+    the anchor that lies by its lie vector."""
+    pos_mm = {n: (round(x * 1000), round(y * 1000), 0) for n, (x, y) in L_TRUTH.items()}
+    tdoa = [[5, i, j, round(1000 * (math.dist(L_TRUTH[5], L_TRUTH[j]) - math.dist(L_TRUTH[5], L_TRUTH[i])))]
+            for i in L_ACTIVE for j in L_ACTIVE if i < j]
+    lie = (0, 500)
+    rec = dict(pos_mm)
+    rec[4] = (pos_mm[4][0] + lie[0], pos_mm[4][1] + lie[1], 0)
+    got = []
+    for err in ((0, 0), (80, -150), (-200, 60)):
+        rec[5] = (pos_mm[5][0] + err[0], pos_mm[5][1] + err[1], 0)
+        rows = tdoa_tests(tdoa, rec, {4: lie, 3: (0, 0)}, L_OWNERS)
+        got.append({r[0]: r[2:] for r in rows})
+    for g in got:
+        so, sp = g[4]
+        assert sp > 100 and abs(so - sp) <= 0.2 * sp  # second order in the listener error
+        # an honest anchor: nothing predicted, but the one spare consistency hears 4's lie: a mismatch
+        assert g[3][1] == 0 and abs(g[3][0]) > 100
+    assert max(g[4][0] for g in got) - min(g[4][0] for g in got) < 0.2 * got[0][4][1]
+
+
+def test_lie_vectors_recover_a_shift_from_the_other_organisations_ranges():
+    pos = {1: (0, 0, 0), 2: (3400, 0, 0), 3: (200, 3000, 0), 4: (3200, 3500, 0)}  # 4 recorded 0.5 m off
+    truth4 = (3200, 3000, 0)
+    ranges = [[a, 4, math.isqrt((pos[a][0] - truth4[0]) ** 2 + (pos[a][1] - truth4[1]) ** 2)] for a in (1, 2, 3)]
+    rows = tick_residuals(ranges, pos, 0)
+    v = lie_vectors(rows, pos, L_OWNERS)
+    assert abs(v[4][0]) < 60 and abs(v[4][1] - 500) < 60
+    assert 3 not in lie_vectors([r for r in rows if r[0] == 3], pos, L_OWNERS)  # one peer: not determined
+
+
+@pytest.mark.parametrize("tdoa, msg", [
+    ('[[2,1,3,10]]', "listener 2 is not one of the nodes"),
+    ('[[1,1,3,10]]', "three different nodes"),
+    ('[[1,2,9,10]]', "unknown node 9"),
+    ('[[1,2,3,10],[1,2,3,11]]', "appears twice"),
+    ('[[1,2,3,10.5]]', "diff_mm must be an integer"),
+    ('[[1,2,3,2000000]]', "diff_mm = 2000000 is outside"),
+    ('[[1,2,3]]', r"tdoa\[0\] must be \[listener, i, j, diff_mm\]"),
+    ('{"a":1}', "'tdoa' must be a list"),
+])
+def test_malformed_tdoa_rejected_and_nothing_written(ids, tdoa, msg):
+    h = setup(ids)
+    before = h.snapshot()
+    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
+    with pytest.raises(ContractError, match=msg):
+        h.call("Org1/client", "trust", "RecordTick", pos, '{"tick":0,"t_ms":0,"ranges":[],"tdoa":%s}' % tdoa)
+    assert h.snapshot() == before
+
+
+@st.composite
+def mutated_tdoa(draw):
+    rows = draw(st.lists(st.tuples(st.integers(-1, 7), st.integers(-1, 7), st.integers(-1, 7),
+                                   st.integers(-10**6 - 5, 10**6 + 5) | st.floats(allow_nan=True) | st.none()),
+                         max_size=6))
+    body = {"tick": 0, "t_ms": 0, "ranges": [], "tdoa": [list(r) for r in rows]}
+    if draw(st.booleans()):
+        body["tdoa"] = draw(st.sampled_from([1, {}, None, "x", [[1]]]))
+    return json.dumps(body, allow_nan=True).encode()
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(raw=mutated_tdoa())
+def test_property_tdoa_evidence_accepted_or_rejected_cleanly(ids, raw):
+    h = setup(ids)
+    before = h.snapshot()
+    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
+    try:
+        h.call("Org1/client", "trust", "RecordTick", pos, raw)
+    except ContractError as exc:
+        assert str(exc) and "Traceback" not in str(exc)
+        assert h.snapshot() == before
+    else:
+        body = json.loads(raw)
+        stored = h.state.values.get(("trust", "rng/000000000000000/Org1MSP"))
+        assert (stored is None) == (not body["tdoa"])
+        if stored is not None:
+            assert json.loads(stored[0])["tdoa"] == sorted(body["tdoa"])
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(noise=st.lists(st.integers(-120, 120), min_size=12, max_size=12),
+       lie=st.sampled_from([None, 3, 4]), direction=st.sampled_from([(0.0, 0.6), (0.6, 0.0), (-0.4, 0.4)]),
+       perm=st.permutations(["Org1", "Org2", "Org3", "Org4", "Org5"]))
+def test_property_tdoa_check_is_the_same_on_every_endorser(ids, noise, lie, direction, perm):
+    """Two endorsers, the evidence (with TDoA) committed in different orders: identical write sets."""
+    lies = {lie: direction} if lie else None
+    peers = [l_setup(ids), l_setup(ids)]
+    for tick in range(6):
+        for h, order in zip(peers, (None, perm)):
+            for label, pos, rng in l_calls(tick, lies=lies, noise=noise, order=order):
+                h.call(label, "trust", "RecordTick", pos, rng)
+        outs = []
+        for h in peers:
+            h.n = 10_000 * (tick + 1)
+            res = h.call("Org1/client", "trust", "Assess", str(tick))
+            outs.append((res, {k: v[0] for k, v in h.state.values.items() if k[0] == "trust" and
+                               not k[1].startswith("rng/")}))
+        assert outs[0] == outs[1]
+    if lie is None:
+        assert suspects(peers[0])["suspects"] == {}

@@ -298,19 +298,11 @@ def lie_vectors(rows: Sequence[Sequence[Any]], positions: Mapping[int, tuple[int
     return out
 
 
-def _solve3(g: Sequence[Sequence[int]], c: Sequence[Fraction]) -> list[Fraction] | None:
-    """``g^-1 c`` for a symmetric 3x3 integer matrix (Cramer's rule, exact); None if singular."""
-    def det3(m: Sequence[Sequence[Any]]) -> Any:
-        return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
-    d = det3(g)
-    if d == 0:
-        return None
-    out = []
-    for k in range(3):
-        m = [[c[r] if col == k else g[r][col] for col in range(3)] for r in range(3)]
-        out.append(Fraction(det3(m)) / d)
-    return out
+def _adj3(g: Sequence[Sequence[int]]) -> tuple[list[list[int]], int]:
+    """Adjugate and determinant of a 3x3 integer matrix (``g^-1 = adj / det``), exact."""
+    c = [[g[(r + 1) % 3][(k + 1) % 3] * g[(r + 2) % 3][(k + 2) % 3] - g[(r + 1) % 3][(k + 2) % 3] * g[(r + 2) % 3][(k + 1) % 3]
+          for k in range(3)] for r in range(3)]  # cofactors
+    return [[c[k][r] for k in range(3)] for r in range(3)], sum(g[0][k] * c[0][k] for k in range(3))
 
 
 def tdoa_tests(tdoa: Sequence[Sequence[int]], positions: Mapping[int, tuple[int, int, int]],
@@ -325,8 +317,8 @@ def tdoa_tests(tdoa: Sequence[Sequence[int]], positions: Mapping[int, tuple[int,
     unit vector from ``l`` to ``a``), so the listener's fix, which absorbed the lie, does not enter.
     The hypothesis predicts ``rho_a = g_a = -w_a . v_a``: ``s_pred = |g_a| sqrt(P_aa)``, and the
     observation along that prediction is ``s_obs = sign(g_a) (P rho)_a / sqrt(P_aa)`` (mm); they agree
-    when ``a`` lies by ``v_a``. Only for anchors of another organisation than the listener's. Exact
-    (fractions of integers; square roots by ``isqrt``)."""
+    when ``a`` lies by ``v_a``. Only for anchors of another organisation than the listener's. Integer-exact
+    (pair means floored to mm, the projection through the adjugate of ``X^T X``, square roots by ``isqrt``)."""
     by_l: dict[int, dict[tuple[int, int], list[int]]] = {}
     for l, i, j, mm in tdoa:
         pl, pi, pj = positions.get(l), positions.get(i), positions.get(j)
@@ -348,30 +340,33 @@ def tdoa_tests(tdoa: Sequence[Sequence[int]], positions: Mapping[int, tuple[int,
         if any(u is None for u in units):
             continue
         idx = {a: k for k, a in enumerate(anchors)}
-        rho = [Fraction(0)] * n  # n rho_a = sum_b (rho_a - rho_b), the complete graph's least squares
+        big = [0] * n  # n rho_a = sum_b (rho_a - rho_b), the complete graph's least squares (pair means, floor mm)
         for (a, b), (sm, cnt) in pairs.items():
-            q = Fraction(sm, cnt)  # rho_b - rho_a
-            rho[idx[a]] -= q / n
-            rho[idx[b]] += q / n
+            q = sm // cnt  # rho_b - rho_a
+            big[idx[a]] -= q
+            big[idx[b]] += q
         x = [(1, u[0], u[1]) for u in units]  # rows of X; w scaled by UNIT
-        g = [[sum(r[p] * r[q] for r in x) for q in range(3)] for p in range(3)]
-        beta = _solve3(g, [sum(x[k][p] * rho[k] for k in range(n)) for p in range(3)])
-        if beta is None:
+        adj, det = _adj3([[sum(r[p] * r[q] for r in x) for q in range(3)] for p in range(3)])
+        if det <= 0:
             continue
+        xr = [sum(x[k][p] * big[k] for k in range(n)) for p in range(3)]
+        beta = [sum(adj[p][q] * xr[q] for q in range(3)) for p in range(3)]  # det n (X^T X)^-1 X^T rho
         for a in anchors:
             v = lies.get(a)
             if v is None or owners.get(a) is None or owners.get(a) == owners.get(l):
                 continue
             k = idx[a]
-            col = _solve3(g, [Fraction(x[k][p]) for p in range(3)])
-            paa = 1 - sum(x[k][p] * col[p] for p in range(3))  # (P e_a)_a
-            ya = rho[k] - sum(x[k][p] * beta[p] for p in range(3))  # (P rho)_a
-            root = math.isqrt(math.floor(paa * UNIT * UNIT)) if paa > 0 else 0
+            ax = [sum(adj[p][q] * x[k][q] for q in range(3)) for p in range(3)]
+            paa_det = det - sum(x[k][p] * ax[p] for p in range(3))  # det (P e_a)_a
+            ya_detn = big[k] * det - sum(x[k][p] * beta[p] for p in range(3))  # det n (P rho)_a
+            if paa_det <= 0:
+                continue
+            root = math.isqrt(paa_det * UNIT * UNIT // det)  # UNIT sqrt(P_aa), floor
             if root == 0:
                 continue
             ga = -(units[k][0] * v[0] + units[k][1] * v[1]) // UNIT
             sgn = 1 if ga >= 0 else -1
-            out.append([a, l, math.floor(sgn * ya * UNIT / root), abs(ga) * root // UNIT])
+            out.append([a, l, (sgn * ya_detn * UNIT) // (det * n * root), abs(ga) * root // UNIT])
     out.sort()
     return out
 
