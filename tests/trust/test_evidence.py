@@ -41,10 +41,10 @@ def test_tick_ranges_equal_a_plain_median(rows):
 
 
 def test_check_config_follows_the_radio():
-    assert check_config(RadioParams()) == {"bias_mm": 377, "pos_tol_mm": 150}
-    assert check_config(RadioParams.conservative()) == {"bias_mm": 300, "pos_tol_mm": 300}
+    assert check_config(RadioParams()) == {"bias_mm": 377, "pos_tol_mm": 150, "tdoa_tol_mm": 75}
+    assert check_config(RadioParams.conservative()) == {"bias_mm": 300, "pos_tol_mm": 300, "tdoa_tol_mm": 150}
     assert check_config(RadioParams(), {2: 0.2004, 1: -0.0126}) == {
-        "bias_mm": 377, "pos_tol_mm": 150, "offsets_mm": {"1": -13, "2": 200}}
+        "bias_mm": 377, "pos_tol_mm": 150, "tdoa_tol_mm": 75, "offsets_mm": {"1": -13, "2": 200}}
     assert check_config(RadioParams(), None, (2, 1))["frame_nodes"] == [1, 2]
 
 

@@ -490,6 +490,27 @@ def _strong_orgs(pairs: Sequence[Mapping[str, Any]], contra: Sequence[str], cfg:
     return sorted(out)
 
 
+def _explain_away(verdicts: Mapping[int, Mapping[str, Any]], contras: Mapping[int, Sequence[str]],
+                  owners: Mapping[int, str]) -> tuple[set[int], dict[int, list[int]]]:
+    """The nodes of this tick's flags that stand, and per standing node the neighbours it outweighs.
+
+    A pair's position residual indicts both ends alike, so a node whose record was estimated from a
+    liar's ranges (or anchors) is contradicted too. When two flagged nodes contradict each other (each
+    is contradicted by the other's organisation through their pair), the one contradicted by fewer
+    organisations is not flagged, and on a tie neither is: the evidence does not say which of the two
+    it is. Two colluders are consistent with each other, so they cannot use this against a third."""
+    flagged = {n for n in contras if len(contras[n]) >= 2}
+    peers = {n: {p["peer"] for p in verdicts[n]["pairs"] if "peer" in p and p["org"] in contras[n]} for n in flagged}
+    kept, outweighs = set(), {}
+    for n in sorted(flagged):
+        mutual = sorted(j for j in peers[n] if j in flagged and n in peers[j] and owners.get(j) != owners.get(n))
+        if all(len(contras[j]) < len(contras[n]) for j in mutual):
+            kept.add(n)
+            if mutual:
+                outweighs[n] = mutual
+    return kept, outweighs
+
+
 class TrustContract(GovernedContract):
     """Range evidence per organisation and tick, the consistency check, and the suspects."""
 
@@ -616,19 +637,23 @@ class TrustContract(GovernedContract):
         barred = {owners[int(n)] for n in suspects if int(n) in owners and int(n) not in frame}
         new_suspects = dict(suspects)
         events = []
+        contras = {n: [o for o in verdicts[n]["contra"] if o not in barred] for n in sorted(verdicts)}
+        kept, outweighs = _explain_away(verdicts, contras, owners)
         for node in sorted(verdicts):
             v = verdicts[node]
-            contra = [o for o in v["contra"] if o not in barred]
+            contra = contras[node]
             tested = [o for o in v["tested"] if o not in barred]
             flags, clean, since = status.get(node, [0, 0, -1])
-            if len(contra) >= 2:
+            if node not in kept and len(contra) >= 2:
+                pass  # outweighed by a neighbour it contradicts: neither flagged nor clean
+            elif len(contra) >= 2:
                 flags, clean = flags + 1, 0
                 strong = _strong_orgs(v["pairs"], contra, cfg)
                 stub.put_state(flag_key(node, tick), canonical_json(
                     {"contra": contra, "node": node, "pairs": v["pairs"], "tested": tested, "tick": tick,
                      "window": cfg["window"], **({"strong": strong} if len(strong) >= 2 else {}),
                      **({"discounted": sorted(set(v["contra"]) - set(contra))} if len(contra) < len(v["contra"])
-                        else {})}))
+                        else {}), **({"outweighs": outweighs[node]} if outweighs.get(node) else {})}))
                 if since < 0 and (flags >= cfg["flags_to_suspect"] or len(strong) >= 2):
                     since = tick
                     new_suspects[str(node)] = tick
