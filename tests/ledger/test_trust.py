@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from uwbledger.ledger.api import ContractError
 from uwbledger.ledger.client import encode_positions, encode_ranges
-from uwbledger.ledger.contracts.trust import DEFAULTS, judge, lie_vectors, tdoa_tests, tick_residuals
+from uwbledger.ledger.contracts.trust import DEFAULTS, _explain_away, judge, lie_vectors, tdoa_tests, tick_residuals
 
 from tests.ledger._harness import Harness, make_identities
 
@@ -598,3 +598,47 @@ def test_property_tdoa_check_is_the_same_on_every_endorser(ids, noise, lie, dire
         assert outs[0] == outs[1]
     if lie is None:
         assert suspects(peers[0])["suspects"] == {}
+
+
+def _verdict(pairs):
+    return {"pairs": [{"peer": j, "org": o} for j, o in pairs]}
+
+
+def test_a_flag_outweighs_a_neighbour_it_contradicts_and_a_tie_flags_neither():
+    """Two flagged nodes of different organisations that contradict each other through their pair:
+    the one contradicted by more organisations stands, the other is not flagged; on a tie neither."""
+    owners = {1: "A", 2: "B", 3: "C", 4: "D", 5: "E"}
+    # node 1 contradicted by B, C, D (its pair with 2 among them); node 2 by A, E (its pair with 1 among them)
+    verdicts = {1: _verdict([(2, "B"), (3, "C"), (4, "D")]), 2: _verdict([(1, "A"), (5, "E")])}
+    contras = {1: ["B", "C", "D"], 2: ["A", "E"]}
+    kept, outweighs = _explain_away(verdicts, contras, owners)
+    assert kept == {1} and outweighs == {1: [2]}
+    # a tie: neither stands
+    contras = {1: ["B", "C"], 2: ["A", "E"]}
+    verdicts = {1: _verdict([(2, "B"), (3, "C")]), 2: _verdict([(1, "A"), (5, "E")])}
+    assert _explain_away(verdicts, contras, owners) == (set(), {})
+    # not mutual (2's contradiction does not come from 1's organisation): both stand
+    verdicts = {1: _verdict([(2, "B"), (3, "C")]), 2: _verdict([(4, "D"), (5, "E")])}
+    contras = {1: ["B", "C"], 2: ["D", "E"]}
+    assert _explain_away(verdicts, contras, owners) == ({1, 2}, {})
+    # one organisation short of a flag is not a flag at all
+    assert _explain_away({1: _verdict([(2, "B")])}, {1: ["B"]}, owners) == (set(), {})
+
+
+@given(n=st.integers(2, 7), data=st.data())
+def test_property_explain_away_keeps_only_flags_and_is_order_free(n, data):
+    """Only nodes contradicted by two organisations or more stand, and the result does not depend
+    on the order the verdicts arrive in (every endorser gets the same)."""
+    ids = list(range(1, n + 1))
+    owners = {i: f"O{i}" for i in ids}
+    verdicts, contras = {}, {}
+    for i in ids:
+        peers = data.draw(st.lists(st.sampled_from([j for j in ids if j != i]), unique=True, max_size=n - 1))
+        verdicts[i] = _verdict([(j, owners[j]) for j in peers])
+        contras[i] = sorted(owners[j] for j in peers)
+    kept, outweighs = _explain_away(verdicts, contras, owners)
+    assert all(len(contras[i]) >= 2 for i in kept)
+    assert set(outweighs) <= kept
+    order = data.draw(st.permutations(ids))
+    again = _explain_away({i: verdicts[i] for i in order}, {i: contras[i] for i in order}, owners)
+    assert again == (kept, outweighs)
