@@ -65,7 +65,8 @@ def run(scenario: Scenario, radio: dict[str, float] | None, seed: int, duration_
 
 def ledger_cost(ticks: int) -> dict[str, Any]:
     """The paper team's record + allocate tick on the embedded ledger (signed, endorsed by 4 of 6
-    peers, blocks, fsync), trust off (RecordPositions) and on (RecordTick with ranges, Assess),
+    peers, blocks, fsync), trust off (RecordPositions) and on (RecordTick with ranges and the
+    passive listeners' TDoA of every ordered active pair, Assess),
     same run: p50 latency per tick and ledger bytes per tick."""
     from uwbledger.ledger import open_ledger
     from uwbledger.ledger.api import ROLE_ALLOCATION, TRUST
@@ -93,9 +94,13 @@ def ledger_cost(ticks: int) -> dict[str, Any]:
                     pos = {n: (*p[a].tolist(), 0.9) for a, n in enumerate(sc.node_ids)}
                     ranges = [(x, y, float(np.linalg.norm(p[sc.node_ids.index(x)] - p[sc.node_ids.index(y)]))
                                + radio.tof_bias_m) for x in active for y in active if x != y]
+                    # what each passive listener heard of the active pairs' exchanges
+                    at = {x: p[sc.node_ids.index(x)] for x in sc.node_ids}
+                    heard = [(x, i, j, float(np.linalg.norm(at[x] - at[j]) - np.linalg.norm(at[x] - at[i])))
+                             for x in sc.node_ids if x not in active for i in active for j in active if i != j]
                     t0 = time.perf_counter()
                     client.record_tick(tick, (tick + 1) * 0.2, {"uwb": pos}, durable=False,
-                                       ranges=ranges if trust else None)
+                                       ranges=ranges if trust else None, tdoa=heard if trust else ())
                     active = tuple(client.allocate_roles(tick).active)
                     lat.append(time.perf_counter() - t0)
                 session.sync()
