@@ -69,7 +69,10 @@ def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
                 pos = {n: (layout[n][0], layout[n][1] + (1.0 if n == liar else 0.0), 0.0, 0.9) for n in ids}
                 # every node ranges with every other (evidence beyond the active set is allowed)
                 ranges = [(a, b, math.dist(layout[a], layout[b]) + BIAS_M) for a in ids for b in ids if a != b]
-                statuses = client.record_tick(tick + step, t_s, {"uwb": pos}, ranges=ranges)
+                # the nodes beyond the first four listen to the exchanges among those four (true TDoA)
+                heard = [(x, a, b, math.dist(layout[x], layout[b]) - math.dist(layout[x], layout[a]))
+                         for x in ids[4:] for a in ids[:4] for b in ids[:4] if a != b]
+                statuses = client.record_tick(tick + step, t_s, {"uwb": pos}, ranges=ranges, tdoa=heard)
                 assert all(s.successful for s in statuses)
                 a = client.allocate_roles(tick + step)
                 if became is not None:
@@ -84,6 +87,10 @@ def test_offset_liar_is_suspect_and_never_active_on_fabric(fabric_network):
             flags = json.loads(admin.get_contract(TRUST).evaluate_transaction(
                 "GetFlags", str(liar), str(tick), str(tick + 11)))["flags"]
             assert flags and len(flags[0]["contra"]) >= 2
+            # the listeners' TDoA was stored with its owner's ranges and confirmed the lie on every endorser
+            stored = json.loads(admin.get_contract(TRUST).evaluate_transaction("GetRanges", str(tick)))
+            assert any(r.get("tdoa") for r in stored["records"]), stored
+            assert any("listener" in p and p["org"] != owners[liar] for p in flags[-1]["pairs"]), flags[-1]
         finally:
             team_decision(session, voters, ROLE_ALLOCATION, "SetConfig",  # as it was: trust off again
                           {k: v for k, v in before.items() if k != "n"})
