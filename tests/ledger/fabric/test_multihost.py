@@ -71,6 +71,23 @@ def test_every_member_runs_inside_its_own_host(consortium: multihost.ConsortiumN
         assert (st["status"], st["consensusRelation"]) == ("active", "consenter"), (node.name, st)
 
 
+def test_members_ping_their_deliver_streams_and_accept_the_pings(consortium: multihost.ConsortiumNet) -> None:
+    """A consortium's peers keep their deliver stream from the orderers alive (a partition is noticed
+    and redialled within seconds); its orderers accept those pings."""
+    import yaml
+
+    from uwbledger.ledger.fabric.config import KEEPALIVE, KEEPALIVE_MIN
+
+    for name, folder in consortium.members.items():
+        if name.startswith("Org"):
+            p = yaml.safe_load((folder / "home" / "core.yaml").read_text())["peer"]
+            assert p["keepalive"]["deliveryClient"] == {"interval": KEEPALIVE, "timeout": KEEPALIVE}, name
+            assert p["keepalive"]["minInterval"] == KEEPALIVE_MIN and p["deliveryclient"]["reConnectBackoffThreshold"] == KEEPALIVE
+        else:
+            o = yaml.safe_load((folder / "home" / "orderer.yaml").read_text())
+            assert o["General"]["Keepalive"]["ServerMinInterval"] == KEEPALIVE_MIN, name
+
+
 def _files(root: Path) -> list[Path]:
     return [p for p in root.rglob("*") if p.is_file() and p.stat().st_size < 2**20]
 

@@ -181,6 +181,7 @@ def test_peers_have_no_docker_only_the_ccaas_builder_and_tls(fabric_network: net
         assert core["peer"]["tls"]["enabled"] is True
         assert core["peer"]["localMspId"] == f"Org{i}MSP"
         assert core["peer"]["listenAddress"].startswith("127.0.0.1:")
+        assert core["peer"]["keepalive"]["deliveryClient"]["interval"] == "60s"  # one host: Fabric's default
     orderer = yaml.safe_load((fabric_network.dir / "orderer" / "orderer.yaml").read_text())
     assert orderer["General"]["TLS"]["Enabled"] is True
     assert orderer["General"]["BootstrapMethod"] == "none"  # no system channel

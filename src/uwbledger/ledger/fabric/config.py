@@ -157,6 +157,30 @@ def orderer_node(cfg: dict[str, Any], *, tls: Path, msp_dir: Path, home: Path, a
     cfg["ChannelParticipation"]["Enabled"] = True
 
 
+#: A consortium member's keepalive on its peer's deliver stream from the orderers (and the ping
+#: interval its orderers and peers accept): a stream that died silently in a network partition
+#: (packets dropped, no reset) is noticed within seconds and redialled, with a reconnect backoff
+#: of at most KEEPALIVE. With Fabric's defaults (60 s pings, 20 s timeout, a backoff growing up
+#: to an hour) a peer cut off for 30 s and healed waits on the old stream's TCP retransmissions:
+#: 29-41 s before it has blocks again (docs/fabric-deploy.md). Set on consortium members only:
+#: the one-machine network's peers share one host and are never partitioned.
+KEEPALIVE = "5s"
+KEEPALIVE_MIN = "2s"
+
+
+def partition_keepalive_peer(cfg: dict[str, Any]) -> None:
+    """A consortium peer's deliver-stream keepalive and reconnect backoff (core.yaml, in place)."""
+    p = cfg["peer"]
+    p["keepalive"].update({"minInterval": KEEPALIVE_MIN,
+                           "deliveryClient": {"interval": KEEPALIVE, "timeout": KEEPALIVE}})
+    p["deliveryclient"]["reConnectBackoffThreshold"] = KEEPALIVE
+
+
+def partition_keepalive_orderer(cfg: dict[str, Any]) -> None:
+    """A consortium orderer accepts the peers' deliver-stream pings (orderer.yaml, in place)."""
+    cfg["General"]["Keepalive"]["ServerMinInterval"] = KEEPALIVE_MIN
+
+
 def core_yaml(inst: Installation, lay: Layout, ports: Ports, i: int) -> dict[str, Any]:
     """Peer ``i``'s ``core.yaml`` on 127.0.0.1 (see :func:`peer_core`)."""
     return peer_core(inst, peer_id=lay.peer_host(i), msp_id=f"Org{i}MSP", host="127.0.0.1", port=ports.peer(i),

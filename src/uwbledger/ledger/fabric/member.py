@@ -40,7 +40,8 @@ import yaml
 
 from .admin import Admin
 from .chaincode import ccaas_package, chaincode_tls
-from .config import app_org_entry, channel_profile, orderer_node, orderer_org_entry, peer_core
+from .config import (app_org_entry, channel_profile, orderer_node, orderer_org_entry, partition_keepalive_orderer,
+                     partition_keepalive_peer, peer_core)
 from .consortium import Consortium, ConsortiumError, OrdererSpec, OrgSpec, load_consortium
 from .enrollment import CA_FILE, ca_server_spec, enroll_identity, node_ou_config
 from .install import FABRIC_VERSION, Installation, installed
@@ -201,6 +202,7 @@ def init_org(c: Consortium, name: str, d: Path, *, netns: str | None = None, fab
     cfg = peer_core(inst, peer_id=m.node_host, msp_id=s.msp_id, host=s.host, port=s.peer_port,
                     chaincode_port=s.peer_chaincode_port, operations_port=s.peer_operations_port,
                     tls=m.d / "node" / "tls", msp_dir=m.d / "node" / "msp", home=m.d / "home")
+    partition_keepalive_peer(cfg)
     (m.d / "home" / "core.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     specs[m.node_name] = ProcessSpec(
         argv=(str(inst.binary("peer")), "node", "start"), cwd=m.d / "home",
@@ -260,6 +262,7 @@ def init_orderer(c: Consortium, name: str, d: Path, *, netns: str | None = None,
                  port=s.port, admin=s.admin_endpoint, operations=f"{s.host}:{s.operations_port}",
                  admin_client_ca=m.user("Admin") / "tls" / "ca.crt", msp_id=s.msp_id)
     cfg["Metrics"]["Provider"] = "prometheus"  # consensus_etcdraft_is_leader tells who leads
+    partition_keepalive_orderer(cfg)
     (m.d / "home" / "orderer.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     specs[name] = ProcessSpec(
         argv=(str(inst.binary("orderer")),), cwd=m.d / "home",
