@@ -247,6 +247,12 @@ def mutated_ranges(draw):
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(raw=mutated_ranges())
 def test_property_record_tick_accepts_or_rejects_cleanly(ids, raw):
+    _accepted_as_sent_or_rejected_cleanly(ids, raw, "ranges")
+
+
+def _accepted_as_sent_or_rejected_cleanly(ids, raw: bytes, field: str) -> None:
+    """Org1 records node 1's position with ``raw`` as its evidence: a rejection is one clear error
+    and writes nothing; an acceptance stores exactly the argument's ``field`` rows, sorted."""
     h = setup(ids)
     before = h.snapshot()
     pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
@@ -258,9 +264,9 @@ def test_property_record_tick_accepts_or_rejects_cleanly(ids, raw):
     else:  # accepted: exactly what it says was written
         body = json.loads(raw)
         stored = h.state.values.get(("trust", "rng/000000000000000/Org1MSP"))
-        assert (stored is None) == (not body["ranges"])
-        if stored is not None:
-            assert json.loads(stored[0])["ranges"] == sorted(body["ranges"])
+        assert (stored is None) == (not body["ranges"] and not body.get("tdoa"))
+        if body[field]:
+            assert json.loads(stored[0])[field] == sorted(body[field])
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -561,20 +567,7 @@ def mutated_tdoa(draw):
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(raw=mutated_tdoa())
 def test_property_tdoa_evidence_accepted_or_rejected_cleanly(ids, raw):
-    h = setup(ids)
-    before = h.snapshot()
-    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
-    try:
-        h.call("Org1/client", "trust", "RecordTick", pos, raw)
-    except ContractError as exc:
-        assert str(exc) and "Traceback" not in str(exc)
-        assert h.snapshot() == before
-    else:
-        body = json.loads(raw)
-        stored = h.state.values.get(("trust", "rng/000000000000000/Org1MSP"))
-        assert (stored is None) == (not body["tdoa"])
-        if stored is not None:
-            assert json.loads(stored[0])["tdoa"] == sorted(body["tdoa"])
+    _accepted_as_sent_or_rejected_cleanly(ids, raw, "tdoa")
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
