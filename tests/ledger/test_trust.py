@@ -193,11 +193,16 @@ def test_cleared_by_consistent_data_after_clean_to_clear_ticks(ids):
     ('[1,2', "not valid JSON"),
 ])
 def test_malformed_evidence_rejected_and_nothing_written(ids, ranges, msg):
+    _rejected_and_nothing_written(ids, ranges, msg)
+
+
+def _rejected_and_nothing_written(ids, evidence: str, msg: str) -> None:
+    """Org1's RecordTick of node 1's position with ``evidence`` fails with ``msg`` and writes nothing."""
     h = setup(ids)
     before = h.snapshot()
     pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
     with pytest.raises(ContractError, match=msg):
-        h.call("Org1/client", "trust", "RecordTick", pos, ranges)
+        h.call("Org1/client", "trust", "RecordTick", pos, evidence)
     assert h.snapshot() == before  # not even the positions the call forwarded
 
 
@@ -545,12 +550,7 @@ def test_lie_vectors_recover_a_shift_from_the_other_organisations_ranges():
     ('{"a":1}', "'tdoa' must be a list"),
 ])
 def test_malformed_tdoa_rejected_and_nothing_written(ids, tdoa, msg):
-    h = setup(ids)
-    before = h.snapshot()
-    pos = encode_positions(0, 0.0, "uwb", {1: (0.0, 0.0, 0.0, 0.9)})
-    with pytest.raises(ContractError, match=msg):
-        h.call("Org1/client", "trust", "RecordTick", pos, '{"tick":0,"t_ms":0,"ranges":[],"tdoa":%s}' % tdoa)
-    assert h.snapshot() == before
+    _rejected_and_nothing_written(ids, '{"tick":0,"t_ms":0,"ranges":[],"tdoa":%s}' % tdoa, msg)
 
 
 @st.composite
