@@ -1,4 +1,4 @@
-"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger ...] [--mcap] [--bag-out] [--live [PORT]] [--ros2 DOMAIN] [--realtime]``.
+"""``uwbledger replay BAG --mapping FILE [--out DIR] [--ledger ...] [--trust] [--mcap] [--bag-out] [--live [PORT]] [--ros2 DOMAIN] [--realtime]``.
 
 Replays a real ROS 2 recording (sqlite3 or MCAP bag) through the 5 Hz loop of
 ``uwbledger run`` and writes the same ``summary.json``, ``positions.csv``,
@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(estimates in the UWB frame, coloured by role)")
     parser.add_argument("--ros2", type=int, default=None, metavar="DOMAIN",
                         help="publish estimates and roles to ROS 2 over DDS (loopback) during the replay")
+    parser.add_argument("--trust", action="store_true",
+                        help="each organisation records its nodes' ranges with its positions and the ledger's "
+                             "consistency check between owners runs (docs/trust.md); needs a ledger")
     parser.add_argument("--realtime", action="store_true",
                         help="pace the ticks at the recording's speed (for --live / --ros2 viewers)")
 
@@ -65,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
                                  pace=1.0 if args.realtime else None)
             outcome = replay(args.bag, mapping, out, ledger=args.ledger, variants=variants, command=command,
                              sinks=sinks, motion_prior_m=args.motion_prior if args.motion_prior else None,
-                             stop=stop)
+                             stop=stop, trust=args.trust)
     except StoppedError as exc:
         print(f"uwbledger replay: {exc}", file=sys.stderr)
         return exit_code(stop)
@@ -109,6 +112,10 @@ def main(args: argparse.Namespace) -> int:
 
     for line in relative_lines(s.get("relative", {})):
         print(line)
+    if "trust" in s:
+        from uwbledger.report.trust import trust_line
+
+        print(trust_line(s["trust"]))
     if args.mcap or args.bag_out:
         from uwbledger.ros2.mcap_export import export_mcap, export_rosbag2
 

@@ -39,6 +39,8 @@ def trust_summary(scenario: Scenario, defence: bool, ledger_doc: Mapping[str, An
     rel = relative_errors(est[:, honest], truth[:, honest], [ids[a] for a in honest])
     agree = float(np.mean(used[:, honest] == reference[:, honest]))
     start = {str(n): float(adv.start_s) for n in sorted(liars)} if adv is not None else {}
+    owner = {nd.id: nd.owner for nd in scenario.nodes}
+    witnesses = {str(n): len({o for o in owner.values() if o != owner[n]}) for n in ids}
     return {
         "defence": bool(defence),
         "adversaries": start,
@@ -50,6 +52,8 @@ def trust_summary(scenario: Scenario, defence: bool, ledger_doc: Mapping[str, An
         "honest_suspect": sorted((n for n in since if int(n) not in liars), key=int),
         "honest_relative_rmse_m": round(float(rel.overall), 4),
         "honest_role_agreement": round(agree, 4),
+        # other organisations owning nodes, per node: a flag needs two of them contradicting it
+        "witness_organisations": witnesses,
     }
 
 
@@ -59,7 +63,10 @@ def trust_line(t: Mapping[str, Any]) -> str:
     sus = ", ".join(f"{n} at {s:g} s" for n, s in t["suspect_since_s"].items()) or "none"
     return (f"  trust: defence {'on' if t['defence'] else 'off'}; liars {liars}; suspect {sus}; honest nodes "
             f"flagged {', '.join(t['honest_flagged']) or 'none'}; honest relative RMSE "
-            f"{t['honest_relative_rmse_m']:.3f} m, role agreement {100 * t['honest_role_agreement']:.1f} %")
+            f"{t['honest_relative_rmse_m']:.3f} m, role agreement {100 * t['honest_role_agreement']:.1f} %"
+            + ("" if max(t.get("witness_organisations", {}).values(), default=2) >= 2 else
+               "; no node has two other organisations to test it, so the check cannot flag any (give the "
+               "nodes their owners: [[orgs]], owner)"))
 
 
 def _spans(ticks: Sequence[int]) -> list[tuple[int, int]]:

@@ -63,7 +63,10 @@ from uwbledger.report.html import ReportSection
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import Scenario, parse_scenario
 from uwbledger.session.loop import Sink, StopRequest, StoppedError, Tick, run_session
-from uwbledger.session.outputs import check_out_dir, claim_out_dir, open_ledger_link, write_outputs
+from uwbledger.report.trust import trust_section, trust_summary
+from uwbledger.session.outputs import check_out_dir, claim_out_dir, open_ledger_link, read_trust_ledger, write_outputs
+from uwbledger.trust import check_config
+from uwbledger.trust.owners import Owners
 from uwbledger.session.sinks import ResultCollector
 
 
@@ -456,10 +459,19 @@ def _report_section(bag: str | Path, mapping: Mapping, info: dict[str, Any]) -> 
         f"Overlap: {escape(info['overlap_definition'])}.</p>"))
 
 
+def _check_config(mapping: Mapping, primary: EstimatorConfig, scenario: Scenario) -> dict[str, Any]:
+    """The consistency check's parameters for a recording: the bias the primary chain subtracts (the
+    mapping's, or its per-node offsets) and the default radio's noise (fitted to the TIERS recording)."""
+    from uwbledger.radio import RadioParams
+
+    radio = replace(RadioParams(), tof_bias_m=float(mapping.range_bias_m))
+    return check_config(radio, primary.node_offsets_m, scenario.always_active)
+
+
 def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "none",
            variants: Sequence[str] | None = None, command: str = "", sinks: Sequence[Sink] = (),
            recording: Recording | None = None, motion_prior_m: float | None = 0.1,
-           stop: StopRequest | None = None) -> ReplayOutcome:
+           stop: StopRequest | None = None, trust: bool = False) -> ReplayOutcome:
     """Replay ``bag`` with ``mapping``; write ``summary.json``, CSVs and ``report.html`` into ``out_dir``.
 
     ``variants``: "improved" (median of the tick's ranges, configured bias,
@@ -477,7 +489,13 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     have no surveyed positions, so the improved chains subtract one constant bias.
     ``stop``: when requested, the replay ends at the next tick boundary and every output covers
     the ticks done (summary ``stopped_early``, ``stopped_reason``, ``ticks_planned``).
+    ``trust``: each organisation records the ranges (and its listeners' TDoA) its nodes measured in
+    the recording with its positions, and the ledger's consistency check runs (docs/trust.md);
+    summary.json ``trust`` then says which nodes the check flagged or made suspect.
     """
+    if trust and ledger == "none":
+        raise ValueError("the trust defence needs a ledger (the consistency check runs in its contracts); "
+                         "use --ledger embedded or fabric, or leave out --trust")
     out_dir = Path(out_dir)
     check_out_dir(out_dir)
     wall0 = time.perf_counter()
@@ -491,20 +509,27 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     lock = claim_out_dir(out_dir)
     try:
         return _replay_into(out_dir, bag, prep, mapping, ids, scenario, cfgs, source, ledger, sinks, command,
-                            wall0, stop)
+                            wall0, stop, trust)
     finally:
         lock.release()
 
 
 def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mapping, ids: list[int], scenario: Any,
                  cfgs: Sequence[EstimatorConfig], source: RecordedSource, ledger: str, sinks: Sequence[Any],
-                 command: str, wall0: float, stop: StopRequest | None = None) -> ReplayOutcome:
+                 command: str, wall0: float, stop: StopRequest | None = None,
+                 trust: bool = False) -> ReplayOutcome:
     """The loop over the recording and the outputs, in the claimed ``out_dir``."""
     latency: dict[str, list[float]] = {}
-    client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency)
+    client, link = open_ledger_link(ledger, out_dir, scenario, cfgs[0], latency,
+                                    trust=_check_config(mapping, cfgs[0], scenario) if trust else None)
     collector = ResultCollector(ids)
+    owners = Owners(ids, None, True) if trust else None  # a recording's owners: honest as far as we know
+    trust_ledger = None
     try:
-        session = run_session(source, [collector, *sinks], link, scenario=scenario, estimators=cfgs, stop=stop)
+        session = run_session(source, [collector, *sinks], link, scenario=scenario, estimators=cfgs, stop=stop,
+                              owners=owners)
+        if trust and client is not None:
+            trust_ledger = read_trust_ledger(client, ids, session.stats.ticks)
     finally:
         if client is not None:
             client.close()
@@ -536,6 +561,13 @@ def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mappi
         extra={"replay": info, "stopped_early": done < len(source.t), "stopped_reason": stop.reason if stop else None,
                "ticks_planned": len(source.t), **extra},
     )
-    summary = write_outputs(out_dir, run, command=command, sections=[_report_section(bag, mapping, info)],
+    sections = [_report_section(bag, mapping, info)]
+    if trust:
+        primary = chains[cfgs[0].name]
+        run.extra["trust"] = trust_summary(scenario, True, trust_ledger, al.est[cfgs[0].name], al.truth,
+                                           primary.used, ref)
+        sections.append(trust_section(scenario, run.extra["trust"], trust_ledger["flags"] if trust_ledger else {},
+                                      len(t) / mapping.loop_hz))
+    summary = write_outputs(out_dir, run, command=command, sections=sections,
                             duration_label="of recording replayed")
     return ReplayOutcome(out_dir, summary, run, al.alignment, al.mirrored, prep.rec)
