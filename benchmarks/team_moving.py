@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from uwbledger.evaluation import align_per_tick, relative_errors
+from uwbledger.evaluation import align_per_tick, max_published_error, relative_errors
 from uwbledger.localization.frames import resolve_frame
 from uwbledger.localization.mds import mds_series
 from uwbledger.localization.selfcal import calibrate
@@ -107,11 +107,11 @@ def run_one(seed: int, k: int, duration: float) -> dict:
     skip = 5  # the first second: the trackers start
     chain = relative_errors(est[skip:], truth[skip:], ids, roles=used[skip:])
     base = relative_errors(mds[skip:], truth[skip:], ids, valid=mds_ok[skip:])
+    max_pub = max_published_error(est[skip:], truth[skip:], ids, ok[skip:], mirror=chain.mirrored)
+    # diagnostic: the same with the mirror chosen per tick (what is left once whole-team flips are forgiven)
     A, scored, _ = align_per_tick(est[skip:], truth[skip:], mirror=chain.mirrored)
     err = np.hypot(*(A - truth[skip:, :, :2]).transpose(2, 0, 1))
     pub = ok[skip:] & scored[:, None]
-    max_pub = {ids[a]: float(err[pub[:, a], a].max()) if pub[:, a].any() else float("nan") for a in range(n)}
-    # diagnostic: the same with the mirror chosen per tick (what is left once whole-team flips are forgiven)
     A1, _, _ = align_per_tick(est[skip:], truth[skip:], mirror=not chain.mirrored)
     err1 = np.hypot(*(A1 - truth[skip:, :, :2]).transpose(2, 0, 1))
     err_pt = np.where(((err1 ** 2).sum(1) < (err ** 2).sum(1))[:, None], err1, err)
@@ -205,15 +205,17 @@ def main(argv: list[str] | None = None) -> int:
                 t[1] += 1
                 pub_ok = r["max_published_error_m"][nid] <= 1.0
                 t[2] += pub_ok
+                t.append(r["max_published_error_m"][nid])
                 print(f"  robot {nid}: chain {c:.3f} m vs MDS {m:.3f} m (ratio {c / m:.2f}; target "
                       f"{'below' if need == 1.0 else 'within 2x'}: {'met' if met else 'NOT met'}), passive "
                       f"{100 * r['passive_share'][nid]:.0f} % of ticks, max published-fix error "
                       f"{r['max_published_error_m'][nid]:.2f} m | mirror per tick (diagnostic): chain "
                       f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m, max "
                       f"published-fix error {r['max_published_error_mirror_per_tick_m'][nid]:.2f} m")
-    for k, (met, tot, pub) in tally.items():
-        print(f"k={k}: relative-RMSE target met for {met} of {tot} robot-runs; max published-fix error "
-              f"<= 1 m for {pub} of {tot}")
+    for k, (met, tot, pub, *worst) in tally.items():
+        print(f"k={k}: relative-RMSE target met for {met} of {tot} robot-runs; largest error of a fix published "
+              f"as good <= 1 m for {pub} of {tot} (range over the robot-runs {np.nanmin(worst):.2f}-"
+              f"{np.nanmax(worst):.2f} m)")
     if a.shortbag:
         sb = shortbag(a.shortbag, a.mapping)
         rows.append({"shortbag": sb})
