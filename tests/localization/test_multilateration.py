@@ -37,8 +37,26 @@ def test_noise_free_multilateration_recovers_position(A2, x2, z, heights):
     assert e.residual_rms_m < 1e-6 and np.isfinite(e.dop)
 
 
+@st.composite
+def spread_anchors_3d(draw) -> np.ndarray:
+    """4-8 anchors (m): a regular tetrahedron of half-size 1-4 m, turned and moved at random, plus up to
+    four anchors anywhere. Built spread rather than filtered (the tetrahedron's centred anchors have
+    sum a a^T = 4 s^2 I, and adding anchors never lowers that spread), so few inputs are rejected."""
+    s = draw(st.floats(1.0, 4.0))
+    q = np.array(draw(st.tuples(*[st.floats(-1, 1)] * 4)))
+    assume(np.linalg.norm(q) > 0.1)
+    w, x, y, z = q / np.linalg.norm(q)
+    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    base = s * np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float) @ rot.T
+    extra = draw(st.integers(0, 4).flatmap(lambda m: arrays(np.float64, (m, 3), elements=xy)))
+    shift = np.array(draw(st.tuples(*[st.floats(-2, 2)] * 3)))
+    return np.vstack([base + shift, extra])
+
+
 @settings(max_examples=60, deadline=None)
-@given(st.integers(4, 8).flatmap(lambda m: arrays(np.float64, (m, 3), elements=xy)), st.tuples(xy, xy, xy))
+@given(spread_anchors_3d(), st.tuples(xy, xy, xy))
 def test_noise_free_multilateration_3d(A, x):
     x = np.array(x)
     c = A - A.mean(axis=0)
