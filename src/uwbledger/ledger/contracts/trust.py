@@ -52,7 +52,7 @@ import math
 from fractions import Fraction
 from functools import lru_cache
 from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 from uwbledger.ledger.api import PATH_TRACKING, TRUST, ChaincodeStub, ContractError
 from uwbledger.ledger.contracts._common import (
@@ -162,6 +162,21 @@ def _parse_frame(fn: str, raw: Any, owners: Mapping[int, str]) -> list[int]:
     return sorted(ids)
 
 
+def _rows(fn: str, field: str, rows: Any, columns: Sequence[str], limit: int, what: str
+          ) -> Iterator[tuple[int, list[Any]]]:
+    """Each row of ``rows`` as ``(n, row)``, checked as it comes: ``rows`` a list of at most ``limit``,
+    each a list of ``len(columns)`` items (their values are the caller's to check)."""
+    shape = f"[{', '.join(columns)}]"
+    if not isinstance(rows, list):
+        raise ContractError(f"{fn}: '{field}' must be a list of {shape}")
+    if len(rows) > limit:
+        raise ContractError(f"{fn}: {len(rows)} {what} exceed the limit of {limit}")
+    for n, r in enumerate(rows):
+        if not isinstance(r, list) or len(r) != len(columns):
+            raise ContractError(f"{fn}: {field}[{n}] must be {shape}, got {r!r}")
+        yield n, r
+
+
 def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str]
                   ) -> tuple[int, int, list[list[int]], list[list[int]]]:
     """``(tick, t_ms, sorted [[from, to, mm], ...], sorted tdoa rows)`` of a RecordTick ranges argument, checked."""
@@ -169,15 +184,8 @@ def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str
                       {"tdoa"})
     tick = check_int(fn, "ranges.tick", body["tick"], 0, MAX_INT)
     t_ms = check_int(fn, "ranges.t_ms", body["t_ms"], 0, MAX_INT)
-    rows = body["ranges"]
-    if not isinstance(rows, list):
-        raise ContractError(f"{fn}: 'ranges' must be a list of [from, to, range_mm]")
-    if len(rows) > MAX_RANGES_PER_TX:
-        raise ContractError(f"{fn}: {len(rows)} ranges exceed the limit of {MAX_RANGES_PER_TX}")
     out, seen = [], set()
-    for n, r in enumerate(rows):
-        if not isinstance(r, list) or len(r) != 3:
-            raise ContractError(f"{fn}: ranges[{n}] must be [from, to, range_mm], got {r!r}")
+    for n, r in _rows(fn, "ranges", body["ranges"], ("from", "to", "range_mm"), MAX_RANGES_PER_TX, "ranges"):
         a = check_int(fn, f"ranges[{n}] from", r[0], 1, MAX_NODE_ID)
         b = check_int(fn, f"ranges[{n}] to", r[1], 1, MAX_NODE_ID)
         mm = check_int(fn, f"ranges[{n}] range_mm", r[2], 0, MAX_RANGE_MM)
@@ -199,14 +207,8 @@ def _parse_ranges(fn: str, raw: bytes, owned: set[int], owners: Mapping[int, str
 def _parse_tdoa(fn: str, rows: Any, owned: set[int], owners: Mapping[int, str]) -> list[list[int]]:
     """``sorted [[listener, i, j, diff_mm], ...]`` of a RecordTick ``tdoa`` field, checked: each
     listener among the transaction's nodes, ``diff_mm`` its measured ``|p_l - p_j| - |p_l - p_i|``."""
-    if not isinstance(rows, list):
-        raise ContractError(f"{fn}: 'tdoa' must be a list of [listener, i, j, diff_mm]")
-    if len(rows) > MAX_TDOA_PER_TX:
-        raise ContractError(f"{fn}: {len(rows)} tdoa rows exceed the limit of {MAX_TDOA_PER_TX}")
     out, seen = [], set()
-    for n, r in enumerate(rows):
-        if not isinstance(r, list) or len(r) != 4:
-            raise ContractError(f"{fn}: tdoa[{n}] must be [listener, i, j, diff_mm], got {r!r}")
+    for n, r in _rows(fn, "tdoa", rows, ("listener", "i", "j", "diff_mm"), MAX_TDOA_PER_TX, "tdoa rows"):
         ids = [check_int(fn, f"tdoa[{n}] {w}", r[k], 1, MAX_NODE_ID) for k, w in enumerate(("listener", "i", "j"))]
         mm = check_int(fn, f"tdoa[{n}] diff_mm", r[3], -MAX_RANGE_MM, MAX_RANGE_MM)
         if ids[0] not in owned:
@@ -236,6 +238,11 @@ def _positions_at(stub: ChaincodeStub, tick: int) -> dict[int, tuple[int, int, i
     return out
 
 
+def _dist(p: Sequence[int], q: Sequence[int]) -> int:
+    """Distance (mm, floor) between two integer mm points: ``isqrt`` of the exact squared distance."""
+    return math.isqrt((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2)
+
+
 def tick_residuals(ranges: Sequence[Sequence[int]], positions: Mapping[int, tuple[int, int, int]],
                    bias_mm: int, offsets_mm: Mapping[str, int] | None = None) -> list[list[Any]]:
     """``[[lo, hi, e_lo, e_hi], ...]`` sorted: residual (mm) of each directed range against the positions.
@@ -252,7 +259,7 @@ def tick_residuals(ranges: Sequence[Sequence[int]], positions: Mapping[int, tupl
         pa, pb = positions.get(a), positions.get(b)
         if pa is None or pb is None:
             continue
-        d = math.isqrt((pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2)
+        d = _dist(pa, pb)
         lo, hi = (a, b) if a < b else (b, a)
         row = pairs.setdefault((lo, hi), [lo, hi, None, None])
         ca, cb = offsets_mm.get(str(a)), offsets_mm.get(str(b))
@@ -369,10 +376,6 @@ def tdoa_tests(tdoa: Sequence[Sequence[int]], positions: Mapping[int, tuple[int,
             out.append([a, l, (sgn * ya_detn * UNIT) // (det * n * root), abs(ga) * root // UNIT])
     out.sort()
     return out
-
-
-def _dist(p: Sequence[int], q: Sequence[int]) -> int:
-    return math.isqrt((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2)
 
 
 def judge(window: Sequence[Sequence[Sequence[Any]]], owners: Mapping[int, str], cfg: Mapping[str, Any],
