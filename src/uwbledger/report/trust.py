@@ -57,6 +57,14 @@ def trust_summary(scenario: Scenario, defence: bool, ledger_doc: Mapping[str, An
     }
 
 
+def trust_outputs(scenario: Scenario, defence: bool, ledger_doc: Mapping[str, Any] | None, est: np.ndarray,
+                  truth: np.ndarray, used: np.ndarray, reference: np.ndarray,
+                  duration_s: float) -> tuple[dict[str, Any], ReportSection]:
+    """summary.json ``trust`` (:func:`trust_summary`) and the report's section of it (:func:`trust_section`)."""
+    t = trust_summary(scenario, defence, ledger_doc, est, truth, used, reference)
+    return t, trust_section(scenario, t, {} if ledger_doc is None else ledger_doc["flags"], duration_s)
+
+
 def trust_line(t: Mapping[str, Any]) -> str:
     """The console's one line about trust."""
     liars = ", ".join(f"{n} from {s:g} s" for n, s in t["adversaries"].items()) or "none"

@@ -90,6 +90,14 @@ def verify_ledger_roles(link: LedgerLink, node_ids: Sequence[int], alloc: np.nda
     return {"assignments_on_ledger": len(stored), "roles_match_ledger": True, "config_on_ledger": link.config}
 
 
+def check_trust_ledger(trust: bool, ledger: str, instead: str) -> None:
+    """ValueError (one line) if the trust defence is asked for without a ledger; ``instead``: the
+    option that turns it off, for the message."""
+    if trust and ledger == "none":
+        raise ValueError("the trust defence needs a ledger (the consistency check runs in its contracts); "
+                         f"use --ledger embedded or fabric, or {instead}")
+
+
 def read_trust_ledger(client: LedgerClient, node_ids: Sequence[int], ticks: int) -> dict:
     """What the trust contract holds after ``ticks`` ticks: its suspect log (``GetSuspectHistory``) and
     each node's flagged ticks (``GetFlags``, in chunks the contract accepts): ``{"log", "flags"}``."""

@@ -63,8 +63,9 @@ from uwbledger.report.html import ReportSection
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import Scenario, parse_scenario
 from uwbledger.session.loop import Sink, StopRequest, StoppedError, Tick, run_session
-from uwbledger.report.trust import trust_section, trust_summary
-from uwbledger.session.outputs import check_out_dir, claim_out_dir, open_ledger_link, read_trust_ledger, write_outputs
+from uwbledger.report.trust import trust_outputs
+from uwbledger.session.outputs import (check_out_dir, check_trust_ledger, claim_out_dir, open_ledger_link,
+                                       read_trust_ledger, write_outputs)
 from uwbledger.trust import check_config
 from uwbledger.trust.owners import Owners
 from uwbledger.session.sinks import ResultCollector
@@ -493,9 +494,7 @@ def replay(bag: str | Path, mapping: Mapping, out_dir: Path, *, ledger: str = "n
     the recording with its positions, and the ledger's consistency check runs (docs/trust.md);
     summary.json ``trust`` then says which nodes the check flagged or made suspect.
     """
-    if trust and ledger == "none":
-        raise ValueError("the trust defence needs a ledger (the consistency check runs in its contracts); "
-                         "use --ledger embedded or fabric, or leave out --trust")
+    check_trust_ledger(trust, ledger, "leave out --trust")
     out_dir = Path(out_dir)
     check_out_dir(out_dir)
     wall0 = time.perf_counter()
@@ -563,11 +562,9 @@ def _replay_into(out_dir: Path, bag: str | Path, prep: _Prepared, mapping: Mappi
     )
     sections = [_report_section(bag, mapping, info)]
     if trust:
-        primary = chains[cfgs[0].name]
-        run.extra["trust"] = trust_summary(scenario, True, trust_ledger, al.est[cfgs[0].name], al.truth,
-                                           primary.used, ref)
-        sections.append(trust_section(scenario, run.extra["trust"], trust_ledger["flags"] if trust_ledger else {},
-                                      len(t) / mapping.loop_hz))
+        run.extra["trust"], section = trust_outputs(scenario, True, trust_ledger, al.est[cfgs[0].name], al.truth,
+                                                    chains[cfgs[0].name].used, ref, len(t) / mapping.loop_hz)
+        sections.append(section)
     summary = write_outputs(out_dir, run, command=command, sections=sections,
                             duration_label="of recording replayed")
     return ReplayOutcome(out_dir, summary, run, al.alignment, al.mirrored, prep.rec)

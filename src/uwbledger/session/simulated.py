@@ -34,8 +34,8 @@ from uwbledger.radio.measurements import TickMeasurements
 from uwbledger.report.summary import ChainData, RunData
 from uwbledger.scenario import SEED_MAX, Scenario
 from uwbledger.session.loop import Session, SessionStats, Sink, StopRequest, StoppedError, Tick, run_session
-from uwbledger.session.outputs import (check_out_dir, claim_out_dir, open_ledger_link, read_trust_ledger,
-                                      verify_ledger_roles, write_outputs)
+from uwbledger.session.outputs import (check_out_dir, check_trust_ledger, claim_out_dir, open_ledger_link,
+                                      read_trust_ledger, verify_ledger_roles, write_outputs)
 from uwbledger.session.sinks import RealtimePacer, ResultCollector
 from uwbledger.sim.measurements import MeasurementSimulator
 from uwbledger.sim.mocap import DEFAULT_MOCAP_NOISE_M, MocapStream, sample_mocap
@@ -43,7 +43,7 @@ from uwbledger.sim.adversary import Adversary
 from uwbledger.sim.robots import RobotLimits, Trajectory, simulate_trajectories
 from uwbledger.trust import check_config
 from uwbledger.trust.owners import Owners
-from uwbledger.report.trust import trust_section, trust_summary
+from uwbledger.report.trust import trust_outputs
 
 LEDGERS = ("embedded", "fabric", "none")
 VARIANTS = ("improved", "paper", "improved-crlb", "team")
@@ -190,9 +190,7 @@ def _check_arguments(scenario: Scenario, out_dir: Path, ledger: str, seed: int |
         workers = 1 if len(variants) > 1 and (os.cpu_count() or 1) >= 2 else 0
     if isinstance(workers, bool) or not (isinstance(workers, int) and workers >= 0):
         raise ValueError(f"workers must be a non-negative integer, got {workers!r}")
-    if trust and ledger == "none":
-        raise ValueError("the trust defence needs a ledger (the consistency check runs in its contracts); "
-                         "use --ledger embedded or fabric, or --no-trust")
+    check_trust_ledger(bool(trust), ledger, "--no-trust")
     defence = (scenario.adversary is not None and ledger != "none") if trust is None else bool(trust)
     return _Settings(seed, ticks, float(calibration_s), cal_rule, prior, workers, defence)
 
@@ -520,11 +518,10 @@ def _run(scenario: Scenario, out_dir: Path, opt: _Settings, ledger: str, variant
     sections = []
     if scenario.adversary is not None or opt.defence:  # honest runs without the defence keep their bytes
         primary = loop.results[cfgs[0].name]
-        trust = trust_summary(scenario, opt.defence, loop.trust_ledger, primary["est"], run.truth, primary["used"],
-                              run.reference_alloc)
-        run.extra["trust"] = trust
-        flags = {} if loop.trust_ledger is None else loop.trust_ledger["flags"]
-        sections.append(trust_section(scenario, trust, flags, opt.ticks * dt_tick))
+        run.extra["trust"], section = trust_outputs(scenario, opt.defence, loop.trust_ledger, primary["est"],
+                                                    run.truth, primary["used"], run.reference_alloc,
+                                                    opt.ticks * dt_tick)
+        sections.append(section)
     planned = {nd.id: list(nd.waypoints) for nd in scenario.nodes if not nd.fixed}
     summary = write_outputs(out_dir, run, planned=planned, command=command, sections=sections)
     return RunOutcome(out_dir, summary, run)
