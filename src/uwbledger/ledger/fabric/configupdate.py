@@ -43,8 +43,7 @@ from .consortium import _MSP_RE
 from .enrollment import CaOrg, ca_server_spec, enroll_org
 from .info import NetworkInfo, load_network
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_VERSION, CHANNEL, FABRIC_LOGGING_SPEC, FabricInputError,
-                     FabricNetworkError,
-                     identity_dict, state_dir, write_json)
+                     FabricNetworkError, identity_dict, input_file, state_dir, write_json)
 from .processes import ProcessSpec, launch, read_specs, write_specs
 
 #: ``common.HeaderType.CONFIG_UPDATE``
@@ -368,11 +367,7 @@ def propose_member_org(member_dir: Path, channel_dir: Path, bundle_file: Path, o
 def read_update(cli: AdminCLI, path: Path, channel: str, work: Path) -> UpdateSummary:
     """The update envelope in ``path``, decoded (``configtxlator``) and checked: a configuration
     update of ``channel`` that adds application organisations and changes nothing else."""
-    path = Path(path)
-    if not path.is_file():
-        raise FabricInputError(f"{path}: no such update file")
-    if path.stat().st_size > MAX_UPDATE_BYTES:
-        raise FabricInputError(f"{path}: {path.stat().st_size} bytes is too large for an update envelope")
+    path = input_file(path, "update", MAX_UPDATE_BYTES, "an update envelope")
     try:
         cli.tool("configtxlator", "proto_decode", "--input", str(path), "--type", "common.Envelope",
                  "--output", str(work / "read_envelope.json"))

@@ -64,6 +64,17 @@ class FabricInputError(FabricNetworkError, ValueError):
     the one-line message names it. The command line exits 2."""
 
 
+def input_file(path: str | os.PathLike[str], kind: str, limit: int, what: str) -> Path:
+    """``path`` as an admin's input file: FabricInputError unless it is a file of at most ``limit``
+    bytes (``kind``: "bundle", "update"; ``what``: the too-large message's "for ..." part)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FabricInputError(f"{path}: no such {kind} file")
+    if path.stat().st_size > limit:
+        raise FabricInputError(f"{path}: {path.stat().st_size} bytes is too large for {what}")
+    return path
+
+
 def state_dir(directory: str | os.PathLike[str] | None = None) -> Path:
     """Resolve the state directory: argument, ``$UWBLEDGER_FABRIC_DIR``, or the default."""
     if directory:

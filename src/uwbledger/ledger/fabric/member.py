@@ -46,8 +46,8 @@ from .consortium import Consortium, ConsortiumError, OrdererSpec, OrgSpec, load_
 from .enrollment import CA_FILE, ca_server_spec, enroll_identity, node_ou_config
 from .install import FABRIC_VERSION, Installation, installed
 from .layout import (CHAINCODE_SEQUENCE, CHAINCODE_SERVER_MODULE, CHAINCODE_VERSION, CHAINCODES, DOMAIN,
-                     FABRIC_LOGGING_SPEC, FabricInputError, FabricNetworkError, Layout, identity_dict, org_number,
-                     write_json)
+                     FABRIC_LOGGING_SPEC, FabricInputError, FabricNetworkError, Layout, identity_dict, input_file,
+                     org_number, write_json)
 from .ports import Ports, port_open
 from .processes import ProcessSpec, launch, read_specs, running_pid, write_specs
 
@@ -308,11 +308,7 @@ def write_bundle(d: Path, out: Path) -> Path:
 
 def read_bundle(path: Path) -> dict[str, Any]:
     """A bundle file, checked for its kind and for the absence of any private key."""
-    path = Path(path)
-    if not path.is_file():
-        raise FabricInputError(f"{path}: no such bundle file")
-    if path.stat().st_size > MAX_BUNDLE_BYTES:
-        raise FabricInputError(f"{path}: {path.stat().st_size} bytes is too large for a member's bundle")
+    path = input_file(path, "bundle", MAX_BUNDLE_BYTES, "a member's bundle")
     try:
         raw = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
