@@ -290,18 +290,26 @@ def test_property_check_is_the_same_on_every_endorser(ids, noise, lie, perm, off
         for h in peers:
             team_decision(h, "trust", "SetConfig", {"offsets_mm": offsets})
     for tick in range(6):
-        for h, order in zip(peers, (ORGS, perm)):
-            for label, pos, rng in tick_calls(tick, lies=lies, noise=noise_m, order=order):
-                h.call(label, "trust", "RecordTick", pos, rng)
-        outs = []
-        for h in peers:
-            h.n = 10_000 * (tick + 1)  # same tx id and timestamp on both
-            dry = h.call("Org1/client", "trust", "Assess", str(tick), commit=False)
-            res = h.call("Org1/client", "trust", "Assess", str(tick))
-            assert dry == res
-            outs.append((res, {k: v[0] for k, v in h.state.values.items() if k[0] == "trust" and
-                               not k[1].startswith("rng/")}))
-        assert outs[0] == outs[1]
+        _same_on_every_endorser(peers, [tick_calls(tick, lies=lies, noise=noise_m, order=o) for o in (ORGS, perm)],
+                                tick)
+
+
+def _same_on_every_endorser(peers, calls, tick: int) -> None:
+    """Each endorser records its own list of ``calls`` (the same evidence in its own order), then
+    assesses ``tick`` with the same transaction id and timestamp: the dry run gives what the commit
+    gives, and the result and the trust state (evidence aside) are the same bytes on every endorser."""
+    for h, cs in zip(peers, calls):
+        for label, pos, rng in cs:
+            h.call(label, "trust", "RecordTick", pos, rng)
+    outs = []
+    for h in peers:
+        h.n = 10_000 * (tick + 1)  # same tx id and timestamp on all
+        dry = h.call("Org1/client", "trust", "Assess", str(tick), commit=False)
+        res = h.call("Org1/client", "trust", "Assess", str(tick))
+        assert dry == res
+        outs.append((res, {k: v[0] for k, v in h.state.values.items() if k[0] == "trust" and
+                           not k[1].startswith("rng/")}))
+    assert all(o == outs[0] for o in outs[1:])
 
 
 def test_residuals_and_judge_are_integer_exact():
@@ -579,16 +587,7 @@ def test_property_tdoa_check_is_the_same_on_every_endorser(ids, noise, lie, dire
     lies = {lie: direction} if lie else None
     peers = [l_setup(ids), l_setup(ids)]
     for tick in range(6):
-        for h, order in zip(peers, (None, perm)):
-            for label, pos, rng in l_calls(tick, lies=lies, noise=noise, order=order):
-                h.call(label, "trust", "RecordTick", pos, rng)
-        outs = []
-        for h in peers:
-            h.n = 10_000 * (tick + 1)
-            res = h.call("Org1/client", "trust", "Assess", str(tick))
-            outs.append((res, {k: v[0] for k, v in h.state.values.items() if k[0] == "trust" and
-                               not k[1].startswith("rng/")}))
-        assert outs[0] == outs[1]
+        _same_on_every_endorser(peers, [l_calls(tick, lies=lies, noise=noise, order=o) for o in (None, perm)], tick)
     if lie is None:
         assert suspects(peers[0])["suspects"] == {}
 
