@@ -113,3 +113,42 @@ def test_motion_prior_is_never_worse_than_no_prior_on_a_moving_team(seed: int) -
     good = np.isfinite(M).all((1, 2))
     assert good.mean() > 0.9
     assert _shape_rmse(E[good], T[good]) <= _shape_rmse(M[good], T[good])
+
+
+def _minority_mirror_share(E: np.ndarray, T: np.ndarray) -> float:
+    """Share of ticks whose estimate fits the reference better mirrored than the run's majority does."""
+    from uwbledger.evaluation import align_per_tick
+
+    e = []
+    for mirror in (False, True):
+        A, _, _ = align_per_tick(E, T, mirror=mirror)
+        e.append(((A - T[..., :2]) ** 2).sum((-1, -2)))
+    side = e[0] <= e[1]
+    return float(min(side.mean(), 1 - side.mean()))
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_passages_decided_with_hindsight_keep_the_team_on_its_side(seed: int) -> None:
+    # team-4-moving, every robot active, 300 s: several near-line passages; with the two-branch
+    # smoother the estimate spends far less of the run on the team's mirror image than without
+    shares = {}
+    for smooth in (False, True):
+        params = RadioParams()
+        sc = load_scenario("team-4-moving")
+        ids = list(sc.node_ids)
+        dt = 1.0 / sc.loop_hz
+        traj = simulate_trajectories(sc, 301.0, 0.02, waypoint_seed=seed)
+        sim = MeasurementSimulator(traj, params, np.random.default_rng(seed), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
+        loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
+                            lambda i, j: params.tof_bias_m)
+        loc.smooth_passages = smooth
+        E, T = [], []
+        for s in range(1500):
+            t1 = (s + 1) * dt
+            E.append(loc.step(sim.measure(s, s * dt, t1, tuple(ids)), t1).est)
+            T.append(traj.at(t1))
+        shares[smooth] = _minority_mirror_share(np.array(E)[5:], np.array(T)[5:])
+        assert np.isfinite(np.array(E)).all()
+        if smooth:
+            assert loc.passages, "300 s of random lock-step waypoints pass near a line"
+    assert shares[True] < 0.1 and shares[True] < shares[False], shares

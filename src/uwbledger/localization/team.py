@@ -15,6 +15,14 @@ What a moving team needs beyond the laboratory chain (and what this does):
   would bend the estimate out of the line to a side nothing decides; there the
   parts of the state across the line follow the motion model alone until the
   team is thicker than ``line_leave_m`` again.
+* **Passages re-decided with hindsight.** The motion model alone still picks
+  the wrong side at times (robots stop, turn, wait at waypoints near the
+  line). Once the team has left a passage (its RMS distance from its line
+  below ``pass_enter_m``, then above ``pass_leave_m`` for ``pass_lag_s``), the
+  two-branch smoother of :mod:`~uwbledger.localization.passage` re-estimates
+  the window from before the passage to now both ways and, if the mirrored
+  branch fits the window's ranges, TDoA and a straight-driving motion prior
+  clearly better, the filter is mirrored.
 * **A named frame** (:mod:`uwbledger.localization.frames`): published
   positions have the origin node at (0, 0) and the axis node on +x, whatever
   the ids and the active set.
@@ -38,6 +46,7 @@ import numpy as np
 
 from uwbledger.localization.rigid import rigid_fit_2d
 from uwbledger.localization.frames import Frame, frame_order
+from uwbledger.localization.passage import Window, decide
 from uwbledger.localization.teamfilter import TeamFilter, thinness
 from uwbledger.localization.validity import check_passive_fixes
 from uwbledger.localization.warmstart import active_frame_gn, tdoa_batch
@@ -134,6 +143,16 @@ class TeamLocalizer:
         self._bad = np.zeros(len(self.ids), int)
         self.line_enter_m, self.line_leave_m, self.line_hold_s = 0.15, 0.25, 5.0
         self._hold_since = 0.0
+        #: near-line passages re-decided by the two-branch smoother (:mod:`~uwbledger.localization.passage`):
+        #: entered below ``pass_enter_m``, left above ``pass_leave_m``, decided ``pass_lag_s`` after leaving
+        #: over a window from ``pass_pre_s`` before entering (passages longer than ``pass_max_s``: not decided)
+        self.smooth_passages = True
+        self.pass_enter_m, self.pass_leave_m, self.pass_lag_s, self.pass_pre_s, self.pass_max_s = 0.3, 0.45, 2.0, 3.0, 30.0
+        self.pass_margin = 3.0
+        self.pass_kw: dict = {}
+        self._hist: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._pass: dict | None = None
+        self.passages: list = []  #: the verdicts, in order (diagnostics)
 
     # -- measurements in -------------------------------------------------------------------------
     def _hold(self, meas) -> None:
@@ -280,7 +299,63 @@ class TeamLocalizer:
                 if not f.started[a]:
                     self._start_passive(a, act, ai, now)
         f.fix_gauge()
+        if self.smooth_passages:
+            self._passage(meas, now)
         return self._publish(flags, ai)
+
+    def _record(self, meas, now: float) -> None:
+        """This tick's filter positions and bias-corrected measurements into the passage history."""
+        ix = self.index
+        rng = [(float(t), ix[int(i)], ix[int(j)], float(r) - self.pair_bias(int(i), int(j)))
+               for t, i, j, r in zip(meas.tof_t, meas.tof_i, meas.tof_j, meas.tof_range)
+               if int(i) in ix and int(j) in ix and np.isfinite(r)]
+        td = [(float(t), ix[int(l)], ix[int(i)], ix[int(j)], float(d))
+              for t, l, i, j, d in zip(meas.tdoa_t, meas.tdoa_l, meas.tdoa_i, meas.tdoa_j, meas.tdoa_diff)
+              if int(l) in ix and int(i) in ix and int(j) in ix and np.isfinite(d)]
+        self._hist.append((float(now), self.filter.positions(), np.array(rng, float).reshape(-1, 4),
+                           np.array(td, float).reshape(-1, 5)))
+        keep_from = now - self.pass_max_s - self.pass_pre_s - self.pass_lag_s
+        while self._hist and self._hist[0][0] < keep_from:
+            self._hist.pop(0)
+
+    def _passage(self, meas, now: float) -> None:
+        """Track near-line passages of the team; once one is over, let the two-branch smoother decide
+        on which side the team came out, and mirror the filter if it says the other one."""
+        f = self.filter
+        if not f.started.all():
+            self._pass, self._hist = None, []
+            return
+        self._record(meas, now)
+        d, _ = thinness(f.positions())
+        p = self._pass
+        if p is None:
+            if d < self.pass_enter_m:
+                self._pass = {"enter": now, "min_d": d, "min_t": now, "exit": None}
+            return
+        if d < p["min_d"]:
+            p["min_d"], p["min_t"] = d, now
+        if p["exit"] is None and d > self.pass_leave_m:
+            p["exit"] = now
+        elif p["exit"] is not None and d < self.pass_enter_m:
+            p["exit"] = None
+        if now - p["enter"] > self.pass_max_s:
+            self._pass = None
+            return
+        if p["exit"] is None or now - p["exit"] < self.pass_lag_s:
+            return
+        self._pass = None
+        hist = [h for h in self._hist if h[0] >= p["enter"] - self.pass_pre_s - 1e-9]
+        tt = np.array([h[0] for h in hist])
+        win = Window(tt, np.stack([h[1] for h in hist]), np.concatenate([h[2] for h in hist]),
+                     np.concatenate([h[3] for h in hist]))
+        v = decide(win, self.z, thin_m=self.pass_enter_m, margin=self.pass_margin, sigma_r=self.s_tof,
+                   sigma_d=self.s_tdoa, **self.pass_kw)
+        self.passages.append(v)
+        if v.flip:
+            _, u = thinness(f.positions())
+            f.reflect(u)
+            M = 2.0 * np.outer(u, u) - np.eye(2)
+            self._hist = [(t, xy @ M.T, r, q) for t, xy, r, q in self._hist]  # stays continuous with the state
 
     def _hold_through_line(self) -> None:
         """Near-collinear team (RMS distance from its line below ``line_enter_m``): range noise would
