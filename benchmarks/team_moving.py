@@ -66,6 +66,18 @@ def per_tick_mirror_rmse(est: np.ndarray, ref: np.ndarray, ids: list[int], valid
     return {nid: float(np.sqrt(pick[m[:, a], a].mean())) for a, nid in enumerate(ids)}
 
 
+def minority_mirror_share(est: np.ndarray, ref: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Share of scored ticks on which the estimate fits the reference better with the other mirror than
+    the run's majority: the time the team spent on its mirror image after a passage decided wrongly."""
+    e = []
+    for mirror in (False, True):
+        A, scored, _ = align_per_tick(est, ref, valid, mirror=mirror)
+        v = np.ones(A.shape[:2], bool) if valid is None else np.asarray(valid, bool)
+        e.append(np.where(v, ((A - ref[..., :2]) ** 2).sum(-1), 0.0).sum(1))
+    side = (e[0] <= e[1])[scored]
+    return float(min(side.mean(), 1.0 - side.mean())) if side.size else float("nan")
+
+
 def run_one(seed: int, k: int, duration: float) -> dict:
     sc = load_scenario("team-4-moving")
     radio = RadioParams.from_mapping(sc.radio)
@@ -123,7 +135,11 @@ def run_one(seed: int, k: int, duration: float) -> dict:
             "chain_mirror_per_tick_m": per_tick_mirror_rmse(est[skip:], truth[skip:], ids),
             "mds_mirror_per_tick_m": per_tick_mirror_rmse(np.concatenate([mds[skip:], np.zeros_like(mds[skip:, :, :1])], -1),
                                                           truth[skip:], ids, mds_ok[skip:]), "published_share": float(pub.mean()), "flagged_fixes": flagged,
-            "calibration": cal.as_dict(), "frame": frame.statement(), "mirrored": chain.mirrored}
+            "calibration": cal.as_dict(), "frame": frame.statement(), "mirrored": chain.mirrored,
+            "minority_mirror_share": {"chain": minority_mirror_share(est[skip:], truth[skip:]),
+                                      "mds": minority_mirror_share(np.concatenate([mds[skip:], np.zeros_like(mds[skip:, :, :1])], -1),
+                                                                   truth[skip:], mds_ok[skip:])},
+            "passages": {"decided": len(loc.passages), "mirrored": sum(v.flip for v in loc.passages)}}
 
 
 def shortbag(bag: str, mapping_path: str) -> dict:
@@ -193,7 +209,9 @@ def main(argv: list[str] | None = None) -> int:
             cal = r["calibration"]
             print(f"k={k} seed={seed}: calibration used={cal['used']} offsets={cal['offsets_m']} se={cal['se_m']}; "
                   f"flagged fixes {r['flagged_fixes']}, published {100 * r['published_share']:.1f} %, "
-                  f"cpu {r['cpu_s']} s")
+                  f"cpu {r['cpu_s']} s; near-line passages decided {r['passages']['decided']}, mirrored "
+                  f"{r['passages']['mirrored']}; share of ticks on the minority mirror: chain "
+                  f"{r['minority_mirror_share']['chain']:.3f}, MDS {r['minority_mirror_share']['mds']:.3f}")
             for nid in r["chain_m"]:
                 c, m = r["chain_m"][nid], r["mds_m"][nid]
                 # the targets: with k = n every robot below MDS; with fewer active nodes the always-active
@@ -212,6 +230,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['max_published_error_m'][nid]:.2f} m | mirror per tick (diagnostic): chain "
                       f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m, max "
                       f"published-fix error {r['max_published_error_mirror_per_tick_m'][nid]:.2f} m")
+    for k in a.k:
+        sh = [r["minority_mirror_share"] for r in rows if r.get("k") == k]
+        if sh and not a.json:
+            print(f"k={k}: mean share of ticks on the minority mirror over the seeds: chain "
+                  f"{np.mean([x['chain'] for x in sh]):.3f}, MDS {np.mean([x['mds'] for x in sh]):.3f}")
     for k, (met, tot, pub, *worst) in tally.items():
         print(f"k={k}: relative-RMSE target met for {met} of {tot} robot-runs; largest error of a fix published "
               f"as good <= 1 m for {pub} of {tot} (range over the robot-runs {np.nanmin(worst):.2f}-"

@@ -150,6 +150,8 @@ class TeamLocalizer:
         self.pass_enter_m, self.pass_leave_m, self.pass_lag_s, self.pass_pre_s, self.pass_max_s = 0.3, 0.45, 2.0, 3.0, 30.0
         self.pass_margin = 3.0
         self.pass_kw: dict = {}
+        #: while a passage is undecided, no fix counts as good (the team's side is not known yet)
+        self.provisional_in_passage = True
         self._hist: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         self._pass: dict | None = None
         self.passages: list = []  #: the verdicts, in order (diagnostics)
@@ -439,6 +441,8 @@ class TeamLocalizer:
         fresh = st & (f.stats.fused > 0)
         raw[fresh] = self.est[fresh]
         ok = fresh & (sig <= self.max_sigma_m) & np.array([nid not in flags for nid in self.ids])
+        if self.provisional_in_passage and self._pass is not None:
+            ok[:] = False
         if not np.all(np.isfinite(self.est)):
             raise FloatingPointError("non-finite position in the team localizer")
         return TeamTick(self.est.copy(), ok, sig, raw, flags)
