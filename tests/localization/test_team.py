@@ -152,3 +152,28 @@ def test_passages_decided_with_hindsight_keep_the_team_on_its_side(seed: int) ->
         if smooth:
             assert loc.passages, "300 s of random lock-step waypoints pass near a line"
     assert shares[True] < 0.1 and shares[True] < shares[False], shares
+
+
+def test_a_long_passage_is_decided_over_its_last_part(monkeypatch) -> None:
+    import uwbledger.localization.team as team_mod
+
+    spans = []
+    real = team_mod.decide
+
+    def spy(win, z, **kw):
+        spans.append(float(win.t[-1] - win.t[0]))
+        return real(win, z, **kw)
+
+    monkeypatch.setattr(team_mod, "decide", spy)
+    params = RadioParams()
+    sc = load_scenario("team-4-moving")
+    ids = list(sc.node_ids)
+    traj = simulate_trajectories(sc, 121.0, 0.02, waypoint_seed=4)
+    sim = MeasurementSimulator(traj, params, np.random.default_rng(4), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
+    loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
+                        lambda i, j: params.tof_bias_m)
+    loc.pass_max_s = 2.0
+    for s in range(600):
+        loc.step(sim.measure(s, s * 0.2, (s + 1) * 0.2, tuple(ids)), (s + 1) * 0.2)
+    assert spans and len(spans) == len(loc.passages)
+    assert max(spans) <= loc.pass_max_s + loc.pass_pre_s + loc.pass_lag_s + 1e-6

@@ -145,7 +145,8 @@ class TeamLocalizer:
         self._hold_since = 0.0
         #: near-line passages re-decided by the two-branch smoother (:mod:`~uwbledger.localization.passage`):
         #: entered below ``pass_enter_m``, left above ``pass_leave_m``, decided ``pass_lag_s`` after leaving
-        #: over a window from ``pass_pre_s`` before entering (passages longer than ``pass_max_s``: not decided)
+        #: over a window from ``pass_pre_s`` before entering (of a passage longer than ``pass_max_s``, from
+        #: ``pass_pre_s`` before its last ``pass_max_s``)
         self.smooth_passages = True
         self.pass_enter_m, self.pass_leave_m, self.pass_lag_s, self.pass_pre_s, self.pass_max_s = 0.3, 0.45, 2.0, 3.0, 30.0
         self.pass_margin = 3.0
@@ -340,13 +341,11 @@ class TeamLocalizer:
             p["exit"] = now
         elif p["exit"] is not None and d < self.pass_enter_m:
             p["exit"] = None
-        if now - p["enter"] > self.pass_max_s:
-            self._pass = None
-            return
         if p["exit"] is None or now - p["exit"] < self.pass_lag_s:
             return
         self._pass = None
-        hist = [h for h in self._hist if h[0] >= p["enter"] - self.pass_pre_s - 1e-9]
+        start = max(p["enter"], now - self.pass_lag_s - self.pass_max_s) - self.pass_pre_s
+        hist = [h for h in self._hist if h[0] >= start - 1e-9]
         tt = np.array([h[0] for h in hist])
         win = Window(tt, np.stack([h[1] for h in hist]), np.concatenate([h[2] for h in hist]),
                      np.concatenate([h[3] for h in hist]))
