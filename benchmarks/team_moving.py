@@ -7,7 +7,10 @@ validity) with the authors' role allocation, and score per robot the relative RM
 rigid fit; mirror once per run) beside classical MDS of the bias-corrected ranges among all
 nodes (as if every node were active), and the largest error of a published fix.
 
-    .venv/bin/python benchmarks/team_moving.py [--seeds 1 2 3 4 5] [--k 4 3] [--duration 300] [--json]
+    .venv/bin/python benchmarks/team_moving.py [--seeds 1 2 3 4 5] [--k 4 3] [--duration 300] [--ablation] [--json]
+
+``--ablation`` also runs every seed without the near-line passage smoother (the baseline of the
+same run for what the smoother is worth).
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ def minority_mirror_share(est: np.ndarray, ref: np.ndarray, valid: np.ndarray | 
     return float(min(side.mean(), 1.0 - side.mean())) if side.size else float("nan")
 
 
-def run_one(seed: int, k: int, duration: float) -> dict:
+def run_one(seed: int, k: int, duration: float, smooth: bool = True) -> dict:
     sc = load_scenario("team-4-moving")
     radio = RadioParams.from_mapping(sc.radio)
     ids = list(sc.node_ids)
@@ -100,6 +103,7 @@ def run_one(seed: int, k: int, duration: float) -> dict:
     frame = resolve_frame(ids, sc.always_active, {nd.id: nd.fixed for nd in sc.nodes}, sc.frame_nodes)
     loc = TeamLocalizer(ids, heights, frame, cal.pair_bias, sigma_tof_m=radio.tof_sigma_m,
                         sigma_tdoa_m=radio.tdoa_sigma_m)
+    loc.smooth_passages = smooth
     sim = MeasurementSimulator(traj, radio, _rng(seed, 3), sc.f_uwb_max_hz, biases)
     always = tuple(ids.index(a) for a in sc.always_active)
     active = tuple(ids)
@@ -193,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, nargs="+", default=[4, 3])
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--ablation", action="store_true",
+                    help="also run every seed without the passage smoother and print its figures beside")
     ap.add_argument("--shortbag", help="also: this recording (e.g. the TIERS shortbag folder) ...")
     ap.add_argument("--mapping", default="examples/tiers-shortbag.toml", help="... with this mapping")
     a = ap.parse_args(argv)
@@ -230,6 +236,20 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['max_published_error_m'][nid]:.2f} m | mirror per tick (diagnostic): chain "
                       f"{r['chain_mirror_per_tick_m'][nid]:.3f} MDS {r['mds_mirror_per_tick_m'][nid]:.3f} m, max "
                       f"published-fix error {r['max_published_error_mirror_per_tick_m'][nid]:.2f} m")
+    for k in (a.k if a.ablation else []):
+        met = tot = 0
+        share = []
+        for seed in a.seeds:
+            r = run_one(seed, k, a.duration, smooth=False)
+            share.append(r["minority_mirror_share"]["chain"])
+            for nid, c in r["chain_m"].items():
+                m = r["mds_m"][nid]
+                below = k >= len(r["chain_m"]) or nid in always
+                met += (c < m) if below else (c <= 2.0 * m)
+                tot += 1
+        if not a.json:
+            print(f"k={k} without the passage smoother (same seeds, same run): relative-RMSE target met for {met} of "
+                  f"{tot} robot-runs; mean share of ticks on the minority mirror {np.mean(share):.3f}")
     for k in a.k:
         sh = [r["minority_mirror_share"] for r in rows if r.get("k") == k]
         if sh and not a.json:
