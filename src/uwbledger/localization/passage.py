@@ -216,17 +216,18 @@ def mirrored_after(xy: np.ndarray, s_line: int) -> tuple[np.ndarray, np.ndarray]
     return out, u
 
 
-def line_moments(xy: np.ndarray, thin_m: float) -> list[int]:
-    """Ticks where the track (W, n, 2) is locally thinnest (RMS distance from its principal line, a
-    local minimum below ``thin_m``), the thinnest tick first; where the team's mirror could begin."""
+def line_moments(xy: np.ndarray, thin_m: float, most: int = 4) -> list[int]:
+    """Up to ``most`` ticks where the track (W, n, 2) is locally thinnest (RMS distance from its
+    principal line, a local minimum below ``thin_m``), thinnest first; where the mirror could begin."""
     c = xy - xy.mean(axis=1, keepdims=True)
     th = np.linalg.svd(c, compute_uv=False)[:, -1] / np.sqrt(xy.shape[1])
     best = int(np.argmin(th))
     inner = [s for s in range(1, len(th) - 1) if th[s] < thin_m and th[s] <= th[s - 1] and th[s] <= th[s + 1]]
-    return [best] + [s for s in inner if s != best]
+    return ([best] + sorted((s for s in inner if s != best), key=lambda s: th[s]))[:most]
 
 
-def decide(win: Window, z: np.ndarray, *, thin_m: float = 0.3, margin: float = 3.0, **kw) -> Verdict:
+def decide(win: Window, z: np.ndarray, *, thin_m: float = 0.3, margin: float = 3.0, most: int = 3,
+           **kw) -> Verdict:
     """Smooth the window both ways (see the module docstring): the "keep" branch from the forward
     track, the "flip" branch from it mirrored at each of its :func:`line_moments` (the cheapest
     counts); flip when that is cheaper than keeping by ``margin``."""
@@ -234,7 +235,7 @@ def decide(win: Window, z: np.ndarray, *, thin_m: float = 0.3, margin: float = 3
         return Verdict(float("nan"), float("nan"), False, float(win.t[0]) if len(win.t) else float("nan"))
     _, keep = solve_branch(win, win.xy, z, **kw)
     best, t_line = np.inf, float(win.t[0])
-    for s_line in line_moments(win.xy, thin_m):
+    for s_line in line_moments(win.xy, thin_m, most):
         start, _ = mirrored_after(win.xy, s_line)
         _, cost = solve_branch(win, start, z, **kw)
         if cost < best:
