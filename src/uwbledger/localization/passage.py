@@ -152,9 +152,9 @@ def _robust_lm(prob: _Problem, x: np.ndarray, f_scale: float, max_iter: int) -> 
 
     Written by hand rather than with ``scipy.optimize.least_squares``: the smoother's normal
     matrix is banded (a residual ties at most two neighbouring ticks, the motion prior three), so
-    it is assembled straight into band storage and solved by a banded Cholesky per iteration --
-    a few milliseconds per branch, where the library's sparse trust-region steps take ~100 ms,
-    too slow to decide a passage within a loop tick.
+    it is assembled straight into band storage and solved by a banded Cholesky per iteration;
+    the library's trust-region solver knows no band structure and was an order of magnitude
+    slower on these windows -- too slow to decide a passage within a loop tick.
     Returns (x, cost) with cost = 0.5 sum f^2 rho((r/f)^2), rho(s) = 2 (sqrt(1 + s) - 1).
     """
     f2 = f_scale * f_scale
