@@ -81,6 +81,18 @@ def _shape_rmse(E: np.ndarray, T: np.ndarray) -> float:
     return float(np.sqrt(np.minimum(*errs).mean()))
 
 
+def _moving_team(seed: int, seconds: float):
+    """team-4-moving with the default radio and no node biases: (ids, trajectory, simulator, localizer)."""
+    params = RadioParams()
+    sc = load_scenario("team-4-moving")
+    ids = list(sc.node_ids)
+    traj = simulate_trajectories(sc, seconds + 1.0, 0.02, waypoint_seed=seed)
+    sim = MeasurementSimulator(traj, params, np.random.default_rng(seed), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
+    loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
+                        lambda i, j: params.tof_bias_m)
+    return ids, traj, sim, loc
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_motion_prior_is_never_worse_than_no_prior_on_a_moving_team(seed: int) -> None:
     # no prior: every tick's held ranges on their own (classical MDS of the snapshot, the same holds);
@@ -89,13 +101,8 @@ def test_motion_prior_is_never_worse_than_no_prior_on_a_moving_team(seed: int) -
     from uwbledger.localization.mds import classical_mds
 
     params = RadioParams()
-    sc = load_scenario("team-4-moving")
-    ids = list(sc.node_ids)
-    dt = 1.0 / sc.loop_hz
-    traj = simulate_trajectories(sc, 61.0, 0.02, waypoint_seed=seed)
-    sim = MeasurementSimulator(traj, params, np.random.default_rng(seed), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
-    loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
-                        lambda i, j: params.tof_bias_m)
+    ids, traj, sim, loc = _moving_team(seed, 60.0)
+    dt = 0.2
     hold = RangeHold(0.6)
     E, M, T = [], [], []
     for s in range(300):
@@ -133,14 +140,8 @@ def test_passages_decided_with_hindsight_keep_the_team_on_its_side(seed: int) ->
     # smoother the estimate spends far less of the run on the team's mirror image than without
     shares = {}
     for smooth in (False, True):
-        params = RadioParams()
-        sc = load_scenario("team-4-moving")
-        ids = list(sc.node_ids)
-        dt = 1.0 / sc.loop_hz
-        traj = simulate_trajectories(sc, 301.0, 0.02, waypoint_seed=seed)
-        sim = MeasurementSimulator(traj, params, np.random.default_rng(seed), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
-        loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
-                            lambda i, j: params.tof_bias_m)
+        ids, traj, sim, loc = _moving_team(seed, 300.0)
+        dt = 0.2
         loc.smooth_passages = smooth
         E, T = [], []
         for s in range(1500):
@@ -165,13 +166,7 @@ def test_a_long_passage_is_decided_over_its_last_part(monkeypatch) -> None:
         return real(win, z, **kw)
 
     monkeypatch.setattr(team_mod, "decide", spy)
-    params = RadioParams()
-    sc = load_scenario("team-4-moving")
-    ids = list(sc.node_ids)
-    traj = simulate_trajectories(sc, 121.0, 0.02, waypoint_seed=4)
-    sim = MeasurementSimulator(traj, params, np.random.default_rng(4), sc.f_uwb_max_hz, {i: 0.0 for i in ids})
-    loc = TeamLocalizer(ids, np.zeros(len(ids)), resolve_frame(ids, sc.always_active, {}, sc.frame_nodes),
-                        lambda i, j: params.tof_bias_m)
+    ids, traj, sim, loc = _moving_team(4, 120.0)
     loc.pass_max_s = 2.0
     for s in range(600):
         loc.step(sim.measure(s, s * 0.2, (s + 1) * 0.2, tuple(ids)), (s + 1) * 0.2)
