@@ -216,7 +216,7 @@ def mirrored_after(xy: np.ndarray, s_line: int) -> tuple[np.ndarray, np.ndarray]
     return out, u
 
 
-def line_moments(xy: np.ndarray, thin_m: float, most: int = 4) -> list[int]:
+def line_moments(xy: np.ndarray, thin_m: float, most: int = 3) -> list[int]:
     """Up to ``most`` ticks where the track (W, n, 2) is locally thinnest (RMS distance from its
     principal line, a local minimum below ``thin_m``), thinnest first; where the mirror could begin."""
     c = xy - xy.mean(axis=1, keepdims=True)

@@ -39,6 +39,7 @@ node on +x, z the known heights). Pure numeric code; no I/O.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -150,10 +151,9 @@ class TeamLocalizer:
         self.smooth_passages = True
         self.pass_enter_m, self.pass_leave_m, self.pass_lag_s, self.pass_pre_s, self.pass_max_s = 0.3, 0.45, 2.0, 3.0, 30.0
         self.pass_margin = 3.0
-        self.pass_kw: dict = {}
         #: while a passage is undecided, no fix counts as good (the team's side is not known yet)
         self.provisional_in_passage = True
-        self._hist: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._hist: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()
         self._pass: dict | None = None
         self.passages: list = []  #: the verdicts, in order (diagnostics)
 
@@ -319,24 +319,23 @@ class TeamLocalizer:
                            np.array(td, float).reshape(-1, 5)))
         keep_from = now - self.pass_max_s - self.pass_pre_s - self.pass_lag_s
         while self._hist and self._hist[0][0] < keep_from:
-            self._hist.pop(0)
+            self._hist.popleft()
 
     def _passage(self, meas, now: float) -> None:
         """Track near-line passages of the team; once one is over, let the two-branch smoother decide
         on which side the team came out, and mirror the filter if it says the other one."""
         f = self.filter
         if not f.started.all():
-            self._pass, self._hist = None, []
+            self._pass = None
+            self._hist.clear()
             return
         self._record(meas, now)
         d, _ = thinness(f.positions())
         p = self._pass
         if p is None:
             if d < self.pass_enter_m:
-                self._pass = {"enter": now, "min_d": d, "min_t": now, "exit": None}
+                self._pass = {"enter": now, "exit": None}
             return
-        if d < p["min_d"]:
-            p["min_d"], p["min_t"] = d, now
         if p["exit"] is None and d > self.pass_leave_m:
             p["exit"] = now
         elif p["exit"] is not None and d < self.pass_enter_m:
@@ -350,13 +349,13 @@ class TeamLocalizer:
         win = Window(tt, np.stack([h[1] for h in hist]), np.concatenate([h[2] for h in hist]),
                      np.concatenate([h[3] for h in hist]))
         v = decide(win, self.z, thin_m=self.pass_enter_m, margin=self.pass_margin, sigma_r=self.s_tof,
-                   sigma_d=self.s_tdoa, **self.pass_kw)
+                   sigma_d=self.s_tdoa)
         self.passages.append(v)
         if v.flip:
             _, u = thinness(f.positions())
             f.reflect(u)
             M = 2.0 * np.outer(u, u) - np.eye(2)
-            self._hist = [(t, xy @ M.T, r, q) for t, xy, r, q in self._hist]  # stays continuous with the state
+            self._hist = deque((t, xy @ M.T, r, q) for t, xy, r, q in self._hist)  # continuous with the state
 
     def _hold_through_line(self) -> None:
         """Near-collinear team (RMS distance from its line below ``line_enter_m``): range noise would
