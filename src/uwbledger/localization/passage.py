@@ -77,15 +77,23 @@ class _Problem:
         self.acc_cols = np.stack([self.col(s - 1, a, c), self.col(s, a, c), self.col(s + 1, a, c)], 1)
         self.acc_vals = np.tile(ka * np.array([1.0, -2.0, 1.0]), (len(s), 1))
         self.bandwidth = 4 * self.n  #: of the normal matrix: the prior ties ticks s-1 and s+1
+        self._pat: tuple | None = None
+        self.rng_nodes = tuple(self.rng[:, q].astype(int) for q in (1, 2))
+        self.rng_cols = np.hstack([self._cols(self.rs, a) for a in self.rng_nodes])
+        self.tdoa_nodes = tuple(self.tdoa[:, q].astype(int) for q in (1, 2, 3))
+        l_, a_, b_ = self.tdoa_nodes
+        self.tdoa_cols = np.hstack([self._cols(self.ds, v) for v in (l_, b_, a_)])  # the order of blocks()' values
 
     def col(self, s, a, c):
         return (np.asarray(s) * self.n + a) * 2 + c
 
-    def _at(self, X: np.ndarray, s: np.ndarray, w: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Interpolated positions (m, 2) of nodes a at (s, w), and their columns (m, 4)."""
-        p = X[s, a] * (1.0 - w)[:, None] + X[s + 1, a] * w[:, None]
-        cols = np.stack([self.col(s, a, 0), self.col(s, a, 1), self.col(s + 1, a, 0), self.col(s + 1, a, 1)], 1)
-        return p, cols
+    def _at(self, X: np.ndarray, s: np.ndarray, w: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Interpolated positions (m, 2) of nodes a at (s, w)."""
+        return X[s, a] * (1.0 - w)[:, None] + X[s + 1, a] * w[:, None]
+
+    def _cols(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """The state columns (m, 4) an interpolated position of nodes a at s depends on."""
+        return np.stack([self.col(s, a, 0), self.col(s, a, 1), self.col(s + 1, a, 0), self.col(s + 1, a, 1)], 1)
 
     @staticmethod
     def _vals(w: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -97,23 +105,22 @@ class _Problem:
         na = len(self.anchor)
         out.append(((x[:na] - self.anchor) / self.sa, np.arange(na)[:, None], np.full((na, 1), 1.0 / self.sa)))
         if len(self.rng):
-            a, b = self.rng[:, 1].astype(int), self.rng[:, 2].astype(int)
-            (pa, ca), (pb, cb) = self._at(X, self.rs, self.rw, a), self._at(X, self.rs, self.rw, b)
-            d = pa - pb
+            a, b = self.rng_nodes
+            d = self._at(X, self.rs, self.rw, a) - self._at(X, self.rs, self.rw, b)
             h = np.sqrt((d * d).sum(1) + (self.z[a] - self.z[b]) ** 2)
             g = d / np.maximum(h, 1e-6)[:, None] / self.sr
-            out.append(((h - self.rng[:, 3]) / self.sr, np.hstack([ca, cb]),
+            out.append(((h - self.rng[:, 3]) / self.sr, self.rng_cols,
                         np.hstack([self._vals(self.rw, g), self._vals(self.rw, -g)])))
         if len(self.tdoa):
-            l, a, b = (self.tdoa[:, q].astype(int) for q in (1, 2, 3))
-            (pl, cl), (pa, ca), (pb, cb) = (self._at(X, self.ds, self.dw, v) for v in (l, a, b))
-            db, da = pl - pb, pl - pa
+            l, a, b = self.tdoa_nodes
+            pl = self._at(X, self.ds, self.dw, l)
+            db, da = pl - self._at(X, self.ds, self.dw, b), pl - self._at(X, self.ds, self.dw, a)
             hb = np.sqrt((db * db).sum(1) + (self.z[l] - self.z[b]) ** 2)
             ha = np.sqrt((da * da).sum(1) + (self.z[l] - self.z[a]) ** 2)
             gb = db / np.maximum(hb, 1e-6)[:, None] / self.sd
             ga = da / np.maximum(ha, 1e-6)[:, None] / self.sd
             w = self.dw
-            out.append(((hb - ha - self.tdoa[:, 4]) / self.sd, np.hstack([cl, cb, ca]),
+            out.append(((hb - ha - self.tdoa[:, 4]) / self.sd, self.tdoa_cols,
                         np.hstack([self._vals(w, gb - ga), self._vals(w, -gb), self._vals(w, ga)])))
         return out
 
@@ -128,23 +135,33 @@ class _Problem:
             r0 += len(r)
         return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, self.N))
 
-    def normal(self, blocks, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(upper band (u + 1, N) of J^T W J in ``solveh_banded``'s layout, J^T W r) for IRLS weights."""
+    def _pattern(self, blocks) -> tuple[list, np.ndarray, np.ndarray]:
+        """Where each row's products land in band storage; fixed for a window (the columns a residual
+        depends on do not change between iterations): (per block (k, l), band indices, gradient columns)."""
         u, N = self.bandwidth, self.N
-        idx, val, gi, gv, r0 = [], [], [], [], 0
-        for r, c, v in blocks:
-            w = weights[r0:r0 + len(r)]
-            r0 += len(r)
-            K = c.shape[1]
-            k, l = np.triu_indices(K)
+        pairs, idx = [], []
+        for _, c, _ in blocks:
+            k, l = np.triu_indices(c.shape[1])
             ci, cj = c[:, k], c[:, l]
             lo, hi = np.minimum(ci, cj), np.maximum(ci, cj)
-            vv = w[:, None] * v[:, k] * v[:, l] 
-            idx.append(((u - (hi - lo)) * N + hi).ravel()); val.append(vv.ravel())
-            gi.append(c.ravel()); gv.append(((w * r)[:, None] * v).ravel())
-        band = np.bincount(np.concatenate(idx), np.concatenate(val), minlength=(u + 1) * N).reshape(u + 1, N)
-        g = np.bincount(np.concatenate(gi), np.concatenate(gv), minlength=N)
-        return band, g
+            pairs.append((k, l))
+            idx.append(((u - (hi - lo)) * N + hi).ravel())
+        return pairs, np.concatenate(idx), np.concatenate([c.ravel() for _, c, _ in blocks])
+
+    def normal(self, blocks, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(upper band (u + 1, N) of J^T W J in ``solveh_banded``'s layout, J^T W r) for IRLS weights."""
+        if self._pat is None:
+            self._pat = self._pattern(blocks)
+        pairs, idx, gi = self._pat
+        val, gv, r0 = [], [], 0
+        for (r, _, v), (k, l) in zip(blocks, pairs):
+            w = weights[r0:r0 + len(r)]
+            r0 += len(r)
+            val.append((w[:, None] * v[:, k] * v[:, l]).ravel())
+            gv.append(((w * r)[:, None] * v).ravel())
+        u, N = self.bandwidth, self.N
+        band = np.bincount(idx, np.concatenate(val), minlength=(u + 1) * N).reshape(u + 1, N)
+        return band, np.bincount(gi, np.concatenate(gv), minlength=N)
 
 
 def _robust_lm(prob: _Problem, x: np.ndarray, f_scale: float, max_iter: int) -> tuple[np.ndarray, float]:
