@@ -40,3 +40,11 @@ def test_team_without_fixed_node_runs_the_team_chain_by_default(tmp_path: Path) 
     assert set(cal["true_node_offsets_m"]) == {"2", "5", "6", "9"}
     html = (tmp_path / "o" / "report.html").read_text()
     assert "classical MDS" in html
+
+
+def test_the_summary_counts_the_passages_the_team_chain_decided(tmp_path: Path) -> None:
+    out = run_experiment(load_scenario("team-4-moving"), tmp_path / "o", ledger="none", duration_s=105.0)
+    st = out.summary["solver_stats"]
+    assert st["team"]["passages_decided"] >= 1  # seed 1: the first passage is decided at ~99 s
+    assert 0 <= st["team"]["passages_mirrored"] <= st["team"]["passages_decided"]
+    assert st["improved"]["passages_decided"] == 0  # the laboratory chain has no such step

@@ -156,6 +156,7 @@ class TeamLocalizer:
         self._hist: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()
         self._pass: dict | None = None
         self.passages: list = []  #: the verdicts, in order (diagnostics)
+        self.mirrored = 0  #: passages whose verdict mirrored the team
 
     # -- measurements in -------------------------------------------------------------------------
     def _hold(self, meas) -> None:
@@ -352,6 +353,7 @@ class TeamLocalizer:
                    sigma_d=self.s_tdoa)
         self.passages.append(v)
         if v.flip:
+            self.mirrored += 1
             _, u = thinness(f.positions())
             f.reflect(u)
             M = 2.0 * np.outer(u, u) - np.eye(2)

@@ -64,6 +64,8 @@ class SolveStats:
     failed: int = 0  #: node-ticks that kept their previous position
     gated: int = 0  #: fixes rejected by the plausibility gate (``max_jump_m``)
     passive_flagged: int = 0  #: passive fixes the chain's validity check held back (``passive_validity``)
+    passages_decided: int = 0  #: team chain: near-line passages decided again with hindsight
+    passages_mirrored: int = 0  #: team chain: of those, how many mirrored the team
 
 
 # ---------------------------------------------------------------------------

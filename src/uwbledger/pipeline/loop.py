@@ -206,6 +206,7 @@ class UwbChain:
         if self.team is not None:
             tk = self.team.step(meas, float(t))
             est, ok, sig = tk.est, tk.ok, tk.sigma
+            self.stats.passages_decided, self.stats.passages_mirrored = len(self.team.passages), self.team.mirrored
         else:
             est, ok, sig = localize_tick(meas, self.node_ids, self.heights, self.prev, self.cfg, self.stats,
                                          self.prev_ok, anchors_of=None if owners is None else owners.anchors_of(t))
