@@ -38,6 +38,19 @@ def check_config(radio: RadioParams, offsets_m: Mapping[int, float] | None = Non
     return cfg
 
 
+def _medians_by_key(keys: np.ndarray, values: np.ndarray) -> list[tuple[tuple[int, ...], float]]:
+    """Per distinct row of ``keys`` (m, c) integers, in sorted order, the median of its finite ``values``."""
+    ok = np.isfinite(values)
+    keys, values = keys[ok], values[ok]
+    if not len(keys):
+        return []
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    segs = np.split(values[order], np.flatnonzero(np.diff(inv[order])) + 1)
+    return [(tuple(int(x) for x in k), float(np.median(seg))) for k, seg in zip(uniq.tolist(), segs)]
+
+
 def tick_ranges(meas: TickMeasurements) -> list[tuple[int, int, float]]:
     """``[(from, to, range m), ...]``: per measured pair the median raw range of the tick, both directions.
 
@@ -47,17 +60,9 @@ def tick_ranges(meas: TickMeasurements) -> list[tuple[int, int, float]]:
     """
     if not len(meas.tof_t):
         return []
-    i = np.minimum(meas.tof_i, meas.tof_j).astype(np.int64)
-    j = np.maximum(meas.tof_i, meas.tof_j).astype(np.int64)
-    r = np.asarray(meas.tof_range, dtype=np.float64)
-    ok = np.isfinite(r)
-    keys = i[ok] * (1 << 21) + j[ok]
-    order = np.argsort(keys, kind="stable")
-    keys, r = keys[order], r[ok][order]
-    uniq, start = np.unique(keys, return_index=True)
+    pairs = np.stack([np.minimum(meas.tof_i, meas.tof_j), np.maximum(meas.tof_i, meas.tof_j)], 1).astype(np.int64)
     out = []
-    for k, seg in zip(uniq.tolist(), np.split(r, start[1:])):
-        a, b, med = k >> 21, k & ((1 << 21) - 1), float(np.median(seg))
+    for (a, b), med in _medians_by_key(pairs, np.asarray(meas.tof_range, dtype=np.float64)):
         out += [(a, b, med), (b, a, med)]
     return out
 
@@ -67,13 +72,5 @@ def tick_tdoa(meas: TickMeasurements) -> list[tuple[int, int, int, float]]:
     responder ``j``) the median of the tick's TDoA ``|p_l - p_j| - |p_l - p_i|``, sorted."""
     if not len(meas.tdoa_t):
         return []
-    d = np.asarray(meas.tdoa_diff, dtype=np.float64)
-    ok = np.isfinite(d)
-    trip = np.stack([meas.tdoa_l, meas.tdoa_i, meas.tdoa_j], axis=1).astype(np.int64)[ok]
-    if not len(trip):
-        return []
-    uniq, inv = np.unique(trip, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    order = np.argsort(inv, kind="stable")
-    segs = np.split(d[ok][order], np.flatnonzero(np.diff(inv[order])) + 1)
-    return [(int(l), int(i), int(j), float(np.median(seg))) for (l, i, j), seg in zip(uniq.tolist(), segs)]
+    trip = np.stack([meas.tdoa_l, meas.tdoa_i, meas.tdoa_j], axis=1).astype(np.int64)
+    return [(l, i, j, med) for (l, i, j), med in _medians_by_key(trip, np.asarray(meas.tdoa_diff, dtype=np.float64))]
