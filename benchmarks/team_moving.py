@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from uwbledger.evaluation import align_per_tick, max_published_error, relative_errors
+from uwbledger.evaluation import align_per_tick, max_published_error, minority_mirror_share, relative_errors
 from uwbledger.localization.frames import resolve_frame
 from uwbledger.localization.mds import mds_series
 from uwbledger.localization.selfcal import calibrate
@@ -67,18 +67,6 @@ def per_tick_mirror_rmse(est: np.ndarray, ref: np.ndarray, ids: list[int], valid
     pick = np.where((np.where(v, e0, 0).sum(1) <= np.where(v, e1, 0).sum(1))[:, None], e0, e1)
     m = v & s0[:, None]
     return {nid: float(np.sqrt(pick[m[:, a], a].mean())) for a, nid in enumerate(ids)}
-
-
-def minority_mirror_share(est: np.ndarray, ref: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """Share of scored ticks on which the estimate fits the reference better with the other mirror than
-    the run's majority: the time the team spent on its mirror image after a passage decided wrongly."""
-    e = []
-    for mirror in (False, True):
-        A, scored, _ = align_per_tick(est, ref, valid, mirror=mirror)
-        v = np.ones(A.shape[:2], bool) if valid is None else np.asarray(valid, bool)
-        e.append(np.where(v, ((A - ref[..., :2]) ** 2).sum(-1), 0.0).sum(1))
-    side = (e[0] <= e[1])[scored]
-    return float(min(side.mean(), 1.0 - side.mean())) if side.size else float("nan")
 
 
 def run_one(seed: int, k: int, duration: float, smooth: bool = True) -> dict:

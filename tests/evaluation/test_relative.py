@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from uwbledger.evaluation import align_per_tick, max_published_error, relative_errors, rigid_fit_2d
+from uwbledger.evaluation import align_per_tick, max_published_error, minority_mirror_share, relative_errors, rigid_fit_2d
 
 
 def _rot(th: float) -> np.ndarray:
@@ -118,3 +118,22 @@ def test_largest_published_error_is_the_largest_aligned_distance_and_grows_with_
         sel = pub[:, a] & scored
         assert np.isnan(worst[a]) if not sel.any() else np.isclose(worst[a], d[sel, a].max())
         assert np.nan_to_num(worst[a], nan=-1.0) <= np.nan_to_num(worst_more[a], nan=-1.0) + 1e-12
+
+
+@settings(max_examples=60, deadline=None)
+@given(seeds, st.integers(3, 7), st.integers(4, 30))
+def test_minority_mirror_share_counts_the_ticks_on_the_other_mirror(seed: int, n: int, T: int) -> None:
+    rng = np.random.default_rng(seed)
+    ref = rng.uniform(-3, 3, (T, n, 2))
+    ref[:, :3] = [[0.0, 0.0], [2.0, 0.0], [0.5, 1.5]]  # never collinear: each tick has one clear handedness
+    flipped = rng.random(T) < rng.uniform(0, 1)
+    est = np.empty_like(ref)
+    for s in range(T):
+        e = ref[s] * ([-1.0, 1.0] if flipped[s] else [1.0, 1.0])
+        est[s] = e @ _rot(rng.uniform(0, 2 * np.pi)).T + rng.uniform(-5, 5, 2)
+    k = int(flipped.sum())
+    assert minority_mirror_share(est, ref) == pytest.approx(min(k, T - k) / T)
+    valid = np.ones((T, n), bool)
+    valid[0] = False  # a tick with no valid node is not scored
+    k0 = int(flipped[1:].sum())
+    assert minority_mirror_share(est, ref, valid) == pytest.approx(min(k0, T - 1 - k0) / (T - 1))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from uwbledger.evaluation import relative_errors
+from uwbledger.evaluation import minority_mirror_share, relative_errors
 from uwbledger.localization.frames import resolve_frame
 from uwbledger.localization.team import RangeHold, TeamLocalizer
 from uwbledger.radio import RadioParams
@@ -122,18 +122,6 @@ def test_motion_prior_is_never_worse_than_no_prior_on_a_moving_team(seed: int) -
     assert _shape_rmse(E[good], T[good]) <= _shape_rmse(M[good], T[good])
 
 
-def _minority_mirror_share(E: np.ndarray, T: np.ndarray) -> float:
-    """Share of ticks whose estimate fits the reference better mirrored than the run's majority does."""
-    from uwbledger.evaluation import align_per_tick
-
-    e = []
-    for mirror in (False, True):
-        A, _, _ = align_per_tick(E, T, mirror=mirror)
-        e.append(((A - T[..., :2]) ** 2).sum((-1, -2)))
-    side = e[0] <= e[1]
-    return float(min(side.mean(), 1 - side.mean()))
-
-
 @pytest.mark.parametrize("seed", [1, 4])
 def test_passages_decided_with_hindsight_keep_the_team_on_its_side(seed: int) -> None:
     # team-4-moving, every robot active, 300 s: several near-line passages; with the two-branch
@@ -148,7 +136,7 @@ def test_passages_decided_with_hindsight_keep_the_team_on_its_side(seed: int) ->
             t1 = (s + 1) * dt
             E.append(loc.step(sim.measure(s, s * dt, t1, tuple(ids)), t1).est)
             T.append(traj.at(t1))
-        shares[smooth] = _minority_mirror_share(np.array(E)[5:], np.array(T)[5:])
+        shares[smooth] = minority_mirror_share(np.array(E)[5:], np.array(T)[5:])
         assert np.isfinite(np.array(E)).all()
         if smooth:
             assert loc.passages, "300 s of random lock-step waypoints pass near a line"

@@ -168,3 +168,21 @@ def max_published_error(est: ArrayLike, ref: ArrayLike, node_ids: Sequence[int],
         raise ValueError(f"node_ids has {len(ids)} ids for {E.shape[1]} nodes")
     worst = err.max(axis=0) if len(err) else np.full(len(ids), -np.inf)
     return {nid: float(w) if np.isfinite(w) else float("nan") for nid, w in zip(ids, worst)}
+
+
+def minority_mirror_share(est: ArrayLike, ref: ArrayLike, valid: ArrayLike | None = None) -> float:
+    """Share of the scored ticks on which the estimate fits the reference better with the other mirror
+    than the run's majority: the time a team spent on its mirror image (NaN if no tick is scored).
+
+    Per tick the best rigid 2-D fit both ways (see :func:`align_per_tick`), over the ``valid`` nodes.
+    """
+    sse = []
+    for mirror in (False, True):
+        A, scored, _ = align_per_tick(est, ref, valid, mirror=mirror)
+        Rf = np.asarray(ref, float)[..., :2]
+        v = np.isfinite(A).all(-1) & np.isfinite(Rf).all(-1)
+        if valid is not None:
+            v &= np.asarray(valid, bool)
+        sse.append(np.where(v, ((A - np.where(v[..., None], Rf, 0.0)) ** 2).sum(-1), 0.0).sum(1))
+    side = (sse[0] <= sse[1])[scored]
+    return float(min(side.mean(), 1.0 - side.mean())) if side.size else float("nan")
